@@ -1,0 +1,26 @@
+"""dsude_jax: a differentiable JAX simulator of UDE-based dynamic surface control (DSUDE)
+for quadrotor attitude tracking under first-order-plus-dead-time actuators.
+
+Layout: ``plant`` (1)-(3), ``actuator`` (5)-(7) and the dead-time buffer,
+``controllers`` (9)-(50), ``references`` (Fig. 3), ``scenario`` (Section 4 and
+input checks), ``integrators``, ``rollout`` (scan + vmap), ``metrics``,
+``linear`` (error dynamics, EQUATIONS.md section 5).
+"""
+
+from .controllers import CONTROLLERS, Controller, ControllerParams, DSUDEGains, DSUDEState, Measurement, dsude, rdsude
+from .metrics import DIVERGED, LEFT_DOMAIN, OK, Metrics
+from .plant import Disturbance
+from .references import DEG, FromFunction, PaperReference, RefSample, Sinusoid, Step
+from .rollout import Trajectory, evaluate, rms, simulate
+from .scenario import DtWarning, Scenario, paper_scenario, prepare, recommended_dt
+from .validation import DSUDEInputError
+
+__all__ = [
+    "CONTROLLERS", "Controller", "ControllerParams", "DSUDEGains", "DSUDEState", "Measurement",
+    "dsude", "rdsude", "DIVERGED", "LEFT_DOMAIN", "OK", "Metrics", "Disturbance", "DEG",
+    "FromFunction", "PaperReference", "RefSample", "Sinusoid", "Step", "Trajectory", "evaluate",
+    "rms", "simulate", "DtWarning", "Scenario", "paper_scenario", "prepare", "recommended_dt",
+    "DSUDEInputError",
+]
+
+__version__ = "0.1.0"

@@ -1,0 +1,64 @@
+"""First-order-plus-dead-time actuator, eqs. (5)-(7), and the dead-time ring buffer.
+
+    Ta tau_dot(t) = -tau(t) + u_a(t - td) + d_a
+
+The delay is exact, not a Pade approximation. With td an integer number N of
+steps, the delayed command over step n is the command over step n - N. The
+ring buffer stores, for each past step, the command at every Runge-Kutta stage
+of that step; stage k of the current step reads stage k of the step N back.
+That is the method of steps with the same Runge-Kutta scheme applied to the
+past interval, so the delayed input carries no interpolation error and the
+scheme keeps its order (EQUATIONS.md section 6 shows what interpolation costs
+when the command jumps on the grid).
+
+Buffer layout: ``hist[slot, stage, channel]`` with ``L`` slots, the batch's
+largest delay in steps (or more). Each sample, and each channel, reads at its
+own offset N, so td may differ inside one batch. Slots never written hold
+zero, which is the paper's assumption that the command before t = 0 is zero.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class ActuatorParams(NamedTuple):
+    Ta: jax.Array  # actuator time constant [s], (3,)
+    td: jax.Array  # actuator dead time [s], (3,), an integer multiple of dt
+    d_a: jax.Array  # actuator disturbance torque [N m], (3,)
+
+
+def torque_rate(Ta: jax.Array, tau: jax.Array, u_delayed: jax.Array, d_a) -> jax.Array:
+    """Eq. (5): tau_dot of the first-order lag driven by the delayed command."""
+    return (-tau + u_delayed + d_a) / Ta
+
+
+def delay_steps(td: jax.Array, dt: float) -> jax.Array:
+    """Dead time in whole steps (td / dt is checked to be integral before tracing)."""
+    return jnp.round(td / dt).astype(jnp.int32)
+
+
+def delay_init(slots: int, stages: int, dtype) -> jax.Array:
+    """An all-zero history: the command before t = 0 is zero."""
+    return jnp.zeros((slots, stages, 3), dtype)
+
+
+def delay_read(hist: jax.Array, n, N: jax.Array) -> jax.Array:
+    """Stage commands of step ``n - N`` per channel, shape (stages, 3).
+
+    For n < N the slot ``(n - N) mod L`` has not been written yet and reads zero.
+    For N = 0 this returns a stale slot; the caller substitutes the current
+    stage's own command.
+    """
+    slots = hist.shape[0]
+    idx = jnp.mod(n - N, slots)
+    return hist[idx, :, jnp.arange(3)].T
+
+
+def delay_write(hist: jax.Array, n, u_stages: jax.Array) -> jax.Array:
+    """Store step n's stage commands (stages, 3) in slot n mod L."""
+    slot = jnp.mod(n, hist.shape[0])
+    return jax.lax.dynamic_update_index_in_dim(hist, u_stages, slot, axis=0)

@@ -1,0 +1,96 @@
+"""Metrics accumulated in the scan carry, per sample and channel, and the per-sample status.
+
+Error ``e = x1 - x1d`` on the step grid t_m = m dt, m = 0..N:
+
+- ``rms``: sqrt of the trapezoidal mean of e^2 over ``rms_window`` [rad];
+- ``peak``: max |e| over t >= ``peak_after`` [rad];
+- ``iae``: trapezoidal integral of |e| over the horizon [rad s];
+- ``effort``: integral of u_a^2 over the horizon [N^2 m^2 s] (command at the start of each step);
+- ``u_max``: max |u_a| [N m];
+- ``status``: OK, DIVERGED (a non-finite state or |state| > state_bound),
+  LEFT_DOMAIN (|theta| > theta_limit, where Euler kinematics are singular);
+- ``t_fail``: time of the first such event [s], inf if none.
+
+A failed sample is frozen at its last good state and stops accumulating; its
+metrics are reported as +inf (never NaN), so a batch's mean says "infinitely
+bad" loudly and its neighbours are untouched.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+OK, DIVERGED, LEFT_DOMAIN = 0, 1, 2
+STATUS_NAMES = {OK: "ok", DIVERGED: "diverged", LEFT_DOMAIN: "left domain"}
+
+
+class Metrics(NamedTuple):
+    rms: jax.Array  # (..., 3) [rad]
+    peak: jax.Array  # (..., 3) [rad]
+    iae: jax.Array  # (..., 3) [rad s]
+    effort: jax.Array  # (..., 3) [N^2 m^2 s]
+    u_max: jax.Array  # (..., 3) [N m]
+    status: jax.Array  # (...,) int32
+    t_fail: jax.Array  # (...,) [s]
+
+    @property
+    def ok(self) -> jax.Array:
+        return self.status == OK
+
+    def summary(self) -> str:
+        """One line: how many samples are ok, diverged, left the domain."""
+        s = np.atleast_1d(np.asarray(self.status))
+        parts = [f"{int(np.sum(s == k))} {name}" for k, name in STATUS_NAMES.items()]
+        return f"{s.size} samples: " + ", ".join(parts)
+
+
+class Acc(NamedTuple):
+    """Running sums in the scan carry."""
+
+    sse: jax.Array
+    peak: jax.Array
+    iae: jax.Array
+    effort: jax.Array
+    u_max: jax.Array
+
+
+def trap_weight(m, a: int, b: int, dt: float):
+    """Trapezoid weight of grid point m for an integral over [a dt, b dt]."""
+    inside = (m > a) & (m < b)
+    edge = (m == a) | (m == b)
+    return dt * jnp.where(inside, 1.0, jnp.where(edge, 0.5, 0.0))
+
+
+def acc_init(like: jax.Array) -> Acc:
+    z = jnp.zeros_like(like)
+    return Acc(z, z, z, z, z)
+
+
+def acc_error(acc: Acc, e, m, live, static) -> Acc:
+    """Add grid point m's tracking error (only while the sample is live)."""
+    w_rms = trap_weight(m, static.n_win[0], static.n_win[1], static.dt)
+    w_iae = trap_weight(m, 0, static.n_steps, static.dt)
+    a = jnp.abs(e)
+    peak = jnp.where(m >= static.n_peak, jnp.maximum(acc.peak, a), acc.peak)
+    new = acc._replace(sse=acc.sse + w_rms * e * e, iae=acc.iae + w_iae * a, peak=peak)
+    return jax.tree_util.tree_map(lambda n, o: jnp.where(live, n, o), new, acc)
+
+
+def acc_command(acc: Acc, u_a, live, dt: float) -> Acc:
+    new = acc._replace(effort=acc.effort + dt * u_a * u_a, u_max=jnp.maximum(acc.u_max, jnp.abs(u_a)))
+    return jax.tree_util.tree_map(lambda n, o: jnp.where(live, n, o), new, acc)
+
+
+def finalize(acc: Acc, status, t_fail, static) -> Metrics:
+    window = (static.n_win[1] - static.n_win[0]) * static.dt
+    bad = status != OK
+    inf = jnp.array(jnp.inf, acc.sse.dtype)
+    fix = lambda x: jnp.where(bad, inf, x)  # noqa: E731
+    return Metrics(
+        rms=fix(jnp.sqrt(acc.sse / window)), peak=fix(acc.peak), iae=fix(acc.iae),
+        effort=fix(acc.effort), u_max=fix(acc.u_max), status=status, t_fail=t_fail,
+    )

@@ -1,0 +1,62 @@
+"""Quadrotor attitude plant, eqs. (1)-(3): Z-Y-X Euler kinematics and rigid-body rates.
+
+One airframe, three channels; everything is a (3,) vector in channel order
+(roll, pitch, yaw). Batching happens once, in the rollout.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class Disturbance(NamedTuple):
+    """External disturbance torque ``tau_d(t) = const + amp sin(2 pi freq t + phase)`` [N m].
+
+    The paper uses a constant (amp = 0). The sinusoid is here so that robustness
+    studies need no new compile; all fields are (3,) and traced.
+    """
+
+    const: jax.Array  # constant part [N m]
+    amp: jax.Array  # sinusoid amplitude [N m]
+    freq: jax.Array  # sinusoid frequency [Hz]
+    phase: jax.Array  # sinusoid phase [rad]
+
+    def __call__(self, t) -> jax.Array:
+        return self.const + self.amp * jnp.sin(2.0 * jnp.pi * self.freq * t + self.phase)
+
+
+class PlantParams(NamedTuple):
+    J: jax.Array  # principal moments of inertia (Jx, Jy, Jz) [kg m^2]
+    tau_d: Disturbance  # external disturbance torque [N m]
+
+
+class PlantState(NamedTuple):
+    Theta: jax.Array  # Euler angles (phi, theta, psi) [rad]
+    omega: jax.Array  # body rates (p, q, r) [rad/s]
+    tau: jax.Array  # actuator output torques [N m]
+
+
+def euler_rates(Theta: jax.Array, omega: jax.Array, theta_limit: float) -> jax.Array:
+    """Eq. (1): Theta_dot from body rates.
+
+    ``tan(theta)`` and ``1/cos(theta)`` are singular at +-90 deg. The pitch fed
+    to them is clipped at ``theta_limit`` so a sample that leaves the model's
+    domain stays finite (it is flagged and frozen by the rollout); inside the
+    domain the clip does nothing.
+    """
+    phi, theta = Theta[0], jnp.clip(Theta[1], -theta_limit, theta_limit)
+    p, q, r = omega[0], omega[1], omega[2]
+    sphi, cphi = jnp.sin(phi), jnp.cos(phi)
+    a = q * sphi + r * cphi
+    return jnp.stack([p + a * jnp.tan(theta), q * cphi - r * sphi, a / jnp.cos(theta)])
+
+
+def body_rates_dot(params: PlantParams, omega: jax.Array, tau: jax.Array, t) -> jax.Array:
+    """Eq. (2): rigid-body rotational dynamics with gyroscopic coupling."""
+    J = params.J
+    p, q, r = omega[0], omega[1], omega[2]
+    coupling = jnp.stack([(J[1] - J[2]) * q * r, (J[2] - J[0]) * p * r, (J[0] - J[1]) * p * q])
+    return (tau + coupling + params.tau_d(t)) / J

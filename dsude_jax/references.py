@@ -1,0 +1,131 @@
+"""Reference trajectories x1d(t) with their derivatives x1d_dot(t).
+
+A reference is a pytree whose leaves are traced parameters (amplitudes, step
+times, ...) and whose structure is static. It is called as
+``ref(t, seg) -> RefSample`` for one airframe, three channels.
+
+Why two times: ``t`` is the stage time inside an integration step and ``seg``
+is a time strictly inside the current step (its midpoint). Piecewise signals
+choose their branch with ``seg`` and evaluate the branch with ``t``. A jump on
+the grid (the paper's yaw reference has a derivative jump at t = 8 s) is then
+seen by a step as the right limit at its start and the left limit at its end,
+which keeps a fixed-step Runge-Kutta scheme at its design order. Picking the
+branch by stage time instead makes the end-of-step stage see the other branch
+and costs an order (EQUATIONS.md section 6).
+
+``breakpoints()`` returns the times where a branch changes, from concrete
+values, so that the scenario can check they lie on the dt grid.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+DEG = np.pi / 180.0
+
+
+class RefSample(NamedTuple):
+    """Desired angles and their time derivatives, shape (3,) each."""
+
+    x1d: jax.Array  # desired Euler angles (phi, theta, psi) [rad]
+    x1d_dot: jax.Array  # their time derivatives [rad/s]
+
+
+def _static_dataclass(cls):
+    """Frozen dataclass registered as a pytree; fields marked static are metadata."""
+    cls = dataclasses.dataclass(frozen=True)(cls)
+    return jax.tree_util.register_dataclass(cls)
+
+
+def _static(default):
+    return dataclasses.field(default=default, metadata=dict(static=True))
+
+
+@_static_dataclass
+class PaperReference:
+    """The paper's Fig. 3 trajectories (Section 4), analytic derivatives.
+
+    phi_d = 10 deg for t >= 0; theta_d = 30 deg sin(2 pi t / 10);
+    psi_d = 10 deg for t < 8 s, then 20 deg sin(2 pi (t - 8) / 8) + 10 deg.
+    All numbers are static: changing them recompiles (they are the paper's).
+    """
+
+    phi_d: float = _static(10.0 * DEG)
+    theta_amp: float = _static(30.0 * DEG)
+    theta_period: float = _static(10.0)
+    psi_0: float = _static(10.0 * DEG)
+    psi_amp: float = _static(20.0 * DEG)
+    psi_period: float = _static(8.0)
+    psi_switch: float = _static(8.0)
+
+    def __call__(self, t, seg) -> RefSample:
+        w_th = 2.0 * jnp.pi / self.theta_period
+        w_psi = 2.0 * jnp.pi / self.psi_period
+        after = seg >= self.psi_switch
+        tau = t - self.psi_switch
+        psi = jnp.where(after, self.psi_0 + self.psi_amp * jnp.sin(w_psi * tau), self.psi_0)
+        psi_dot = jnp.where(after, self.psi_amp * w_psi * jnp.cos(w_psi * tau), 0.0)
+        x1d = jnp.stack([jnp.full_like(t, self.phi_d), self.theta_amp * jnp.sin(w_th * t), psi])
+        x1d_dot = jnp.stack([jnp.zeros_like(t), self.theta_amp * w_th * jnp.cos(w_th * t), psi_dot])
+        return RefSample(x1d, x1d_dot)
+
+    def breakpoints(self) -> tuple[float, ...]:
+        return (self.psi_switch,)
+
+
+@_static_dataclass
+class Step:
+    """Per-channel step: ``initial`` before ``t_step``, ``value`` from ``t_step`` on [rad, s]."""
+
+    value: jax.Array
+    t_step: jax.Array = 0.0
+    initial: jax.Array = 0.0
+
+    def __call__(self, t, seg) -> RefSample:
+        x1d = jnp.where(seg >= self.t_step, self.value, self.initial) + 0.0 * t
+        return RefSample(x1d, jnp.zeros_like(x1d))
+
+    def breakpoints(self) -> tuple[float, ...]:
+        return tuple(float(v) for v in np.unique(np.asarray(self.t_step)) if v > 0.0)
+
+
+@_static_dataclass
+class Sinusoid:
+    """Per-channel ``offset + amp sin(2 pi freq t + phase)`` [rad, Hz, rad]."""
+
+    amp: jax.Array
+    freq: jax.Array
+    phase: jax.Array = 0.0
+    offset: jax.Array = 0.0
+
+    def __call__(self, t, seg) -> RefSample:
+        w = 2.0 * jnp.pi * self.freq
+        arg = w * t + self.phase
+        return RefSample(self.offset + self.amp * jnp.sin(arg), self.amp * w * jnp.cos(arg))
+
+    def breakpoints(self) -> tuple[float, ...]:
+        return ()
+
+
+@_static_dataclass
+class FromFunction:
+    """A user reference ``fn(t, seg) -> (3,) angles``; the derivative comes from ``jax.jvp``.
+
+    ``fn`` must be a pure JAX function. If it is piecewise, select branches with
+    ``seg`` (not ``t``) and list the switch times in ``breakpoints``.
+    """
+
+    fn: Callable = _static(None)
+    breaks: tuple = _static(())
+
+    def __call__(self, t, seg) -> RefSample:
+        x1d, x1d_dot = jax.jvp(lambda tt: self.fn(tt, seg), (t,), (jnp.ones_like(t),))
+        return RefSample(jnp.broadcast_to(x1d, (3,)), jnp.broadcast_to(x1d_dot, (3,)))
+
+    def breakpoints(self) -> tuple[float, ...]:
+        return tuple(float(b) for b in self.breaks)

@@ -1,0 +1,251 @@
+"""The rollout core: one pure step for one airframe, scanned over time, vmapped once.
+
+Per step n (t = n dt) the explicit Runge-Kutta stages integrate plant (1)-(2),
+actuator (5), the optional nominal actuator model (Remark 2) and the
+controller states together. The delayed command at stage k is stage k of the
+step one dead time back, read from the ring buffer; after the step the stage
+commands are written to it (see ``actuator`` for why this keeps the order).
+Piecewise references switch branch by the step's midpoint ``seg``.
+
+Two ways out, from the same step function:
+- ``evaluate``: metrics only, accumulated in the carry (memory independent of T);
+- ``simulate``: the full trajectory as well (every ``save_every`` steps).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .actuator import delay_init, delay_read, delay_steps, delay_write, torque_rate
+from .controllers import CONTROLLERS, DSUDEGains, DSUDEState, Measurement
+from .integrators import TABLEAUS
+from .metrics import DIVERGED, LEFT_DOMAIN, OK, Metrics, acc_command, acc_error, acc_init, finalize
+from .plant import PlantState, body_rates_dot, euler_rates
+from .scenario import Scenario, SimParams, Static, prepare
+
+
+class Y(NamedTuple):
+    """The integrated state of one airframe and its controller."""
+
+    plant: PlantState
+    ctrl: DSUDEState
+    tau_hat: Any  # nominal actuator model output [N m] (xi_source="model"), else None
+
+
+class SimState(NamedTuple):
+    y: Y
+    hist: jax.Array  # (slots, stages, 3) past stage commands [N m]
+    status: jax.Array  # () int32, see metrics
+    t_fail: jax.Array  # () [s]
+
+
+class Trajectory(NamedTuple):
+    """Full trajectory on the saved grid, shapes (..., n_saved) and (..., n_saved, 3).
+
+    Values at each saved time are right limits (what the next step starts from).
+    f1, f2, fa are the true lumped disturbances in controller coordinates,
+    f1 = Theta_dot - omega, f2 = omega_dot - xi, fa = Ta_nom xi_dot + xi - u_a / J_nom,
+    next to the UDE estimates f1_hat, f2_hat, fa_hat (Fig. 7).
+    """
+
+    t: jax.Array
+    Theta: jax.Array
+    Theta_d: jax.Array
+    omega: jax.Array
+    tau: jax.Array
+    u_a: jax.Array
+    f1: jax.Array
+    f2: jax.Array
+    fa: jax.Array
+    f1_hat: jax.Array
+    f2_hat: jax.Array
+    fa_hat: jax.Array
+    metrics: Metrics
+
+    @property
+    def error(self) -> jax.Array:
+        """Tracking error x1 - x1d [rad]."""
+        return self.Theta - self.Theta_d
+
+
+def _axpy(y, terms):
+    """y + sum(c * k for c, k in terms), over pytrees; terms with c == 0 are skipped statically."""
+    terms = [(c, k) for c, k in terms if c != 0.0]
+    if not terms:
+        return y
+    return jax.tree_util.tree_map(lambda y0, *ks: y0 + sum(c * k for (c, _), k in zip(terms, ks)),
+                                  y, *(k for _, k in terms))
+
+
+def _build(static: Static):
+    """Construct the step function for one static configuration (branching on it only here)."""
+    tab = TABLEAUS[static.integrator]
+    ctrl = CONTROLLERS[static.controller]
+    h = static.dt
+    model_xi = static.xi_source == "model"
+
+    def deriv(p: SimParams, y: Y, t, seg, u_del, u_del_nom, N, N_nom):
+        ref = p.reference(t, seg)
+        tau_seen = y.tau_hat if model_xi else y.plant.tau
+        meas = Measurement(y.plant.Theta, y.plant.omega, tau_seen / p.ctrl.J)
+        u_a, dctrl, info = ctrl.update(p.ctrl, y.ctrl, meas, ref)
+        # td = 0 has no past to read: the actuator sees this stage's own command.
+        u_in = jnp.where(N == 0, u_a, u_del)
+        dplant = PlantState(
+            Theta=euler_rates(y.plant.Theta, y.plant.omega, static.theta_limit),
+            omega=body_rates_dot(p.plant, y.plant.omega, y.plant.tau, t),
+            tau=torque_rate(p.act.Ta, y.plant.tau, u_in, p.act.d_a),
+        )
+        dtau_hat = None
+        if model_xi:
+            dtau_hat = torque_rate(p.ctrl.Ta, y.tau_hat, jnp.where(N_nom == 0, u_a, u_del_nom), 0.0)
+        return Y(dplant, dctrl, dtau_hat), u_a, (ref, meas, info)
+
+    def observe(p: SimParams, t, y: Y, dy: Y, u_a, aux):
+        ref, meas, info = aux
+        xi_dot = (dy.tau_hat if model_xi else dy.plant.tau) / p.ctrl.J
+        return dict(
+            t=t, Theta=y.plant.Theta, Theta_d=ref.x1d, omega=y.plant.omega, tau=y.plant.tau, u_a=u_a,
+            f1=dy.plant.Theta - y.plant.omega, f2=dy.plant.omega - meas.xi,
+            fa=p.ctrl.Ta * xi_dot + meas.xi - u_a / p.ctrl.J,
+            f1_hat=info.f1_hat, f2_hat=info.f2_hat, fa_hat=info.fa_hat,
+        )
+
+    def stage0(p, st: SimState, n, N, N_nom):
+        t = n * jnp.asarray(h, p.Theta0.dtype)
+        u_del = delay_read(st.hist, n, N)
+        u_nom = delay_read(st.hist, n, N_nom) if model_xi else None
+        return t, u_del, u_nom
+
+    def step(p: SimParams, N, N_nom, carry, n):
+        st, acc = carry
+        t, u_del, u_nom = stage0(p, st, n, N, N_nom)
+        seg = t + 0.5 * h
+        ks, us = [], []
+        for i in range(tab.stages):
+            yi = _axpy(st.y, [(h * a, k) for a, k in zip(tab.a[i], ks)])
+            k, u, aux = deriv(p, yi, t + tab.c[i] * h, seg, u_del[i],
+                              None if u_nom is None else u_nom[i], N, N_nom)
+            if i == 0:
+                log = observe(p, t, st.y, k, u, aux)
+            ks.append(k)
+            us.append(u)
+        y_new = _axpy(st.y, [(h * b, k) for b, k in zip(tab.b, ks)])
+
+        leaves = jax.tree_util.tree_leaves(y_new)
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+        big = jnp.max(jnp.stack([jnp.max(jnp.abs(x)) for x in leaves])) > static.state_bound
+        left = jnp.abs(y_new.plant.Theta[1]) > static.theta_limit
+        event = jnp.where(~finite | big, DIVERGED, jnp.where(left, LEFT_DOMAIN, OK))
+        live_before = st.status == OK
+        status = jnp.where(live_before, event, st.status)
+        live = status == OK
+        t_next = (n + 1) * jnp.asarray(h, p.Theta0.dtype)
+        t_fail = jnp.where(live_before & ~live, t_next, st.t_fail)
+        # Freeze a failed sample at its last good state: its values stay finite,
+        # so neither its metrics nor any gradient through the batch turn NaN.
+        y_new = jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), y_new, st.y)
+        hist = delay_write(st.hist, n, jnp.where(live, jnp.stack(us), 0.0))
+
+        ref_next = p.reference(t_next, t_next + 0.5 * h)
+        acc = acc_command(acc, us[0], live_before, h)
+        acc = acc_error(acc, y_new.plant.Theta - ref_next.x1d, n + 1, live, static)
+        return (SimState(y_new, hist, status, t_fail), acc), log
+
+    def init(p: SimParams):
+        dtype = p.Theta0.dtype
+        z = jnp.zeros_like(p.Theta0)
+        ref0 = p.reference(jnp.zeros((), dtype), jnp.asarray(0.5 * h, dtype))
+        ctrl0 = ctrl.init(p.ctrl, Measurement(p.Theta0, p.omega0, z), ref0)
+        y0 = Y(PlantState(p.Theta0, p.omega0, z), ctrl0, z if model_xi else None)
+        st = SimState(y0, delay_init(static.slots, tab.stages, dtype), jnp.array(OK, jnp.int32),
+                      jnp.array(jnp.inf, dtype))
+        acc = acc_error(acc_init(z), p.Theta0 - ref0.x1d, 0, True, static)
+        return st, acc
+
+    def final_log(p: SimParams, st: SimState, N, N_nom):
+        n = jnp.array(static.n_steps, jnp.int32)
+        t, u_del, u_nom = stage0(p, st, n, N, N_nom)
+        k, u, aux = deriv(p, st.y, t, t + 0.5 * h, u_del[0], None if u_nom is None else u_nom[0], N, N_nom)
+        return observe(p, t, st.y, k, u, aux)
+
+    return init, step, final_log
+
+
+def _run_single(static: Static, with_traj: bool, p: SimParams):
+    init, step, final_log = _build(static)
+    N = delay_steps(p.act.td, static.dt)
+    N_nom = delay_steps(p.td_nom, static.dt)
+    carry = init(p)
+    body = functools.partial(step, p, N, N_nom)
+    if not with_traj:
+        (st, acc), _ = jax.lax.scan(lambda c, n: (body(c, n)[0], None), carry,
+                                    jnp.arange(static.n_steps, dtype=jnp.int32))
+        return finalize(acc, st.status, st.t_fail, static)
+
+    se = static.save_every
+    ns = jnp.arange(static.n_steps, dtype=jnp.int32).reshape(-1, se)
+
+    def chunk(c, n_chunk):
+        c, logs = jax.lax.scan(body, c, n_chunk)
+        return c, jax.tree_util.tree_map(lambda x: x[0], logs)
+
+    (st, acc), logs = jax.lax.scan(chunk, carry, ns)
+    last = final_log(p, st, N, N_nom)
+    logs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), logs, last)
+    return Trajectory(**logs, metrics=finalize(acc, st.status, st.t_fail, static))
+
+
+@functools.partial(jax.jit, static_argnames=("static", "with_traj", "batched"))
+def _core(static: Static, with_traj: bool, batched: tuple, params: SimParams):
+    fn = functools.partial(_run_single, static, with_traj)
+    if not any(batched):
+        return fn(params)
+    leaves, treedef = jax.tree_util.tree_flatten(params)
+    in_axes = jax.tree_util.tree_unflatten(treedef, [0 if b else None for b in batched])
+    return jax.vmap(fn, in_axes=(in_axes,))(params)
+
+
+def _call(sc: Scenario, gains: DSUDEGains, controller: str, with_traj: bool):
+    prep = prepare(sc, gains, controller)
+    batched = tuple(ax == 0 for ax in jax.tree_util.tree_leaves(prep.in_axes))
+    return _core(prep.static, with_traj, batched, prep.params)
+
+
+def simulate(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Trajectory:
+    """Full trajectory (and metrics) for one airframe, or a batch along a leading axis.
+
+    Args:
+      sc: the scenario (``paper_scenario()`` or your own).
+      gains: ``DSUDEGains``; each field a scalar, (3,) or (B, 3).
+      controller: "dsude" or "rdsude".
+    Returns:
+      ``Trajectory`` with arrays of shape ([B,] n_saved[, 3]).
+    """
+    return _call(sc, gains, controller, with_traj=True)
+
+
+def evaluate(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Metrics:
+    """Metrics only, accumulated in the scan (memory independent of the horizon).
+
+    Any gain or scenario field may carry a leading batch axis (B, 3) or (B, 1);
+    all batched fields share B. Returns ``Metrics`` with shapes ([B,] 3) and ([B,]).
+    Differentiable in the gains and the scenario's traced fields.
+    """
+    return _call(sc, gains, controller, with_traj=False)
+
+
+def rms(out: Trajectory, t0: float = 14.0, t1: float = 16.0) -> jax.Array:
+    """Per-channel RMS of the tracking error over [t0, t1] (trapezoid on the saved grid) [rad]."""
+    t = out.t[..., :]
+    sel = (t >= t0 - 1e-9) & (t <= t1 + 1e-9)
+    e2 = jnp.where(sel[..., None], out.error**2, 0.0)
+    dt = jnp.diff(t, axis=-1)[..., None]
+    area = 0.5 * jnp.sum((e2[..., 1:, :] + e2[..., :-1, :]) * (sel[..., 1:] & sel[..., :-1])[..., None] * dt,
+                         axis=-2)
+    span = jnp.sum(jnp.where(sel[..., 1:] & sel[..., :-1], dt[..., 0], 0.0), axis=-1)
+    return jnp.sqrt(area / span[..., None])

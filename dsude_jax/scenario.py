@@ -1,0 +1,366 @@
+"""Scenarios: what is simulated (plant, actuator, nominal model, reference) and how (dt, T, ...).
+
+A ``Scenario`` mixes the two kinds of data on purpose, because users think of
+"the paper's scenario with Ta = 0.1" as one thing. ``prepare`` splits it:
+
+- static config (dt, horizon, integrator, xi source, dtype, metric windows):
+  plain Python values; changing one recompiles;
+- traced parameters (inertia, Ta, td, disturbances, nominal model, initial
+  state, reference amplitudes) and the gains: arrays; changing a value never
+  recompiles. Any of them may carry a leading batch axis.
+
+All checks run here, on concrete values, before anything is traced.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .actuator import ActuatorParams
+from .controllers import CONTROLLERS, ControllerParams, DSUDEGains
+from .integrators import TABLEAUS
+from .linear import fastest_rate
+from .plant import Disturbance, PlantParams
+from .references import DEG, PaperReference
+from .validation import DSUDEInputError, channels, check_multiple, check_values, is_tracer
+
+# Largest dt * |fastest mode| for which RK4 stays within 0.5% of the dt -> 0 limit
+# on RMS and transient peaks; measured by benchmarks/dt_study.py (see README).
+RK4_DT_RATE = 0.45
+
+
+class DtWarning(UserWarning):
+    """dt is coarser than ``recommended_dt`` for the gains being run."""
+
+
+def _static(default):
+    return dataclasses.field(default=default, metadata=dict(static=True))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """One simulation setup. Per-channel fields take a scalar, (3,), or a batch (B, 3).
+
+    Plant and actuator (the truth):
+      J: inertia (Jx, Jy, Jz) [kg m^2]; Ta: actuator time constant [s];
+      td: actuator dead time [s], a multiple of dt; d_a: actuator disturbance
+      [N m]; tau_d: external disturbance torque (constant + sinusoid) [N m].
+    Controller's nominal model (None = same as the plant):
+      J_nom [kg m^2], Ta_nom [s], td_nom [s] (the last only for xi_source="model").
+    Initial state: Theta0 [rad], omega0 [rad/s]; torques start at zero.
+    reference: a pytree reference (see ``references``).
+
+    Static: dt [s]; T horizon [s]; integrator ("rk4", "rk3", "heun", "euler");
+    xi_source: "measured" (xi = tau / J_nom from a torque measurement) or
+    "model" (the nominal actuator model of Remark 2); dtype "float32" or
+    "float64"; rms_window [s]; peak_after [s]; theta_limit: pitch beyond which
+    the sample has left the model's domain [rad]; state_bound: |state| beyond
+    which it has diverged; max_delay_steps: ring-buffer length (None = from the
+    batch's largest td, rounded up to a power of two so nearby td values share
+    one compile); save_every: trajectory decimation; dt_check: "warn", "raise"
+    or "off" when dt is coarser than ``recommended_dt``.
+    """
+
+    J: Any = (0.1025, 0.0859, 0.115)
+    Ta: Any = 0.05
+    td: Any = 0.04
+    d_a: Any = 0.0
+    tau_d: Any = Disturbance(const=(0.05, 0.02, 0.01), amp=0.0, freq=0.0, phase=0.0)
+    J_nom: Any = None
+    Ta_nom: Any = None
+    td_nom: Any = None
+    Theta0: Any = 0.0
+    omega0: Any = 0.0
+    reference: Any = PaperReference()
+
+    dt: float = _static(5e-4)
+    T: float = _static(20.0)
+    integrator: str = _static("rk4")
+    xi_source: str = _static("measured")
+    dtype: str = _static("float32")
+    rms_window: tuple = _static((14.0, 16.0))
+    peak_after: float = _static(5.0)
+    theta_limit: float = _static(85.0 * DEG)
+    state_bound: float = _static(1e6)
+    max_delay_steps: Any = _static(None)
+    save_every: int = _static(1)
+    dt_check: str = _static("warn")
+
+    def replace(self, **kw) -> "Scenario":
+        return dataclasses.replace(self, **kw)
+
+
+def paper_scenario(**overrides) -> Scenario:
+    """The paper's Section 4 scenario (EQUATIONS.md section 4); any field can be overridden.
+
+    ``tau_d`` may be given as a (3,) constant torque or as a ``Disturbance``.
+    Assumptions (the paper is silent): Ta = 0.05 s, zero initial state,
+    zero command before t = 0, xi measured.
+    """
+    if "tau_d" in overrides and not isinstance(overrides["tau_d"], Disturbance):
+        overrides["tau_d"] = Disturbance(const=overrides["tau_d"], amp=0.0, freq=0.0, phase=0.0)
+    unknown = set(overrides) - {f.name for f in dataclasses.fields(Scenario)}
+    if unknown:
+        raise DSUDEInputError(f"paper_scenario: unknown field(s) {sorted(unknown)}; "
+                              f"known: {[f.name for f in dataclasses.fields(Scenario)]}")
+    return Scenario(**overrides)
+
+
+class SimParams(NamedTuple):
+    """Traced parameters of one run (after ``prepare``), (3,) per leaf or (B, 3) when batched."""
+
+    plant: PlantParams
+    act: ActuatorParams
+    ctrl: ControllerParams
+    td_nom: jax.Array
+    Theta0: jax.Array
+    omega0: jax.Array
+    reference: Any
+
+
+class Static(NamedTuple):
+    """Hashable static configuration: the jit cache key."""
+
+    controller: str
+    dt: float
+    n_steps: int
+    integrator: str
+    xi_source: str
+    slots: int
+    dtype: str
+    n_win: tuple[int, int]
+    n_peak: int
+    theta_limit: float
+    state_bound: float
+    save_every: int
+
+
+class Prepared(NamedTuple):
+    static: Static
+    params: SimParams
+    in_axes: Any  # SimParams-shaped pytree of 0 / None
+    batch: int | None
+
+
+_CHOICES = {
+    "integrator": tuple(TABLEAUS),
+    "xi_source": ("measured", "model"),
+    "dtype": ("float32", "float64"),
+    "dt_check": ("warn", "raise", "off"),
+}
+
+
+def _steps(name: str, t: float, dt: float) -> int:
+    n = t / dt
+    if abs(n - round(n)) > 1e-6 * max(1.0, n):
+        raise DSUDEInputError(f"{name} = {t:g} s must be an integer multiple of dt = {dt:g} s")
+    return int(round(n))
+
+
+def _check_static(sc: Scenario, controller: str) -> None:
+    if controller not in CONTROLLERS:
+        raise DSUDEInputError(f"controller: unknown {controller!r}; choose one of {sorted(CONTROLLERS)}")
+    for field, allowed in _CHOICES.items():
+        if getattr(sc, field) not in allowed:
+            raise DSUDEInputError(f"Scenario.{field}: unknown {getattr(sc, field)!r}; choose one of {allowed}")
+    for field in ("dt", "T", "peak_after", "theta_limit", "state_bound"):
+        v = getattr(sc, field)
+        if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0 and field != "peak_after":
+            raise DSUDEInputError(f"Scenario.{field}: must be a finite number > 0, got {v!r}")
+    if sc.dt > sc.T:
+        raise DSUDEInputError(f"Scenario.dt: allowed range (0, T = {sc.T:g}], got {sc.dt:g}")
+    if not 0.0 <= sc.peak_after <= sc.T:
+        raise DSUDEInputError(f"Scenario.peak_after: allowed range [0, T = {sc.T:g}], got {sc.peak_after:g}")
+    if not sc.theta_limit < math.pi / 2:
+        raise DSUDEInputError(f"Scenario.theta_limit: allowed range (0, pi/2), got {sc.theta_limit:g}")
+    w = sc.rms_window
+    if not (isinstance(w, tuple) and len(w) == 2 and 0.0 <= w[0] < w[1] <= sc.T):
+        raise DSUDEInputError(f"Scenario.rms_window: need (t0, t1) with 0 <= t0 < t1 <= T = {sc.T:g}, got {w!r}")
+    if not isinstance(sc.save_every, int) or sc.save_every < 1:
+        raise DSUDEInputError(f"Scenario.save_every: must be an integer >= 1, got {sc.save_every!r}")
+    if sc.dtype == "float64" and not jax.config.jax_enable_x64:
+        raise DSUDEInputError(
+            "Scenario.dtype: 'float64' needs jax_enable_x64; call jax.config.update('jax_enable_x64', True) first"
+        )
+
+
+def _leaves_with_names(prefix: str, tree):
+    flat, treedef = jax.tree_util.tree_flatten_with_path(tree)
+    return [(prefix + jax.tree_util.keystr(path), leaf) for path, leaf in flat], treedef
+
+
+def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepared:
+    """Check everything, split static config from traced parameters, find the batch axis."""
+    if not isinstance(sc, Scenario):
+        raise DSUDEInputError(f"scenario: expected a dsude_jax.Scenario, got {type(sc).__name__}")
+    if not isinstance(gains, DSUDEGains):
+        raise DSUDEInputError(f"gains: expected a dsude_jax.DSUDEGains, got {type(gains).__name__}")
+    _check_static(sc, controller)
+    dt, T = float(sc.dt), float(sc.T)
+    n_steps = _steps("Scenario.T", T, dt)
+    if n_steps % sc.save_every:
+        raise DSUDEInputError(f"Scenario.save_every: must divide the {n_steps} steps of T / dt")
+
+    nom = lambda v, plant: plant if v is None else v  # noqa: E731
+    tau_d = sc.tau_d if isinstance(sc.tau_d, Disturbance) else Disturbance(sc.tau_d, 0.0, 0.0, 0.0)
+    raw = SimParams(
+        plant=PlantParams(J=sc.J, tau_d=tau_d),
+        act=ActuatorParams(Ta=sc.Ta, td=sc.td, d_a=sc.d_a),
+        ctrl=ControllerParams(gains=gains, J=nom(sc.J_nom, sc.J), Ta=nom(sc.Ta_nom, sc.Ta)),
+        td_nom=nom(sc.td_nom, sc.td),
+        Theta0=sc.Theta0,
+        omega0=sc.omega0,
+        reference=sc.reference,
+    )
+    # Plain tuples/lists of numbers are values, not pytree nodes (NamedTuples are nodes).
+    raw = jax.tree_util.tree_map(lambda v: np.asarray(v, np.float64) if type(v) in (tuple, list) else v, raw,
+                                 is_leaf=lambda v: type(v) in (tuple, list))
+    named, treedef = _leaves_with_names("", raw)
+    rename = {".plant.J": "Scenario.J", ".act.Ta": "Scenario.Ta", ".act.td": "Scenario.td",
+              ".act.d_a": "Scenario.d_a", ".ctrl.J": "Scenario.J_nom", ".ctrl.Ta": "Scenario.Ta_nom",
+              ".td_nom": "Scenario.td_nom", ".Theta0": "Scenario.Theta0", ".omega0": "Scenario.omega0"}
+
+    def pretty(path: str) -> str:
+        if path.startswith(".ctrl.gains."):
+            return "gains." + path.split(".")[-1]
+        if path.startswith(".plant.tau_d."):
+            return "Scenario.tau_d." + path.split(".")[-1]
+        if path.startswith(".reference"):
+            return "Scenario.reference" + path[len(".reference"):]
+        return rename.get(path, path)
+
+    leaves, batch, batch_from = [], None, None
+    for path, leaf in named:
+        name = pretty(path)
+        try:
+            leaf = channels(leaf, name)
+        except DSUDEInputError:
+            raise
+        if leaf.ndim == 2:
+            if batch is not None and leaf.shape[0] != batch:
+                raise DSUDEInputError(
+                    f"{name}: batch size {leaf.shape[0]} differs from {batch_from}'s {batch}; "
+                    "all batched fields must share the leading axis"
+                )
+            batch, batch_from = leaf.shape[0], name
+        _check_leaf(name, leaf, sc)
+        leaves.append(leaf)
+
+    params = jax.tree_util.tree_unflatten(treedef, leaves)
+    slots = _slots(sc, params)
+    for t_b in sc.reference.breakpoints():
+        if 0.0 < t_b < T and abs(t_b / dt - round(t_b / dt)) > 1e-6 * max(1.0, t_b / dt):
+            warnings.warn(
+                f"Scenario.reference: switch time {t_b:g} s is not a multiple of dt = {dt:g} s; "
+                "the step that straddles it is only first-order accurate",
+                DtWarning, stacklevel=3,
+            )
+    if sc.dt_check != "off":
+        _check_dt(sc, params, controller)
+
+    dtype = jnp.dtype(sc.dtype)
+    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)
+    in_axes = jax.tree_util.tree_map(lambda x: 0 if x.ndim == 2 else None, params)
+    static = Static(
+        controller=controller, dt=dt, n_steps=n_steps, integrator=sc.integrator,
+        xi_source=sc.xi_source, slots=slots, dtype=sc.dtype,
+        n_win=(int(round(sc.rms_window[0] / dt)), int(round(sc.rms_window[1] / dt))),
+        n_peak=int(math.ceil(sc.peak_after / dt - 1e-9)), theta_limit=float(sc.theta_limit),
+        state_bound=float(sc.state_bound), save_every=int(sc.save_every),
+    )
+    return Prepared(static, params, in_axes, batch)
+
+
+def _check_leaf(name: str, leaf, sc: Scenario) -> None:
+    field = name.split(".")[-1] if name.startswith("gains.") else name
+    if name.startswith("gains.") or field in ("Scenario.J", "Scenario.J_nom", "Scenario.Ta", "Scenario.Ta_nom"):
+        check_values(name, leaf, 0.0, False)
+    elif field in ("Scenario.td", "Scenario.td_nom"):
+        check_values(name, leaf, 0.0, True, sc.T)
+        check_multiple(name, leaf, sc.dt)
+    elif field == "Scenario.tau_d.freq":
+        check_values(name, leaf, 0.0, True)
+    elif field == "Scenario.Theta0":
+        check_values(name, leaf, -math.inf, True)
+        if not is_tracer(leaf) and np.any(np.abs(np.asarray(leaf)[..., 1]) >= sc.theta_limit):
+            raise DSUDEInputError(f"Scenario.Theta0: initial pitch must lie inside +-theta_limit "
+                                  f"= {sc.theta_limit:g} rad")
+    else:
+        check_values(name, leaf, -math.inf, True)
+
+
+def _slots(sc: Scenario, params: SimParams) -> int:
+    """Ring-buffer length: the largest delay in steps over the batch, rounded up to a power of two."""
+    tds = [params.act.td] + ([params.td_nom] if sc.xi_source == "model" else [])
+    if any(is_tracer(x) for x in tds):
+        if sc.max_delay_steps is None:
+            raise DSUDEInputError("Scenario.max_delay_steps: required when td is traced (inside jit/grad)")
+        return int(sc.max_delay_steps)
+    n_max = max(int(np.max(np.round(np.asarray(x) / sc.dt))) for x in tds)
+    if sc.max_delay_steps is not None:
+        if not isinstance(sc.max_delay_steps, int) or sc.max_delay_steps < max(n_max, 1):
+            raise DSUDEInputError(f"Scenario.max_delay_steps: must be an integer >= {max(n_max, 1)} "
+                                  f"(largest td / dt in the batch), got {sc.max_delay_steps!r}")
+        return sc.max_delay_steps
+    return 1 << max(n_max, 1).bit_length() if n_max & (n_max - 1) else max(n_max, 1)
+
+
+def _fastest(params: SimParams, controller: str) -> float | None:
+    g, Ta_nom, Ta = params.ctrl.gains, params.ctrl.Ta, params.act.Ta
+    if any(is_tracer(x) for x in (*g, Ta_nom, Ta)):
+        return None
+    g = DSUDEGains(*(np.asarray(x) for x in g))
+    if controller == "rdsude":  # no loop 3: neutralise its entries
+        g = g._replace(k3=np.ones_like(g.k3), Tfa=np.full_like(g.Tfa, 1e3))
+    rate = fastest_rate(g, np.asarray(Ta_nom))
+    return float(np.max(np.maximum(rate, 1.0 / np.asarray(Ta))))
+
+
+def recommended_dt(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> float:
+    """The largest dt of the form 1e-3 / k that keeps RK4 within 0.5% of the dt -> 0 limit.
+
+    The bound is ``RK4_DT_RATE / |fastest closed-loop mode|`` (eigenvalues of the
+    error dynamics, EQUATIONS.md section 5, and the actuator pole 1/Ta), then
+    rounded down so that T, td, td_nom, the RMS window and the reference's switch
+    times all lie on the grid. Other integrators get the same bound scaled by
+    their order relative to RK4 (a rough guide only).
+    """
+    prep = prepare(sc.replace(dt_check="off", dt=sc.dt), gains, controller)
+    rate = _fastest(prep.params, controller)
+    if rate is None:
+        raise DSUDEInputError("recommended_dt: needs concrete gains and time constants, not traced values")
+    order = TABLEAUS[sc.integrator].order
+    raw = RK4_DT_RATE / rate * (order / 4.0) ** 2
+    must_divide = [sc.T, *sc.rms_window, *sc.reference.breakpoints()]
+    for x in (np.asarray(sc.td), np.asarray(sc.td if sc.td_nom is None else sc.td_nom)):
+        must_divide += [float(v) for v in np.unique(x)]
+    k = max(1, math.ceil(1e-3 / raw - 1e-9))
+    while k < 100000:
+        dt = 1e-3 / k
+        if all(abs(x / dt - round(x / dt)) <= 1e-6 * max(1.0, x / dt) for x in must_divide):
+            return dt
+        k += 1
+    raise DSUDEInputError("recommended_dt: no dt of the form 1e-3/k puts td, T and the switch times on one grid")
+
+
+def _check_dt(sc: Scenario, params: SimParams, controller: str) -> None:
+    rate = _fastest(params, controller)
+    if rate is None:
+        return
+    order = TABLEAUS[sc.integrator].order
+    limit = RK4_DT_RATE / rate * (order / 4.0) ** 2
+    if sc.dt > limit * (1.0 + 1e-9):
+        msg = (f"Scenario.dt = {sc.dt:g} s is coarser than {limit:.3g} s, the bound for these gains "
+               f"(fastest closed-loop mode {rate:.3g} 1/s); results may be off by more than 0.5%. "
+               f"Use dsude_jax.recommended_dt(scenario, gains) or set Scenario.dt_check='off'.")
+        if sc.dt_check == "raise":
+            raise DSUDEInputError(msg)
+        warnings.warn(msg, DtWarning, stacklevel=4)

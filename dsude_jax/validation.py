@@ -1,0 +1,83 @@
+"""Input checks that run on concrete values before anything is traced or compiled.
+
+Every traced parameter (gains and scenario fields) is per channel: a scalar
+(same on all channels), a (3,) vector, or a batch (B, 3) / (B, 1). Errors name
+the field and the allowed range.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import numpy as np
+
+
+class DSUDEInputError(ValueError):
+    """Bad input to a simulation; the message names the field and what is allowed."""
+
+
+def is_tracer(x) -> bool:
+    return isinstance(x, jax.core.Tracer)
+
+
+def channels(value, name: str = "value"):
+    """Broadcast a per-channel value to (3,) or (B, 3); refuse any other shape.
+
+    A 1-D array of length B != 3 is refused rather than guessed at: with B = 3
+    it would silently mean "per channel" instead of "batch".
+    """
+    if is_tracer(value):
+        shape = value.shape
+    else:
+        value = np.asarray(value, dtype=np.float64) if not hasattr(value, "dtype") else value
+        shape = np.shape(value)
+    if shape == () or shape == (1,):
+        target = (3,)
+    elif shape == (3,):
+        return value
+    elif len(shape) == 2 and shape[1] in (1, 3):
+        target = (shape[0], 3)
+    else:
+        raise DSUDEInputError(
+            f"{name}: expected shape (), (3,) [per channel], (B, 3) or (B, 1) [batch of B], "
+            f"got {tuple(shape)}"
+        )
+    import jax.numpy as jnp
+
+    return (jnp if is_tracer(value) else np).broadcast_to(value, target)
+
+
+def check_values(name: str, value, low: float, low_inclusive: bool, high: float = math.inf,
+                 what: str = ""):
+    """Finite and within (low, high] / [low, high]; skipped for traced values."""
+    if is_tracer(value):
+        return
+    a = np.asarray(value, dtype=np.float64)
+    if not np.all(np.isfinite(a)):
+        raise DSUDEInputError(f"{name}: must be finite, got {_show(a[~np.isfinite(a)])}")
+    bad = (a < low) if low_inclusive else (a <= low)
+    bad |= a > high
+    if np.any(bad):
+        lo = "[" if low_inclusive else "("
+        rng = f"{lo}{low:g}, {high:g}]" if math.isfinite(high) else f"{lo}{low:g}, inf)"
+        raise DSUDEInputError(f"{name}: allowed range {rng}{what}, got {_show(a[bad])}")
+
+
+def check_multiple(name: str, value, dt: float):
+    """``value`` must be an integer multiple of dt (dead times, switch times)."""
+    if is_tracer(value):
+        return
+    a = np.asarray(value, dtype=np.float64) / dt
+    off = np.abs(a - np.round(a))
+    if np.any(off > 1e-6 * np.maximum(1.0, np.abs(a))):
+        raise DSUDEInputError(
+            f"{name}: must be an integer multiple of dt = {dt:g} s (fractional delays are not "
+            f"interpolated: that would cost accuracy at command jumps), got {_show(np.asarray(value)[off > 1e-6])}"
+        )
+
+
+def _show(a) -> str:
+    a = np.ravel(a)
+    s = ", ".join(f"{x:g}" for x in a[:4])
+    return s + (f", ... ({a.size} values)" if a.size > 4 else "")
