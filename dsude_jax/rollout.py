@@ -212,8 +212,7 @@ def _core(static: Static, with_traj: bool, batched: tuple, params: SimParams):
 
 def _call(sc: Scenario, gains: DSUDEGains, controller: str, with_traj: bool):
     prep = prepare(sc, gains, controller)
-    batched = tuple(ax == 0 for ax in jax.tree_util.tree_leaves(prep.in_axes))
-    return _core(prep.static, with_traj, batched, prep.params)
+    return _core(prep.static, with_traj, prep.batched, prep.params)
 
 
 def simulate(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Trajectory:

@@ -31,9 +31,15 @@ from .plant import Disturbance, PlantParams
 from .references import DEG, PaperReference
 from .validation import DSUDEInputError, channels, check_multiple, check_values, is_tracer
 
-# Largest dt * |fastest mode| for which RK4 stays within 0.5% of the dt -> 0 limit
-# on RMS and transient peaks; measured by benchmarks/dt_study.py (see README).
-RK4_DT_RATE = 0.45
+# Largest dt * |fastest closed-loop mode| allowed per integrator. For RK4 the
+# 0.5% accuracy bar on RMS and peaks broke between 2.2 and 2.8 (Table 3, where
+# RK4's stability limit 2.78 is reached); 1.0 keeps a factor two from that
+# cliff. The other schemes' values come from the same study,
+# benchmarks/dt_study.py, whose output the README quotes.
+DT_RATE = {"rk4": 1.0, "rk3": 0.5, "heun": 0.2, "euler": 0.02}
+# Slow gains alone do not justify a coarse grid: metrics are sampled on it (a
+# peak sampled every 40 ms misses ~1% of a 1 Hz error wave), so dt <= 10 ms.
+DT_MAX = 1e-2
 
 
 class DtWarning(UserWarning):
@@ -81,7 +87,7 @@ class Scenario:
     omega0: Any = 0.0
     reference: Any = PaperReference()
 
-    dt: float = _static(5e-4)
+    dt: float = _static(2.5e-3)
     T: float = _static(20.0)
     integrator: str = _static("rk4")
     xi_source: str = _static("measured")
@@ -146,7 +152,7 @@ class Static(NamedTuple):
 class Prepared(NamedTuple):
     static: Static
     params: SimParams
-    in_axes: Any  # SimParams-shaped pytree of 0 / None
+    batched: tuple[bool, ...]  # per flattened leaf of params: has a leading batch axis
     batch: int | None
 
 
@@ -268,7 +274,7 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
 
     dtype = jnp.dtype(sc.dtype)
     params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)
-    in_axes = jax.tree_util.tree_map(lambda x: 0 if x.ndim == 2 else None, params)
+    batched = tuple(x.ndim == 2 for x in jax.tree_util.tree_leaves(params))
     static = Static(
         controller=controller, dt=dt, n_steps=n_steps, integrator=sc.integrator,
         xi_source=sc.xi_source, slots=slots, dtype=sc.dtype,
@@ -276,7 +282,7 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
         n_peak=int(math.ceil(sc.peak_after / dt - 1e-9)), theta_limit=float(sc.theta_limit),
         state_bound=float(sc.state_bound), save_every=int(sc.save_every),
     )
-    return Prepared(static, params, in_axes, batch)
+    return Prepared(static, params, batched, batch)
 
 
 def _check_leaf(name: str, leaf, sc: Scenario) -> None:
@@ -314,6 +320,7 @@ def _slots(sc: Scenario, params: SimParams) -> int:
 
 
 def _fastest(params: SimParams, controller: str) -> float | None:
+    """Fastest closed-loop rate over the batch and channels [1/s]; None for traced values."""
     g, Ta_nom, Ta = params.ctrl.gains, params.ctrl.Ta, params.act.Ta
     if any(is_tracer(x) for x in (*g, Ta_nom, Ta)):
         return None
@@ -324,39 +331,43 @@ def _fastest(params: SimParams, controller: str) -> float | None:
     return float(np.max(np.maximum(rate, 1.0 / np.asarray(Ta))))
 
 
-def recommended_dt(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> float:
-    """The largest dt of the form 1e-3 / k that keeps RK4 within 0.5% of the dt -> 0 limit.
+def _dt_bound(sc: Scenario, rate: float) -> float:
+    return min(DT_RATE[sc.integrator] / rate, DT_MAX)
 
-    The bound is ``RK4_DT_RATE / |fastest closed-loop mode|`` (eigenvalues of the
-    error dynamics, EQUATIONS.md section 5, and the actuator pole 1/Ta), then
-    rounded down so that T, td, td_nom, the RMS window and the reference's switch
-    times all lie on the grid. Other integrators get the same bound scaled by
-    their order relative to RK4 (a rough guide only).
+
+# dt candidates: 1, 2, 2.5, 4, 5, 8 times a power of ten, largest first, up to DT_MAX.
+_NICE = sorted((m * 10.0**e for e in range(-6, -2) for m in (1, 2, 2.5, 4, 5, 8)), reverse=True)
+_NICE.insert(0, DT_MAX)
+
+
+def recommended_dt(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> float:
+    """The largest "nice" dt (1, 2, 2.5, 4, 5, 8 x 10^k, at most DT_MAX) that keeps the run accurate.
+
+    The bound is ``DT_RATE[integrator] / |fastest closed-loop mode|`` (eigenvalues
+    of the error dynamics, EQUATIONS.md section 5, and the actuator pole 1/Ta),
+    taken over the whole batch, then rounded down so that T, td, td_nom, the RMS
+    window and the reference's switch times all lie on the grid.
     """
-    prep = prepare(sc.replace(dt_check="off", dt=sc.dt), gains, controller)
+    prep = prepare(sc.replace(dt_check="off", dt=_NICE[-1]), gains, controller)
     rate = _fastest(prep.params, controller)
     if rate is None:
         raise DSUDEInputError("recommended_dt: needs concrete gains and time constants, not traced values")
-    order = TABLEAUS[sc.integrator].order
-    raw = RK4_DT_RATE / rate * (order / 4.0) ** 2
+    bound = _dt_bound(sc, rate)
     must_divide = [sc.T, *sc.rms_window, *sc.reference.breakpoints()]
-    for x in (np.asarray(sc.td), np.asarray(sc.td if sc.td_nom is None else sc.td_nom)):
-        must_divide += [float(v) for v in np.unique(x)]
-    k = max(1, math.ceil(1e-3 / raw - 1e-9))
-    while k < 100000:
-        dt = 1e-3 / k
-        if all(abs(x / dt - round(x / dt)) <= 1e-6 * max(1.0, x / dt) for x in must_divide):
+    for x in (prep.params.act.td, prep.params.td_nom):
+        must_divide += [float(v) for v in np.unique(np.asarray(x)) if v > 0]
+    for dt in _NICE:
+        if dt <= bound and all(abs(x / dt - round(x / dt)) <= 1e-6 * max(1.0, x / dt) for x in must_divide):
             return dt
-        k += 1
-    raise DSUDEInputError("recommended_dt: no dt of the form 1e-3/k puts td, T and the switch times on one grid")
+    raise DSUDEInputError(f"recommended_dt: no dt >= {_NICE[-1]:g} s puts td, T and the switch times on one grid "
+                          f"below the bound {bound:.3g} s")
 
 
 def _check_dt(sc: Scenario, params: SimParams, controller: str) -> None:
     rate = _fastest(params, controller)
     if rate is None:
         return
-    order = TABLEAUS[sc.integrator].order
-    limit = RK4_DT_RATE / rate * (order / 4.0) ** 2
+    limit = _dt_bound(sc, rate)
     if sc.dt > limit * (1.0 + 1e-9):
         msg = (f"Scenario.dt = {sc.dt:g} s is coarser than {limit:.3g} s, the bound for these gains "
                f"(fastest closed-loop mode {rate:.3g} 1/s); results may be off by more than 0.5%. "

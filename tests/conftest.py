@@ -1,0 +1,20 @@
+"""Numerical checks run in float64 where they say so; accidental rank promotion raises."""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_rank_promotion", "raise")
+
+import warnings  # noqa: E402
+
+import pytest  # noqa: E402
+
+import dsude_jax as dj  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _quiet_dt_warning():
+    # Tests that care about DtWarning assert it explicitly with pytest.warns.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", dj.DtWarning)
+        yield

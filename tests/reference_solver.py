@@ -1,0 +1,170 @@
+"""An independent reference: the full loop integrated by scipy's adaptive DOP853.
+
+Written from EQUATIONS.md alone, sharing no code with dsude_jax. The dead
+time is handled by the method of steps: the horizon is cut at every multiple
+of td and at every reference switch time (and those plus multiples of td), so
+on each piece the delayed command u_a(t - td) is a smooth function of the
+already-computed past, evaluated from that piece's dense output. Piecewise
+references pick their branch by the piece they are evaluated on, so the
+solver never integrates across a jump.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+D2R = math.pi / 180.0
+
+
+def paper_reference(t: float, branch: float, switch: float = 8.0):
+    """Fig. 3; branch selects the side of the psi switch (8 s in the paper)."""
+    w = 2 * math.pi / 10
+    th, thd = 30 * D2R * math.sin(w * t), 30 * D2R * w * math.cos(w * t)
+    if branch >= switch:
+        w2 = 2 * math.pi / 8
+        ps = 20 * D2R * math.sin(w2 * (t - switch)) + 10 * D2R
+        psd = 20 * D2R * w2 * math.cos(w2 * (t - switch))
+    else:
+        ps, psd = 10 * D2R, 0.0
+    return np.array([10 * D2R, th, ps]), np.array([0.0, thd, psd])
+
+
+class Loop:
+    """Plant + FOPTD actuator + DSUDE/RDSUDE; state layout
+    [Theta, omega, tau, I1, x2d, I2, xid, I3, tau_hat] (3 each, 27)."""
+
+    def __init__(self, gains: dict, J, Ta, td, tau_d, controller="dsude", xi_source="measured",
+                 J_nom=None, Ta_nom=None, reference=paper_reference, breakpoints=(8.0,)):
+        self.g = {k: np.broadcast_to(np.asarray(v, float), (3,)) for k, v in gains.items()}
+        self.J = np.asarray(J, float)
+        self.Ta = np.broadcast_to(np.asarray(Ta, float), (3,))
+        self.td = float(td)
+        self.tau_d = np.asarray(tau_d, float)
+        self.J_nom = self.J if J_nom is None else np.asarray(J_nom, float)
+        self.Ta_nom = self.Ta if Ta_nom is None else np.broadcast_to(np.asarray(Ta_nom, float), (3,))
+        self.controller = controller
+        self.model_xi = xi_source == "model"
+        self.reference = reference
+        self.breakpoints = tuple(breakpoints)
+
+    def _xi(self, y):
+        return (y[24:27] if self.model_xi else y[6:9]) / self.J_nom
+
+    def command(self, y, t, branch):
+        """Torque command u_a and the controller-state derivatives (EQUATIONS.md section 3)."""
+        g = self.g
+        x1d, x1d_dot = self.reference(t, branch)
+        Theta, omega = y[0:3], y[3:6]
+        I1, x2d, I2, xid, I3 = y[9:12], y[12:15], y[15:18], y[18:21], y[21:24]
+        s1 = x1d - Theta
+        f1_hat = -(s1 + g["k1"] * I1) / g["Tf1"]
+        x2z = g["k1"] * s1 + x1d_dot - f1_hat
+        x2d_dot = (x2z - x2d) / g["Ts2"]
+        s2 = x2d - omega
+        f2_hat = -(s2 + g["k2"] * I2) / g["Tf2"]
+        xiz = g["k2"] * s2 + x2d_dot - f2_hat
+        xid_dot = (xiz - xid) / g["Ts3"]
+        if self.controller == "rdsude":
+            return self.J_nom * xid, (s1, x2d_dot, s2, xid_dot, np.zeros(3))
+        xi = self._xi(y)
+        s3 = xid - xi
+        Ta = self.Ta_nom
+        fa_hat = -(Ta / g["Tfa"]) * (s3 + g["k3"] * I3)
+        u = Ta * g["k3"] * s3 + Ta * xid_dot + xi - fa_hat
+        return self.J_nom * u, (s1, x2d_dot, s2, xid_dot, s3)
+
+    def rhs(self, t, y, branch, u_delayed):
+        u_a, (dI1, dx2d, dI2, dxid, dI3) = self.command(y, t, branch)
+        ud = u_a if self.td == 0.0 else u_delayed(t)
+        phi, theta = y[0], y[1]
+        p, q, r = y[3], y[4], y[5]
+        J = self.J
+        sphi, cphi = math.sin(phi), math.cos(phi)
+        dTheta = [p + (q * sphi + r * cphi) * math.tan(theta), q * cphi - r * sphi,
+                  (q * sphi + r * cphi) / math.cos(theta)]
+        tau = y[6:9]
+        domega = (tau + np.array([(J[1] - J[2]) * q * r, (J[2] - J[0]) * p * r, (J[0] - J[1]) * p * q])
+                  + self.tau_d) / J
+        dtau = (-tau + ud) / self.Ta
+        dtau_hat = (-y[24:27] + ud) / self.Ta_nom if self.model_xi else np.zeros(3)
+        return np.concatenate([dTheta, domega, dtau, dI1, dx2d, dI2, dxid, dI3, dtau_hat])
+
+    def initial_state(self):
+        y = np.zeros(27)
+        x1d, x1d_dot = self.reference(0.0, 0.0)
+        g = self.g
+        s1 = x1d.copy()
+        x2z = g["k1"] * s1 + x1d_dot + s1 / g["Tf1"]
+        y[12:15] = x2z
+        s2 = x2z
+        y[18:21] = g["k2"] * s2 + s2 / g["Tf2"]
+        return y
+
+    def solve(self, T=20.0, rtol=1e-10, atol=1e-12):
+        """Integrate to T; returns a callable y(t, side) on [0, T] (side=+1 right limit)."""
+        cuts = {0.0, T}
+        if self.td > 0:
+            cuts |= {k * self.td for k in range(1, int(T / self.td) + 1)}
+        for b in self.breakpoints:
+            k = 0
+            while b + k * self.td < T and (self.td > 0 or k == 0):
+                cuts.add(b + k * self.td)
+                k += 1
+        cuts = sorted(c for c in cuts if c <= T + 1e-12)
+        # merge cuts closer than 1e-9 (float noise in k * td)
+        grid = [cuts[0]]
+        for c in cuts[1:]:
+            if c - grid[-1] > 1e-9:
+                grid.append(c)
+        self.grid, self.sols = grid, []
+        y = self.initial_state()
+        for a, b in zip(grid[:-1], grid[1:]):
+            branch = 0.5 * (a + b)
+            u_delayed = self._delayed(a, b)
+            sol = solve_ivp(lambda t, y, br=branch, ud=u_delayed: self.rhs(t, y, br, ud), (a, b), y,
+                            method="DOP853", rtol=rtol, atol=atol, dense_output=True)
+            if not sol.success:
+                raise RuntimeError(sol.message)
+            self.sols.append(sol.sol)
+            y = sol.y[:, -1]
+        return self
+
+    def _delayed(self, a, b):
+        """u_a(t - td) on the piece [a, b]: zero before t = 0, else from the past piece's dense output."""
+        if self.td == 0.0:
+            return None
+        mid = 0.5 * (a + b) - self.td
+        if mid < 0:
+            return lambda t: np.zeros(3)
+        j = bisect.bisect_right(self.grid, mid) - 1
+        past = self.sols[j]
+        branch = 0.5 * (self.grid[j] + self.grid[j + 1])
+        return lambda t: self.command(past(t - self.td), t - self.td, branch)[0]
+
+    def state(self, t):
+        """Right-limit state at times t (array)."""
+        t = np.atleast_1d(t)
+        out = np.empty((t.size, 27))
+        for i, ti in enumerate(t):
+            j = min(bisect.bisect_right(self.grid, ti) - 1, len(self.sols) - 1)
+            out[i] = self.sols[j](ti)
+        return out
+
+    def error(self, t):
+        """Tracking error Theta - x1d at times t, (n, 3) [rad]."""
+        y = self.state(t)
+        ref = np.array([self.reference(ti, ti + 1e-9)[0] for ti in np.atleast_1d(t)])
+        return y[:, 0:3] - ref
+
+    def metrics(self, window=(14.0, 16.0), peak_after=5.0, T=20.0, n_per_s=4000):
+        """RMS over the window and max |error| after peak_after, on a fine grid [rad]."""
+        tw = np.linspace(*window, int((window[1] - window[0]) * n_per_s) + 1)
+        e = self.error(tw)
+        rms = np.sqrt(np.trapezoid(e**2, tw, axis=0) / (window[1] - window[0]))
+        tp = np.linspace(peak_after, T, int((T - peak_after) * n_per_s) + 1)
+        peak = np.abs(self.error(tp)).max(axis=0)
+        return rms, peak

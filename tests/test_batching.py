@@ -1,0 +1,85 @@
+"""vmap equals a loop, jit equals no jit, values never recompile, per-sample td and Ta work."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import dsude_jax as dj
+from dsude_jax import rollout
+from dsude_jax.scenario import prepare
+
+SHORT = dict(T=2.0, rms_window=(1.0, 2.0), peak_after=0.5, reference=dj.PaperReference(psi_switch=1.0))
+
+
+def _stack(items):
+    return jax.tree_util.tree_map(lambda *xs: np.stack([np.broadcast_to(np.asarray(x, float), (3,)) for x in xs]),
+                                  *items)
+
+
+def test_vmap_equals_loop_with_per_sample_td_and_Ta():
+    """One batch, each sample with its own gains, dead time (0 to 0.06 s) and Ta."""
+    base = dj.DSUDEGains.table1()
+    gains = [base, base._replace(k1=3.0, Ts2=0.02), base._replace(Tf2=0.1, k3=2.0), base._replace(Ts3=0.005)]
+    tds = [0.0, 0.02, 0.04, 0.06]
+    Tas = [0.05, 0.03, 0.08, 0.05]
+    sc = dj.paper_scenario(dtype="float64", **SHORT)
+    batch = dj.evaluate(sc.replace(td=np.array(tds)[:, None], Ta=np.array(Tas)[:, None]), _stack(gains))
+    assert batch.rms.shape == (4, 3) and batch.status.shape == (4,)
+    for i, (g, td, Ta) in enumerate(zip(gains, tds, Tas)):
+        one = dj.evaluate(sc.replace(td=td, Ta=Ta), g)
+        for field in ("rms", "peak", "iae", "effort", "u_max"):
+            np.testing.assert_allclose(getattr(batch, field)[i], getattr(one, field), rtol=1e-12, atol=1e-15)
+
+
+def test_per_channel_td():
+    """Different td per channel in one airframe: each channel reads its own offset, so its
+    torque stays exactly zero (the command history before t = 0) until t = td, then moves."""
+    sc = dj.paper_scenario(dtype="float64", **SHORT)
+    tds = (0.0, 0.02, 0.04)
+    out = dj.simulate(sc.replace(td=tds), dj.DSUDEGains.table1())
+    for c, td in enumerate(tds):
+        first = float(out.t[np.argmax(np.abs(np.asarray(out.tau[:, c])) > 0)])
+        assert abs(first - (td + sc.dt)) < 1e-9, (c, first, td)
+
+
+def test_jit_equals_no_jit():
+    sc = dj.paper_scenario(dtype="float64", T=0.2, rms_window=(0.1, 0.2), peak_after=0.1)
+    prep = prepare(sc, dj.DSUDEGains.table1())
+    jitted = dj.evaluate(sc, dj.DSUDEGains.table1())
+    with jax.disable_jit():
+        plain = rollout._run_single(prep.static, False, prep.params)
+    for a, b in zip(jitted, plain):
+        np.testing.assert_allclose(a, b, rtol=1e-12)
+
+
+def test_scan_equals_python_loop_of_steps():
+    """The scanned step equals calling the same step function in a Python loop."""
+    sc = dj.paper_scenario(dtype="float64", T=0.1, rms_window=(0.05, 0.1), peak_after=0.05)
+    prep = prepare(sc, dj.DSUDEGains.table1())
+    init, step, _ = rollout._build(prep.static)
+    p = prep.params
+    N = jnp.round(p.act.td / sc.dt).astype(jnp.int32)
+    carry = init(p)
+    for n in range(prep.static.n_steps):
+        carry, _ = step(p, N, N, carry, jnp.int32(n))
+    out = dj.simulate(sc, dj.DSUDEGains.table1())
+    np.testing.assert_allclose(carry[0].y.plant.Theta, out.Theta[-1], rtol=1e-12)
+    np.testing.assert_allclose(carry[0].y.plant.tau, out.tau[-1], rtol=1e-12)
+
+
+def test_no_recompile_when_only_values_change():
+    sc = dj.paper_scenario(**SHORT)
+    g = dj.DSUDEGains.table1()
+    dj.evaluate(sc, g)
+    before = rollout._core._cache_size()
+    dj.evaluate(sc.replace(Ta=0.07, td=0.03, J=(0.1, 0.09, 0.12)), g._replace(k1=2.5, Ts2=0.012))
+    dj.evaluate(sc.replace(tau_d=dj.Disturbance(0.01, 0.02, 1.0, 0.3)), g._replace(Tfa=0.06))
+    assert rollout._core._cache_size() == before
+
+
+def test_batch_of_gains_only_broadcasts_scenario():
+    g = dj.DSUDEGains.table1()._replace(Ts2=np.array([[0.005], [0.01], [0.02]]))
+    m = dj.evaluate(dj.paper_scenario(**SHORT), g)
+    assert m.rms.shape == (3, 3)
+    single = dj.evaluate(dj.paper_scenario(**SHORT), dj.DSUDEGains.table1())
+    np.testing.assert_allclose(m.rms[1], single.rms, rtol=1e-5)

@@ -1,0 +1,66 @@
+"""dsude_jax against the independent adaptive solver (scipy DOP853, method of steps).
+
+Bar from the core issue: within 0.5% on the 14-16 s RMS and on the peak |error|
+after 5 s, at the default dt (Table 3 at the dt the simulator recommends).
+The measured agreement is ~1e-5, so the assertions use 0.1% to catch regressions
+well before they reach the bar.
+"""
+
+import numpy as np
+import pytest
+from reference_solver import Loop
+
+import dsude_jax as dj
+
+J = (0.1025, 0.0859, 0.115)
+TAU_D = (0.05, 0.02, 0.01)
+TOL = 1e-3
+
+GAINS_A = dj.DSUDEGains(k1=3.0, Tf1=0.3, Ts2=0.02, k2=2.0, Tf2=0.15, Ts3=0.005, k3=2.0, Tfa=0.03)
+GAINS_B = dj.DSUDEGains(k1=(1.5, 2.0, 2.5), Tf1=(0.4, 0.5, 0.6), Ts2=0.008, k2=(1.0, 1.5, 0.8),
+                        Tf2=0.25, Ts3=(0.012, 0.01, 0.008), k3=1.5, Tfa=0.04)
+
+CASES = {
+    # name: (gains, controller, scenario overrides, reference-solver overrides)
+    "table1": (dj.DSUDEGains.table1(), "dsude", {}, {}),
+    "rdsude": (dj.DSUDEGains.table1(), "rdsude", {}, {}),
+    "A_Ta0.08_td0.02": (GAINS_A, "dsude", dict(Ta=0.08, td=0.02), dict(Ta=0.08, td=0.02)),
+    "B_Ta0.03_td0.06_model_mismatch": (
+        GAINS_B, "dsude",
+        dict(Ta=0.03, td=0.06, xi_source="model", J_nom=tuple(1.1 * np.array(J)), Ta_nom=0.04),
+        dict(Ta=0.03, td=0.06, xi_source="model", J_nom=1.1 * np.array(J), Ta_nom=0.04),
+    ),
+    "table3_recommended_dt": (dj.DSUDEGains.table3(), "dsude", {}, {}),
+}
+
+
+def _reference(gains, controller, ref_kw):
+    kw = dict(J=J, Ta=0.05, td=0.04, tau_d=TAU_D)
+    kw.update(ref_kw)
+    g = {k: np.asarray(v, float) for k, v in gains._asdict().items()}
+    return Loop(g, controller=controller, **kw).solve(rtol=1e-9, atol=1e-11).metrics()
+
+
+@pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_against_adaptive_solver(name, dtype, ref_cache={}):  # noqa: B006 (cache across params)
+    gains, controller, sc_kw, ref_kw = CASES[name]
+    sc = dj.paper_scenario(dtype=dtype, **sc_kw)
+    if name.startswith("table3"):
+        dt = dj.recommended_dt(sc, gains, controller)
+        assert dt < sc.dt, "Table 3 is stiffer than the default dt allows"
+        sc = sc.replace(dt=dt)
+    if name not in ref_cache:
+        ref_cache[name] = _reference(gains, controller, ref_kw)
+    rms_ref, peak_ref = ref_cache[name]
+    m = dj.evaluate(sc, gains, controller)
+    assert int(m.status) == dj.OK
+    np.testing.assert_allclose(m.rms, rms_ref, rtol=TOL, err_msg=f"{name} RMS 14-16 s")
+    np.testing.assert_allclose(m.peak, peak_ref, rtol=TOL, err_msg=f"{name} peak after 5 s")
+
+
+def test_sanity_anchor():
+    """EQUATIONS.md section 4's published anchor (DOP853, rtol 1e-10), in degrees."""
+    m = dj.evaluate(dj.paper_scenario(), dj.DSUDEGains.table1())
+    np.testing.assert_allclose(np.degrees(m.rms), [0.6780, 0.4285, 0.1467], atol=1e-4)
+    np.testing.assert_allclose(np.degrees(m.peak), [1.654, 0.5007, 1.2055], atol=1e-3)
