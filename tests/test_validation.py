@@ -1,0 +1,74 @@
+"""Bad input fails fast with a message that names the field and the allowed range."""
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+import dsude_jax as dj
+from dsude_jax import rollout
+
+G = dj.DSUDEGains.table1()
+SC = dj.paper_scenario()
+
+
+@pytest.mark.parametrize(
+    "sc_kw, g_kw, controller, match",
+    [
+        ({}, dict(k1=-1.0), "dsude", r"gains\.k1: allowed range \(0, inf\)"),
+        ({}, dict(Ts2=0.0), "dsude", r"gains\.Ts2: allowed range \(0, inf\)"),
+        ({}, dict(Tfa=(0.05, math.nan, 0.05)), "dsude", r"gains\.Tfa: must be finite"),
+        ({}, dict(k2=np.ones(5)), "dsude", r"gains\.k2: expected shape"),
+        (dict(Ta=0.0), {}, "dsude", r"Scenario\.Ta: allowed range \(0, inf\)"),
+        (dict(Ta_nom=-0.05), {}, "dsude", r"Scenario\.Ta_nom: allowed range"),
+        (dict(J=(0.1, math.inf, 0.1)), {}, "dsude", r"Scenario\.J: must be finite"),
+        (dict(td=-0.01), {}, "dsude", r"Scenario\.td: allowed range \[0, 20\]"),
+        (dict(td=0.0413), {}, "dsude", r"Scenario\.td: must be an integer multiple of dt"),
+        (dict(dt=0.003), {}, "dsude", r"Scenario\.T = 20 s must be an integer multiple of dt"),
+        (dict(dt=-1e-3), {}, "dsude", r"Scenario\.dt: must be a finite number > 0"),
+        (dict(integrator="rk45"), {}, "dsude", r"Scenario\.integrator: unknown 'rk45'"),
+        (dict(xi_source="guess"), {}, "dsude", r"Scenario\.xi_source: unknown"),
+        (dict(rms_window=(16.0, 14.0)), {}, "dsude", r"Scenario\.rms_window"),
+        (dict(Theta0=(0.0, 1.6, 0.0)), {}, "dsude", r"Scenario\.Theta0: initial pitch"),
+        (dict(tau_d=dj.Disturbance(0.0, 0.1, -1.0, 0.0)), {}, "dsude", r"Scenario\.tau_d\.freq: allowed range"),
+        (dict(td=np.zeros((4, 1))), dict(k1=np.ones((5, 1))), "dsude", r"batch size 5 differs"),
+        ({}, {}, "pid", r"controller: unknown 'pid'; choose one of \['dsude', 'rdsude'\]"),
+    ],
+)
+def test_bad_input_raises_before_compiling(sc_kw, g_kw, controller, match):
+    before = rollout._core._cache_size()
+    t0 = time.perf_counter()
+    with pytest.raises(dj.DSUDEInputError, match=match):
+        dj.evaluate(SC.replace(**sc_kw), G._replace(**g_kw), controller)
+    assert time.perf_counter() - t0 < 1.0  # refused up front, nothing traced
+    assert rollout._core._cache_size() == before
+
+
+def test_wrong_types():
+    with pytest.raises(dj.DSUDEInputError, match="gains: expected a dsude_jax.DSUDEGains"):
+        dj.evaluate(SC, {"k1": 1.0})
+    with pytest.raises(dj.DSUDEInputError, match="paper_scenario: unknown field"):
+        dj.paper_scenario(Ta2=0.1)
+
+
+def test_coarse_dt_warns_or_raises():
+    """Table 3 is too stiff for the default dt: warn by default, refuse on request."""
+    g3 = dj.DSUDEGains.table3()
+    with pytest.warns(dj.DtWarning, match="coarser than"):
+        dj.evaluate(SC.replace(T=1.0, rms_window=(0.5, 1.0), peak_after=0.5), g3)
+    with pytest.raises(dj.DSUDEInputError, match=r"Scenario\.dt = 0\.0025 s is coarser"):
+        dj.evaluate(SC.replace(dt_check="raise"), g3)
+    dt = dj.recommended_dt(SC, g3)
+    assert dt < SC.dt and round(0.04 / dt) * dt == pytest.approx(0.04)
+
+
+def test_float64_needs_x64():
+    import jax
+
+    jax.config.update("jax_enable_x64", False)
+    try:
+        with pytest.raises(dj.DSUDEInputError, match="jax_enable_x64"):
+            dj.evaluate(SC.replace(dtype="float64"), G)
+    finally:
+        jax.config.update("jax_enable_x64", True)
