@@ -19,7 +19,8 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -49,16 +50,16 @@ class DSUDEGains(NamedTuple):
     Tfa: jax.Array
 
     @classmethod
-    def table1(cls) -> "DSUDEGains":
+    def table1(cls) -> DSUDEGains:
         """The paper's default gains (Table 1), the same on all channels."""
         return cls(k1=2.0, Tf1=0.5, Ts2=0.01, k2=1.0, Tf2=0.2, Ts3=0.01, k3=1.0, Tfa=0.05)
 
     @classmethod
-    def table3(cls) -> "DSUDEGains":
+    def table3(cls) -> DSUDEGains:
         """The paper's "smaller parameters" (Table 3)."""
         return cls(k1=1.0, Tf1=0.08, Ts2=0.001, k2=1.0, Tf2=0.1, Ts3=0.001, k3=1.0, Tfa=0.05)
 
-    def per_channel(self) -> "DSUDEGains":
+    def per_channel(self) -> DSUDEGains:
         """Every field as a float64 numpy array of shape (3,) or (B, 3)."""
         return DSUDEGains(*(channels(v) for v in self))
 
@@ -71,7 +72,7 @@ class DSUDEGains(NamedTuple):
             json.dump({k: [float(x) for x in v] for k, v in g._asdict().items()}, f, indent=2)
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "DSUDEGains":
+    def load(cls, path: str | os.PathLike) -> DSUDEGains:
         """Read a ``gains.json`` (eight fields, a number or one value per channel)."""
         with open(path) as f:
             d = json.load(f)
@@ -80,8 +81,9 @@ class DSUDEGains(NamedTuple):
         missing = [k for k in GAIN_FIELDS if k not in d]
         extra = [k for k in d if k not in GAIN_FIELDS]
         if missing or extra:
-            raise ValueError(f"{path}: missing fields {missing}, unknown fields {extra}; "
-                             f"expected exactly {', '.join(GAIN_FIELDS)}")
+            raise ValueError(
+                f"{path}: missing fields {missing}, unknown fields {extra}; expected exactly {', '.join(GAIN_FIELDS)}"
+            )
         return cls(**{k: np.asarray(d[k], np.float64) for k in GAIN_FIELDS})
 
 

@@ -91,6 +91,11 @@ def finalize(acc: Acc, status, t_fail, static) -> Metrics:
     inf = jnp.array(jnp.inf, acc.sse.dtype)
     fix = lambda x: jnp.where(bad, inf, x)  # noqa: E731
     return Metrics(
-        rms=fix(jnp.sqrt(acc.sse / window)), peak=fix(acc.peak), iae=fix(acc.iae),
-        effort=fix(acc.effort), u_max=fix(acc.u_max), status=status, t_fail=t_fail,
+        rms=fix(jnp.sqrt(acc.sse / window)),
+        peak=fix(acc.peak),
+        iae=fix(acc.iae),
+        effort=fix(acc.effort),
+        u_max=fix(acc.u_max),
+        status=status,
+        t_fail=t_fail,
     )

@@ -20,7 +20,8 @@ values, so that the scenario can check they lie on the dt grid.
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp

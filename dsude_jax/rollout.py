@@ -77,8 +77,9 @@ def _axpy(y, terms):
     terms = [(c, k) for c, k in terms if c != 0.0]
     if not terms:
         return y
-    return jax.tree_util.tree_map(lambda y0, *ks: y0 + sum(c * k for (c, _), k in zip(terms, ks)),
-                                  y, *(k for _, k in terms))
+    return jax.tree_util.tree_map(
+        lambda y0, *ks: y0 + sum(c * k for (c, _), k in zip(terms, ks)), y, *(k for _, k in terms)
+    )
 
 
 def _build(static: Static):
@@ -109,10 +110,18 @@ def _build(static: Static):
         ref, meas, info = aux
         xi_dot = (dy.tau_hat if model_xi else dy.plant.tau) / p.ctrl.J
         return dict(
-            t=t, Theta=y.plant.Theta, Theta_d=ref.x1d, omega=y.plant.omega, tau=y.plant.tau, u_a=u_a,
-            f1=dy.plant.Theta - y.plant.omega, f2=dy.plant.omega - meas.xi,
+            t=t,
+            Theta=y.plant.Theta,
+            Theta_d=ref.x1d,
+            omega=y.plant.omega,
+            tau=y.plant.tau,
+            u_a=u_a,
+            f1=dy.plant.Theta - y.plant.omega,
+            f2=dy.plant.omega - meas.xi,
             fa=p.ctrl.Ta * xi_dot + meas.xi - u_a / p.ctrl.J,
-            f1_hat=info.f1_hat, f2_hat=info.f2_hat, fa_hat=info.fa_hat,
+            f1_hat=info.f1_hat,
+            f2_hat=info.f2_hat,
+            fa_hat=info.fa_hat,
         )
 
     def stage0(p, st: SimState, n, N, N_nom):
@@ -128,8 +137,7 @@ def _build(static: Static):
         ks, us = [], []
         for i in range(tab.stages):
             yi = _axpy(st.y, [(h * a, k) for a, k in zip(tab.a[i], ks)])
-            k, u, aux = deriv(p, yi, t + tab.c[i] * h, seg, u_del[i],
-                              None if u_nom is None else u_nom[i], N, N_nom)
+            k, u, aux = deriv(p, yi, t + tab.c[i] * h, seg, u_del[i], None if u_nom is None else u_nom[i], N, N_nom)
             if i == 0:
                 log = observe(p, t, st.y, k, u, aux)
             ks.append(k)
@@ -162,8 +170,9 @@ def _build(static: Static):
         ref0 = p.reference(jnp.zeros((), dtype), jnp.asarray(0.5 * h, dtype))
         ctrl0 = ctrl.init(p.ctrl, Measurement(p.Theta0, p.omega0, z), ref0)
         y0 = Y(PlantState(p.Theta0, p.omega0, z), ctrl0, z if model_xi else None)
-        st = SimState(y0, delay_init(static.slots, tab.stages, dtype), jnp.array(OK, jnp.int32),
-                      jnp.array(jnp.inf, dtype))
+        st = SimState(
+            y0, delay_init(static.slots, tab.stages, dtype), jnp.array(OK, jnp.int32), jnp.array(jnp.inf, dtype)
+        )
         acc = acc_error(acc_init(z), p.Theta0 - ref0.x1d, 0, True, static)
         return st, acc
 
@@ -183,8 +192,9 @@ def _run_single(static: Static, with_traj: bool, p: SimParams):
     carry = init(p)
     body = functools.partial(step, p, N, N_nom)
     if not with_traj:
-        (st, acc), _ = jax.lax.scan(lambda c, n: (body(c, n)[0], None), carry,
-                                    jnp.arange(static.n_steps, dtype=jnp.int32))
+        (st, acc), _ = jax.lax.scan(
+            lambda c, n: (body(c, n)[0], None), carry, jnp.arange(static.n_steps, dtype=jnp.int32)
+        )
         return finalize(acc, st.status, st.t_fail, static)
 
     se = static.save_every
@@ -244,7 +254,6 @@ def rms(out: Trajectory, t0: float = 14.0, t1: float = 16.0) -> jax.Array:
     sel = (t >= t0 - 1e-9) & (t <= t1 + 1e-9)
     e2 = jnp.where(sel[..., None], out.error**2, 0.0)
     dt = jnp.diff(t, axis=-1)[..., None]
-    area = 0.5 * jnp.sum((e2[..., 1:, :] + e2[..., :-1, :]) * (sel[..., 1:] & sel[..., :-1])[..., None] * dt,
-                         axis=-2)
+    area = 0.5 * jnp.sum((e2[..., 1:, :] + e2[..., :-1, :]) * (sel[..., 1:] & sel[..., :-1])[..., None] * dt, axis=-2)
     span = jnp.sum(jnp.where(sel[..., 1:] & sel[..., :-1], dt[..., 0], 0.0), axis=-1)
     return jnp.sqrt(area / span[..., None])

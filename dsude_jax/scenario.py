@@ -100,7 +100,7 @@ class Scenario:
     save_every: int = _static(1)
     dt_check: str = _static("warn")
 
-    def replace(self, **kw) -> "Scenario":
+    def replace(self, **kw) -> Scenario:
         return dataclasses.replace(self, **kw)
 
 
@@ -115,8 +115,10 @@ def paper_scenario(**overrides) -> Scenario:
         overrides["tau_d"] = Disturbance(const=overrides["tau_d"], amp=0.0, freq=0.0, phase=0.0)
     unknown = set(overrides) - {f.name for f in dataclasses.fields(Scenario)}
     if unknown:
-        raise DSUDEInputError(f"paper_scenario: unknown field(s) {sorted(unknown)}; "
-                              f"known: {[f.name for f in dataclasses.fields(Scenario)]}")
+        raise DSUDEInputError(
+            f"paper_scenario: unknown field(s) {sorted(unknown)}; "
+            f"known: {[f.name for f in dataclasses.fields(Scenario)]}"
+        )
     return Scenario(**overrides)
 
 
@@ -227,12 +229,23 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
         reference=sc.reference,
     )
     # Plain tuples/lists of numbers are values, not pytree nodes (NamedTuples are nodes).
-    raw = jax.tree_util.tree_map(lambda v: np.asarray(v, np.float64) if type(v) in (tuple, list) else v, raw,
-                                 is_leaf=lambda v: type(v) in (tuple, list))
+    raw = jax.tree_util.tree_map(
+        lambda v: np.asarray(v, np.float64) if type(v) in (tuple, list) else v,
+        raw,
+        is_leaf=lambda v: type(v) in (tuple, list),
+    )
     named, treedef = _leaves_with_names("", raw)
-    rename = {".plant.J": "Scenario.J", ".act.Ta": "Scenario.Ta", ".act.td": "Scenario.td",
-              ".act.d_a": "Scenario.d_a", ".ctrl.J": "Scenario.J_nom", ".ctrl.Ta": "Scenario.Ta_nom",
-              ".td_nom": "Scenario.td_nom", ".Theta0": "Scenario.Theta0", ".omega0": "Scenario.omega0"}
+    rename = {
+        ".plant.J": "Scenario.J",
+        ".act.Ta": "Scenario.Ta",
+        ".act.td": "Scenario.td",
+        ".act.d_a": "Scenario.d_a",
+        ".ctrl.J": "Scenario.J_nom",
+        ".ctrl.Ta": "Scenario.Ta_nom",
+        ".td_nom": "Scenario.td_nom",
+        ".Theta0": "Scenario.Theta0",
+        ".omega0": "Scenario.omega0",
+    }
 
     def pretty(path: str) -> str:
         if path.startswith(".ctrl.gains."):
@@ -240,7 +253,7 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
         if path.startswith(".plant.tau_d."):
             return "Scenario.tau_d." + path.split(".")[-1]
         if path.startswith(".reference"):
-            return "Scenario.reference" + path[len(".reference"):]
+            return "Scenario.reference" + path[len(".reference") :]
         return rename.get(path, path)
 
     leaves, batch, batch_from = [], None, None
@@ -267,7 +280,8 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
             warnings.warn(
                 f"Scenario.reference: switch time {t_b:g} s is not a multiple of dt = {dt:g} s; "
                 "the step that straddles it is only first-order accurate",
-                DtWarning, stacklevel=3,
+                DtWarning,
+                stacklevel=3,
             )
     if sc.dt_check != "off":
         _check_dt(sc, params, controller)
@@ -276,11 +290,18 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
     params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)
     batched = tuple(x.ndim == 2 for x in jax.tree_util.tree_leaves(params))
     static = Static(
-        controller=controller, dt=dt, n_steps=n_steps, integrator=sc.integrator,
-        xi_source=sc.xi_source, slots=slots, dtype=sc.dtype,
+        controller=controller,
+        dt=dt,
+        n_steps=n_steps,
+        integrator=sc.integrator,
+        xi_source=sc.xi_source,
+        slots=slots,
+        dtype=sc.dtype,
         n_win=(int(round(sc.rms_window[0] / dt)), int(round(sc.rms_window[1] / dt))),
-        n_peak=int(math.ceil(sc.peak_after / dt - 1e-9)), theta_limit=float(sc.theta_limit),
-        state_bound=float(sc.state_bound), save_every=int(sc.save_every),
+        n_peak=int(math.ceil(sc.peak_after / dt - 1e-9)),
+        theta_limit=float(sc.theta_limit),
+        state_bound=float(sc.state_bound),
+        save_every=int(sc.save_every),
     )
     return Prepared(static, params, batched, batch)
 
@@ -297,8 +318,9 @@ def _check_leaf(name: str, leaf, sc: Scenario) -> None:
     elif field == "Scenario.Theta0":
         check_values(name, leaf, -math.inf, True)
         if not is_tracer(leaf) and np.any(np.abs(np.asarray(leaf)[..., 1]) >= sc.theta_limit):
-            raise DSUDEInputError(f"Scenario.Theta0: initial pitch must lie inside +-theta_limit "
-                                  f"= {sc.theta_limit:g} rad")
+            raise DSUDEInputError(
+                f"Scenario.Theta0: initial pitch must lie inside +-theta_limit = {sc.theta_limit:g} rad"
+            )
     else:
         check_values(name, leaf, -math.inf, True)
 
@@ -313,8 +335,10 @@ def _slots(sc: Scenario, params: SimParams) -> int:
     n_max = max(int(np.max(np.round(np.asarray(x) / sc.dt))) for x in tds)
     if sc.max_delay_steps is not None:
         if not isinstance(sc.max_delay_steps, int) or sc.max_delay_steps < max(n_max, 1):
-            raise DSUDEInputError(f"Scenario.max_delay_steps: must be an integer >= {max(n_max, 1)} "
-                                  f"(largest td / dt in the batch), got {sc.max_delay_steps!r}")
+            raise DSUDEInputError(
+                f"Scenario.max_delay_steps: must be an integer >= {max(n_max, 1)} "
+                f"(largest td / dt in the batch), got {sc.max_delay_steps!r}"
+            )
         return sc.max_delay_steps
     return 1 << max(n_max, 1).bit_length() if n_max & (n_max - 1) else max(n_max, 1)
 
@@ -359,8 +383,10 @@ def recommended_dt(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -
     for dt in _NICE:
         if dt <= bound and all(abs(x / dt - round(x / dt)) <= 1e-6 * max(1.0, x / dt) for x in must_divide):
             return dt
-    raise DSUDEInputError(f"recommended_dt: no dt >= {_NICE[-1]:g} s puts td, T and the switch times on one grid "
-                          f"below the bound {bound:.3g} s")
+    raise DSUDEInputError(
+        f"recommended_dt: no dt >= {_NICE[-1]:g} s puts td, T and the switch times on one grid "
+        f"below the bound {bound:.3g} s"
+    )
 
 
 def _check_dt(sc: Scenario, params: SimParams, controller: str) -> None:
@@ -369,9 +395,11 @@ def _check_dt(sc: Scenario, params: SimParams, controller: str) -> None:
         return
     limit = _dt_bound(sc, rate)
     if sc.dt > limit * (1.0 + 1e-9):
-        msg = (f"Scenario.dt = {sc.dt:g} s is coarser than {limit:.3g} s, the bound for these gains "
-               f"(fastest closed-loop mode {rate:.3g} 1/s); results may be off by more than 0.5%. "
-               f"Use dsude_jax.recommended_dt(scenario, gains) or set Scenario.dt_check='off'.")
+        msg = (
+            f"Scenario.dt = {sc.dt:g} s is coarser than {limit:.3g} s, the bound for these gains "
+            f"(fastest closed-loop mode {rate:.3g} 1/s); results may be off by more than 0.5%. "
+            f"Use dsude_jax.recommended_dt(scenario, gains) or set Scenario.dt_check='off'."
+        )
         if sc.dt_check == "raise":
             raise DSUDEInputError(msg)
         warnings.warn(msg, DtWarning, stacklevel=4)

@@ -40,16 +40,14 @@ def channels(value, name: str = "value"):
         target = (shape[0], 3)
     else:
         raise DSUDEInputError(
-            f"{name}: expected shape (), (3,) [per channel], (B, 3) or (B, 1) [batch of B], "
-            f"got {tuple(shape)}"
+            f"{name}: expected shape (), (3,) [per channel], (B, 3) or (B, 1) [batch of B], got {tuple(shape)}"
         )
     import jax.numpy as jnp
 
     return (jnp if is_tracer(value) else np).broadcast_to(value, target)
 
 
-def check_values(name: str, value, low: float, low_inclusive: bool, high: float = math.inf,
-                 what: str = ""):
+def check_values(name: str, value, low: float, low_inclusive: bool, high: float = math.inf, what: str = ""):
     """Finite and within (low, high] / [low, high]; skipped for traced values."""
     if is_tracer(value):
         return

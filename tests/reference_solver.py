@@ -37,8 +37,20 @@ class Loop:
     """Plant + FOPTD actuator + DSUDE/RDSUDE; state layout
     [Theta, omega, tau, I1, x2d, I2, xid, I3, tau_hat] (3 each, 27)."""
 
-    def __init__(self, gains: dict, J, Ta, td, tau_d, controller="dsude", xi_source="measured",
-                 J_nom=None, Ta_nom=None, reference=paper_reference, breakpoints=(8.0,)):
+    def __init__(
+        self,
+        gains: dict,
+        J,
+        Ta,
+        td,
+        tau_d,
+        controller="dsude",
+        xi_source="measured",
+        J_nom=None,
+        Ta_nom=None,
+        reference=paper_reference,
+        breakpoints=(8.0,),
+    ):
         self.g = {k: np.broadcast_to(np.asarray(v, float), (3,)) for k, v in gains.items()}
         self.J = np.asarray(J, float)
         self.Ta = np.broadcast_to(np.asarray(Ta, float), (3,))
@@ -84,11 +96,15 @@ class Loop:
         p, q, r = y[3], y[4], y[5]
         J = self.J
         sphi, cphi = math.sin(phi), math.cos(phi)
-        dTheta = [p + (q * sphi + r * cphi) * math.tan(theta), q * cphi - r * sphi,
-                  (q * sphi + r * cphi) / math.cos(theta)]
+        dTheta = [
+            p + (q * sphi + r * cphi) * math.tan(theta),
+            q * cphi - r * sphi,
+            (q * sphi + r * cphi) / math.cos(theta),
+        ]
         tau = y[6:9]
-        domega = (tau + np.array([(J[1] - J[2]) * q * r, (J[2] - J[0]) * p * r, (J[0] - J[1]) * p * q])
-                  + self.tau_d) / J
+        domega = (
+            tau + np.array([(J[1] - J[2]) * q * r, (J[2] - J[0]) * p * r, (J[0] - J[1]) * p * q]) + self.tau_d
+        ) / J
         dtau = (-tau + ud) / self.Ta
         dtau_hat = (-y[24:27] + ud) / self.Ta_nom if self.model_xi else np.zeros(3)
         return np.concatenate([dTheta, domega, dtau, dI1, dx2d, dI2, dxid, dI3, dtau_hat])
@@ -125,8 +141,15 @@ class Loop:
         for a, b in zip(grid[:-1], grid[1:]):
             branch = 0.5 * (a + b)
             u_delayed = self._delayed(a, b)
-            sol = solve_ivp(lambda t, y, br=branch, ud=u_delayed: self.rhs(t, y, br, ud), (a, b), y,
-                            method="DOP853", rtol=rtol, atol=atol, dense_output=True)
+            sol = solve_ivp(
+                lambda t, y, br=branch, ud=u_delayed: self.rhs(t, y, br, ud),
+                (a, b),
+                y,
+                method="DOP853",
+                rtol=rtol,
+                atol=atol,
+                dense_output=True,
+            )
             if not sol.success:
                 raise RuntimeError(sol.message)
             self.sols.append(sol.sol)

@@ -12,8 +12,9 @@ SHORT = dict(T=2.0, rms_window=(1.0, 2.0), peak_after=0.5, reference=dj.PaperRef
 
 
 def _stack(items):
-    return jax.tree_util.tree_map(lambda *xs: np.stack([np.broadcast_to(np.asarray(x, float), (3,)) for x in xs]),
-                                  *items)
+    return jax.tree_util.tree_map(
+        lambda *xs: np.stack([np.broadcast_to(np.asarray(x, float), (3,)) for x in xs]), *items
+    )
 
 
 def test_vmap_equals_loop_with_per_sample_td_and_Ta():

@@ -19,18 +19,32 @@ import dsude_jax as dj
 T, SWITCH = 1.0, 0.5
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _reference_state():
     g = {k: float(v) for k, v in dj.DSUDEGains.table1()._asdict().items()}
-    loop = Loop(g, J=(0.1025, 0.0859, 0.115), Ta=0.05, td=0.04, tau_d=(0.05, 0.02, 0.01),
-                reference=lambda t, b: paper_reference(t, b, SWITCH), breakpoints=(SWITCH,))
+    loop = Loop(
+        g,
+        J=(0.1025, 0.0859, 0.115),
+        Ta=0.05,
+        td=0.04,
+        tau_d=(0.05, 0.02, 0.01),
+        reference=lambda t, b: paper_reference(t, b, SWITCH),
+        breakpoints=(SWITCH,),
+    )
     loop.solve(T=T, rtol=1e-12, atol=1e-14)
     return loop.state(T)[0][:9]  # Theta, omega, tau
 
 
 def _final_state(integrator, dt):
-    sc = dj.paper_scenario(T=T, dt=dt, integrator=integrator, dtype="float64", rms_window=(0.5, 1.0),
-                           peak_after=0.5, reference=dj.PaperReference(psi_switch=SWITCH))
+    sc = dj.paper_scenario(
+        T=T,
+        dt=dt,
+        integrator=integrator,
+        dtype="float64",
+        rms_window=(0.5, 1.0),
+        peak_after=0.5,
+        reference=dj.PaperReference(psi_switch=SWITCH),
+    )
     out = dj.simulate(sc, dj.DSUDEGains.table1())
     return np.concatenate([out.Theta[-1], out.omega[-1], out.tau[-1]])
 

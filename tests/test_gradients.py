@@ -6,11 +6,24 @@ import numpy as np
 
 import dsude_jax as dj
 
-SC = dj.paper_scenario(dtype="float64", T=3.0, rms_window=(2.0, 3.0), peak_after=1.0,
-                       reference=dj.PaperReference(psi_switch=1.5))
-G0 = dj.DSUDEGains(*(np.array(v) for v in [(2.0, 2.2, 1.8), (0.5, 0.45, 0.55), (0.01, 0.012, 0.009),
-                                             (1.0, 1.1, 0.9), (0.2, 0.22, 0.18), (0.01, 0.011, 0.009),
-                                             (1.0, 1.2, 0.8), (0.05, 0.045, 0.055)]))
+SC = dj.paper_scenario(
+    dtype="float64", T=3.0, rms_window=(2.0, 3.0), peak_after=1.0, reference=dj.PaperReference(psi_switch=1.5)
+)
+G0 = dj.DSUDEGains(
+    *(
+        np.array(v)
+        for v in [
+            (2.0, 2.2, 1.8),
+            (0.5, 0.45, 0.55),
+            (0.01, 0.012, 0.009),
+            (1.0, 1.1, 0.9),
+            (0.2, 0.22, 0.18),
+            (0.01, 0.011, 0.009),
+            (1.0, 1.2, 0.8),
+            (0.05, 0.045, 0.055),
+        ]
+    )
+)
 
 
 def loss(g):

@@ -20,8 +20,7 @@ def test_trajectory_rms_equals_scan_metrics():
 
 def test_save_every_decimates_consistently():
     full = dj.simulate(SC.replace(T=2.0, rms_window=(1.0, 2.0), peak_after=1.0), dj.DSUDEGains.table1())
-    dec = dj.simulate(SC.replace(T=2.0, rms_window=(1.0, 2.0), peak_after=1.0, save_every=8),
-                      dj.DSUDEGains.table1())
+    dec = dj.simulate(SC.replace(T=2.0, rms_window=(1.0, 2.0), peak_after=1.0, save_every=8), dj.DSUDEGains.table1())
     np.testing.assert_allclose(dec.Theta, full.Theta[::8], rtol=1e-12)
     np.testing.assert_allclose(dec.metrics.rms, full.metrics.rms, rtol=1e-12)
 
@@ -76,7 +75,8 @@ def test_custom_and_builtin_references():
 
     sc = SC.replace(T=2.0, rms_window=(1.0, 2.0), peak_after=1.0)
     sine = dj.Sinusoid(amp=(0.1, 0.2, 0.05), freq=(0.5, 0.2, 1.0))
-    fn = dj.FromFunction(lambda t, seg: jnp.array([0.1, 0.2, 0.05]) * jnp.sin(2 * jnp.pi * jnp.array([0.5, 0.2, 1.0]) * t))
+    amp, freq = jnp.array([0.1, 0.2, 0.05]), jnp.array([0.5, 0.2, 1.0])
+    fn = dj.FromFunction(lambda t, seg: amp * jnp.sin(2 * jnp.pi * freq * t))
     a = dj.evaluate(sc.replace(reference=sine), dj.DSUDEGains.table1())
     b = dj.evaluate(sc.replace(reference=fn), dj.DSUDEGains.table1())
     np.testing.assert_allclose(a.rms, b.rms, rtol=1e-12)

@@ -1,0 +1,90 @@
+"""The paper's scenario end to end: Table 2 next to the paper's numbers, and a Fig. 5-style plot.
+
+    python -m dsude_jax.paper [--out DIR]
+
+Runs DSUDE with Table 1 gains and Ts2 = Ts3 = Ts for Ts in Table 2, as one
+batch, at the dt recommended for the stiffest of them; prints the 14-16 s RMS
+per channel (degrees) beside the paper's Table 2 with the relative difference,
+then Table 1 vs Table 3; writes the tracking errors to DIR/ts_sweep.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+
+from . import DSUDEGains, evaluate, paper_scenario, recommended_dt, simulate
+
+TABLE2_TS = (0.001, 0.01, 0.03, 0.05)
+TABLE2_PAPER = np.array(
+    [[0.6434, 0.3604, 0.2545], [0.6543, 0.3729, 0.3923], [0.6571, 0.3934, 0.3953], [0.6629, 0.4131, 0.4219]]
+)
+
+
+def table2(sc=None):
+    """14-16 s RMS [deg], shape (4, 3), for Table 2's Ts values; returns (rms, trajectory batch, dt)."""
+    sc = sc or paper_scenario()
+    ts = np.array(TABLE2_TS)[:, None]
+    g = DSUDEGains.table1()._replace(Ts2=ts, Ts3=ts)
+    dt = recommended_dt(sc, g)
+    out = simulate(sc.replace(dt=dt), g)
+    return np.degrees(np.asarray(out.metrics.rms)), out, dt
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="out/paper", help="folder for the plot (default: out/paper)")
+    args = ap.parse_args(argv)
+    os.makedirs(args.out, exist_ok=True)
+
+    t0 = time.perf_counter()
+    rms, out, dt = table2()
+    print(
+        f"Table 2: RMS of the attitude tracking error over 14-16 s [deg], DSUDE, Table 1 gains, "
+        f"Ta = 0.05 s (assumed), td = 0.04 s, dt = {dt:g} s"
+    )
+    print(f"{'Ts':>7s} | {'roll':>18s} {'pitch':>18s} {'yaw':>18s}   (ours / paper / rel. diff)")
+    for i, ts in enumerate(TABLE2_TS):
+        cells = [
+            f"{rms[i, c]:.4f}/{TABLE2_PAPER[i, c]:.4f}/{rms[i, c] / TABLE2_PAPER[i, c] - 1:+5.0%}" for c in range(3)
+        ]
+        print(f"{ts:7.3f} | " + " ".join(f"{c:>18s}" for c in cells))
+
+    sc = paper_scenario()
+    g1, g3 = DSUDEGains.table1(), DSUDEGains.table3()
+    m1 = evaluate(sc, g1)
+    m3 = evaluate(sc.replace(dt=recommended_dt(sc, g3)), g3)
+    print("\nTable 1 vs Table 3 gains: RMS 14-16 s [deg] and peak |error| after 5 s [deg]")
+    for name, m in (("Table 1", m1), ("Table 3", m3)):
+        r, p = np.degrees(np.asarray(m.rms)), np.degrees(np.asarray(m.peak))
+        print(f"  {name}: RMS {r.round(4)}  peak {p.round(3)}  ({m.summary()})")
+    print(f"\n(simulated in {time.perf_counter() - t0:.1f} s including compilation)")
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    t = np.asarray(out.t[0])
+    err = np.degrees(np.asarray(out.error))
+    for c, (ax, name) in enumerate(zip(axes, ("roll", "pitch", "yaw"))):
+        for i, ts in enumerate(TABLE2_TS):
+            ax.plot(t, err[i, :, c], lw=0.8, label=f"Ts = {ts:g}")
+        ax.set_ylabel(f"{name} error [deg]")
+        ax.grid(alpha=0.3)
+    axes[0].legend(ncol=4, fontsize=8)
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle("DSUDE tracking errors for Table 2's Ts (cf. the paper's Fig. 5)")
+    fig.tight_layout()
+    path = os.path.join(args.out, "ts_sweep.png")
+    fig.savefig(path, dpi=110)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
