@@ -54,7 +54,7 @@ def main():
         f"metrics only; median of {args.repeats}"
     )
     print(
-        f"{'batch':>6s} {'compile s':>9s} {'jax Msteps/s':>12s} {'jax eval/s':>10s} "
+        f"{'batch':>6s} {'1st call s':>10s} {'jax Msteps/s':>12s} {'jax eval/s':>10s} "
         f"{'numpy Msteps/s':>14s} {'numpy eval/s':>12s} {'ratio':>6s}"
     )
     for B in args.batches:
@@ -83,7 +83,7 @@ def main():
 
         jax_rate, np_rate = B * n_steps / t_jax, B * n_steps / t_np
         print(
-            f"{B:6d} {compile_s:9.2f} {jax_rate / 1e6:12.2f} {B / t_jax:10.1f} "
+            f"{B:6d} {compile_s:10.2f} {jax_rate / 1e6:12.2f} {B / t_jax:10.1f} "
             f"{np_rate / 1e6:14.3f} {B / t_np:12.1f} {jax_rate / np_rate:6.1f}",
             flush=True,
         )

@@ -36,7 +36,7 @@ from .validation import DSUDEInputError, channels, check_multiple, check_values,
 # RK4's stability limit 2.78 is reached); 1.0 keeps a factor two from that
 # cliff. The other schemes' values come from the same study,
 # benchmarks/dt_study.py, whose output the README quotes.
-DT_RATE = {"rk4": 1.0, "rk3": 0.5, "heun": 0.2, "euler": 0.02}
+DT_RATE = {"rk4": 1.0, "rk3": 0.8, "heun": 0.5, "euler": 0.02}
 # Slow gains alone do not justify a coarse grid: metrics are sampled on it (a
 # peak sampled every 40 ms misses ~1% of a 1 Hz error wave), so dt <= 10 ms.
 DT_MAX = 1e-2
@@ -87,7 +87,7 @@ class Scenario:
     omega0: Any = 0.0
     reference: Any = PaperReference()
 
-    dt: float = _static(2.5e-3)
+    dt: float = _static(5e-3)
     T: float = _static(20.0)
     integrator: str = _static("rk4")
     xi_source: str = _static("measured")

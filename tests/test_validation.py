@@ -57,7 +57,7 @@ def test_coarse_dt_warns_or_raises():
     g3 = dj.DSUDEGains.table3()
     with pytest.warns(dj.DtWarning, match="coarser than"):
         dj.evaluate(SC.replace(T=1.0, rms_window=(0.5, 1.0), peak_after=0.5), g3)
-    with pytest.raises(dj.DSUDEInputError, match=r"Scenario\.dt = 0\.0025 s is coarser"):
+    with pytest.raises(dj.DSUDEInputError, match=r"Scenario\.dt = 0\.005 s is coarser"):
         dj.evaluate(SC.replace(dt_check="raise"), g3)
     dt = dj.recommended_dt(SC, g3)
     assert dt < SC.dt and round(0.04 / dt) * dt == pytest.approx(0.04)
