@@ -37,7 +37,7 @@ class Y(NamedTuple):
 
 
 class SimState(NamedTuple):
-    y: Y
+    y: jax.Array  # the leaves of Y stacked, (n_leaves, 3); see _build for why
     hist: jax.Array  # (slots, stages, 3) past stage commands [N m]
     status: jax.Array  # () int32, see metrics
     t_fail: jax.Array  # () [s]
@@ -73,13 +73,8 @@ class Trajectory(NamedTuple):
 
 
 def _axpy(y, terms):
-    """y + sum(c * k for c, k in terms), over pytrees; terms with c == 0 are skipped statically."""
-    terms = [(c, k) for c, k in terms if c != 0.0]
-    if not terms:
-        return y
-    return jax.tree_util.tree_map(
-        lambda y0, *ks: y0 + sum(c * k for (c, _), k in zip(terms, ks)), y, *(k for _, k in terms)
-    )
+    """y + sum(c * k for c, k in terms); terms with c == 0 are skipped statically."""
+    return y + sum(c * k for c, k in terms if c != 0.0) if any(c != 0.0 for c, _ in terms) else y
 
 
 def _build(static: Static):
@@ -88,6 +83,18 @@ def _build(static: Static):
     ctrl = CONTROLLERS[static.controller]
     h = static.dt
     model_xi = static.xi_source == "model"
+    # The integrator works on the state as one (n_leaves, 3) array, not on the Y
+    # pytree: with a dozen separate leaves XLA's CPU fusion duplicated the shared
+    # stage computations into every leaf's update, and one array made the scan
+    # body about 1.3x faster (benchmarks/throughput.py). Plant and controller
+    # still see the named pytree.
+    y_def = jax.tree_util.tree_structure(Y(PlantState(0, 0, 0), DSUDEState(0, 0, 0, 0, 0), 0 if model_xi else None))
+
+    def pack(y: Y) -> jax.Array:
+        return jnp.stack(jax.tree_util.tree_leaves(y))
+
+    def unpack(a: jax.Array) -> Y:
+        return jax.tree_util.tree_unflatten(y_def, list(a))
 
     def deriv(p: SimParams, y: Y, t, seg, u_del, u_del_nom, N, N_nom):
         ref = p.reference(t, seg)
@@ -137,17 +144,18 @@ def _build(static: Static):
         ks, us = [], []
         for i in range(tab.stages):
             yi = _axpy(st.y, [(h * a, k) for a, k in zip(tab.a[i], ks)])
-            k, u, aux = deriv(p, yi, t + tab.c[i] * h, seg, u_del[i], None if u_nom is None else u_nom[i], N, N_nom)
+            k, u, aux = deriv(
+                p, unpack(yi), t + tab.c[i] * h, seg, u_del[i], None if u_nom is None else u_nom[i], N, N_nom
+            )
             if i == 0:
-                log = observe(p, t, st.y, k, u, aux)
-            ks.append(k)
+                log = observe(p, t, unpack(st.y), k, u, aux)
+            ks.append(pack(k))
             us.append(u)
         y_new = _axpy(st.y, [(h * b, k) for b, k in zip(tab.b, ks)])
 
-        leaves = jax.tree_util.tree_leaves(y_new)
-        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
-        big = jnp.max(jnp.stack([jnp.max(jnp.abs(x)) for x in leaves])) > static.state_bound
-        left = jnp.abs(y_new.plant.Theta[1]) > static.theta_limit
+        finite = jnp.all(jnp.isfinite(y_new))
+        big = jnp.max(jnp.abs(y_new)) > static.state_bound
+        left = jnp.abs(unpack(y_new).plant.Theta[1]) > static.theta_limit
         event = jnp.where(~finite | big, DIVERGED, jnp.where(left, LEFT_DOMAIN, OK))
         live_before = st.status == OK
         status = jnp.where(live_before, event, st.status)
@@ -156,12 +164,12 @@ def _build(static: Static):
         t_fail = jnp.where(live_before & ~live, t_next, st.t_fail)
         # Freeze a failed sample at its last good state: its values stay finite,
         # so neither its metrics nor any gradient through the batch turn NaN.
-        y_new = jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), y_new, st.y)
+        y_new = jnp.where(live, y_new, st.y)
         hist = delay_write(st.hist, n, jnp.where(live, jnp.stack(us), 0.0))
 
         ref_next = p.reference(t_next, t_next + 0.5 * h)
         acc = acc_command(acc, us[0], live_before, h)
-        acc = acc_error(acc, y_new.plant.Theta - ref_next.x1d, n + 1, live, static)
+        acc = acc_error(acc, unpack(y_new).plant.Theta - ref_next.x1d, n + 1, live, static)
         return (SimState(y_new, hist, status, t_fail), acc), log
 
     def init(p: SimParams):
@@ -171,7 +179,7 @@ def _build(static: Static):
         ctrl0 = ctrl.init(p.ctrl, Measurement(p.Theta0, p.omega0, z), ref0)
         y0 = Y(PlantState(p.Theta0, p.omega0, z), ctrl0, z if model_xi else None)
         st = SimState(
-            y0, delay_init(static.slots, tab.stages, dtype), jnp.array(OK, jnp.int32), jnp.array(jnp.inf, dtype)
+            pack(y0), delay_init(static.slots, tab.stages, dtype), jnp.array(OK, jnp.int32), jnp.array(jnp.inf, dtype)
         )
         acc = acc_error(acc_init(z), p.Theta0 - ref0.x1d, 0, True, static)
         return st, acc
@@ -179,14 +187,15 @@ def _build(static: Static):
     def final_log(p: SimParams, st: SimState, N, N_nom):
         n = jnp.array(static.n_steps, jnp.int32)
         t, u_del, u_nom = stage0(p, st, n, N, N_nom)
-        k, u, aux = deriv(p, st.y, t, t + 0.5 * h, u_del[0], None if u_nom is None else u_nom[0], N, N_nom)
-        return observe(p, t, st.y, k, u, aux)
+        y = unpack(st.y)
+        k, u, aux = deriv(p, y, t, t + 0.5 * h, u_del[0], None if u_nom is None else u_nom[0], N, N_nom)
+        return observe(p, t, y, k, u, aux)
 
-    return init, step, final_log
+    return init, step, final_log, unpack
 
 
 def _run_single(static: Static, with_traj: bool, p: SimParams):
-    init, step, final_log = _build(static)
+    init, step, final_log, _ = _build(static)
     N = delay_steps(p.act.td, static.dt)
     N_nom = delay_steps(p.td_nom, static.dt)
     carry = init(p)
