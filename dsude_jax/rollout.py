@@ -19,6 +19,9 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from .actuator import delay_init, delay_read, delay_steps, delay_write, torque_rate
 from .controllers import CONTROLLERS, DSUDEGains, DSUDEState, Measurement
@@ -219,42 +222,85 @@ def _run_single(static: Static, with_traj: bool, p: SimParams):
     return Trajectory(**logs, metrics=finalize(acc, st.status, st.t_fail, static))
 
 
-@functools.partial(jax.jit, static_argnames=("static", "with_traj", "batched"))
-def _core(static: Static, with_traj: bool, batched: tuple, params: SimParams):
+@functools.partial(jax.jit, static_argnames=("static", "with_traj", "batched", "mesh"))
+def _core(static: Static, with_traj: bool, batched: tuple, mesh, params: SimParams):
     fn = functools.partial(_run_single, static, with_traj)
     if not any(batched):
         return fn(params)
-    leaves, treedef = jax.tree_util.tree_flatten(params)
+    treedef = jax.tree_util.tree_structure(params)
     in_axes = jax.tree_util.tree_unflatten(treedef, [0 if b else None for b in batched])
-    return jax.vmap(fn, in_axes=(in_axes,))(params)
+    fn = jax.vmap(fn, in_axes=(in_axes,))
+    if mesh is None:
+        return fn(params)
+    # Each device runs the vmapped rollout on its slice of the batch; samples never
+    # talk to each other, so shard_map needs no communication at all and the
+    # result is the same whatever the device count.
+    specs = jax.tree_util.tree_unflatten(treedef, [P(BATCH_AXIS) if b else P() for b in batched])
+    return jax.shard_map(fn, mesh=mesh, in_specs=(specs,), out_specs=P(BATCH_AXIS), check_vma=False)(params)
 
 
-def _call(sc: Scenario, gains: DSUDEGains, controller: str, with_traj: bool):
+BATCH_AXIS = "batch"
+
+
+def batch_mesh(devices=None) -> Mesh | None:
+    """A 1-D mesh over ``devices`` (default: every device JAX sees, all hosts under
+    ``jax.distributed``) along which batches are sharded; None for a single device."""
+    devices = jax.devices() if devices is None else list(devices)
+    return Mesh(np.array(devices), (BATCH_AXIS,)) if len(devices) > 1 else None
+
+
+def _shard(prep, mesh):
+    """Pad the batch to a multiple of the device count (repeating the last sample)
+    and lay batched leaves out along the mesh, replicated leaves everywhere."""
+    n_dev = mesh.devices.size
+    pad = -prep.batch % n_dev
+    leaves, treedef = jax.tree_util.tree_flatten(prep.params)
+    out = []
+    for leaf, b in zip(leaves, prep.batched):
+        if b and pad:
+            leaf = jnp.concatenate([leaf, jnp.repeat(leaf[-1:], pad, axis=0)])
+        if not isinstance(leaf, jax.core.Tracer):
+            sharding = NamedSharding(mesh, P(BATCH_AXIS) if b else P())
+            host = np.asarray(leaf)
+            leaf = jax.make_array_from_callback(host.shape, sharding, lambda idx, host=host: host[idx])
+        out.append(leaf)
+    return jax.tree_util.tree_unflatten(treedef, out), pad
+
+
+def _call(sc: Scenario, gains: DSUDEGains, controller: str, with_traj: bool, devices=None):
     prep = prepare(sc, gains, controller)
-    return _core(prep.static, with_traj, prep.batched, prep.params)
+    mesh = batch_mesh(devices) if prep.batch is not None else None
+    if mesh is None:
+        return _core(prep.static, with_traj, prep.batched, None, prep.params)
+    params, pad = _shard(prep, mesh)
+    out = _core(prep.static, with_traj, prep.batched, mesh, params)
+    return jax.tree_util.tree_map(lambda x: x[: prep.batch], out) if pad else out
 
 
-def simulate(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Trajectory:
+def simulate(sc: Scenario, gains: DSUDEGains, controller: str = "dsude", devices=None) -> Trajectory:
     """Full trajectory (and metrics) for one airframe, or a batch along a leading axis.
 
     Args:
       sc: the scenario (``paper_scenario()`` or your own).
       gains: ``DSUDEGains``; each field a scalar, (3,) or (B, 3).
       controller: "dsude" or "rdsude".
+      devices: where a batch runs, sharded along its leading axis (default: all
+        devices JAX sees; a list of one device to keep it on one).
     Returns:
       ``Trajectory`` with arrays of shape ([B,] n_saved[, 3]).
     """
-    return _call(sc, gains, controller, with_traj=True)
+    return _call(sc, gains, controller, with_traj=True, devices=devices)
 
 
-def evaluate(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Metrics:
+def evaluate(sc: Scenario, gains: DSUDEGains, controller: str = "dsude", devices=None) -> Metrics:
     """Metrics only, accumulated in the scan (memory independent of the horizon).
 
     Any gain or scenario field may carry a leading batch axis (B, 3) or (B, 1);
     all batched fields share B. Returns ``Metrics`` with shapes ([B,] 3) and ([B,]).
-    Differentiable in the gains and the scenario's traced fields.
+    Differentiable in the gains and the scenario's traced fields. A batch is
+    sharded over ``devices`` (default: all devices JAX sees), see ``simulate``.
     """
-    return _call(sc, gains, controller, with_traj=False)
+    return _call(sc, gains, controller, with_traj=False, devices=devices)
 
 
 def rms(out: Trajectory, t0: float = 14.0, t1: float = 16.0) -> jax.Array:

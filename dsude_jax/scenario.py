@@ -100,6 +100,11 @@ class Scenario:
     save_every: int = _static(1)
     dt_check: str = _static("warn")
 
+    def __post_init__(self):
+        # Config files and JSON give lists; static fields must be hashable.
+        if isinstance(self.rms_window, list):
+            object.__setattr__(self, "rms_window", tuple(self.rms_window))
+
     def replace(self, **kw) -> Scenario:
         return dataclasses.replace(self, **kw)
 
