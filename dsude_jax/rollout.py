@@ -197,6 +197,12 @@ def _build(static: Static):
     return init, step, final_log, unpack
 
 
+def _chunk_length(n: int) -> int:
+    """The divisor of n closest to sqrt(n) (chunk length of the checkpointed scan)."""
+    divisors = [d for d in range(1, int(n**0.5) + 1) if n % d == 0]
+    return min(divisors + [n // d for d in divisors], key=lambda d: abs(d - n**0.5))
+
+
 def _run_single(static: Static, with_traj: bool, p: SimParams):
     init, step, final_log, _ = _build(static)
     N = delay_steps(p.act.td, static.dt)
@@ -204,9 +210,18 @@ def _run_single(static: Static, with_traj: bool, p: SimParams):
     carry = init(p)
     body = functools.partial(step, p, N, N_nom)
     if not with_traj:
-        (st, acc), _ = jax.lax.scan(
-            lambda c, n: (body(c, n)[0], None), carry, jnp.arange(static.n_steps, dtype=jnp.int32)
-        )
+        # Two-level scan, the outer level rematerialized: reverse mode then keeps
+        # one carry per chunk plus one chunk's per-step residuals, O(sqrt(N))
+        # instead of O(N) memory, for about one extra forward pass. The forward
+        # pass alone is unchanged (checkpoint only matters when differentiated).
+        k = _chunk_length(static.n_steps)
+
+        @jax.checkpoint
+        def chunk(c, ns):
+            return jax.lax.scan(lambda c, n: (body(c, n)[0], None), c, ns)[0], None
+
+        ns = jnp.arange(static.n_steps, dtype=jnp.int32).reshape(-1, k)
+        st, acc = jax.lax.scan(chunk, carry, ns)[0]
         return finalize(acc, st.status, st.t_fail, static)
 
     se = static.save_every
