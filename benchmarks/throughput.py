@@ -1,10 +1,13 @@
-"""Forward throughput of the batched rollout vs a numpy implementation of the same model, same process.
+"""Forward throughput of the batched rollout vs a numpy implementation of the same model.
 
-For each batch size: sample-steps per second and full 20 s paper-scenario
-evaluations per second (metrics only, default dt, float32), the median of
---repeats timed runs after compilation, next to numpy vectorized over the same
-batch (timed on a shorter horizon and scaled per step: its cost per step does
-not depend on the horizon). Also checks that both give the same RMS.
+For each device count (a fresh process each, since JAX fixes it at start-up:
+1 device, then one host device per core via XLA_FLAGS) and each batch size:
+full 20 s paper-scenario evaluations per second (metrics only, default dt,
+float32), the median of --repeats timed runs after the first call (compile +
+run), and in the same process the numpy implementation vectorized over the
+same batch (benchmarks/numpy_baseline.py: same RK4, same stage-exact delay,
+timed on --numpy-T seconds and scaled per step). Also checks that both give
+the same RMS.
 
     python benchmarks/throughput.py [--batches 1 16 256 1024 4096] [--repeats 5]
 """
@@ -12,27 +15,69 @@ not depend on the horizon). Also checks that both give the same RMS.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
-import statistics
+import subprocess
 import sys
-import time
-import warnings
 
-import jax
-import numpy as np
+CHILD = r"""
+import json, os, statistics, sys, time, warnings
+sys.path.insert(0, sys.argv[1])
+import numpy as np, jax
+import numpy_baseline
+import dsude_jax as dj
+warnings.simplefilter("ignore", dj.DtWarning)
+batches, repeats, numpy_T = json.loads(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
+sc = dj.paper_scenario()
+n_steps = int(round(sc.T / sc.dt))
 
-sys.path.insert(0, os.path.dirname(__file__))
-import numpy_baseline  # noqa: E402
-
-import dsude_jax as dj  # noqa: E402
-
-
-def gains_batch(B: int, seed: int = 0) -> dj.DSUDEGains:
-    """Table 1 with every gain scaled by a random factor in [0.8, 1.25], per sample and channel."""
+def gains_batch(B, seed=0):
     rng = np.random.default_rng(seed)
-    g = dj.DSUDEGains.table1()
-    return dj.DSUDEGains(*(v * np.exp(rng.uniform(np.log(0.8), np.log(1.25), (B, 3))) for v in g))
+    return dj.DSUDEGains(*(v * np.exp(rng.uniform(np.log(0.8), np.log(1.25), (B, 3))) for v in dj.DSUDEGains.table1()))
+
+print(json.dumps(dict(devices=jax.device_count(), platform=jax.devices()[0].platform, jax=jax.__version__,
+                      numpy=np.__version__, dt=sc.dt, T=sc.T, integrator=sc.integrator, dtype=sc.dtype)), flush=True)
+for B in batches:
+    g = gains_batch(B)
+    if B == 1:
+        g = dj.DSUDEGains(*(v[0] for v in g))
+    t0 = time.perf_counter(); dj.evaluate(sc, g).rms.block_until_ready(); first = time.perf_counter() - t0
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter(); dj.evaluate(sc, g).rms.block_until_ready(); ts.append(time.perf_counter() - t0)
+    t_jax = statistics.median(ts)
+    gn = {k: np.asarray(v) for k, v in g._asdict().items()}
+    np_ts = []
+    for _ in range(max(1, repeats // 2)):
+        t0 = time.perf_counter()
+        numpy_baseline.run(gn, B, T=numpy_T, dt=sc.dt, window=(0.0, numpy_T))
+        np_ts.append(time.perf_counter() - t0)
+    t_np = statistics.median(np_ts) * n_steps / int(round(numpy_T / sc.dt))
+    print(json.dumps(dict(B=B, first=first, jax=B / t_jax, latency_ms=1e3 * t_jax, numpy=B / t_np)), flush=True)
+g = gains_batch(4, seed=1)
+m = dj.evaluate(sc, g)
+ref = numpy_baseline.run({k: np.asarray(v) for k, v in g._asdict().items()}, 4, dt=sc.dt)
+print(json.dumps(dict(check=float(np.max(np.abs(np.asarray(m.rms) / ref - 1))))), flush=True)
+"""
+
+
+def run_child(n_dev, args):
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n_dev}").strip()
+    cmd = [
+        sys.executable,
+        "-c",
+        CHILD,
+        os.path.dirname(os.path.abspath(__file__)),
+        json.dumps(args.batches),
+        str(args.repeats),
+        str(args.numpy_T),
+    ]
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if res.returncode:
+        raise SystemExit(res.stderr[-3000:])
+    return [json.loads(line) for line in res.stdout.strip().splitlines()]
 
 
 def main():
@@ -40,63 +85,39 @@ def main():
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 16, 256, 1024, 4096])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--numpy-T", type=float, default=1.0, help="horizon of the numpy timing runs [s]")
+    ap.add_argument(
+        "--devices",
+        type=int,
+        nargs="+",
+        default=[1, os.cpu_count() or 1],
+        help="host device counts to compare (one process each)",
+    )
     args = ap.parse_args()
-    warnings.simplefilter("ignore", dj.DtWarning)
-
-    sc = dj.paper_scenario()
-    n_steps = int(round(sc.T / sc.dt))
+    results = {n: run_child(n, args) for n in dict.fromkeys(args.devices)}
+    info = next(iter(results.values()))[0]
     print(
         f"# {platform.node()}: {os.cpu_count()} CPUs, {platform.processor() or platform.machine()}; "
-        f"jax {jax.__version__} on {jax.devices()[0].platform} x{jax.device_count()}; numpy {np.__version__}"
+        f"jax {info['jax']} ({info['platform']}), numpy {info['numpy']}"
     )
     print(
-        f"# paper scenario, T = {sc.T:g} s, dt = {sc.dt:g} s ({n_steps} steps), {sc.integrator}, {sc.dtype}, "
-        f"metrics only; median of {args.repeats}"
+        f"# paper scenario, T = {info['T']:g} s, dt = {info['dt']:g} s, {info['integrator']}, {info['dtype']}, "
+        f"metrics only; medians of {args.repeats}; numpy measured in the same process as each JAX figure"
     )
-    print(
-        f"{'batch':>6s} {'1st call s':>10s} {'jax Msteps/s':>12s} {'jax eval/s':>10s} "
-        f"{'numpy Msteps/s':>14s} {'numpy eval/s':>12s} {'ratio':>6s}"
-    )
-    for B in args.batches:
-        g = gains_batch(B)
-        if B == 1:
-            g = dj.DSUDEGains(*(v[0] for v in g))
-        t0 = time.perf_counter()
-        dj.evaluate(sc, g).rms.block_until_ready()
-        compile_s = time.perf_counter() - t0
-        times = []
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            m = dj.evaluate(sc, g)
-            m.rms.block_until_ready()
-            times.append(time.perf_counter() - t0)
-        t_jax = statistics.median(times)
-
-        gn = {k: np.asarray(v) for k, v in (g._asdict().items())}
-        np_steps = int(round(args.numpy_T / sc.dt))
-        np_times = []
-        for _ in range(max(1, args.repeats // 2)):
-            t0 = time.perf_counter()
-            numpy_baseline.run(gn, B, T=args.numpy_T, dt=sc.dt, window=(0.0, args.numpy_T))
-            np_times.append(time.perf_counter() - t0)
-        t_np = statistics.median(np_times) * n_steps / np_steps
-
-        jax_rate, np_rate = B * n_steps / t_jax, B * n_steps / t_np
+    n_first = args.devices[0]
+    head = "".join(f" {f'{n} dev eval/s':>13s} {'(1st s)':>8s}" for n in results)
+    print(f"{'batch':>6s}{head} {'numpy eval/s':>12s} {'best/numpy':>10s} {'speedup':>8s} {'latency ms':>10s}")
+    for i, B in enumerate(args.batches):
+        rows = {n: r[1 + i] for n, r in results.items()}
+        best = max(rows.values(), key=lambda r: r["jax"])
+        cells = "".join(f" {rows[n]['jax']:13.1f} {rows[n]['first']:8.2f}" for n in results)
+        speedup = best["jax"] / rows[n_first]["jax"]
         print(
-            f"{B:6d} {compile_s:10.2f} {jax_rate / 1e6:12.2f} {B / t_jax:10.1f} "
-            f"{np_rate / 1e6:14.3f} {B / t_np:12.1f} {jax_rate / np_rate:6.1f}",
-            flush=True,
+            f"{B:6d}{cells} {best['numpy']:12.1f} {best['jax'] / best['numpy']:10.1f} {speedup:8.2f} "
+            f"{rows[n_first]['latency_ms']:10.2f}"
         )
-
-    # Same numbers from both implementations (full horizon, a small batch).
-    B = 4
-    g = gains_batch(B, seed=1)
-    m = dj.evaluate(sc, g)
-    ref = numpy_baseline.run({k: np.asarray(v) for k, v in g._asdict().items()}, B, dt=sc.dt)
-    print(
-        f"# cross-check, 4 samples, 20 s: max relative RMS difference jax vs numpy "
-        f"{np.max(np.abs(np.asarray(m.rms) / ref - 1)):.1e}"
-    )
+    for n, r in results.items():
+        print(f"# {n} device(s): max relative RMS difference jax vs numpy, 4 samples, 20 s: {r[-1]['check']:.1e}")
+    print("# speedup = best device count / first; latency = one call's wall time on the first device count")
 
 
 if __name__ == "__main__":

@@ -8,10 +8,11 @@ input checks), ``integrators``, ``rollout`` (scan + vmap), ``metrics``,
 """
 
 from .controllers import CONTROLLERS, Controller, ControllerParams, DSUDEGains, DSUDEState, Measurement, dsude, rdsude
+from .devices import enable_compilation_cache, use_host_devices
 from .metrics import DIVERGED, LEFT_DOMAIN, OK, Metrics
 from .plant import Disturbance
 from .references import DEG, FromFunction, PaperReference, RefSample, Sinusoid, Step
-from .rollout import Trajectory, evaluate, rms, simulate
+from .rollout import Trajectory, batch_mesh, evaluate, rms, simulate
 from .scenario import DtWarning, Scenario, paper_scenario, prepare, recommended_dt
 from .validation import DSUDEInputError
 
@@ -45,6 +46,12 @@ __all__ = [
     "prepare",
     "recommended_dt",
     "DSUDEInputError",
+    "enable_compilation_cache",
+    "use_host_devices",
+    "batch_mesh",
 ]
 
 __version__ = "0.1.0"
+
+# A second process should not pay the compile again (opt out: DSUDE_JAX_CACHE=0).
+enable_compilation_cache()

@@ -237,14 +237,16 @@ def _run_single(static: Static, with_traj: bool, p: SimParams):
     return Trajectory(**logs, metrics=finalize(acc, st.status, st.t_fail, static))
 
 
-@functools.partial(jax.jit, static_argnames=("static", "with_traj", "batched", "mesh"))
-def _core(static: Static, with_traj: bool, batched: tuple, mesh, params: SimParams):
+@functools.partial(jax.jit, static_argnames=("static", "with_traj", "batched", "mesh", "chunk"))
+def _core(static: Static, with_traj: bool, batched: tuple, mesh, chunk, params: SimParams):
     fn = functools.partial(_run_single, static, with_traj)
     if not any(batched):
         return fn(params)
     treedef = jax.tree_util.tree_structure(params)
     in_axes = jax.tree_util.tree_unflatten(treedef, [0 if b else None for b in batched])
     fn = jax.vmap(fn, in_axes=(in_axes,))
+    if chunk:
+        fn = _chunked(fn, batched, chunk)
     if mesh is None:
         return fn(params)
     # Each device runs the vmapped rollout on its slice of the batch; samples never
@@ -254,7 +256,33 @@ def _core(static: Static, with_traj: bool, batched: tuple, mesh, params: SimPara
     return jax.shard_map(fn, mesh=mesh, in_specs=(specs,), out_specs=P(BATCH_AXIS), check_vma=False)(params)
 
 
+def _chunked(fn, batched, chunk):
+    """Run a vmapped fn over the batch in sequential chunks of ``chunk`` samples.
+
+    On a CPU the scan's working set (state, delay buffer, accumulators) for a
+    few hundred samples stays in cache; a few thousand at once spill it, and
+    throughput per sample fell by a third (benchmarks/throughput.py).
+    """
+
+    def run(params):
+        leaves, treedef = jax.tree_util.tree_flatten(params)
+        n = next(x.shape[0] for x, b in zip(leaves, batched) if b) // chunk
+        split = [x.reshape(n, chunk, *x.shape[1:]) if b else x for x, b in zip(leaves, batched)]
+        fixed = [None if b else x for x, b in zip(split, batched)]
+
+        def one(chunk_leaves):
+            it = iter(chunk_leaves)
+            return fn(jax.tree_util.tree_unflatten(treedef, [next(it) if b else f for f, b in zip(fixed, batched)]))
+
+        out = jax.lax.map(one, [x for x, b in zip(split, batched) if b])
+        return jax.tree_util.tree_map(lambda x: x.reshape(n * chunk, *x.shape[2:]), out)
+
+    return run
+
+
 BATCH_AXIS = "batch"
+# Samples per sequential chunk on a CPU device; accelerators take the whole batch.
+CPU_CHUNK = 128
 
 
 def batch_mesh(devices=None) -> Mesh | None:
@@ -264,32 +292,43 @@ def batch_mesh(devices=None) -> Mesh | None:
     return Mesh(np.array(devices), (BATCH_AXIS,)) if len(devices) > 1 else None
 
 
-def _shard(prep, mesh):
-    """Pad the batch to a multiple of the device count (repeating the last sample)
-    and lay batched leaves out along the mesh, replicated leaves everywhere."""
-    n_dev = mesh.devices.size
-    pad = -prep.batch % n_dev
+def _layout(batch: int, devices) -> tuple[int, int | None]:
+    """Padded batch size and CPU chunk length for ``batch`` samples over ``devices``."""
+    n_dev = len(devices)
+    per_dev = -(-batch // n_dev)
+    if devices[0].platform == "cpu" and per_dev > CPU_CHUNK:
+        per_dev = -(-per_dev // CPU_CHUNK) * CPU_CHUNK
+        return per_dev * n_dev, CPU_CHUNK
+    return per_dev * n_dev, None
+
+
+def _pad_and_place(prep, padded: int, mesh):
+    """Pad the batch (repeating the last sample) and lay batched leaves out along
+    the mesh, replicated leaves on every device."""
+    pad = padded - prep.batch
     leaves, treedef = jax.tree_util.tree_flatten(prep.params)
     out = []
     for leaf, b in zip(leaves, prep.batched):
         if b and pad:
             leaf = jnp.concatenate([leaf, jnp.repeat(leaf[-1:], pad, axis=0)])
-        if not isinstance(leaf, jax.core.Tracer):
+        if mesh is not None and not isinstance(leaf, jax.core.Tracer):
             sharding = NamedSharding(mesh, P(BATCH_AXIS) if b else P())
             host = np.asarray(leaf)
             leaf = jax.make_array_from_callback(host.shape, sharding, lambda idx, host=host: host[idx])
         out.append(leaf)
-    return jax.tree_util.tree_unflatten(treedef, out), pad
+    return jax.tree_util.tree_unflatten(treedef, out)
 
 
 def _call(sc: Scenario, gains: DSUDEGains, controller: str, with_traj: bool, devices=None):
     prep = prepare(sc, gains, controller)
-    mesh = batch_mesh(devices) if prep.batch is not None else None
-    if mesh is None:
-        return _core(prep.static, with_traj, prep.batched, None, prep.params)
-    params, pad = _shard(prep, mesh)
-    out = _core(prep.static, with_traj, prep.batched, mesh, params)
-    return jax.tree_util.tree_map(lambda x: x[: prep.batch], out) if pad else out
+    if prep.batch is None:
+        return _core(prep.static, with_traj, prep.batched, None, None, prep.params)
+    devices = jax.devices() if devices is None else list(devices)
+    mesh = batch_mesh(devices)
+    padded, chunk = _layout(prep.batch, devices)
+    params = _pad_and_place(prep, padded, mesh)
+    out = _core(prep.static, with_traj, prep.batched, mesh, chunk, params)
+    return jax.tree_util.tree_map(lambda x: x[: prep.batch], out) if padded != prep.batch else out
 
 
 def simulate(sc: Scenario, gains: DSUDEGains, controller: str = "dsude", devices=None) -> Trajectory:

@@ -48,3 +48,17 @@ def test_two_devices_equal_one():
     rms_one = np.asarray(one.rms)
     ok = np.isfinite(rms_one)
     np.testing.assert_allclose(np.array(two["rms"])[ok], rms_one[ok], rtol=1e-12)
+
+
+def test_cpu_chunking_equals_one_pass():
+    """Batches above CPU_CHUNK run in sequential chunks (padded); results equal chunk-free runs."""
+    from dsude_jax import rollout
+
+    B = rollout.CPU_CHUNK + 5
+    k1 = np.linspace(1.5, 2.5, B)[:, None]
+    sc = dj.paper_scenario(**KW)
+    m = dj.evaluate(sc, dj.DSUDEGains.table1()._replace(k1=k1))
+    assert m.rms.shape == (B, 3)
+    for i in (0, rollout.CPU_CHUNK - 1, rollout.CPU_CHUNK, B - 1):
+        one = dj.evaluate(sc, dj.DSUDEGains.table1()._replace(k1=float(k1[i, 0])))
+        np.testing.assert_allclose(m.rms[i], one.rms, rtol=1e-12)
