@@ -42,7 +42,7 @@ print(json.dumps(dict(first=first, time=statistics.median(ts), rss_mb=rss, finit
 
 def run(mode, B, repeats):
     env = dict(os.environ)
-    env.setdefault("JAX_COMPILATION_CACHE_DIR", "")  # measure compilation, not the cache
+    env["DSUDE_JAX_CACHE"] = "0"  # measure compilation, not the persistent cache
     res = subprocess.run(
         [sys.executable, "-c", CHILD, mode, str(B), str(repeats)], capture_output=True, text=True, env=env
     )

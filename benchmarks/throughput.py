@@ -65,6 +65,7 @@ print(json.dumps(dict(check=float(np.max(np.abs(np.asarray(m.rms) / ref - 1)))))
 def run_child(n_dev, args):
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n_dev}").strip()
+    env["DSUDE_JAX_CACHE"] = "0"  # first-call times are compile times, not cache hits
     cmd = [
         sys.executable,
         "-c",

@@ -7,6 +7,7 @@ input checks), ``integrators``, ``rollout`` (scan + vmap), ``metrics``,
 ``linear`` (error dynamics, EQUATIONS.md section 5).
 """
 
+from . import stability
 from .controllers import CONTROLLERS, Controller, ControllerParams, DSUDEGains, DSUDEState, Measurement, dsude, rdsude
 from .devices import enable_compilation_cache, use_host_devices
 from .metrics import DIVERGED, LEFT_DOMAIN, OK, Metrics

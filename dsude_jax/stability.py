@@ -1,0 +1,402 @@
+"""Stability verdicts for DSUDE gains, four notions, and region maps over two gains.
+
+1. ``conditions_55``: the paper's sufficient conditions (55), with margins.
+2. ``spectral_abscissa(g, Ta, td=0)``: rightmost real part of the linearized
+   closed loop of one channel (plant x1' = x2, x2' = xi; actuator; DSUDE) about
+   hover, where the channels decouple. Its matrices come from ``jax.jacfwd`` of
+   the very controller code the simulator runs, not from hand-typed entries.
+3. ``spectral_abscissa(g, Ta, td>0)``: the same loop with the actuator delay,
+   x' = A0 x + A1 x(t - td). Its rightmost characteristic root is computed by
+   Chebyshev collocation of the infinitesimal generator on [-td, 0]
+   (Breda, Maset, Vermiglio 2005): spectral accuracy in the number of nodes M,
+   checked in the tests by refining M.
+4. ``simulate_verdict``: batched rollouts of the full nonlinear 3-channel
+   model, classified as converged, oscillating or diverged (criterion below).
+
+Only the first is the paper's; EQUATIONS.md section 5 explains why it is
+neither necessary nor sufficient here.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .controllers import ControllerParams, DSUDEGains, DSUDEState, Measurement, dsude
+from .metrics import OK
+from .references import RefSample
+from .validation import DSUDEInputError, channels
+
+# ---------------------------------------------------------------- (55)
+
+
+class Conditions55(NamedTuple):
+    """Margin of each inequality of (55), per channel; > 0 where it holds.
+
+    k1, k2, k3: the gains themselves; c4 = Tf1 + 1/k1 - Ts2 [s];
+    c5 = 1/Ts3 - 2 (1/Tf2 + k2) [1/s].
+    """
+
+    k1: np.ndarray
+    k2: np.ndarray
+    k3: np.ndarray
+    c4: np.ndarray
+    c5: np.ndarray
+
+    @property
+    def holds(self) -> np.ndarray:
+        return np.all(np.stack(self) > 0, axis=0)
+
+
+def conditions_55(g: DSUDEGains) -> Conditions55:
+    """The five inequalities of (55) with their margins, shapes (..., 3)."""
+    g = DSUDEGains(*(np.asarray(channels(v, f"gains.{n}"), np.float64) for n, v in zip(DSUDEGains._fields, g)))
+    return Conditions55(
+        k1=g.k1,
+        k2=g.k2,
+        k3=g.k3,
+        c4=g.Tf1 + 1.0 / g.k1 - g.Ts2,
+        c5=1.0 / g.Ts3 - 2.0 * (1.0 / g.Tf2 + g.k2),
+    )
+
+
+# ---------------------------------------------------------------- linear loop
+
+# One channel's state: plant x1, x2, actuator xi = tau / J, controller I1, x2d, I2, xid, I3.
+N_STATE = 8
+
+
+def _channel_rhs(z, z_delayed, gains: DSUDEGains, Ta):
+    """One channel at hover, reference and disturbances zero, xi measured, J = 1.
+
+    The actuator is driven by the command computed from the delayed state,
+    u(t - td); with z_delayed = z this is the delay-free loop.
+    """
+    x1, x2, xi, I1, x2d, I2, xid, I3 = z
+    params = ControllerParams(gains=gains, J=1.0, Ta=Ta)
+    st = DSUDEState(I1=I1, x2d=x2d, I2=I2, xid=xid, I3=I3)
+    ref = RefSample(0.0 * x1, 0.0 * x1)
+    _, dst, _ = dsude.update(params, st, Measurement(x1, x2, xi), ref)
+    zd = z_delayed
+    u_del, _, _ = dsude.update(
+        params, DSUDEState(zd[3], zd[4], zd[5], zd[6], zd[7]), Measurement(zd[0], zd[1], zd[2]), ref
+    )
+    return jnp.stack([x2, xi, (-xi + u_del) / Ta, dst.I1, dst.x2d, dst.I2, dst.xid, dst.I3])
+
+
+def _scalar_gains(g: DSUDEGains, Ta):
+    """(..., 3) gains and Ta -> flat batch of per-channel scalars, and the batch shape."""
+    g = DSUDEGains(*(np.asarray(channels(v, f"gains.{n}"), np.float64) for n, v in zip(DSUDEGains._fields, g)))
+    Ta = np.broadcast_to(np.asarray(channels(Ta, "Ta"), np.float64), g.k1.shape)
+    shape = g.k1.shape
+    return DSUDEGains(*(v.reshape(-1) for v in g)), Ta.reshape(-1), shape
+
+
+@jax.jit
+def _jacobians(g: DSUDEGains, Ta):
+    z0 = jnp.zeros(N_STATE, g.k1.dtype)
+
+    def one(g, Ta):
+        A0 = jax.jacfwd(lambda z: _channel_rhs(z, z0, g, Ta))(z0)
+        A1 = jax.jacfwd(lambda zd: _channel_rhs(z0, zd, g, Ta))(z0)
+        return A0, A1
+
+    return jax.vmap(one)(g, Ta)
+
+
+def loop_matrices(g: DSUDEGains, Ta=0.05):
+    """A0, A1 of x' = A0 x + A1 x(t - td) per channel, shapes (..., 3, 8, 8), float64."""
+    with jax.enable_x64(True):
+        flat, Ta_flat, shape = _scalar_gains(g, Ta)
+        A0, A1 = _jacobians(DSUDEGains(*(jnp.asarray(v) for v in flat)), jnp.asarray(Ta_flat))
+    return np.asarray(A0).reshape(shape + (N_STATE, N_STATE)), np.asarray(A1).reshape(shape + (N_STATE, N_STATE))
+
+
+def _cheb(M: int):
+    """Chebyshev points on [-1, 1] (descending) and the differentiation matrix (Trefethen)."""
+    x = np.cos(np.pi * np.arange(M + 1) / M)
+    c = np.r_[2.0, np.ones(M - 1), 2.0] * (-1.0) ** np.arange(M + 1)
+    X = x[:, None] - x[None, :]
+    D = np.outer(c, 1.0 / c) / (X + np.eye(M + 1))
+    D -= np.diag(D.sum(axis=1))
+    return x, D
+
+
+def delay_generator(A0, A1, td: float, M: int = 12) -> np.ndarray:
+    """Collocation matrix of the DDE's infinitesimal generator, (..., n (M+1), n (M+1)).
+
+    The history phi(theta), theta in [-td, 0], is sampled at M+1 Chebyshev nodes
+    (theta_0 = 0, theta_M = -td). Rows for theta_j, j >= 1, are d phi/d theta by
+    the Chebyshev derivative; the row block for theta_0 is the DDE itself,
+    A0 phi(0) + A1 phi(-td). Its eigenvalues approximate the characteristic roots.
+    """
+    n = A0.shape[-1]
+    _, D = _cheb(M)
+    D = D * (2.0 / td)  # map [-1, 1] onto [-td, 0]
+    batch = A0.shape[:-2]
+    G = np.zeros(batch + (n * (M + 1), n * (M + 1)))
+    eye = np.eye(n)
+    G[..., n:, :] = np.kron(D[1:], eye)
+    G[..., :n, :n] = A0
+    G[..., :n, n * M :] = A1
+    return G
+
+
+def spectral_abscissa(g: DSUDEGains, Ta=0.05, td: float = 0.0, M: int = 12) -> np.ndarray:
+    """Rightmost real part of the linear loop's spectrum per channel [1/s], shape (..., 3).
+
+    td = 0: eigenvalues of A0 + A1. td > 0: rightmost root of
+    det(s I - A0 - A1 exp(-s td)) from the collocation of ``delay_generator``
+    with M nodes (a few roots are spurious far left; the rightmost converge).
+    """
+    A0, A1 = loop_matrices(g, Ta)
+    if td < 0:
+        raise DSUDEInputError(f"td: allowed range [0, inf), got {td:g}")
+    if td == 0:
+        return np.linalg.eigvals(A0 + A1).real.max(axis=-1)
+    return np.linalg.eigvals(delay_generator(A0, A1, td, M)).real.max(axis=-1)
+
+
+# ---------------------------------------------------------------- simulation
+
+CONVERGED, OSCILLATING, DIVERGED_SIM = 0, 1, 2
+SIM_NAMES = {CONVERGED: "converged", OSCILLATING: "oscillating", DIVERGED_SIM: "diverged"}
+
+
+def simulate_verdict(sc, g: DSUDEGains, controller: str = "dsude", tol: float = np.radians(3.0)):
+    """Classify batched nonlinear rollouts: (verdict (B,), metrics).
+
+    diverged: the rollout's status is not OK (non-finite, |state| > state_bound,
+    or pitch beyond theta_limit); oscillating: finite, but the peak |error| after
+    ``peak_after`` exceeds ``tol`` (default 3 deg) on some channel, i.e. the loop
+    did not settle onto the reference; converged: otherwise. The paper's Table 1
+    run peaks at 1.65 deg after 5 s; RDSUDE at Ta = 0.1 at 20 deg.
+    """
+    from .rollout import evaluate
+
+    m = evaluate(sc, g, controller)
+    status, peak = np.asarray(m.status), np.asarray(m.peak)
+    verdict = np.where(status != OK, DIVERGED_SIM, np.where(np.max(peak, axis=-1) > tol, OSCILLATING, CONVERGED))
+    return verdict, m
+
+
+# ---------------------------------------------------------------- region maps
+
+UNRESOLVED = -1  # simulated verdict not computed: the cell is too stiff for the scenario's dt
+
+
+class RegionMap(NamedTuple):
+    """Four verdicts on an (ny, nx) grid of two gains (the rest from ``base``).
+
+    margins: Conditions55 of (ny, nx, 3); holds55 (ny, nx); alpha0, alpha_td:
+    worst channel's rightmost real part without / with the dead time [1/s];
+    sim: CONVERGED / OSCILLATING / DIVERGED_SIM / UNRESOLVED; rms: 14-16 s RMS
+    per channel [rad] (inf where not converged); seconds: time per verdict.
+    """
+
+    x_name: str
+    y_name: str
+    x: np.ndarray
+    y: np.ndarray
+    log: bool
+    margins: Conditions55
+    holds55: np.ndarray
+    alpha0: np.ndarray
+    alpha_td: np.ndarray
+    sim: np.ndarray
+    rms: np.ndarray
+    td: float
+    seconds: dict
+
+    def summary(self) -> dict:
+        """Counts of agreement between (55) and the three other notions of stability."""
+        lin, dly = self.alpha0 < 0, self.alpha_td < 0
+        resolved = self.sim != UNRESOLVED
+        sim_ok = self.sim == CONVERGED
+        h = self.holds55
+        return {
+            "points": int(h.size),
+            "55 holds": int(h.sum()),
+            "55 holds, linear unstable": int((h & ~lin).sum()),
+            "55 holds, delay-aware unstable": int((h & ~dly).sum()),
+            "55 holds, simulation not converged": int((h & resolved & ~sim_ok).sum()),
+            "55 fails, linear stable": int((~h & lin).sum()),
+            "55 fails, delay-aware stable": int((~h & dly).sum()),
+            "55 fails, simulation converged": int((~h & resolved & sim_ok).sum()),
+            "simulation unresolved (too stiff for dt)": int((~resolved).sum()),
+        }
+
+    def plot(self, marks: dict | None = None, rms: bool = True):
+        """2 x 2 figure: one panel per verdict, (55)'s boundaries drawn on each."""
+        import matplotlib.pyplot as plt
+        from matplotlib.colors import ListedColormap
+
+        if marks is None:
+            # Table 3 differs from Table 1 in more than two gains: only its (x, y) is marked.
+            marks = {"Table 1": DSUDEGains.table1(), "Table 3 (x, y only)": DSUDEGains.table3()}
+        fig, axes = plt.subplots(2, 2, figsize=(10, 8.5), sharex=True, sharey=True)
+        X, Y = np.meshgrid(self.x, self.y)
+        good, bad, grey = "#8fd19e", "#f4a3a3", "#d9d9d9"
+        panels = [
+            ("paper (55)", np.where(self.holds55, 0, 1), [good, bad], ["holds", "fails"]),
+            ("linear, no delay", np.where(self.alpha0 < 0, 0, 1), [good, bad], ["Hurwitz", "unstable"]),
+            (f"linear, td = {self.td:g} s", np.where(self.alpha_td < 0, 0, 1), [good, bad], ["stable", "unstable"]),
+            (
+                "nonlinear simulation",
+                np.where(self.sim == UNRESOLVED, 3, self.sim),
+                [good, "#f7d58b", bad, grey],
+                ["converged", "oscillating", "diverged", "unresolved"],
+            ),
+        ]
+        for ax, (title, z, colors, labels) in zip(axes.flat, panels):
+            ax.pcolormesh(X, Y, z, cmap=ListedColormap(colors), vmin=-0.5, vmax=len(colors) - 0.5, shading="auto")
+            for m, style in ((self.margins.c4, "-"), (self.margins.c5, "--")):
+                mm = np.min(m, axis=-1)
+                if mm.min() < 0 < mm.max():
+                    ax.contour(X, Y, mm, levels=[0.0], colors="k", linestyles=style, linewidths=1.2)
+            ax.set_title(title)
+            handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in colors]
+            ax.legend(handles, labels, fontsize=7, loc="lower right")
+            for name, gm in marks.items():
+                xv, yv = float(np.ravel(getattr(gm, self.x_name))[0]), float(np.ravel(getattr(gm, self.y_name))[0])
+                if self.x.min() <= xv <= self.x.max() and self.y.min() <= yv <= self.y.max():
+                    ax.plot(xv, yv, "k*", ms=10)
+                    ax.annotate(name, (xv, yv), textcoords="offset points", xytext=(5, 5), fontsize=8)
+            if self.log:
+                ax.set_xscale("log")
+                ax.set_yscale("log")
+        if rms:
+            r = np.where(self.sim == CONVERGED, np.degrees(np.max(self.rms, axis=-1)), np.nan)
+            if np.isfinite(r).any():
+                cs = axes[1, 1].contour(X, Y, r, levels=6, colors="k", linewidths=0.6, alpha=0.7)
+                axes[1, 1].clabel(cs, fmt="%.2f deg", fontsize=6)
+        for ax in axes[1]:
+            ax.set_xlabel(self.x_name)
+        for ax in axes[:, 0]:
+            ax.set_ylabel(self.y_name)
+        fig.suptitle(
+            "Stability regions; solid: Tf1 + 1/k1 = Ts2, dashed: 1/Ts3 = 2 (1/Tf2 + k2); contours: 14-16 s RMS",
+            fontsize=10,
+        )
+        fig.tight_layout()
+        return fig
+
+
+def region_map(
+    x_name: str,
+    x_range,
+    y_name: str,
+    y_range,
+    base: DSUDEGains | None = None,
+    scenario=None,
+    n: int = 128,
+    log: bool = True,
+    controller: str = "dsude",
+    M: int = 8,
+    simulate: bool = True,
+) -> RegionMap:
+    """Evaluate all four verdicts on an n x n grid over two gains (any of DSUDEGains' fields).
+
+    ``base`` gives the other gains (default Table 1), ``scenario`` the plant,
+    actuator (its Ta, td) and the run for the simulated verdict (default the
+    paper's). Grid cells whose fastest mode is too stiff for the scenario's dt
+    (see ``recommended_dt``) are left UNRESOLVED rather than simulated wrongly.
+    """
+    import time
+
+    from .scenario import DT_RATE, paper_scenario
+
+    for name in (x_name, y_name):
+        if name not in DSUDEGains._fields:
+            raise DSUDEInputError(f"region_map: unknown gain {name!r}; choose from {DSUDEGains._fields}")
+    if x_name == y_name:
+        raise DSUDEInputError("region_map: x_name and y_name must differ")
+    for name, (lo, hi) in ((x_name, x_range), (y_name, y_range)):
+        if not (0 < lo < hi and np.isfinite(hi)):
+            raise DSUDEInputError(f"region_map: range of {name} must satisfy 0 < low < high, got {(lo, hi)}")
+    if not isinstance(n, int) or n < 2:
+        raise DSUDEInputError(f"region_map: n must be an integer >= 2, got {n!r}")
+    base = base or DSUDEGains.table1()
+    sc = scenario or paper_scenario()
+    td = np.asarray(channels(sc.td, "Scenario.td"), np.float64)
+    Ta = np.asarray(channels(sc.Ta if sc.Ta_nom is None else sc.Ta_nom, "Scenario.Ta"), np.float64)
+    if td.ndim != 1 or np.ptp(td) > 0 or np.ndim(Ta) != 1:
+        raise DSUDEInputError("region_map: needs one td for all channels and an unbatched Ta")
+    td = float(td[0])
+    space = np.geomspace if log else np.linspace
+    xs, ys = space(*x_range, n), space(*y_range, n)
+    X, Y = np.meshgrid(xs, ys)
+    fields = {
+        f: np.broadcast_to(np.asarray(channels(v, f"base.{f}"), np.float64), (n * n, 3))
+        for f, v in base._asdict().items()
+    }
+    fields[x_name] = np.repeat(X.reshape(-1, 1), 3, axis=1)
+    fields[y_name] = np.repeat(Y.reshape(-1, 1), 3, axis=1)
+    g = DSUDEGains(**fields)
+    secs = {}
+
+    t0 = time.perf_counter()
+    c = conditions_55(g)
+    secs["55"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    A0, A1 = loop_matrices(g, Ta)
+    alpha0 = np.linalg.eigvals(A0 + A1).real.max(axis=-1)
+    secs["linear"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    if td > 0:
+        # Channels with equal gains and Ta have equal spectra: solve each distinct one once.
+        key = np.concatenate([np.stack(g, -1), np.broadcast_to(Ta, (n * n, 3))[..., None]], -1).reshape(-1, 9)
+        uniq, inv = np.unique(key, axis=0, return_inverse=True)
+        A0u, A1u = (
+            A0.reshape(-1, N_STATE, N_STATE)[_first_index(inv)],
+            A1.reshape(-1, N_STATE, N_STATE)[_first_index(inv)],
+        )
+        a_u = np.linalg.eigvals(delay_generator(A0u, A1u, td, M)).real.max(axis=-1)
+        alpha_td = a_u[inv.reshape(-1)].reshape(n * n, 3)
+    else:
+        alpha_td = alpha0
+    secs["delay-aware"] = time.perf_counter() - t0
+
+    sim = np.full(n * n, UNRESOLVED)
+    rms = np.full((n * n, 3), np.inf)
+    t0 = time.perf_counter()
+    if simulate:
+        from .linear import fastest_rate
+
+        rate = np.maximum(fastest_rate(g, Ta), 1.0 / np.asarray(channels(sc.Ta, "Scenario.Ta"))).max(axis=-1)
+        ok = sc.dt <= DT_RATE[sc.integrator] / rate
+        if ok.any():
+            sub = DSUDEGains(*(v[ok] for v in g))
+            verdict, m = simulate_verdict(sc.replace(dt_check="off"), sub, controller)
+            sim[ok] = verdict
+            rms[ok] = np.where(verdict[:, None] == CONVERGED, np.asarray(m.rms), np.inf)
+    secs["simulation"] = time.perf_counter() - t0
+
+    shape = (n, n)
+    return RegionMap(
+        x_name=x_name,
+        y_name=y_name,
+        x=xs,
+        y=ys,
+        log=log,
+        margins=Conditions55(*(v.reshape(shape + (3,)) for v in c)),
+        holds55=c.holds.all(axis=-1).reshape(shape),
+        alpha0=alpha0.max(axis=-1).reshape(shape),
+        alpha_td=alpha_td.max(axis=-1).reshape(shape),
+        sim=sim.reshape(shape),
+        rms=rms.reshape(shape + (3,)),
+        td=td,
+        seconds=secs,
+    )
+
+
+def _first_index(inv):
+    inv = inv.reshape(-1)
+    first = np.full(inv.max() + 1, -1)
+    first[inv[::-1]] = np.arange(inv.size)[::-1]
+    return first

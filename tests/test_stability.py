@@ -1,0 +1,114 @@
+"""Stability verdicts: (55), the Jacobian route, the delay-aware root, the simulated verdict, maps."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import dsude_jax as dj
+from dsude_jax import stability as st
+from dsude_jax.controllers import DSUDEState, Measurement, _loops12
+from dsude_jax.linear import error_matrix
+from dsude_jax.references import RefSample
+
+G1 = dj.DSUDEGains.table1()
+# EQUATIONS.md section 5: (55) holds, delay-free loop unstable (rightmost +33.7)
+G_BAD = dj.DSUDEGains(k1=2.054, Tf1=0.00191, Ts2=0.00741, k2=0.1478, Tf2=0.0268, Ts3=0.01, k3=1.0, Tfa=0.05)
+
+
+def test_conditions_55_hand_checked():
+    c = st.conditions_55(G1)
+    np.testing.assert_allclose(c.c4, 0.5 + 1 / 2 - 0.01)
+    np.testing.assert_allclose(c.c5, 1 / 0.01 - 2 * (1 / 0.2 + 1))
+    assert c.holds.all()
+    c = st.conditions_55(G1._replace(Ts3=(0.01, 0.1, 0.01), Ts2=(0.01, 0.01, 1.5)))
+    np.testing.assert_allclose(c.c5[1], 10 - 12)
+    np.testing.assert_allclose(c.c4[2], 1.0 - 1.5)
+    assert list(c.holds) == [True, False, False]
+
+
+def test_loop1_characteristic_polynomial_is_eq21():
+    """Loop 1 alone (x2 = x2d: ideal inner loop) via jacfwd of the controller code equals (21)."""
+    jax.config.update("jax_enable_x64", True)
+    g = dj.DSUDEGains(k1=2.0, Tf1=0.5, Ts2=0.01, k2=1.0, Tf2=0.2, Ts3=0.01, k3=1.0, Tfa=0.05)
+
+    def loop1(z):  # z = (x1, I1, x2d)
+        x1, I1, x2d = z
+        st_ = DSUDEState(I1=I1, x2d=x2d, I2=0.0, xid=0.0, I3=0.0)
+        s1, _, _, x2d_dot, *_ = _loops12(g, st_, Measurement(x1, x2d, 0.0), RefSample(0.0, 0.0))
+        return jnp.stack([x2d, s1, x2d_dot])
+
+    A = np.asarray(jax.jacfwd(loop1)(jnp.zeros(3)))
+    k1, Tf1, Ts2 = 2.0, 0.5, 0.01
+    np.testing.assert_allclose(np.poly(A), [1, 1 / Ts2, (Tf1 * k1 + 1) / (Ts2 * Tf1), k1 / (Ts2 * Tf1)], rtol=1e-10)
+
+
+def test_jacobian_spectrum_matches_error_coordinates():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        g = dj.DSUDEGains(*np.exp(rng.uniform(np.log(0.01), np.log(5.0), 8)))
+        A0, A1 = st.loop_matrices(g, 0.05)
+        ours = np.sort_complex(np.linalg.eigvals(A0[0] + A1[0]))
+        ref = np.sort_complex(np.linalg.eigvals(error_matrix(*g, 0.05)))
+        np.testing.assert_allclose(ours, ref, rtol=1e-8, atol=1e-8)
+
+
+def test_55_holds_but_delay_free_loop_unstable_confirmed_by_simulation():
+    assert st.conditions_55(G_BAD).holds.all()
+    np.testing.assert_allclose(st.spectral_abscissa(G_BAD, 0.05), 33.75, atol=0.05)
+    sc = dj.paper_scenario(td=0.0, T=2.0, rms_window=(1.0, 2.0), peak_after=1.0)
+    sc = sc.replace(dt=dj.recommended_dt(sc, G_BAD))
+    verdict, m = st.simulate_verdict(sc, G_BAD)
+    assert int(verdict) == st.DIVERGED_SIM and float(m.t_fail) < 2.0
+
+
+def test_delay_destabilizes_a_55_and_hurwitz_point_confirmed_by_simulation():
+    assert st.conditions_55(G1).holds.all() and np.all(st.spectral_abscissa(G1, 0.05) < 0)
+    assert np.all(st.spectral_abscissa(G1, 0.05, td=0.12) > 1.0)
+    verdict, _ = st.simulate_verdict(dj.paper_scenario(td=0.12), G1)
+    assert int(verdict) == st.DIVERGED_SIM
+    verdict, _ = st.simulate_verdict(dj.paper_scenario(td=0.04), G1)
+    assert int(verdict) == st.CONVERGED
+
+
+def test_delay_aware_root_converges_with_collocation_nodes():
+    alphas = [st.spectral_abscissa(G1, 0.05, td=0.1, M=M)[0] for M in (4, 6, 8, 12, 20)]
+    errs = np.abs(np.array(alphas[:-1]) - alphas[-1])
+    assert np.all(np.diff(errs) < 0) and errs[2] < 1e-6, errs
+    # the characteristic equation det(s I - A0 - A1 e^{-s td}) vanishes there
+    A0, A1 = st.loop_matrices(G1, 0.05)
+    G = st.delay_generator(A0[0], A1[0], 0.1, 20)
+    lam = np.linalg.eigvals(G)
+    s = lam[np.argmax(lam.real)]
+    d = np.linalg.det(s * np.eye(8) - A0[0] - A1[0] * np.exp(-s * 0.1))
+    scale = np.linalg.det(abs(s) * np.eye(8) + np.abs(A0[0]) + np.abs(A1[0]))
+    assert abs(d) < 1e-8 * scale
+
+
+@pytest.mark.parametrize("td, grows", [(0.09, False), (0.105, True)])
+def test_delay_boundary_matches_nonlinear_simulation(td, grows):
+    """Linear critical td for Table 1 lies in (0.095, 0.1) s; a small-signal nonlinear run agrees on each side."""
+    alpha = st.spectral_abscissa(G1, 0.05, td=td)[0]
+    assert (alpha > 0) == grows
+    sc = dj.paper_scenario(td=td, reference=dj.Step(value=(0.01, 0.0, 0.0)), tau_d=0.0, dtype="float64")
+    out = dj.simulate(sc, G1)
+    e = np.abs(np.asarray(out.error))
+    t = np.asarray(out.t)
+    early, late = e[(t > 5) & (t < 10)].max(), e[t > 15].max()
+    assert (late > 3 * early) if grows else (late < early / 3), (early, late)
+
+
+def test_region_map_small_grid():
+    m = st.region_map("Ts2", (1e-3, 0.9), "Tf1", (1e-3, 1.0), n=6)
+    assert m.holds55.shape == (6, 6) and m.alpha_td.shape == (6, 6)
+    s = m.summary()
+    assert s["points"] == 36
+    # consistency with the pointwise functions at one cell
+    i, j = 5, 3
+    g = G1._replace(Ts2=m.x[j], Tf1=m.y[i])
+    np.testing.assert_allclose(m.alpha_td[i, j], st.spectral_abscissa(g, 0.05, 0.04, M=8).max(), rtol=1e-9)
+    assert m.holds55[i, j] == st.conditions_55(g).holds.all()
+    fig = m.plot()  # smoke: the figure draws
+    assert len(fig.axes) == 4
+    with pytest.raises(dj.DSUDEInputError, match="unknown gain 'Ta'"):
+        st.region_map("Ta", (0.01, 0.1), "Tf1", (0.1, 1.0), n=4)
