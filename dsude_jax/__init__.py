@@ -50,6 +50,7 @@ __all__ = [
     "enable_compilation_cache",
     "use_host_devices",
     "batch_mesh",
+    "stability",
 ]
 
 __version__ = "0.1.0"
