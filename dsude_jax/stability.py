@@ -227,6 +227,8 @@ class RegionMap(NamedTuple):
             "55 fails, delay-aware stable": int((~h & dly).sum()),
             "55 fails, simulation converged": int((~h & resolved & sim_ok).sum()),
             "simulation unresolved (too stiff for dt)": int((~resolved).sum()),
+            "delay-aware and simulation agree (resolved points)": int((resolved & (dly == sim_ok)).sum()),
+            "resolved points": int(resolved.sum()),
         }
 
     def plot(self, marks: dict | None = None, rms: bool = True):

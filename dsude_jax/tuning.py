@@ -1,0 +1,429 @@
+"""Gain tuning by gradient descent through the simulator, inside the stability constraints.
+
+- ``Constraint55``: an unconstrained parameterization z (8 x 3 reals) onto
+  exactly the gains where (55) holds with a relative margin m:
+    k1, k2, k3, Tf1, Tf2, Tfa = exp(z)                       (all > 0)
+    Ts2 = (1 - m) sigmoid(z) (Tf1 + 1/k1)                    (Tf1 + 1/k1 > Ts2)
+    Ts3 = (1 - m) sigmoid(z) / (2 (1/Tf2 + k2))              (1/Ts3 > 2 (1/Tf2 + k2))
+  so no optax step can leave (55). Logs make steps scale-free in time constants
+  that span decades.
+- ``make_loss``: weighted 14-16 s RMS [deg] plus optional peak and effort
+  terms; a sample that fails (diverges, leaves the domain) costs a finite
+  penalty, so nothing infinite reaches the optimizer.
+- ``Tuner``: optax steps on many starting points at once (one vmapped batch),
+  rejecting any candidate that the delay-aware linear check or the simulation
+  finds unstable, or that is too stiff for the run's dt (the step is undone and
+  that start's learning rate halved). State is a small pytree, so a run can
+  be checkpointed and resumed exactly.
+- ``random_search``: the gradient-free baseline on the same loss.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from . import stability as st
+from .controllers import DSUDEGains
+from .linear import fastest_rate
+from .metrics import OK
+from .rollout import evaluate
+from .scenario import DT_RATE, Scenario
+from .validation import DSUDEInputError, channels
+
+POSITIVE = ("k1", "Tf1", "k2", "Tf2", "k3", "Tfa")
+
+
+@dataclasses.dataclass(frozen=True)
+class Constraint55:
+    """The (55)-by-construction map z -> gains, and its inverse. margin in [0, 1)."""
+
+    margin: float = 0.05
+
+    def gains(self, z: DSUDEGains) -> DSUDEGains:
+        pos = {f: jnp.exp(getattr(z, f)) for f in POSITIVE}
+        ts2 = (1 - self.margin) * jax.nn.sigmoid(z.Ts2) * (pos["Tf1"] + 1 / pos["k1"])
+        ts3 = (1 - self.margin) * jax.nn.sigmoid(z.Ts3) / (2 * (1 / pos["Tf2"] + pos["k2"]))
+        return DSUDEGains(Ts2=ts2, Ts3=ts3, **pos)
+
+    def params(self, g: DSUDEGains) -> DSUDEGains:
+        """Inverse map; the gains must satisfy (55) with this margin."""
+        g = DSUDEGains(*(np.asarray(channels(v, f"gains.{n}"), np.float64) for n, v in zip(DSUDEGains._fields, g)))
+        f2 = g.Ts2 / ((1 - self.margin) * (g.Tf1 + 1 / g.k1))
+        f3 = g.Ts3 * 2 * (1 / g.Tf2 + g.k2) / (1 - self.margin)
+        for name, f in (("Ts2", f2), ("Ts3", f3)):
+            if np.any((f <= 0) | (f >= 1)):
+                raise DSUDEInputError(
+                    f"gains.{name}: outside (55) with margin {self.margin:g}; "
+                    f"fraction of its bound = {np.max(f):.3g} (allowed (0, 1))"
+                )
+        logit = lambda f: np.log(f) - np.log1p(-f)  # noqa: E731
+        return DSUDEGains(Ts2=logit(f2), Ts3=logit(f3), **{f: np.log(getattr(g, f)) for f in POSITIVE})
+
+
+class LossWeights(NamedTuple):
+    channels: tuple = (1.0, 1.0, 1.0)  # weights of the channels' RMS
+    peak: float = 0.0  # weight of the peak |error| after peak_after [deg]
+    effort: float = 0.0  # weight of sqrt(integral u_a^2 / T) [N m]
+    fail: float = 100.0  # loss of a failed sample [deg]
+    peak_cap: tuple | None = None  # per-channel cap on the peak |error| after peak_after [deg]
+    cap_weight: float = 10.0  # weight of the hinge max(0, peak - cap)
+
+
+def make_loss(sc: Scenario, weights: LossWeights = LossWeights(), controller: str = "dsude"):
+    """loss(gains) -> (per-sample loss (B,), metrics); gains batched (B, 3)."""
+    w = jnp.asarray(weights.channels)
+
+    def loss(g: DSUDEGains):
+        m = evaluate(sc, g, controller)
+        ok = m.status == OK
+        safe = lambda x: jnp.where(ok[:, None], x, 0.0)  # noqa: E731  (inf never enters the graph's value)
+        value = jnp.sum(w * jnp.degrees(safe(m.rms)), -1)
+        value += weights.peak * jnp.sum(jnp.degrees(safe(m.peak)), -1)
+        value += weights.effort * jnp.sum(jnp.sqrt(safe(m.effort) / sc.T), -1)
+        if weights.peak_cap is not None:
+            excess = jnp.maximum(jnp.degrees(safe(m.peak)) - jnp.asarray(weights.peak_cap), 0.0)
+            value += weights.cap_weight * jnp.sum(excess, -1)
+        return jnp.where(ok, value, weights.fail), m
+
+    return loss
+
+
+class TuneState(NamedTuple):
+    """Everything a run needs to continue exactly: per-start parameters, optimizer state, step sizes."""
+
+    z: Any  # DSUDEGains of (S, 3) unconstrained parameters
+    opt_state: Any
+    lr_scale: np.ndarray  # (S,) backtracking factor per start
+    step: int
+    best_z: Any
+    best_loss: np.ndarray  # (S,)
+
+
+@dataclasses.dataclass
+class Tuner:
+    scenario: Scenario
+    constraint: Constraint55 = Constraint55()
+    weights: LossWeights = LossWeights()
+    optimizer: str = "adam"
+    learning_rate: float = 0.05
+    schedule: str = "constant"  # or "cosine"
+    steps: int = 200
+    clip: float = 1.0
+    controller: str = "dsude"
+    alpha_max: float = -0.05  # reject candidates whose delay-aware rightmost root exceeds this [1/s]
+
+    def __post_init__(self):
+        if self.optimizer not in ("adam", "adamw", "sgd", "lion", "rmsprop", "adabelief"):
+            raise DSUDEInputError(
+                f"optimizer: unknown {self.optimizer!r}; choose adam, adamw, sgd, lion, rmsprop or adabelief"
+            )
+        if not self.learning_rate > 0:
+            raise DSUDEInputError(f"learning_rate: allowed range (0, inf), got {self.learning_rate!r}")
+        if self.schedule not in ("constant", "cosine"):
+            raise DSUDEInputError(f"schedule: unknown {self.schedule!r}; choose constant or cosine")
+        lr = (
+            optax.cosine_decay_schedule(self.learning_rate, max(self.steps, 1))
+            if self.schedule == "cosine"
+            else self.learning_rate
+        )
+        self.tx = optax.chain(optax.clip_by_global_norm(self.clip), getattr(optax, self.optimizer)(lr))
+        loss = make_loss(self.scenario, self.weights, self.controller)
+
+        def total(z):
+            per, m = loss(self.constraint.gains(z))
+            return jnp.sum(per), (per, m)
+
+        self._value_and_grad = jax.jit(jax.value_and_grad(total, has_aux=True))
+        self._loss = jax.jit(lambda z: loss(self.constraint.gains(z)))
+
+    def init(self, starts: list[DSUDEGains]) -> TuneState:
+        zs = [self.constraint.params(g) for g in starts]
+        z = DSUDEGains(*(jnp.asarray(np.stack([getattr(zi, f) for zi in zs])) for f in DSUDEGains._fields))
+        per, _ = self._loss(z)
+        per = np.asarray(per)
+        return TuneState(z, self.tx.init(z), np.ones(len(starts)), 0, z, per)
+
+    def admissible(self, g: DSUDEGains, m) -> np.ndarray:
+        """(S,) True where a candidate is simulated OK, delay-aware stable and resolved at the run's dt."""
+        g = DSUDEGains(*(np.asarray(v, np.float64) for v in g))
+        sc = self.scenario
+        Ta = np.asarray(channels(sc.Ta if sc.Ta_nom is None else sc.Ta_nom, "Ta"), np.float64)
+        td = float(np.max(np.asarray(sc.td)))
+        alpha = st.spectral_abscissa(g, Ta, td).max(-1)
+        rate = np.maximum(fastest_rate(g, Ta), 1 / np.asarray(channels(sc.Ta, "Ta"))).max(-1)
+        return (np.asarray(m.status) == OK) & (alpha < self.alpha_max) & (sc.dt * rate <= DT_RATE[sc.integrator])
+
+    def step(self, s: TuneState):
+        """One optax step on every start; inadmissible candidates are undone. Returns (state, info)."""
+        (_, (per, m)), grads = self._value_and_grad(s.z)
+        grads = jax.tree_util.tree_map(jnp.nan_to_num, grads)
+        updates, opt_state = self.tx.update(grads, s.opt_state, s.z)
+        # Backtracking acts on the step, not the gradient (Adam would undo a gradient scale).
+        updates = jax.tree_util.tree_map(lambda u: u * s.lr_scale[:, None], updates)
+        z_new = optax.apply_updates(s.z, updates)
+        per_new, m_new = self._loss(z_new)
+        ok = self.admissible(self.constraint.gains(z_new), m_new)
+        keep = lambda a, b: jnp.where(ok.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)  # noqa: E731
+        z = jax.tree_util.tree_map(keep, z_new, s.z)
+        per_new = np.where(ok, np.asarray(per_new), np.asarray(per))
+        lr_scale = np.where(ok, np.minimum(s.lr_scale * 1.1, 1.0), s.lr_scale * 0.5)
+        better = per_new < s.best_loss
+        best_z = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(better.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), z, s.best_z
+        )
+        best_loss = np.where(better, per_new, s.best_loss)
+        info = dict(loss=per_new, accepted=ok, metrics=m_new)
+        return TuneState(z, opt_state, lr_scale, s.step + 1, best_z, best_loss), info
+
+    def best(self, s: TuneState) -> tuple[DSUDEGains, float]:
+        i = int(np.argmin(s.best_loss))
+        g = self.constraint.gains(jax.tree_util.tree_map(lambda x: x[i : i + 1], s.best_z))
+        return DSUDEGains(*(np.asarray(v[0], np.float64) for v in g)), float(s.best_loss[i])
+
+
+def save_state(path: str, s: TuneState) -> None:
+    """Checkpoint a run (numpy arrays only, no pickle)."""
+    leaves = jax.tree_util.tree_leaves(s)
+    np.savez(path, *[np.asarray(x) for x in leaves])
+
+
+def load_state(path: str, like: TuneState) -> TuneState:
+    """Restore a checkpoint into the structure of ``like`` (a freshly initialized state)."""
+    with np.load(path) as f:
+        arrays = [f[f"arr_{i}"] for i in range(len(f.files))]
+    leaves, treedef = jax.tree_util.tree_flatten(like)
+    if len(arrays) != len(leaves):
+        raise DSUDEInputError(f"{path}: checkpoint does not match this configuration (different starts or optimizer)")
+    out = []
+    for a, ref in zip(arrays, leaves):
+        if np.shape(a) != np.shape(ref):
+            raise DSUDEInputError(
+                f"{path}: checkpoint does not match this configuration (shape {np.shape(a)} vs {np.shape(ref)})"
+            )
+        out.append(
+            jnp.asarray(a, dtype=jnp.asarray(ref).dtype)
+            if isinstance(ref, jax.Array)
+            else (type(ref)(a) if np.ndim(ref) == 0 and not isinstance(ref, np.ndarray) else a)
+        )
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
+def random_search(tuner: Tuner, start: DSUDEGains, seconds: float, batch: int = 64, sigma: float = 0.3, seed: int = 0):
+    """Gradient-free baseline: a (1+lambda) search in z, Gaussian steps of size sigma around the best
+    admissible point, same loss and constraints, for a fixed wall time. Returns (gains, loss, evaluations)."""
+    rng = np.random.default_rng(seed)
+    z0 = tuner.constraint.params(start)
+    best = np.stack([np.asarray(v) for v in z0])  # (8, 3)
+    best_z = DSUDEGains(*(jnp.asarray(b[None]) for b in best))
+    best_loss = float(np.asarray(tuner._loss(best_z)[0])[0])
+    n_eval, t0 = 1, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        cand = best[None] + sigma * rng.standard_normal((batch,) + best.shape)
+        z = DSUDEGains(*(jnp.asarray(cand[:, i]) for i in range(8)))
+        per, m = tuner._loss(z)
+        per = np.where(tuner.admissible(tuner.constraint.gains(z), m), np.asarray(per), np.inf)
+        n_eval += batch
+        i = int(np.argmin(per))
+        if per[i] < best_loss:
+            best_loss, best = float(per[i]), cand[i]
+    g = tuner.constraint.gains(DSUDEGains(*(jnp.asarray(b[None]) for b in best)))
+    return DSUDEGains(*(np.asarray(v[0], np.float64) for v in g)), best_loss, n_eval
+
+
+# ---------------------------------------------------------------- the tune.py job
+
+
+def _scenario_from(cfg: dict) -> Scenario:
+    from .scenario import paper_scenario
+
+    kw = dict(cfg["scenario"])
+    if "rms_window" in kw:
+        kw["rms_window"] = tuple(kw["rms_window"])
+    return paper_scenario(**kw)
+
+
+def _evaluate_report(sc: Scenario, named: dict, controller: str) -> list[dict]:
+    rows = []
+    Ta = np.asarray(channels(sc.Ta, "Ta"))
+    td = float(np.max(np.asarray(sc.td)))
+    for name, g in named.items():
+        m = evaluate(sc.replace(dt_check="off"), g, controller)
+        c = st.conditions_55(g)
+        rows.append(
+            dict(
+                name=name,
+                rms=np.degrees(np.asarray(m.rms)),
+                peak=np.degrees(np.asarray(m.peak)),
+                status=int(m.status),
+                c4=float(np.min(c.c4)),
+                c5=float(np.min(c.c5)),
+                holds55=bool(c.holds.all()),
+                alpha0=float(np.max(st.spectral_abscissa(g, Ta))),
+                alpha_td=float(np.max(st.spectral_abscissa(g, Ta, td))),
+            )
+        )
+    return rows
+
+
+def _format_report(rows: list[dict], sc: Scenario) -> str:
+    out = [
+        f"scenario: paper, dt = {sc.dt:g} s, T = {sc.T:g} s, Ta = {sc.Ta}, td = {sc.td}; angles in degrees",
+        f"{'gains':>10s} | {'RMS 14-16 s (r, p, y)':>26s} | {'peak after 5 s (r, p, y)':>26s} | "
+        f"{'(55)':>4s} {'min c4':>7s} {'min c5':>8s} | {'alpha0':>7s} {'alpha_td':>8s} | sim",
+    ]
+    for r in rows:
+        f = lambda a: " ".join(f"{x:8.4f}" for x in a)  # noqa: E731
+        out.append(
+            f"{r['name']:>10s} | {f(r['rms']):>26s} | {f(r['peak']):>26s} | {'yes' if r['holds55'] else 'NO':>4s} "
+            f"{r['c4']:7.3f} {r['c5']:8.2f} | {r['alpha0']:7.3f} {r['alpha_td']:8.3f} | "
+            f"{'ok' if r['status'] == OK else 'FAILED'}"
+        )
+    return "\n".join(out)
+
+
+def run_tuning(cfg: dict, out: str, gains_file: str | None = None, resume: bool = False, progress: bool = True) -> int:
+    """The tune.py job: returns the exit code (0 done, 130 interrupted)."""
+    import csv
+    import os
+
+    from tqdm import tqdm
+
+    t = cfg["tuning"]
+    sc = _scenario_from(cfg)
+    os.makedirs(out, exist_ok=True)
+    g1, g3 = DSUDEGains.table1(), DSUDEGains.table3()
+    before = _evaluate_report(sc, {"Table 1": g1, "Table 3": g3}, t["controller"])
+    cap = tuple(float(x) * t["peak_cap_factor"] for x in before[0]["peak"]) if t["peak_cap_factor"] > 0 else None
+    tuner = Tuner(
+        sc,
+        constraint=Constraint55(t["margin"]),
+        weights=LossWeights(peak=t["peak_weight"], effort=t["effort_weight"], peak_cap=cap),
+        optimizer=t["optimizer"],
+        learning_rate=t["learning_rate"],
+        schedule=t["schedule"],
+        steps=t["steps"],
+        clip=t["clip"],
+        controller=t["controller"],
+    )
+
+    # Starts: the user's gains or Tables 1 and 3, then seeded perturbations of the first (in z).
+    base = [DSUDEGains.load(gains_file)] if gains_file else [g3, g1]
+    rng = np.random.default_rng(t["seed"])
+    starts = list(base)
+    z0 = tuner.constraint.params(base[0])
+    while len(starts) < t["starts"]:
+        z = DSUDEGains(*(v + 0.2 * rng.standard_normal(np.shape(v)) for v in z0))
+        starts.append(DSUDEGains(*(np.asarray(v) for v in tuner.constraint.gains(z))))
+    starts = starts[: t["starts"]]
+    state = tuner.init(starts)
+    ckpt, hist_path = os.path.join(out, "checkpoint.npz"), os.path.join(out, "history.csv")
+    history = []
+    if resume:
+        if not os.path.exists(ckpt):
+            raise DSUDEInputError(f"--resume: no checkpoint at {ckpt}")
+        state = load_state(ckpt, state)
+        with open(hist_path) as f:
+            history = [dict(r) for r in csv.DictReader(f)]
+    t_start = time.perf_counter() - (float(history[-1]["time_s"]) if history else 0.0)
+    interrupted = False
+    bar = tqdm(total=t["steps"], initial=state.step, disable=not progress, desc="tuning", unit="step")
+    try:
+        while state.step < t["steps"]:
+            state, info = tuner.step(state)
+            g_best, loss_best = tuner.best(state)
+            i = int(np.argmin(state.best_loss))
+            row = dict(
+                step=state.step,
+                time_s=round(time.perf_counter() - t_start, 3),
+                best_loss=loss_best,
+                accepted=int(np.sum(info["accepted"])),
+                **{f"loss_{k}": float(v) for k, v in enumerate(info["loss"])},
+            )
+            rms = np.degrees(np.asarray(info["metrics"].rms[i]))
+            history.append(row)
+            bar.set_postfix(loss=f"{loss_best:.4f}", rms=" ".join(f"{x:.3f}" for x in rms))
+            bar.update(1)
+            if state.step % 10 == 0 or state.step == t["steps"]:
+                save_state(ckpt, state)
+                _write_history(hist_path, history)
+    except KeyboardInterrupt:
+        interrupted = True
+        bar.write("interrupted: keeping the best gains so far")
+    finally:
+        bar.close()
+    save_state(ckpt, state)
+    _write_history(hist_path, history)
+    wall = time.perf_counter() - t_start
+    g_best, loss_best = tuner.best(state)
+    g_best.save(os.path.join(out, "gains.json"))
+    rows = before + _evaluate_report(sc, {"tuned": g_best}, t["controller"])
+    report = _format_report(rows, sc)
+    report += f"\n\ngradient tuning: {state.step} steps, {len(starts)} starts, {wall:.1f} s, best loss {loss_best:.4f}"
+    if t["baseline_seconds"] and not interrupted:
+        secs = wall if t["baseline_seconds"] < 0 else float(t["baseline_seconds"])
+        g_rs, loss_rs, n_rs = random_search(tuner, starts[0], secs, seed=t["seed"])
+        rows_rs = _evaluate_report(sc, {"random": g_rs}, t["controller"])
+        report += (
+            f"\ngradient-free baseline (random search, same loss and constraints): {secs:.1f} s, "
+            f"{n_rs} evaluations, best loss {loss_rs:.4f}\n" + _format_report(rows_rs, sc).split("\n", 1)[1]
+        )
+    with open(os.path.join(out, "report.txt"), "w") as f:
+        f.write(report + "\n")
+    print(report)
+    _plots(out, sc, history, {"Table 1": g1, "Table 3": g3, "tuned": g_best}, t["controller"])
+    print(f"wrote {out}/gains.json, report.txt, history.csv, loss.png, errors.png")
+    return 130 if interrupted else 0
+
+
+def _write_history(path: str, history: list[dict]) -> None:
+    import csv
+
+    if not history:
+        return
+    keys = list(history[0])
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(history)
+
+
+def _plots(out: str, sc: Scenario, history: list[dict], named: dict, controller: str) -> None:
+    import os
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .rollout import simulate
+
+    if history:
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        ax.semilogy([int(r["step"]) for r in history], [float(r["best_loss"]) for r in history])
+        ax.set_xlabel("step")
+        ax.set_ylabel("best loss [deg]")
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(os.path.join(out, "loss.png"), dpi=100)
+        plt.close(fig)
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    for name, g in named.items():
+        tr = simulate(sc.replace(dt_check="off"), g, controller)
+        err = np.degrees(np.asarray(tr.error))
+        for c, ax in enumerate(axes):
+            ax.plot(np.asarray(tr.t), err[:, c], lw=0.8, label=name)
+    for ax, name in zip(axes, ("roll", "pitch", "yaw")):
+        ax.set_ylabel(f"{name} error [deg]")
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    axes[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, "errors.png"), dpi=100)
+    plt.close(fig)
