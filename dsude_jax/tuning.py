@@ -76,8 +76,9 @@ class LossWeights(NamedTuple):
     cap_weight: float = 10.0  # weight of the hinge max(0, peak - cap)
 
 
-def make_loss(sc: Scenario, weights: LossWeights = LossWeights(), controller: str = "dsude"):
+def make_loss(sc: Scenario, weights: LossWeights | None = None, controller: str = "dsude"):
     """loss(gains) -> (per-sample loss (B,), metrics); gains batched (B, 3)."""
+    weights = weights or LossWeights()
     w = jnp.asarray(weights.channels)
 
     def loss(g: DSUDEGains):
