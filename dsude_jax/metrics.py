@@ -91,7 +91,9 @@ def finalize(acc: Acc, status, t_fail, static) -> Metrics:
     inf = jnp.array(jnp.inf, acc.sse.dtype)
     fix = lambda x: jnp.where(bad, inf, x)  # noqa: E731
     return Metrics(
-        rms=fix(jnp.sqrt(acc.sse / window)),
+        # A sample that failed before the window has sse = 0; sqrt'(0) = inf would turn
+        # the (zero) cotangent of its masked value into NaN, so take the root of 1 there.
+        rms=fix(jnp.sqrt(jnp.where(bad, 1.0, acc.sse) / window)),
         peak=fix(acc.peak),
         iae=fix(acc.iae),
         effort=fix(acc.effort),

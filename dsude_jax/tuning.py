@@ -73,24 +73,36 @@ class LossWeights(NamedTuple):
     effort: float = 0.0  # weight of sqrt(integral u_a^2 / T) [N m]
     fail: float = 100.0  # loss of a failed sample [deg]
     peak_cap: tuple | None = None  # per-channel cap on the peak |error| after peak_after [deg]
-    cap_weight: float = 10.0  # weight of the hinge max(0, peak - cap)
+    rms_cap: tuple | None = None  # per-channel cap on the RMS [deg]
+    cap_weight: float = 10.0  # weight of the hinges max(0, x / cap - 1)
 
 
-def make_loss(sc: Scenario, weights: LossWeights | None = None, controller: str = "dsude"):
-    """loss(gains) -> (per-sample loss (B,), metrics); gains batched (B, 3)."""
+def make_loss(sc: Scenario, weights: LossWeights | None = None, controller: str = "dsude", devices=None):
+    """loss(gains) -> (per-sample loss (B,), metrics); gains batched (B, 3).
+
+    ``devices`` defaults to one device: differentiating through the batch sharded
+    over several host CPU devices hung in an XLA CPU all-reduce (jax 0.10.2), and
+    tuning batches (a few starts) are small anyway.
+    """
     weights = weights or LossWeights()
-    w = jnp.asarray(weights.channels)
+    w = jnp.asarray(weights.channels)[None, :]
+    devices = devices or jax.devices()[:1]
 
     def loss(g: DSUDEGains):
-        m = evaluate(sc, g, controller)
+        m = evaluate(sc, g, controller, devices=devices)
         ok = m.status == OK
         safe = lambda x: jnp.where(ok[:, None], x, 0.0)  # noqa: E731  (inf never enters the graph's value)
         value = jnp.sum(w * jnp.degrees(safe(m.rms)), -1)
-        value += weights.peak * jnp.sum(jnp.degrees(safe(m.peak)), -1)
-        value += weights.effort * jnp.sum(jnp.sqrt(safe(m.effort) / sc.T), -1)
-        if weights.peak_cap is not None:
-            excess = jnp.maximum(jnp.degrees(safe(m.peak)) - jnp.asarray(weights.peak_cap), 0.0)
-            value += weights.cap_weight * jnp.sum(excess, -1)
+        if weights.peak:
+            value += weights.peak * jnp.sum(jnp.degrees(safe(m.peak)), -1)
+        if weights.effort:
+            # sqrt of a masked 0 would have an infinite derivative: mask with 1 instead.
+            effort = jnp.where(ok[:, None], m.effort, 1.0)
+            value += weights.effort * jnp.sum(jnp.where(ok[:, None], jnp.sqrt(effort / sc.T), 0.0), -1)
+        for cap, x in ((weights.peak_cap, m.peak), (weights.rms_cap, m.rms)):
+            if cap is not None:
+                excess = jnp.maximum(jnp.degrees(safe(x)) / jnp.asarray(cap)[None, :] - 1.0, 0.0)
+                value += weights.cap_weight * jnp.sum(excess, -1)
         return jnp.where(ok, value, weights.fail), m
 
     return loss

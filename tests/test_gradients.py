@@ -51,7 +51,8 @@ def test_gradient_matches_central_differences():
 
 def test_gradient_finite_for_diverging_sample():
     """A batch with one sample that leaves the domain: finite gradients for every sample."""
-    sc = SC.replace(td=np.array([[0.04], [0.2]]))  # td = 0.2 s tips the airframe over at ~2.6 s
+    # td = 0.3 s tips the airframe over at 1.9 s, before the RMS window (2-3 s): its sse stays 0
+    sc = SC.replace(td=np.array([[0.04], [0.3]]))
     g = dj.DSUDEGains.table1()
 
     def batch_loss(g):

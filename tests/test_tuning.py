@@ -1,0 +1,146 @@
+"""Tuning: the (55) parameterization, the loss gradient, descent, resume, and the CLI's errors."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import dsude_jax as dj
+from dsude_jax import stability as st
+from dsude_jax import tuning as tu
+
+SMALL = dict(T=3.0, rms_window=(2.0, 3.0), peak_after=1.0, reference=dj.PaperReference(psi_switch=1.5))
+ROOT = os.path.join(os.path.dirname(__file__), "..")
+
+
+def test_parameterization_satisfies_55_and_round_trips():
+    rng = np.random.default_rng(0)
+    c = tu.Constraint55(margin=0.05)
+    z = dj.DSUDEGains(*(rng.normal(0.0, 3.0, (500, 3)) for _ in range(8)))
+    g = dj.DSUDEGains(*(np.asarray(v, np.float64) for v in c.gains(z)))
+    cond = st.conditions_55(g)
+    assert cond.holds.all()
+    # and with the margin: Ts2 <= 0.95 (Tf1 + 1/k1), 1/Ts3 >= 2 (1/Tf2 + k2) / 0.95
+    assert np.all(g.Ts2 <= 0.95 * (g.Tf1 + 1 / g.k1) * (1 + 1e-9))
+    assert np.all(1 / g.Ts3 >= 2 * (1 / g.Tf2 + g.k2) / 0.95 * (1 - 1e-9))
+    back = c.params(g)
+    ok = np.all(np.abs(np.stack(z)) < 15, axis=0)  # sigmoid saturates beyond that in float64
+    np.testing.assert_allclose(np.stack(back)[:, ok], np.stack(z)[:, ok], rtol=1e-6, atol=1e-6)
+    with pytest.raises(dj.DSUDEInputError, match=r"gains\.Ts3: outside \(55\)"):
+        c.params(dj.DSUDEGains.table1()._replace(Ts3=0.2))
+
+
+def test_loss_gradient_matches_central_differences():
+    sc = dj.paper_scenario(dtype="float64", **SMALL)
+    c = tu.Constraint55()
+    loss = tu.make_loss(sc, tu.LossWeights(peak=0.1, effort=0.01))
+    z0 = c.params(dj.DSUDEGains.table1())
+    z0 = dj.DSUDEGains(*(jnp.asarray(v[None]) for v in z0))
+    f = lambda z: jnp.sum(loss(c.gains(z))[0])  # noqa: E731
+    grad = np.concatenate([np.ravel(x) for x in jax.grad(f)(z0)])
+    fd = []
+    for i in range(8):
+        for ch in range(3):
+            e = np.zeros((1, 3))
+            e[0, ch] = 1e-5
+            up = z0._replace(**{z0._fields[i]: z0[i] + e})
+            dn = z0._replace(**{z0._fields[i]: z0[i] - e})
+            fd.append((float(f(up)) - float(f(dn))) / 2e-5)
+    np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-6)
+
+
+def test_failed_sample_gives_finite_loss_and_gradient():
+    sc = dj.paper_scenario(dtype="float64", **SMALL).replace(td=np.array([[0.04], [0.3]]))
+    c = tu.Constraint55()
+    loss = tu.make_loss(sc)
+    z = c.params(dj.DSUDEGains.table1())
+    z = dj.DSUDEGains(*(jnp.asarray(np.stack([v, v])) for v in z))
+    per, m = loss(c.gains(z))
+    assert int(m.status[1]) != dj.OK and float(per[1]) == tu.LossWeights().fail
+    g = jax.grad(lambda z: jnp.sum(loss(c.gains(z))[0]))(z)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
+
+
+def _tuner(steps=6):
+    sc = dj.paper_scenario(**SMALL)
+    return tu.Tuner(sc, steps=steps, learning_rate=0.05)
+
+
+def test_short_tuning_reduces_the_loss_and_stays_admissible():
+    tn = _tuner()
+    s = tn.init([dj.DSUDEGains.table1(), dj.DSUDEGains.table1()._replace(k1=1.5)])
+    first = s.best_loss.copy()
+    for _ in range(6):
+        s, info = tn.step(s)
+    assert np.all(s.best_loss < first)
+    g, _ = tn.best(s)
+    assert st.conditions_55(g).holds.all()
+    assert np.all(st.spectral_abscissa(g, 0.05, 0.04) < 0)
+
+
+def test_resume_continues_the_same_trajectory(tmp_path):
+    tn = _tuner()
+    starts = [dj.DSUDEGains.table1(), dj.DSUDEGains.table1()._replace(Tf2=0.3)]
+    s = tn.init(starts)
+    for _ in range(4):
+        s, _ = tn.step(s)
+    straight = s
+    s = tn.init(starts)
+    for _ in range(2):
+        s, _ = tn.step(s)
+    tu.save_state(str(tmp_path / "ck.npz"), s)
+    s = tu.load_state(str(tmp_path / "ck.npz"), tn.init(starts))
+    assert s.step == 2
+    for _ in range(2):
+        s, _ = tn.step(s)
+    for a, b in zip(jax.tree_util.tree_leaves(straight), jax.tree_util.tree_leaves(s)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def _cli(*args, cwd=None):
+    return subprocess.run(
+        [sys.executable, os.path.join(ROOT, "tuning", "tune.py"), *args],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=cwd,
+    )
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--set", "tuning.stepz=3"], r"\[tuning\]: unknown key\(s\) \['stepz'\]"),
+        (["--set", "scenario.Ta=-1", "--steps", "1"], r"Scenario\.Ta: allowed range \(0, inf\)"),
+        (["--steps", "0"], r"tuning\.steps: must be an integer >= 1"),
+        (["--set", "tuning.optimizer='newton'"], r"optimizer: unknown 'newton'"),
+        (["--set", "nonsense"], r"expected section\.key=value"),
+    ],
+)
+def test_bad_config_exits_2_with_one_line(args, match, tmp_path):
+    res = _cli(*args, "--out", str(tmp_path / "run"), "--no-progress")
+    assert res.returncode == 2, res.stderr[-2000:]
+    lines = [line for line in res.stderr.strip().splitlines() if line.strip()]
+    assert len(lines) == 1 and __import__("re").search(match, lines[0]), res.stderr
+
+
+def test_cli_short_run_writes_its_outputs(tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(
+        "[scenario]\nT = 3.0\nrms_window = [2.0, 3.0]\npeak_after = 1.0\ndt = 5e-3\n[tuning]\nsteps = 3\nstarts = 2\n"
+    )
+    out = tmp_path / "run"
+    res = _cli("--config", str(cfg), "--out", str(out), "--no-progress")
+    assert res.returncode == 0, res.stderr[-3000:]
+    for f in ("gains.json", "history.csv", "report.txt", "loss.png", "errors.png", "checkpoint.npz"):
+        assert (out / f).exists(), f
+    g = dj.DSUDEGains.load(out / "gains.json")
+    assert np.shape(g.k1) == (3,) and st.conditions_55(g).holds.all()
+    assert len((out / "history.csv").read_text().strip().splitlines()) == 1 + 3
+    assert "tuned" in (out / "report.txt").read_text()
+    json.loads((out / "gains.json").read_text())
