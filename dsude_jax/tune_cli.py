@@ -22,7 +22,10 @@ Config file (TOML), every key optional:
   [scenario]   Ta, td, dt, T, J, tau_d, integrator, rms_window, peak_after
   [tuning]     steps, learning_rate, optimizer (adam|adamw|sgd|lion|rmsprop|adabelief),
                schedule (constant|cosine), clip, margin, starts, seed, controller,
-               peak_weight, effort_weight, peak_cap_factor, baseline_seconds
+               peak_weight, effort_weight, peak_cap_factor, baseline_seconds (-1: same wall
+               time as the gradient run), robust (K > 0: tune for a population of K
+               uncertain airframes: inertia +-20%, Ta 30-70 ms, td 30-50 ms, disturbance
+               +-50%), risk (mean|cvar over that population)
 """
 
 from __future__ import annotations
@@ -49,6 +52,8 @@ PRESETS = {
             "effort_weight": 0.0,
             "peak_cap_factor": 1.0,
             "baseline_seconds": 0.0,
+            "robust": 0,
+            "risk": "mean",
         },
     }
 }

@@ -77,8 +77,48 @@ class LossWeights(NamedTuple):
     cap_weight: float = 10.0  # weight of the hinges max(0, x / cap - 1)
 
 
-def make_loss(sc: Scenario, weights: LossWeights | None = None, controller: str = "dsude", devices=None):
+def population(
+    sc: Scenario,
+    n: int,
+    seed: int = 0,
+    J_spread: float = 0.2,
+    Ta_range=(0.03, 0.07),
+    td_range=(0.03, 0.05),
+    tau_d_spread: float = 0.5,
+) -> Scenario:
+    """n uncertain airframes around ``sc`` (robust tuning): per-axis inertia x U(1 -+ J_spread),
+    actuator Ta ~ U(Ta_range) and td uniform on the dt grid in td_range, disturbance torque
+    x U(1 -+ tau_d_spread); the controller keeps the nominal J, Ta, td of ``sc``."""
+    rng = np.random.default_rng(seed)
+    J = np.asarray(channels(sc.J, "J"), np.float64)
+    steps = np.arange(round(td_range[0] / sc.dt), round(td_range[1] / sc.dt) + 1)
+    const = np.asarray(channels(sc.tau_d.const, "tau_d"), np.float64)
+    return sc.replace(
+        J=J * rng.uniform(1 - J_spread, 1 + J_spread, (n, 3)),
+        J_nom=J,
+        Ta=rng.uniform(*Ta_range, (n, 1)),
+        Ta_nom=sc.Ta,
+        td=rng.choice(steps, (n, 1)) * sc.dt,
+        td_nom=sc.td,
+        tau_d=sc.tau_d._replace(const=const * rng.uniform(1 - tau_d_spread, 1 + tau_d_spread, (n, 3))),
+    )
+
+
+def make_loss(
+    sc: Scenario,
+    weights: LossWeights | None = None,
+    controller: str = "dsude",
+    devices=None,
+    risk: str = "mean",
+    cvar_alpha: float = 0.8,
+):
     """loss(gains) -> (per-sample loss (B,), metrics); gains batched (B, 3).
+
+    Robust mode: if ``sc`` itself is a batch of K airframes (``population``),
+    each gain set is run on all K and its loss is their mean (``risk="mean"``)
+    or CVaR, the mean of the worst (1 - cvar_alpha) share (``risk="cvar"``);
+    a gain set counts as failed if any airframe fails, and the metrics returned
+    are the worst over the K.
 
     ``devices`` defaults to one device: differentiating through the batch sharded
     over several host CPU devices hung in an XLA CPU all-reduce (jax 0.10.2), and
@@ -87,8 +127,28 @@ def make_loss(sc: Scenario, weights: LossWeights | None = None, controller: str 
     weights = weights or LossWeights()
     w = jnp.asarray(weights.channels)[None, :]
     devices = devices or jax.devices()[:1]
+    if risk not in ("mean", "cvar"):
+        raise DSUDEInputError(f"risk: unknown {risk!r}; choose mean or cvar")
+    K = max((np.shape(x)[0] for x in jax.tree_util.tree_leaves(sc) if np.ndim(x) == 2), default=None)
+
+    def robust(g: DSUDEGains):
+        S = g.k1.shape[0]
+        rep = DSUDEGains(*(jnp.repeat(v, K, axis=0) for v in g))
+        tiled = jax.tree_util.tree_map(lambda x: np.tile(x, (S, 1)) if np.ndim(x) == 2 else x, sc)
+        per, m = single(rep, tiled)
+        per = per.reshape(S, K)
+        if risk == "mean":
+            value = jnp.mean(per, axis=1)
+        else:
+            n_tail = max(1, int(np.ceil((1 - cvar_alpha) * K)))
+            value = jnp.mean(jnp.sort(per, axis=1)[:, -n_tail:], axis=1)
+        worst = jax.tree_util.tree_map(lambda x: jnp.max(x.reshape((S, K) + x.shape[1:]), axis=1), m)
+        return value, worst
 
     def loss(g: DSUDEGains):
+        return single(g, sc) if K is None else robust(g)
+
+    def single(g: DSUDEGains, sc: Scenario):
         m = evaluate(sc, g, controller, devices=devices)
         ok = m.status == OK
         safe = lambda x: jnp.where(ok[:, None], x, 0.0)  # noqa: E731  (inf never enters the graph's value)
@@ -131,6 +191,7 @@ class Tuner:
     clip: float = 1.0
     controller: str = "dsude"
     alpha_max: float = -0.05  # reject candidates whose delay-aware rightmost root exceeds this [1/s]
+    risk: str = "mean"  # robust mode (a population scenario): "mean" or "cvar"
 
     def __post_init__(self):
         if self.optimizer not in ("adam", "adamw", "sgd", "lion", "rmsprop", "adabelief"):
@@ -147,7 +208,7 @@ class Tuner:
             else self.learning_rate
         )
         self.tx = optax.chain(optax.clip_by_global_norm(self.clip), getattr(optax, self.optimizer)(lr))
-        loss = make_loss(self.scenario, self.weights, self.controller)
+        loss = make_loss(self.scenario, self.weights, self.controller, risk=self.risk)
 
         def total(z):
             per, m = loss(self.constraint.gains(z))
@@ -167,10 +228,12 @@ class Tuner:
         """(S,) True where a candidate is simulated OK, delay-aware stable and resolved at the run's dt."""
         g = DSUDEGains(*(np.asarray(v, np.float64) for v in g))
         sc = self.scenario
+        # The controller's Ta and the worst (largest) dead time of the scenario or population.
         Ta = np.asarray(channels(sc.Ta if sc.Ta_nom is None else sc.Ta_nom, "Ta"), np.float64)
         td = float(np.max(np.asarray(sc.td)))
         alpha = st.spectral_abscissa(g, Ta, td).max(-1)
-        rate = np.maximum(fastest_rate(g, Ta), 1 / np.asarray(channels(sc.Ta, "Ta"))).max(-1)
+        Ta_plant_min = float(np.min(np.asarray(sc.Ta)))
+        rate = np.maximum(fastest_rate(g, Ta), 1 / Ta_plant_min).max(-1)
         return (np.asarray(m.status) == OK) & (alpha < self.alpha_max) & (sc.dt * rate <= DT_RATE[sc.integrator])
 
     def step(self, s: TuneState):
@@ -343,7 +406,7 @@ def run_tuning(cfg: dict, out: str, gains_file: str | None = None, resume: bool 
             raise DSUDEInputError(f"--resume: no checkpoint at {ckpt}")
         state = load_state(ckpt, state)
         with open(hist_path) as f:
-            history = [dict(r) for r in csv.DictReader(f)]
+            history = [dict(r) for r in csv.DictReader(f)][: state.step]
     t_start = time.perf_counter() - (float(history[-1]["time_s"]) if history else 0.0)
     interrupted = False
     bar = tqdm(total=t["steps"], initial=state.step, disable=not progress, desc="tuning", unit="step")
@@ -368,7 +431,9 @@ def run_tuning(cfg: dict, out: str, gains_file: str | None = None, resume: bool 
                 _write_history(hist_path, history)
     except KeyboardInterrupt:
         interrupted = True
-        bar.write("interrupted: keeping the best gains so far")
+        import sys
+
+        print("tune.py: interrupted; writing the best gains so far (resume with --resume)", file=sys.stderr)
     finally:
         bar.close()
     save_state(ckpt, state)

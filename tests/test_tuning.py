@@ -144,3 +144,66 @@ def test_cli_short_run_writes_its_outputs(tmp_path):
     assert len((out / "history.csv").read_text().strip().splitlines()) == 1 + 3
     assert "tuned" in (out / "report.txt").read_text()
     json.loads((out / "gains.json").read_text())
+
+
+def test_robust_loss_is_mean_or_cvar_over_the_population():
+    sc = dj.paper_scenario(**SMALL)
+    K = 6
+    pop = tu.population(sc, K, seed=1)
+    assert pop.J.shape == (K, 3) and np.all(np.isin(np.round(pop.td / sc.dt), np.arange(6, 11)))
+    g = dj.DSUDEGains(*(jnp.asarray(np.stack([np.broadcast_to(v, 3)] * 2)) for v in dj.DSUDEGains.table1()))
+    g = g._replace(k1=g.k1.at[1].set(3.0))
+    mean_loss, worst = tu.make_loss(pop)(g)
+    cvar_loss, _ = tu.make_loss(pop, risk="cvar", cvar_alpha=0.5)(g)
+    assert worst.rms.shape == (2, 3)
+
+    def airframe(k):  # the k-th member of the population as a scenario of its own
+        return pop.replace(J=pop.J[k], Ta=pop.Ta[k], td=pop.td[k], tau_d=pop.tau_d._replace(const=pop.tau_d.const[k]))
+
+    for i in range(2):
+        gi = dj.DSUDEGains(*(v[i : i + 1] for v in g))
+        each = np.array([float(tu.make_loss(airframe(k))(gi)[0][0]) for k in range(K)])
+        np.testing.assert_allclose(float(mean_loss[i]), each.mean(), rtol=1e-5)
+        np.testing.assert_allclose(float(cvar_loss[i]), np.sort(each)[-3:].mean(), rtol=1e-5)
+
+
+def test_ctrl_c_stops_cleanly_and_keeps_the_best(tmp_path):
+    import signal
+    import time
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(
+        "[scenario]\nT = 3.0\nrms_window = [2.0, 3.0]\npeak_after = 1.0\ndt = 5e-3\n"
+        "[tuning]\nsteps = 100000\nstarts = 2\n"
+    )
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            os.path.join(ROOT, "tuning", "tune.py"),
+            "--config",
+            str(cfg),
+            "--out",
+            str(out),
+            "--no-progress",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.time() + 240
+    while not (out / "history.csv").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.5)
+    assert (out / "history.csv").exists(), proc.communicate()[1][-2000:]
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=240)
+    assert proc.returncode == 130, err[-2000:]
+    assert "interrupted" in err
+    g = dj.DSUDEGains.load(out / "gains.json")
+    assert st.conditions_55(g).holds.all()
+    # and the run resumes from its checkpoint
+    steps_done = len((out / "history.csv").read_text().strip().splitlines()) - 1
+    cfg.write_text(cfg.read_text().replace("steps = 100000", f"steps = {steps_done + 2}"))
+    res = _cli("--config", str(cfg), "--out", str(out), "--no-progress", "--resume")
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert len((out / "history.csv").read_text().strip().splitlines()) - 1 == steps_done + 2
