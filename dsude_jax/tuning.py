@@ -109,12 +109,14 @@ def make_loss(
     weights: LossWeights | None = None,
     controller: str = "dsude",
     devices=None,
+    robust: bool = False,
     risk: str = "mean",
     cvar_alpha: float = 0.8,
 ):
     """loss(gains) -> (per-sample loss (B,), metrics); gains batched (B, 3).
 
-    Robust mode: if ``sc`` itself is a batch of K airframes (``population``),
+    Without ``robust`` a batched ``sc`` pairs sample i of the scenario with gain
+    set i. With ``robust=True``, ``sc`` is a batch of K airframes (``population``):
     each gain set is run on all K and its loss is their mean (``risk="mean"``)
     or CVaR, the mean of the worst (1 - cvar_alpha) share (``risk="cvar"``);
     a gain set counts as failed if any airframe fails, and the metrics returned
@@ -130,8 +132,10 @@ def make_loss(
     if risk not in ("mean", "cvar"):
         raise DSUDEInputError(f"risk: unknown {risk!r}; choose mean or cvar")
     K = max((np.shape(x)[0] for x in jax.tree_util.tree_leaves(sc) if np.ndim(x) == 2), default=None)
+    if robust and K is None:
+        raise DSUDEInputError("make_loss: robust=True needs a batched scenario (see population)")
 
-    def robust(g: DSUDEGains):
+    def robust_loss(g: DSUDEGains):
         S = g.k1.shape[0]
         rep = DSUDEGains(*(jnp.repeat(v, K, axis=0) for v in g))
         tiled = jax.tree_util.tree_map(lambda x: np.tile(x, (S, 1)) if np.ndim(x) == 2 else x, sc)
@@ -146,7 +150,7 @@ def make_loss(
         return value, worst
 
     def loss(g: DSUDEGains):
-        return single(g, sc) if K is None else robust(g)
+        return robust_loss(g) if robust else single(g, sc)
 
     def single(g: DSUDEGains, sc: Scenario):
         m = evaluate(sc, g, controller, devices=devices)
@@ -191,7 +195,8 @@ class Tuner:
     clip: float = 1.0
     controller: str = "dsude"
     alpha_max: float = -0.05  # reject candidates whose delay-aware rightmost root exceeds this [1/s]
-    risk: str = "mean"  # robust mode (a population scenario): "mean" or "cvar"
+    robust: bool = False  # scenario is a population (see population): aggregate over it
+    risk: str = "mean"  # robust mode: "mean" or "cvar"
 
     def __post_init__(self):
         if self.optimizer not in ("adam", "adamw", "sgd", "lion", "rmsprop", "adabelief"):
@@ -208,7 +213,7 @@ class Tuner:
             else self.learning_rate
         )
         self.tx = optax.chain(optax.clip_by_global_norm(self.clip), getattr(optax, self.optimizer)(lr))
-        loss = make_loss(self.scenario, self.weights, self.controller, risk=self.risk)
+        loss = make_loss(self.scenario, self.weights, self.controller, robust=self.robust, risk=self.risk)
 
         def total(z):
             per, m = loss(self.constraint.gains(z))
@@ -377,8 +382,11 @@ def run_tuning(cfg: dict, out: str, gains_file: str | None = None, resume: bool 
     g1, g3 = DSUDEGains.table1(), DSUDEGains.table3()
     before = _evaluate_report(sc, {"Table 1": g1, "Table 3": g3}, t["controller"])
     cap = tuple(float(x) * t["peak_cap_factor"] for x in before[0]["peak"]) if t["peak_cap_factor"] > 0 else None
+    sc_tune = population(sc, int(t["robust"]), seed=t["seed"]) if t.get("robust") else sc
     tuner = Tuner(
-        sc,
+        sc_tune,
+        robust=bool(t.get("robust")),
+        risk=t.get("risk", "mean"),
         constraint=Constraint55(t["margin"]),
         weights=LossWeights(peak=t["peak_weight"], effort=t["effort_weight"], peak_cap=cap),
         optimizer=t["optimizer"],

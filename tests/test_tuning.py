@@ -153,8 +153,8 @@ def test_robust_loss_is_mean_or_cvar_over_the_population():
     assert pop.J.shape == (K, 3) and np.all(np.isin(np.round(pop.td / sc.dt), np.arange(6, 11)))
     g = dj.DSUDEGains(*(jnp.asarray(np.stack([np.broadcast_to(v, 3)] * 2)) for v in dj.DSUDEGains.table1()))
     g = g._replace(k1=g.k1.at[1].set(3.0))
-    mean_loss, worst = tu.make_loss(pop)(g)
-    cvar_loss, _ = tu.make_loss(pop, risk="cvar", cvar_alpha=0.5)(g)
+    mean_loss, worst = tu.make_loss(pop, robust=True)(g)
+    cvar_loss, _ = tu.make_loss(pop, robust=True, risk="cvar", cvar_alpha=0.5)(g)
     assert worst.rms.shape == (2, 3)
 
     def airframe(k):  # the k-th member of the population as a scenario of its own
