@@ -15,6 +15,7 @@ Two ways out, from the same step function:
 from __future__ import annotations
 
 import functools
+import os
 from typing import Any, NamedTuple
 
 import jax
@@ -282,7 +283,8 @@ def _chunked(fn, batched, chunk):
 
 BATCH_AXIS = "batch"
 # Samples per sequential chunk on a CPU device; accelerators take the whole batch.
-CPU_CHUNK = 128
+# DSUDE_JAX_CPU_CHUNK=0 turns chunking off (to measure what it buys).
+CPU_CHUNK = int(os.environ.get("DSUDE_JAX_CPU_CHUNK", "128"))
 
 
 def batch_mesh(devices=None) -> Mesh | None:
@@ -296,7 +298,7 @@ def _layout(batch: int, devices) -> tuple[int, int | None]:
     """Padded batch size and CPU chunk length for ``batch`` samples over ``devices``."""
     n_dev = len(devices)
     per_dev = -(-batch // n_dev)
-    if devices[0].platform == "cpu" and per_dev > CPU_CHUNK:
+    if devices[0].platform == "cpu" and 0 < CPU_CHUNK < per_dev:
         per_dev = -(-per_dev // CPU_CHUNK) * CPU_CHUNK
         return per_dev * n_dev, CPU_CHUNK
     return per_dev * n_dev, None

@@ -353,11 +353,8 @@ def region_map(
     if td > 0:
         # Channels with equal gains and Ta have equal spectra: solve each distinct one once.
         key = np.concatenate([np.stack(g, -1), np.broadcast_to(Ta, (n * n, 3))[..., None]], -1).reshape(-1, 9)
-        uniq, inv = np.unique(key, axis=0, return_inverse=True)
-        A0u, A1u = (
-            A0.reshape(-1, N_STATE, N_STATE)[_first_index(inv)],
-            A1.reshape(-1, N_STATE, N_STATE)[_first_index(inv)],
-        )
+        _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+        A0u, A1u = A0.reshape(-1, N_STATE, N_STATE)[first], A1.reshape(-1, N_STATE, N_STATE)[first]
         a_u = np.linalg.eigvals(delay_generator(A0u, A1u, td, M)).real.max(axis=-1)
         alpha_td = a_u[inv.reshape(-1)].reshape(n * n, 3)
     else:
@@ -395,10 +392,3 @@ def region_map(
         td=td,
         seconds=secs,
     )
-
-
-def _first_index(inv):
-    inv = inv.reshape(-1)
-    first = np.full(inv.max() + 1, -1)
-    first[inv[::-1]] = np.arange(inv.size)[::-1]
-    return first

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -42,8 +43,6 @@ def channels(value, name: str = "value"):
         raise DSUDEInputError(
             f"{name}: expected shape (), (3,) [per channel], (B, 3) or (B, 1) [batch of B], got {tuple(shape)}"
         )
-    import jax.numpy as jnp
-
     return (jnp if is_tracer(value) else np).broadcast_to(value, target)
 
 
