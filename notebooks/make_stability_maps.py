@@ -23,6 +23,7 @@ for how each is computed.""",
     (
         "code",
         """import numpy as np
+
 import dsude_jax as dj
 from dsude_jax import stability as st
 
@@ -42,11 +43,15 @@ for name, g in (("Table 1", g1), ("Table 3", g3)):
     (
         "code",
         """import matplotlib.pyplot as plt
+
 tds = np.linspace(0.0, 0.2, 41)
 alpha = [st.spectral_abscissa(g1, 0.05, td)[0] for td in tds]
 fig, ax = plt.subplots(figsize=(6, 3))
-ax.plot(tds, alpha); ax.axhline(0, color="k", lw=0.8)
-ax.set_xlabel("td [s]"); ax.set_ylabel("rightmost root [1/s]"); ax.grid(alpha=0.3)
+ax.plot(tds, alpha)
+ax.axhline(0, color="k", lw=0.8)
+ax.set_xlabel("td [s]")
+ax.set_ylabel("rightmost root [1/s]")
+ax.grid(alpha=0.3)
 i = int(np.argmax(np.array(alpha) > 0))
 print("critical td between", tds[i - 1], "and", tds[i], "s")""",
     ),

@@ -48,3 +48,12 @@ def test_table3_lower_steady_state_rms_than_table1():
     m3 = dj.evaluate(sc.replace(dt=dj.recommended_dt(sc, g3)), g3)
     assert int(m3.status) == dj.OK
     assert np.all(np.asarray(m3.rms) < np.asarray(m1.rms))
+
+
+def test_paper_command_writes_every_figure(tmp_path):
+    """Smoke test of `python -m dsude_jax.paper`: it runs and writes each figure."""
+    from dsude_jax import paper
+
+    assert paper.main(["--out", str(tmp_path)]) == 0
+    for name in ("ts_sweep", "fig3_references", "fig4_ta_sweep", "fig6_tables", "fig7_ude_errors"):
+        assert (tmp_path / f"{name}.png").stat().st_size > 10_000, name
