@@ -373,6 +373,9 @@ def run_tuning(cfg: dict, out: str, gains_file: str | None = None, resume: bool 
     """The tune.py job: returns the exit code (0 done, 130 interrupted)."""
     import csv
     import os
+    import signal
+    import sys
+    import threading
 
     from tqdm import tqdm
 
@@ -416,10 +419,24 @@ def run_tuning(cfg: dict, out: str, gains_file: str | None = None, resume: bool 
         with open(hist_path) as f:
             history = [dict(r) for r in csv.DictReader(f)][: state.step]
     t_start = time.perf_counter() - (float(history[-1]["time_s"]) if history else 0.0)
-    interrupted = False
     bar = tqdm(total=t["steps"], initial=state.step, disable=not progress, desc="tuning", unit="step")
+    # The first Ctrl-C only asks the loop to stop after the step in progress, so the
+    # checkpoint and history always describe the same step; a second one aborts.
+    stop = []
+
+    def on_sigint(signum, frame):
+        print(
+            "tune.py: interrupted; finishing this step, then writing the best gains so far "
+            "(resume with --resume; Ctrl-C again to abort)",
+            file=sys.stderr,
+        )
+        stop.append(True)
+        signal.signal(signal.SIGINT, previous)
+
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, on_sigint) if main_thread else None
     try:
-        while state.step < t["steps"]:
+        while state.step < t["steps"] and not stop:
             state, info = tuner.step(state)
             g_best, loss_best = tuner.best(state)
             i = int(np.argmin(state.best_loss))
@@ -437,13 +454,11 @@ def run_tuning(cfg: dict, out: str, gains_file: str | None = None, resume: bool 
             if state.step % 10 == 0 or state.step == t["steps"]:
                 save_state(ckpt, state)
                 _write_history(hist_path, history)
-    except KeyboardInterrupt:
-        interrupted = True
-        import sys
-
-        print("tune.py: interrupted; writing the best gains so far (resume with --resume)", file=sys.stderr)
     finally:
         bar.close()
+        if main_thread:
+            signal.signal(signal.SIGINT, previous)
+    interrupted = bool(stop)
     save_state(ckpt, state)
     _write_history(hist_path, history)
     wall = time.perf_counter() - t_start
