@@ -60,8 +60,8 @@ class DSUDEGains(NamedTuple):
         return cls(k1=1.0, Tf1=0.08, Ts2=0.001, k2=1.0, Tf2=0.1, Ts3=0.001, k3=1.0, Tfa=0.05)
 
     def per_channel(self) -> DSUDEGains:
-        """Every field as a float64 numpy array of shape (3,) or (B, 3)."""
-        return DSUDEGains(*(channels(v) for v in self))
+        """Every field as a float64 numpy array of shape (3,) or (B, 3); bad shapes name the field."""
+        return DSUDEGains(*(np.asarray(channels(v, f"gains.{n}"), np.float64) for n, v in zip(self._fields, self)))
 
     def save(self, path: str | os.PathLike) -> None:
         """Write ``{"k1": [roll, pitch, yaw], ...}``; unbatched gains only."""

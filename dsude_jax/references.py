@@ -44,6 +44,7 @@ def _static_dataclass(cls):
 
 
 def _static(default):
+    """A dataclass field that is pytree metadata (static under jit), not a leaf."""
     return dataclasses.field(default=default, metadata=dict(static=True))
 
 

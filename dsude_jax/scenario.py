@@ -28,7 +28,7 @@ from .controllers import CONTROLLERS, ControllerParams, DSUDEGains
 from .integrators import TABLEAUS
 from .linear import fastest_rate
 from .plant import Disturbance, PlantParams
-from .references import DEG, PaperReference
+from .references import DEG, PaperReference, _static
 from .validation import DSUDEInputError, channels, check_multiple, check_values, is_tracer
 
 # Largest dt * |fastest closed-loop mode| allowed per integrator. For RK4 the
@@ -44,10 +44,6 @@ DT_MAX = 1e-2
 
 class DtWarning(UserWarning):
     """dt is coarser than ``recommended_dt`` for the gains being run."""
-
-
-def _static(default):
-    return dataclasses.field(default=default, metadata=dict(static=True))
 
 
 @jax.tree_util.register_dataclass

@@ -53,7 +53,7 @@ class Conditions55(NamedTuple):
 
 def conditions_55(g: DSUDEGains) -> Conditions55:
     """The five inequalities of (55) with their margins, shapes (..., 3)."""
-    g = DSUDEGains(*(np.asarray(channels(v, f"gains.{n}"), np.float64) for n, v in zip(DSUDEGains._fields, g)))
+    g = DSUDEGains(*g).per_channel()
     return Conditions55(
         k1=g.k1,
         k2=g.k2,
@@ -89,7 +89,7 @@ def _channel_rhs(z, z_delayed, gains: DSUDEGains, Ta):
 
 def _scalar_gains(g: DSUDEGains, Ta):
     """(..., 3) gains and Ta -> flat batch of per-channel scalars, and the batch shape."""
-    g = DSUDEGains(*(np.asarray(channels(v, f"gains.{n}"), np.float64) for n, v in zip(DSUDEGains._fields, g)))
+    g = DSUDEGains(*g).per_channel()
     Ta = np.broadcast_to(np.asarray(channels(Ta, "Ta"), np.float64), g.k1.shape)
     shape = g.k1.shape
     return DSUDEGains(*(v.reshape(-1) for v in g)), Ta.reshape(-1), shape

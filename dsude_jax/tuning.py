@@ -54,7 +54,7 @@ class Constraint55:
 
     def params(self, g: DSUDEGains) -> DSUDEGains:
         """Inverse map; the gains must satisfy (55) with this margin."""
-        g = DSUDEGains(*(np.asarray(channels(v, f"gains.{n}"), np.float64) for n, v in zip(DSUDEGains._fields, g)))
+        g = DSUDEGains(*g).per_channel()
         f2 = g.Ts2 / ((1 - self.margin) * (g.Tf1 + 1 / g.k1))
         f3 = g.Ts3 * 2 * (1 / g.Tf2 + g.k2) / (1 - self.margin)
         for name, f in (("Ts2", f2), ("Ts3", f3)):

@@ -15,6 +15,7 @@ import pytest
 from reference_solver import Loop, paper_reference
 
 import dsude_jax as dj
+from dsude_jax.integrators import TABLEAUS
 
 T, SWITCH = 1.0, 0.5
 
@@ -59,6 +60,7 @@ def _final_state(integrator, dt):
     ],
 )
 def test_design_order(integrator, order, dts):
+    assert TABLEAUS[integrator].order == order  # the tableau's declared order is the one measured
     ref = _reference_state()
     scale = np.abs(ref) + 1e-3
     errs = [np.max(np.abs(_final_state(integrator, dt) - ref) / scale) for dt in dts]
