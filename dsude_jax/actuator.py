@@ -1,6 +1,10 @@
 """First-order-plus-dead-time actuator, eqs. (5)-(7), and the dead-time ring buffer.
 
-    Ta tau_dot(t) = -tau(t) + u_a(t - td) + d_a
+    Ta tau_dot(t) = -tau(t) + sat(u_a(t - td)) + d_a,   |tau_dot| <= rate_limit
+
+``sat`` clips the command to +-u_limit (the torque a motor set can deliver)
+and the output's slew rate is clipped to +-rate_limit; both default to inf,
+the paper's unlimited actuator, where the clips do nothing.
 
 The delay is exact, not a Pade approximation. With td an integer number N of
 steps, the delayed command over step n is the command over step n - N. The
@@ -29,11 +33,16 @@ class ActuatorParams(NamedTuple):
     Ta: jax.Array  # actuator time constant [s], (3,)
     td: jax.Array  # actuator dead time [s], (3,), an integer multiple of dt
     d_a: jax.Array  # actuator disturbance torque [N m], (3,)
+    u_limit: jax.Array  # command saturation |u_a| <= u_limit [N m], (3,); inf = none
+    rate_limit: jax.Array  # output slew limit |tau_dot| <= rate_limit [N m/s], (3,); inf = none
 
 
-def torque_rate(Ta: jax.Array, tau: jax.Array, u_delayed: jax.Array, d_a) -> jax.Array:
-    """Eq. (5): tau_dot of the first-order lag driven by the delayed command."""
-    return (-tau + u_delayed + d_a) / Ta
+def torque_rate(Ta: jax.Array, tau: jax.Array, u_delayed: jax.Array, d_a, u_limit=None, rate_limit=None) -> jax.Array:
+    """Eq. (5): tau_dot of the first-order lag driven by the delayed (saturated) command."""
+    if u_limit is not None:
+        u_delayed = jnp.clip(u_delayed, -u_limit, u_limit)
+    rate = (-tau + u_delayed + d_a) / Ta
+    return rate if rate_limit is None else jnp.clip(rate, -rate_limit, rate_limit)
 
 
 def delay_steps(td: jax.Array, dt: float) -> jax.Array:

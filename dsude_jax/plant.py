@@ -54,9 +54,13 @@ def euler_rates(Theta: jax.Array, omega: jax.Array, theta_limit: float) -> jax.A
     return jnp.stack([p + a * jnp.tan(theta), q * cphi - r * sphi, a / jnp.cos(theta)])
 
 
-def body_rates_dot(params: PlantParams, omega: jax.Array, tau: jax.Array, t) -> jax.Array:
-    """Eq. (2): rigid-body rotational dynamics with gyroscopic coupling."""
+def body_rates_dot(params: PlantParams, omega: jax.Array, tau: jax.Array, t, tau_ext=0.0) -> jax.Array:
+    """Eq. (2): rigid-body rotational dynamics with gyroscopic coupling.
+
+    ``tau_ext`` is an extra disturbance torque that is not a function of t
+    alone (the random band-limited torque of ``noise``) [N m].
+    """
     J = params.J
     p, q, r = omega[0], omega[1], omega[2]
     coupling = jnp.stack([(J[1] - J[2]) * q * r, (J[2] - J[0]) * p * r, (J[0] - J[1]) * p * q])
-    return (tau + coupling + params.tau_d(t)) / J
+    return (tau + coupling + params.tau_d(t) + tau_ext) / J

@@ -28,6 +28,7 @@ from .actuator import delay_init, delay_read, delay_steps, delay_write, torque_r
 from .controllers import CONTROLLERS, DSUDEGains, DSUDEState, Measurement
 from .integrators import TABLEAUS
 from .metrics import DIVERGED, LEFT_DOMAIN, OK, Metrics, acc_command, acc_error, acc_init, finalize
+from .noise import draw, eta_init
 from .plant import PlantState, body_rates_dot, euler_rates
 from .scenario import Scenario, SimParams, Static, prepare
 
@@ -45,12 +46,15 @@ class SimState(NamedTuple):
     hist: jax.Array  # (slots, stages, 3) past stage commands [N m]
     status: jax.Array  # () int32, see metrics
     t_fail: jax.Array  # () [s]
+    eta: jax.Array  # (3,) band-limited disturbance torque over the coming step [N m] (see noise)
 
 
 class Trajectory(NamedTuple):
     """Full trajectory on the saved grid, shapes (..., n_saved) and (..., n_saved, 3).
 
     Values at each saved time are right limits (what the next step starts from).
+    Theta_meas is what the controller measured (Theta plus sensor noise);
+    tau_noise the band-limited disturbance torque (both see ``noise``).
     f1, f2, fa are the true lumped disturbances in controller coordinates,
     f1 = Theta_dot - omega, f2 = omega_dot - xi, fa = Ta_nom xi_dot + xi - u_a / J_nom,
     next to the UDE estimates f1_hat, f2_hat, fa_hat (Fig. 7).
@@ -58,6 +62,7 @@ class Trajectory(NamedTuple):
 
     t: jax.Array
     Theta: jax.Array
+    Theta_meas: jax.Array
     Theta_d: jax.Array
     omega: jax.Array
     tau: jax.Array
@@ -68,6 +73,7 @@ class Trajectory(NamedTuple):
     f1_hat: jax.Array
     f2_hat: jax.Array
     fa_hat: jax.Array
+    tau_noise: jax.Array
     metrics: Metrics
 
     @property
@@ -100,29 +106,32 @@ def _build(static: Static):
     def unpack(a: jax.Array) -> Y:
         return jax.tree_util.tree_unflatten(y_def, list(a))
 
-    def deriv(p: SimParams, y: Y, t, seg, u_del, u_del_nom, N, N_nom):
+    def deriv(p: SimParams, y: Y, t, seg, u_del, u_del_nom, N, N_nom, nz):
+        n_Theta, n_omega, eta = nz
         ref = p.reference(t, seg)
         tau_seen = y.tau_hat if model_xi else y.plant.tau
-        meas = Measurement(y.plant.Theta, y.plant.omega, tau_seen / p.ctrl.J)
+        meas = Measurement(y.plant.Theta + n_Theta, y.plant.omega + n_omega, tau_seen / p.ctrl.J)
         u_a, dctrl, info = ctrl.update(p.ctrl, y.ctrl, meas, ref)
         # td = 0 has no past to read: the actuator sees this stage's own command.
         u_in = jnp.where(N == 0, u_a, u_del)
         dplant = PlantState(
             Theta=euler_rates(y.plant.Theta, y.plant.omega, static.theta_limit),
-            omega=body_rates_dot(p.plant, y.plant.omega, y.plant.tau, t),
-            tau=torque_rate(p.act.Ta, y.plant.tau, u_in, p.act.d_a),
+            omega=body_rates_dot(p.plant, y.plant.omega, y.plant.tau, t, eta),
+            tau=torque_rate(p.act.Ta, y.plant.tau, u_in, p.act.d_a, p.act.u_limit, p.act.rate_limit),
         )
         dtau_hat = None
         if model_xi:
+            # The nominal model of Remark 2 knows neither the saturation nor the slew limit.
             dtau_hat = torque_rate(p.ctrl.Ta, y.tau_hat, jnp.where(N_nom == 0, u_a, u_del_nom), 0.0)
         return Y(dplant, dctrl, dtau_hat), u_a, (ref, meas, info)
 
-    def observe(p: SimParams, t, y: Y, dy: Y, u_a, aux):
+    def observe(p: SimParams, t, y: Y, dy: Y, u_a, aux, eta):
         ref, meas, info = aux
         xi_dot = (dy.tau_hat if model_xi else dy.plant.tau) / p.ctrl.J
         return dict(
             t=t,
             Theta=y.plant.Theta,
+            Theta_meas=meas.Theta,
             Theta_d=ref.x1d,
             omega=y.plant.omega,
             tau=y.plant.tau,
@@ -133,26 +142,31 @@ def _build(static: Static):
             f1_hat=info.f1_hat,
             f2_hat=info.f2_hat,
             fa_hat=info.fa_hat,
+            tau_noise=eta,
         )
 
     def stage0(p, st: SimState, n, N, N_nom):
         t = n * jnp.asarray(h, p.Theta0.dtype)
         u_del = delay_read(st.hist, n, N)
         u_nom = delay_read(st.hist, n, N_nom) if model_xi else None
-        return t, u_del, u_nom
+        if static.noise:
+            n_Theta, n_omega, eta_next = draw(p.noise, p.key, n, st.eta, h)
+        else:
+            n_Theta = n_omega = eta_next = jnp.zeros_like(st.eta)
+        return t, u_del, u_nom, (n_Theta, n_omega, st.eta), eta_next
 
     def step(p: SimParams, N, N_nom, carry, n):
         st, acc = carry
-        t, u_del, u_nom = stage0(p, st, n, N, N_nom)
+        t, u_del, u_nom, nz, eta_next = stage0(p, st, n, N, N_nom)
         seg = t + 0.5 * h
         ks, us = [], []
         for i in range(tab.stages):
             yi = _axpy(st.y, [(h * a, k) for a, k in zip(tab.a[i], ks)])
             k, u, aux = deriv(
-                p, unpack(yi), t + tab.c[i] * h, seg, u_del[i], None if u_nom is None else u_nom[i], N, N_nom
+                p, unpack(yi), t + tab.c[i] * h, seg, u_del[i], None if u_nom is None else u_nom[i], N, N_nom, nz
             )
             if i == 0:
-                log = observe(p, t, unpack(st.y), k, u, aux)
+                log = observe(p, t, unpack(st.y), k, u, aux, nz[2])
             ks.append(pack(k))
             us.append(u)
         y_new = _axpy(st.y, [(h * b, k) for b, k in zip(tab.b, ks)])
@@ -174,7 +188,7 @@ def _build(static: Static):
         ref_next = p.reference(t_next, t_next + 0.5 * h)
         acc = acc_command(acc, us[0], live_before, h)
         acc = acc_error(acc, unpack(y_new).plant.Theta - ref_next.x1d, n + 1, live, static)
-        return (SimState(y_new, hist, status, t_fail), acc), log
+        return (SimState(y_new, hist, status, t_fail, eta_next), acc), log
 
     def init(p: SimParams):
         dtype = p.Theta0.dtype
@@ -182,18 +196,23 @@ def _build(static: Static):
         ref0 = p.reference(jnp.zeros((), dtype), jnp.asarray(0.5 * h, dtype))
         ctrl0 = ctrl.init(p.ctrl, Measurement(p.Theta0, p.omega0, z), ref0)
         y0 = Y(PlantState(p.Theta0, p.omega0, z), ctrl0, z if model_xi else None)
+        eta0 = eta_init(p.noise, p.key) if static.noise else z
         st = SimState(
-            pack(y0), delay_init(static.slots, tab.stages, dtype), jnp.array(OK, jnp.int32), jnp.array(jnp.inf, dtype)
+            pack(y0),
+            delay_init(static.slots, tab.stages, dtype),
+            jnp.array(OK, jnp.int32),
+            jnp.array(jnp.inf, dtype),
+            eta0,
         )
         acc = acc_error(acc_init(z), p.Theta0 - ref0.x1d, 0, True, static)
         return st, acc
 
     def final_log(p: SimParams, st: SimState, N, N_nom):
         n = jnp.array(static.n_steps, jnp.int32)
-        t, u_del, u_nom = stage0(p, st, n, N, N_nom)
+        t, u_del, u_nom, nz, _ = stage0(p, st, n, N, N_nom)
         y = unpack(st.y)
-        k, u, aux = deriv(p, y, t, t + 0.5 * h, u_del[0], None if u_nom is None else u_nom[0], N, N_nom)
-        return observe(p, t, y, k, u, aux)
+        k, u, aux = deriv(p, y, t, t + 0.5 * h, u_del[0], None if u_nom is None else u_nom[0], N, N_nom, nz)
+        return observe(p, t, y, k, u, aux, nz[2])
 
     return init, step, final_log, unpack
 

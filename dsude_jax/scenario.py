@@ -27,6 +27,7 @@ from .actuator import ActuatorParams
 from .controllers import CONTROLLERS, ControllerParams, DSUDEGains
 from .integrators import TABLEAUS
 from .linear import fastest_rate
+from .noise import NoiseParams, seed_key
 from .plant import Disturbance, PlantParams
 from .references import DEG, PaperReference, _static
 from .validation import DSUDEInputError, channels, check_multiple, check_values, is_tracer
@@ -54,7 +55,14 @@ class Scenario:
     Plant and actuator (the truth):
       J: inertia (Jx, Jy, Jz) [kg m^2]; Ta: actuator time constant [s];
       td: actuator dead time [s], a multiple of dt; d_a: actuator disturbance
-      [N m]; tau_d: external disturbance torque (constant + sinusoid) [N m].
+      [N m]; tau_d: external disturbance torque (constant + sinusoid) [N m];
+      u_limit: actuator command saturation [N m]; rate_limit: actuator output
+      slew limit [N m/s] (both inf = unlimited, as in the paper).
+    Random inputs (see ``noise``; all zero = a deterministic run, the paper's):
+      Theta_noise [rad], omega_noise [rad/s]: measurement noise std per step;
+      tau_noise: band-limited (Ornstein-Uhlenbeck) disturbance torque, stationary
+      std [N m], with correlation time tau_noise_tc [s]; noise_seed: an integer
+      (or (B,) integers, or raw (2,) / (B, 2) uint32 key data) for the draws.
     Controller's nominal model (None = same as the plant):
       J_nom [kg m^2], Ta_nom [s], td_nom [s] (the last only for xi_source="model").
     Initial state: Theta0 [rad], omega0 [rad/s]; torques start at zero.
@@ -76,6 +84,13 @@ class Scenario:
     td: Any = 0.04
     d_a: Any = 0.0
     tau_d: Any = Disturbance(const=(0.05, 0.02, 0.01), amp=0.0, freq=0.0, phase=0.0)
+    u_limit: Any = math.inf
+    rate_limit: Any = math.inf
+    Theta_noise: Any = 0.0
+    omega_noise: Any = 0.0
+    tau_noise: Any = 0.0
+    tau_noise_tc: Any = 0.1
+    noise_seed: Any = 0
     J_nom: Any = None
     Ta_nom: Any = None
     td_nom: Any = None
@@ -133,6 +148,8 @@ class SimParams(NamedTuple):
     Theta0: jax.Array
     omega0: jax.Array
     reference: Any
+    noise: NoiseParams
+    key: jax.Array  # raw PRNG key data, (2,) or (B, 2) uint32, for the noise
 
 
 class Static(NamedTuple):
@@ -150,6 +167,7 @@ class Static(NamedTuple):
     theta_limit: float
     state_bound: float
     save_every: int
+    noise: bool  # any random input present (else the noise draws are left out of the step)
 
 
 class Prepared(NamedTuple):
@@ -222,12 +240,14 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
     tau_d = sc.tau_d if isinstance(sc.tau_d, Disturbance) else Disturbance(sc.tau_d, 0.0, 0.0, 0.0)
     raw = SimParams(
         plant=PlantParams(J=sc.J, tau_d=tau_d),
-        act=ActuatorParams(Ta=sc.Ta, td=sc.td, d_a=sc.d_a),
+        act=ActuatorParams(Ta=sc.Ta, td=sc.td, d_a=sc.d_a, u_limit=sc.u_limit, rate_limit=sc.rate_limit),
         ctrl=ControllerParams(gains=gains, J=nom(sc.J_nom, sc.J), Ta=nom(sc.Ta_nom, sc.Ta)),
         td_nom=nom(sc.td_nom, sc.td),
         Theta0=sc.Theta0,
         omega0=sc.omega0,
         reference=sc.reference,
+        noise=NoiseParams(Theta=sc.Theta_noise, omega=sc.omega_noise, tau=sc.tau_noise, tau_tc=sc.tau_noise_tc),
+        key=None,
     )
     # Plain tuples/lists of numbers are values, not pytree nodes (NamedTuples are nodes).
     raw = jax.tree_util.tree_map(
@@ -241,6 +261,12 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
         ".act.Ta": "Scenario.Ta",
         ".act.td": "Scenario.td",
         ".act.d_a": "Scenario.d_a",
+        ".act.u_limit": "Scenario.u_limit",
+        ".act.rate_limit": "Scenario.rate_limit",
+        ".noise.Theta": "Scenario.Theta_noise",
+        ".noise.omega": "Scenario.omega_noise",
+        ".noise.tau": "Scenario.tau_noise",
+        ".noise.tau_tc": "Scenario.tau_noise_tc",
         ".ctrl.J": "Scenario.J_nom",
         ".ctrl.Ta": "Scenario.Ta_nom",
         ".td_nom": "Scenario.td_nom",
@@ -275,6 +301,7 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
         leaves.append(leaf)
 
     params = jax.tree_util.tree_unflatten(treedef, leaves)
+    key, batch = _key(sc.noise_seed, batch, batch_from)
     slots = _slots(sc, params)
     for t_b in sc.reference.breakpoints():
         if 0.0 < t_b < T and abs(t_b / dt - round(t_b / dt)) > 1e-6 * max(1.0, t_b / dt):
@@ -288,7 +315,9 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
         _check_dt(sc, params, controller)
 
     dtype = jnp.dtype(sc.dtype)
-    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)
+    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)._replace(key=key)
+    noisy = [params.noise.Theta, params.noise.omega, params.noise.tau]
+    noise = any(is_tracer(x) or bool(np.any(np.asarray(x) != 0)) for x in noisy)
     batched = tuple(x.ndim == 2 for x in jax.tree_util.tree_leaves(params))
     static = Static(
         controller=controller,
@@ -303,14 +332,53 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
         theta_limit=float(sc.theta_limit),
         state_bound=float(sc.state_bound),
         save_every=int(sc.save_every),
+        noise=noise,
     )
     return Prepared(static, params, batched, batch)
 
 
+def _key(seed, batch: int | None, batch_from: str | None):
+    """Scenario.noise_seed as raw key data, (2,) or (B, 2) uint32."""
+    name = "Scenario.noise_seed"
+    if not is_tracer(seed):
+        a = np.asarray(seed)
+        if a.dtype == np.uint32 and a.ndim in (1, 2) and a.shape[-1] == 2:
+            key = jnp.asarray(a)
+        elif a.ndim in (0, 1) and (np.issubdtype(a.dtype, np.integer) or a.dtype == bool):
+            if np.any(a < 0) or np.any(a >= 2**32):
+                raise DSUDEInputError(f"{name}: integer seeds must lie in [0, 2**32), got {a.min()}..{a.max()}")
+            key = seed_key(a.astype(np.uint32))
+        else:
+            raise DSUDEInputError(
+                f"{name}: expected an integer, (B,) integers or uint32 key data (2,) / (B, 2), "
+                f"got dtype {a.dtype} shape {a.shape}"
+            )
+    else:
+        key = seed if seed.dtype == jnp.uint32 and seed.shape[-1:] == (2,) else seed_key(seed)
+    if key.ndim == 2:
+        if batch is not None and key.shape[0] != batch:
+            raise DSUDEInputError(
+                f"{name}: batch size {key.shape[0]} differs from {batch_from}'s {batch}; "
+                "all batched fields must share the leading axis"
+            )
+        batch = key.shape[0]
+    return key, batch
+
+
 def _check_leaf(name: str, leaf, sc: Scenario) -> None:
     field = name.split(".")[-1] if name.startswith("gains.") else name
-    if name.startswith("gains.") or field in ("Scenario.J", "Scenario.J_nom", "Scenario.Ta", "Scenario.Ta_nom"):
+    if name.startswith("gains.") or field in (
+        "Scenario.J",
+        "Scenario.J_nom",
+        "Scenario.Ta",
+        "Scenario.Ta_nom",
+        "Scenario.tau_noise_tc",
+    ):
         check_values(name, leaf, 0.0, False)
+    elif field in ("Scenario.u_limit", "Scenario.rate_limit"):
+        check_values(name, leaf, 0.0, False, allow_inf=True)
+    elif field in ("Scenario.Theta_noise", "Scenario.omega_noise", "Scenario.tau_noise"):
+        check_values(name, leaf, 0.0, True)
     elif field in ("Scenario.td", "Scenario.td_nom"):
         check_values(name, leaf, 0.0, True, sc.T)
         check_multiple(name, leaf, sc.dt)

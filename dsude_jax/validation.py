@@ -46,13 +46,17 @@ def channels(value, name: str = "value"):
     return (jnp if is_tracer(value) else np).broadcast_to(value, target)
 
 
-def check_values(name: str, value, low: float, low_inclusive: bool, high: float = math.inf, what: str = ""):
-    """Finite and within (low, high] / [low, high]; skipped for traced values."""
+def check_values(
+    name: str, value, low: float, low_inclusive: bool, high: float = math.inf, what: str = "", allow_inf: bool = False
+):
+    """Finite (or +inf where allowed) and within (low, high] / [low, high]; skipped for traced values."""
     if is_tracer(value):
         return
     a = np.asarray(value, dtype=np.float64)
-    if not np.all(np.isfinite(a)):
-        raise DSUDEInputError(f"{name}: must be finite, got {_show(a[~np.isfinite(a)])}")
+    bad = np.isnan(a) | (a == -np.inf) if allow_inf else ~np.isfinite(a)
+    if np.any(bad):
+        must = "must not be NaN or -inf" if allow_inf else "must be finite"
+        raise DSUDEInputError(f"{name}: {must}, got {_show(a[bad])}")
     bad = (a < low) if low_inclusive else (a <= low)
     bad |= a > high
     if np.any(bad):

@@ -50,6 +50,8 @@ class Loop:
         Ta_nom=None,
         reference=paper_reference,
         breakpoints=(8.0,),
+        u_limit=math.inf,
+        rate_limit=math.inf,
     ):
         self.g = {k: np.broadcast_to(np.asarray(v, float), (3,)) for k, v in gains.items()}
         self.J = np.asarray(J, float)
@@ -62,6 +64,7 @@ class Loop:
         self.model_xi = xi_source == "model"
         self.reference = reference
         self.breakpoints = tuple(breakpoints)
+        self.u_limit, self.rate_limit = u_limit, rate_limit
 
     def _xi(self, y):
         return (y[24:27] if self.model_xi else y[6:9]) / self.J_nom
@@ -105,7 +108,7 @@ class Loop:
         domega = (
             tau + np.array([(J[1] - J[2]) * q * r, (J[2] - J[0]) * p * r, (J[0] - J[1]) * p * q]) + self.tau_d
         ) / J
-        dtau = (-tau + ud) / self.Ta
+        dtau = np.clip((-tau + np.clip(ud, -self.u_limit, self.u_limit)) / self.Ta, -self.rate_limit, self.rate_limit)
         dtau_hat = (-y[24:27] + ud) / self.Ta_nom if self.model_xi else np.zeros(3)
         return np.concatenate([dTheta, domega, dtau, dI1, dx2d, dI2, dxid, dI3, dtau_hat])
 
