@@ -4,20 +4,24 @@ Both are generated on the step grid from a per-sample ``jax.random`` key, so a
 run is a deterministic function of its key (same key, same noise, whatever the
 batch, chunk or device it runs in) and stays differentiable in everything else.
 
+Everything is redrawn once per noise period P (``Scenario.noise_period``, a
+multiple of dt; default dt) and held in between: the sensor's sample rate, not
+the integrator's step, sets the realization, so one seed gives the same noise
+at any dt. Draws change only on the step grid, so all Runge-Kutta stages of a
+step see the same values and the integrator keeps its order between them.
+
 - Sensor noise: the controller measures ``Theta + n_Theta`` and ``omega + n_omega``,
-  each a fresh N(0, sigma^2) draw per step held over the step (a sensor sampled
-  at 1/dt with zero-order hold, so all Runge-Kutta stages of a step see the
-  same sample and the integrator keeps its order between samples). sigma is the
-  standard deviation per sample; its spectral density therefore scales with dt.
+  each a fresh N(0, sigma^2) draw per period (zero-order hold). sigma is the
+  standard deviation per sample.
 - Disturbance torque: an Ornstein-Uhlenbeck process eta with stationary
   standard deviation ``sigma_tau`` and correlation time ``tc``,
   d eta = -eta / tc dt + sigma_tau sqrt(2 / tc) dW, advanced by its exact
-  discretization eta_{n+1} = a eta_n + sigma_tau sqrt(1 - a^2) z, a = exp(-dt / tc),
-  held over each step; eta_0 is drawn from the stationary law. Its spectrum is
+  discretization eta_{m+1} = a eta_m + sigma_tau sqrt(1 - a^2) z, a = exp(-P / tc),
+  held over each period; eta_0 is drawn from the stationary law. Its spectrum is
   flat below 1 / (2 pi tc) Hz and falls off as 1/f^2 above.
 
-Stream layout: ``fold_in(key, 0)`` gives eta_0; ``fold_in(key, n + 1)`` gives
-step n's (3, 3) standard normals: rows n_Theta, n_omega, z.
+Stream layout: ``fold_in(key, 0)`` gives eta_0; ``fold_in(key, m + 1)`` gives
+period m's (3, 3) standard normals: rows n_Theta, n_omega, z.
 """
 
 from __future__ import annotations
@@ -45,11 +49,16 @@ def eta_init(p: NoiseParams, key_data: jax.Array) -> jax.Array:
     return p.tau * z
 
 
-def draw(p: NoiseParams, key_data: jax.Array, n, eta: jax.Array, dt: float):
-    """Step n's sensor noise (n_Theta, n_omega) and eta_{n+1}."""
-    z = jax.random.normal(jax.random.fold_in(_key(key_data), n + 1), (3, 3), p.tau.dtype)
-    a = jnp.exp(-dt / p.tau_tc)
-    eta_next = a * eta + p.tau * jnp.sqrt(1.0 - a * a) * z[2]
+def draw(p: NoiseParams, key_data: jax.Array, n, eta: jax.Array, dt: float, every: int):
+    """Sensor noise (n_Theta, n_omega) over step n, and eta after step n.
+
+    Step n lies in period m = n // every; eta advances after a period's last step.
+    """
+    m = n // every
+    z = jax.random.normal(jax.random.fold_in(_key(key_data), m + 1), (3, 3), p.tau.dtype)
+    a = jnp.exp(-(every * dt) / p.tau_tc)
+    advanced = a * eta + p.tau * jnp.sqrt(1.0 - a * a) * z[2]
+    eta_next = advanced if every == 1 else jnp.where((n + 1) % every == 0, advanced, eta)
     return p.Theta * z[0], p.omega * z[1], eta_next
 
 

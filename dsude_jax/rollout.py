@@ -150,7 +150,7 @@ def _build(static: Static):
         u_del = delay_read(st.hist, n, N)
         u_nom = delay_read(st.hist, n, N_nom) if model_xi else None
         if static.noise:
-            n_Theta, n_omega, eta_next = draw(p.noise, p.key, n, st.eta, h)
+            n_Theta, n_omega, eta_next = draw(p.noise, p.key, n, st.eta, h, static.noise_every)
         else:
             n_Theta = n_omega = eta_next = jnp.zeros_like(st.eta)
         return t, u_del, u_nom, (n_Theta, n_omega, st.eta), eta_next

@@ -76,7 +76,10 @@ class Scenario:
     which it has diverged; max_delay_steps: ring-buffer length (None = from the
     batch's largest td, rounded up to a power of two so nearby td values share
     one compile); save_every: trajectory decimation; dt_check: "warn", "raise"
-    or "off" when dt is coarser than ``recommended_dt``.
+    or "off" when dt is coarser than ``recommended_dt``; noise_period: the
+    random inputs are redrawn every noise_period [s] (a multiple of dt; None =
+    every step), so with a fixed period the same seed gives the same noise
+    realization at any dt (the sensor rate, not the integrator, sets it).
     """
 
     J: Any = (0.1025, 0.0859, 0.115)
@@ -110,6 +113,7 @@ class Scenario:
     max_delay_steps: Any = _static(None)
     save_every: int = _static(1)
     dt_check: str = _static("warn")
+    noise_period: Any = _static(None)
 
     def __post_init__(self):
         # Config files and JSON give lists; static fields must be hashable.
@@ -167,6 +171,7 @@ class Static(NamedTuple):
     theta_limit: float
     state_bound: float
     save_every: int
+    noise_every: int  # random inputs are redrawn every noise_every steps and held in between
     noise: bool  # any random input present (else the noise draws are left out of the step)
 
 
@@ -213,6 +218,11 @@ def _check_static(sc: Scenario, controller: str) -> None:
         raise DSUDEInputError(f"Scenario.rms_window: need (t0, t1) with 0 <= t0 < t1 <= T = {sc.T:g}, got {w!r}")
     if not isinstance(sc.save_every, int) or sc.save_every < 1:
         raise DSUDEInputError(f"Scenario.save_every: must be an integer >= 1, got {sc.save_every!r}")
+    if sc.noise_period is not None:
+        p = sc.noise_period
+        if not isinstance(p, (int, float)) or not math.isfinite(p) or p < sc.dt * (1 - 1e-9):
+            raise DSUDEInputError(f"Scenario.noise_period: allowed None or [dt = {sc.dt:g}, inf) s, got {p!r}")
+        _steps("Scenario.noise_period", float(p), sc.dt)
     if sc.dtype == "float64" and not jax.config.jax_enable_x64:
         raise DSUDEInputError(
             "Scenario.dtype: 'float64' needs jax_enable_x64; call jax.config.update('jax_enable_x64', True) first"
@@ -332,6 +342,7 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
         theta_limit=float(sc.theta_limit),
         state_bound=float(sc.state_bound),
         save_every=int(sc.save_every),
+        noise_every=1 if sc.noise_period is None else _steps("Scenario.noise_period", float(sc.noise_period), dt),
         noise=noise,
     )
     return Prepared(static, params, batched, batch)

@@ -73,3 +73,16 @@ def test_noise_degrades_tracking_and_zero_noise_is_the_paper_run():
     noisy = dj.evaluate(dj.paper_scenario(noise_seed=np.arange(8), **NOISY), G)
     assert np.all(noisy.ok)
     assert np.all(np.mean(np.asarray(noisy.rms), axis=0) > np.asarray(clean.rms))
+
+
+def test_noise_period_makes_the_realization_independent_of_dt():
+    """With noise_period fixed, dt = 5 ms and dt = 1 ms see the same draws at the same times."""
+    kw = dict(NOISY, T=2.0, rms_window=(1.0, 2.0), peak_after=1.0, noise_period=5e-3, noise_seed=11)
+    coarse = dj.simulate(dj.paper_scenario(dt=5e-3, **kw), G)
+    fine = dj.simulate(dj.paper_scenario(dt=1e-3, **kw), G)
+    np.testing.assert_allclose(fine.tau_noise[::5], coarse.tau_noise, rtol=1e-6)
+    n_fine = np.asarray(fine.Theta_meas - fine.Theta)[::5]
+    np.testing.assert_allclose(n_fine[:-1], np.asarray(coarse.Theta_meas - coarse.Theta)[:-1], atol=1e-6)
+    # Held over the period: the four fine steps inside one period carry the same draw.
+    eta = np.asarray(fine.tau_noise)[:-1].reshape(-1, 5, 3)
+    assert np.all(eta == eta[:, :1])

@@ -1,0 +1,469 @@
+"""Monte Carlo robustness runs: many sampled airframes, one or several controllers, statistics.
+
+``run`` draws N airframes from a ``uncertainty.Population`` and evaluates every
+controller configuration (gains + controller kind) on the same samples, in
+chunks of fixed size that are sharded over all devices (``rollout.evaluate``).
+Each finished chunk is written to ``out/chunks/`` at once (atomically), so an
+interrupted run loses at most the chunk in progress and ``resume=True``
+continues where it stopped. Sample i depends only on (seed, i): chunk size and
+device count do not change any result.
+
+``summarize`` turns the per-run metrics into the statistics a reviewer asks for:
+mean, std and quantiles over the runs that stayed bounded, the failure rate with
+a Wilson 95% interval, the worst cases with the parameters that caused them, and
+the failure rate (and median RMS) binned along every sampled parameter.
+
+Several hosts: start one process per host under ``jax.distributed`` with the
+same arguments; every process draws the same chunk (cheap), ``evaluate`` shards
+it over the global device mesh, results are gathered to every process and only
+process 0 writes files.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import numpy as np
+
+from .controllers import DSUDEGains
+from .metrics import DIVERGED, LEFT_DOMAIN, OK, STATUS_NAMES
+from .rollout import evaluate
+from .scenario import _NICE, Scenario, recommended_dt
+from .uncertainty import Population, apply, sample_batch
+from .validation import DSUDEInputError
+
+METRIC_FIELDS = ("rms", "peak", "iae", "effort", "u_max")
+CHANNELS = ("roll", "pitch", "yaw")
+
+
+class Config(NamedTuple):
+    """One controller to assess: its name in the outputs, gains, kind, and the dt it runs at."""
+
+    name: str
+    gains: DSUDEGains
+    controller: str = "dsude"
+    dt: float | None = None  # None: the scenario's dt, or finer if recommended_dt asks for it
+
+
+def resolve_dt(sc: Scenario, cfg: Config, pop: Population) -> float:
+    """The dt a configuration runs at: as given, else the scenario's unless its gains need finer.
+
+    Every sampled dead time must lie on the grid, so the choice is refused (with
+    the sampler named) when the population's td grid is not a multiple of it.
+    """
+    steps = [(type(c).__name__, c.step) for c in pop.components if getattr(c, "step", None) is not None]
+    if sc.noise_period is not None:
+        steps.append(("noise_period", float(sc.noise_period)))
+    on_grid = lambda dt: all(abs(st / dt - round(st / dt)) <= 1e-6 for _, st in steps)  # noqa: E731
+    if cfg.dt is not None:
+        dt = float(cfg.dt)
+    else:
+        rec = recommended_dt(sc.replace(dt_check="off"), cfg.gains, cfg.controller)
+        dt = min(float(sc.dt), rec)
+        # The largest "nice" dt at or below that which also puts every sampled td on the grid.
+        dt = next((d for d in [dt] + [d for d in _NICE if d < dt] if on_grid(d)), dt)
+    for sampler, step in steps:
+        if not on_grid(dt):
+            raise DSUDEInputError(
+                f"{'Scenario' if sampler == 'noise_period' else 'population.' + sampler}."
+                f"{'noise_period' if sampler == 'noise_period' else 'step'} = {step:g} s must be a multiple of "
+                f"config {cfg.name!r}'s dt = {dt:g} s"
+            )
+    return dt
+
+
+def _slots(pop: Population, sc: Scenario, dt: float) -> int:
+    """One ring-buffer length for every chunk (no recompiles): the population's largest td."""
+    n = max(1, int(math.ceil(max(pop.max_td, float(np.max(np.asarray(sc.td)))) / dt - 1e-9)))
+    return 1 << (n - 1).bit_length()
+
+
+def _fingerprint(sc: Scenario, configs, pop: Population, n: int, seed: int, chunk: int) -> dict:
+    """What a resumed run must share with the interrupted one."""
+    return dict(
+        n=n,
+        seed=seed,
+        chunk=chunk,
+        population=pop.describe(),
+        configs=[
+            dict(name=c.name, controller=c.controller, dt=dt, gains={k: np.asarray(v).tolist() for k, v in g.items()})
+            for c, dt, g in ((c, c.dt, c.gains.per_channel()._asdict()) for c in configs)
+        ],
+        scenario=repr(sc),
+    )
+
+
+def _host(x):
+    """Bring a (possibly multi-host) global array to this process as numpy."""
+    if jax.process_count() > 1 and isinstance(x, jax.Array) and not x.is_fully_addressable:
+        from jax.experimental import multihost_utils
+
+        x = multihost_utils.process_allgather(x, tiled=True)
+    return np.asarray(x)
+
+
+def _write_npz(path: str, arrays: dict) -> None:
+    tmp = path + ".tmp.npz"
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def run(
+    sc: Scenario,
+    configs: list[Config],
+    pop: Population,
+    n: int,
+    seed: int = 0,
+    out: str | None = None,
+    chunk: int = 4096,
+    resume: bool = False,
+    devices=None,
+    progress: Callable[[int, dict], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+) -> dict:
+    """Evaluate every config on samples 0..n-1 of ``pop``; returns the merged results.
+
+    Results: ``index`` (n,), ``param/<field>`` (n, 3) sampled values, and per
+    config ``<name>/<metric>`` (n, 3) / ``<name>/status``, ``<name>/t_fail`` (n,);
+    plus ``complete`` (bool). With ``out``, chunks go to ``out/chunks/`` and the
+    merged arrays to ``out/results.npz``. ``progress(done, last_chunk_results)``
+    is called after each chunk; ``should_stop()`` is polled between chunks.
+    """
+    if not isinstance(n, int) or n < 1:
+        raise DSUDEInputError(f"n: must be an integer >= 1, got {n!r}")
+    if not isinstance(chunk, int) or chunk < 1:
+        raise DSUDEInputError(f"chunk: must be an integer >= 1, got {chunk!r}")
+    if not configs:
+        raise DSUDEInputError("configs: give at least one controller configuration")
+    names = [c.name for c in configs]
+    if len(set(names)) != len(names) or any("/" in x or not x for x in names):
+        raise DSUDEInputError(f"configs: names must be unique, non-empty and without '/', got {names}")
+    pop.check(sc)
+    chunk = min(chunk, n)
+    configs = [c._replace(dt=resolve_dt(sc, c, pop)) for c in configs]
+    scen = {c.name: sc.replace(dt=c.dt, max_delay_steps=_slots(pop, sc, c.dt)) for c in configs}
+    fp = _fingerprint(sc, configs, pop, n, seed, chunk)
+    writer = out is not None and jax.process_index() == 0
+    chunk_dir = os.path.join(out, "chunks") if out else None
+    done_chunks: dict[int, dict] = {}
+    if out is not None:
+        manifest = os.path.join(out, "manifest.json")
+        if resume and os.path.exists(manifest):
+            with open(manifest) as f:
+                old = json.load(f)
+            diff = [k for k in fp if json.dumps(old.get(k), sort_keys=True) != json.dumps(fp[k], sort_keys=True)]
+            if diff:
+                raise DSUDEInputError(f"resume: {manifest} was written with different {', '.join(diff)}")
+            for k in range(-(-n // chunk)):
+                path = os.path.join(chunk_dir, f"{k:06d}.npz")
+                if os.path.exists(path):
+                    with np.load(path) as z:
+                        done_chunks[k] = dict(z)
+        elif resume:
+            raise DSUDEInputError(f"resume: no run to resume in {out} (no manifest.json)")
+        elif os.path.exists(manifest):
+            raise DSUDEInputError(f"out: {out} already holds a run; pass resume=True (--resume) or another folder")
+        if writer:
+            os.makedirs(chunk_dir, exist_ok=True)
+            with open(manifest, "w") as f:
+                json.dump(fp, f, indent=1)
+
+    n_chunks = -(-n // chunk)
+    done = sum(len(v["index"]) for v in done_chunks.values())
+    if progress and done:
+        progress(done, {})
+    for k in range(n_chunks):
+        if k in done_chunks:
+            continue
+        if should_stop and should_stop():
+            break
+        lo, hi = k * chunk, min(n, (k + 1) * chunk)
+        # Every chunk has the same size (the last one padded with samples past n and
+        # cut afterwards): one compile per configuration for the whole run.
+        index = np.arange(lo, lo + chunk)
+        draws, noise_key = sample_batch(pop, sc, seed, index)
+        res = {"index": index[: hi - lo]}
+        res.update({f"param/{f}": v[: hi - lo] for f, v in draws.items()})
+        for c in configs:
+            m = evaluate(apply(scen[c.name], draws, noise_key), c.gains, c.controller, devices=devices)
+            for field in (*METRIC_FIELDS, "status", "t_fail"):
+                res[f"{c.name}/{field}"] = _host(getattr(m, field))[: hi - lo]
+        if writer:
+            _write_npz(os.path.join(chunk_dir, f"{k:06d}.npz"), res)
+        done_chunks[k] = res
+        done += hi - lo
+        if progress:
+            progress(done, res)
+    merged = _merge([done_chunks[k] for k in sorted(done_chunks)])
+    merged["complete"] = np.array(len(done_chunks) == n_chunks)
+    if writer:
+        _write_npz(os.path.join(out, "results.npz"), merged)
+    return merged
+
+
+def _merge(chunks: list[dict]) -> dict:
+    if not chunks:
+        return {}
+    return {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+
+
+def config_names(results: dict) -> list[str]:
+    return sorted({k.split("/")[0] for k in results if k.endswith("/status")})
+
+
+def param_columns(results: dict) -> dict[str, np.ndarray]:
+    """Sampled parameters as scalar columns: per-channel fields split (``J[pitch]``), fields equal
+    on all channels kept as one column, constant ones dropped."""
+    cols = {}
+    for key in sorted(k for k in results if k.startswith("param/")):
+        v, name = np.asarray(results[key]), key[len("param/") :]
+        if np.ptp(v) == 0:
+            continue
+        if np.all(v == v[:, :1]):
+            cols[name] = v[:, 0]
+        else:
+            for c, ch in enumerate(CHANNELS):
+                if np.ptp(v[:, c]) > 0:
+                    cols[f"{name}[{ch}]"] = v[:, c]
+    return cols
+
+
+def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval for k successes in n trials (95% by default)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    den = 1 + z * z / n
+    center = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, center - half), min(1.0, center + half)
+
+
+def _stats(x: np.ndarray) -> dict | None:
+    """Mean, std, p50/p95/p99 per channel of the finite values; None if there are none."""
+    if x.shape[0] == 0:
+        return None
+    q = np.percentile(x, [50, 95, 99], axis=0)
+    r = lambda a: [float(v) for v in np.atleast_1d(a)]  # noqa: E731
+    return dict(mean=r(x.mean(0)), std=r(x.std(0)), p50=r(q[0]), p95=r(q[1]), p99=r(q[2]), max=r(x.max(0)))
+
+
+def failed(results: dict, name: str, peak_limit_deg: float | None = None) -> np.ndarray:
+    """Per run: diverged, left the domain, or (with ``peak_limit_deg``) a peak above the spec."""
+    bad = results[f"{name}/status"] != OK
+    if peak_limit_deg is not None:
+        bad |= np.max(np.degrees(results[f"{name}/peak"]), axis=1) > peak_limit_deg
+    return bad
+
+
+def summarize(results: dict, peak_limit_deg: float | None = None, n_worst: int = 10, n_bins: int = 8) -> dict:
+    """Statistics per configuration (see the module docstring); JSON-serializable, never NaN.
+
+    Angles are reported in degrees (rms_deg, peak_deg); effort [N^2 m^2 s], u_max [N m].
+    """
+    cols = param_columns(results)
+    out = {"n": int(len(results["index"])), "complete": bool(results.get("complete", True)), "configs": {}}
+    for name in config_names(results):
+        status = results[f"{name}/status"]
+        ok = status == OK
+        bad = failed(results, name, peak_limit_deg)
+        k, n = int(bad.sum()), int(bad.size)
+        lo, hi = wilson(k, n)
+        conv = {"rms": ("rms_deg", np.degrees), "peak": ("peak_deg", np.degrees)}
+        metrics = {}
+        for f in METRIC_FIELDS:
+            label, fn = conv.get(f, (f, lambda a: a))
+            metrics[label] = _stats(fn(np.asarray(results[f"{name}/{f}"])[ok]))
+        score = np.where(ok, np.max(np.degrees(results[f"{name}/peak"]), axis=1), np.inf)
+        # Worst first: failures by how early they failed, then the largest peak.
+        order = np.lexsort((-score, np.where(ok, np.inf, results[f"{name}/t_fail"])))[:n_worst]
+        worst = [
+            dict(
+                index=int(results["index"][i]),
+                status=STATUS_NAMES[int(status[i])],
+                t_fail=None if ok[i] else float(results[f"{name}/t_fail"][i]),
+                peak_deg=[float(v) for v in np.degrees(results[f"{name}/peak"][i])] if ok[i] else None,
+                rms_deg=[float(v) for v in np.degrees(results[f"{name}/rms"][i])] if ok[i] else None,
+                params={c: float(v[i]) for c, v in cols.items()},
+            )
+            for i in order
+        ]
+        total_rms = np.where(ok, np.degrees(results[f"{name}/rms"]).sum(1), np.nan)
+        sens = {}
+        for c, v in cols.items():
+            edges = np.unique(np.quantile(v, np.linspace(0, 1, n_bins + 1)))
+            if edges.size < 2:
+                continue
+            b = np.clip(np.searchsorted(edges, v, side="right") - 1, 0, edges.size - 2)
+            rows = []
+            for j in range(edges.size - 1):
+                sel = b == j
+                kj, nj = int(bad[sel].sum()), int(sel.sum())
+                ok_j = sel & ok
+                rows.append(
+                    dict(
+                        low=float(edges[j]),
+                        high=float(edges[j + 1]),
+                        n=nj,
+                        failures=kj,
+                        rate=kj / nj if nj else 0.0,
+                        wilson95=list(wilson(kj, nj)),
+                        median_rms_deg=float(np.median(total_rms[ok_j])) if ok_j.any() else None,
+                    )
+                )
+            rates = [r["rate"] for r in rows]
+            sens[c] = dict(
+                bins=rows, spread=float(max(rates) - min(rates)), rank_corr_rms=_spearman(v[ok], total_rms[ok])
+            )
+        out["configs"][name] = dict(
+            n=n,
+            failures=k,
+            failure_rate=k / n,
+            wilson95=[lo, hi],
+            status={STATUS_NAMES[s]: int(np.sum(status == s)) for s in (OK, DIVERGED, LEFT_DOMAIN)},
+            out_of_spec=int(np.sum(bad & ok)),
+            metrics=metrics,
+            worst=worst,
+            sensitivity=sens,
+        )
+    if peak_limit_deg is not None:
+        out["peak_limit_deg"] = peak_limit_deg
+    return out
+
+
+def _spearman(x: np.ndarray, y: np.ndarray) -> float | None:
+    """Rank correlation of a parameter with the summed RMS over the bounded runs."""
+    if x.size < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return None
+    rx, ry = np.argsort(np.argsort(x)), np.argsort(np.argsort(y))
+    return float(np.corrcoef(rx, ry)[0, 1])
+
+
+def format_table(summary: dict) -> str:
+    """A plain-text comparison: failure rate and RMS / peak quantiles per configuration."""
+    lines = [
+        f"{summary['n']} runs{'' if summary['complete'] else ' (incomplete)'}",
+        f"{'config':<14}{'failures [95% CI]':>22}  {'RMS 14-16 s p50/p95 [deg] roll pitch yaw':<48}"
+        "peak after 5 s p95 [deg]",
+    ]
+    for name, s in summary["configs"].items():
+        fr = f"{s['failure_rate'] * 100:.2f}% [{s['wilson95'][0] * 100:.2f}, {s['wilson95'][1] * 100:.2f}]"
+        r, p = s["metrics"]["rms_deg"], s["metrics"]["peak_deg"]
+        rms = " ".join(f"{a:.3f}/{b:.3f}" for a, b in zip(r["p50"], r["p95"])) if r else "-"
+        pk = " ".join(f"{b:.3f}" for b in p["p95"]) if p else "-"
+        lines.append(f"{name:<14}{fr:>22}  {rms:<48}{pk:<26}")
+    return "\n".join(lines)
+
+
+def plots(results: dict, summary: dict, out: str, max_params: int = 9) -> list[str]:
+    """cdf.png (RMS and peak CDFs per channel), failure_vs_param.png (failure rate, Wilson bars,
+    and median RMS per bin for the most influential parameters), worst_cases.png."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(summary["configs"])
+    files = []
+    fig, axes = plt.subplots(2, 3, figsize=(12, 6.5), constrained_layout=True)
+    for row, (field, label) in enumerate((("rms", "RMS 14-16 s [deg]"), ("peak", "peak |error| after 5 s [deg]"))):
+        for c, ch in enumerate(CHANNELS):
+            ax = axes[row, c]
+            for name in names:
+                ok = results[f"{name}/status"] == OK
+                x = np.sort(np.degrees(results[f"{name}/{field}"][ok, c]))
+                if x.size:
+                    ax.step(x, np.arange(1, x.size + 1) / ok.size, where="post", label=name)
+            ax.set_xscale("log")
+            ax.set_xlabel(f"{ch} {label}")
+            ax.set_ylabel("fraction of runs")
+            ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(f"{summary['n']} sampled airframes (curves end below 1 by the failure rate)")
+    files.append(os.path.join(out, "cdf.png"))
+    fig.savefig(files[-1], dpi=90)
+    plt.close(fig)
+
+    cols = param_columns(results)
+    sens = lambda m, c: summary["configs"][m]["sensitivity"].get(c, {})  # noqa: E731
+    influence = {c: max(sens(m, c).get("spread", 0.0) for m in names) for c in cols}
+    corr = {c: max(abs(sens(m, c).get("rank_corr_rms") or 0.0) for m in names) for c in cols}
+    chosen = sorted(cols, key=lambda c: (-influence[c], -corr[c]))[:max_params]
+    if chosen:
+        ncol = 3
+        nrow = -(-len(chosen) // ncol)
+        fig, axes = plt.subplots(nrow, ncol, figsize=(12, 3.0 * nrow), constrained_layout=True, squeeze=False)
+        for ax, c in zip(axes.flat, chosen):
+            ax2 = ax.twinx()
+            for j, name in enumerate(names):
+                bins = summary["configs"][name]["sensitivity"][c]["bins"]
+                mid = np.array([0.5 * (b["low"] + b["high"]) for b in bins])
+                rate = np.array([b["rate"] for b in bins]) * 100
+                lo = rate - np.array([b["wilson95"][0] for b in bins]) * 100
+                hi = np.array([b["wilson95"][1] for b in bins]) * 100 - rate
+                ax.errorbar(mid, rate, yerr=[lo, hi], marker="o", ms=3, capsize=2, color=f"C{j}", label=name)
+                med = [b["median_rms_deg"] if b["median_rms_deg"] is not None else np.nan for b in bins]
+                ax2.plot(mid, med, ls=":", color=f"C{j}")
+            ax.set_xlabel(c)
+            ax.set_ylabel("failure rate [%] (o)")
+            ax2.set_ylabel("median summed RMS [deg] (:)")
+            ax.grid(alpha=0.3)
+        for ax in list(axes.flat)[len(chosen) :]:
+            ax.axis("off")
+        axes.flat[0].legend(fontsize=8)
+        files.append(os.path.join(out, "failure_vs_param.png"))
+        fig.savefig(files[-1], dpi=90)
+        plt.close(fig)
+
+        if len(chosen) >= 2:
+            a, b = chosen[0], chosen[1]
+            fig, axes = plt.subplots(
+                1, len(names), figsize=(4.2 * len(names), 3.8), constrained_layout=True, squeeze=False
+            )
+            for ax, name in zip(axes[0], names):
+                bad = failed(results, name, summary.get("peak_limit_deg"))
+                ax.scatter(cols[a][~bad], cols[b][~bad], s=2, c="0.75", label="ok", rasterized=True)
+                ax.scatter(cols[a][bad], cols[b][bad], s=8, c="C3", marker="x", label="failed")
+                idx = {int(i): p for p, i in enumerate(results["index"])}
+                w = [idx[r["index"]] for r in summary["configs"][name]["worst"]]
+                ax.scatter(cols[a][w], cols[b][w], s=40, facecolors="none", edgecolors="k", label="worst 10")
+                ax.set_xlabel(a)
+                ax.set_ylabel(b)
+                ax.set_title(name)
+            axes[0, 0].legend(fontsize=8, loc="best")
+            files.append(os.path.join(out, "worst_cases.png"))
+            fig.savefig(files[-1], dpi=90)
+            plt.close(fig)
+    return files
+
+
+def write_summary(summary: dict, out: str) -> str:
+    path = os.path.join(out, "summary.json")
+    with open(path, "w") as f:
+        json.dump(summary, f, indent=1, allow_nan=False)
+    return path
+
+
+def load_results(out: str) -> dict:
+    with np.load(os.path.join(out, "results.npz")) as z:
+        return dict(z)
+
+
+__all__ = [
+    "Config",
+    "run",
+    "summarize",
+    "format_table",
+    "plots",
+    "wilson",
+    "failed",
+    "param_columns",
+    "write_summary",
+    "load_results",
+    "resolve_dt",
+]

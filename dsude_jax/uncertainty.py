@@ -1,0 +1,360 @@
+"""Uncertainty models for Monte Carlo runs: small pure samplers, composed into a population.
+
+A sampler draws the uncertain inputs of ONE airframe from a ``jax.random`` key:
+``sampler(key, sc) -> {field: value}``, where ``sc`` is the nominal scenario
+and ``field`` a ``Scenario`` field (``"tau_d.const"`` etc. for the parts of the
+disturbance torque). Values are (3,) per channel. Samplers are frozen
+dataclasses: their settings are the documented defaults below, they hold no
+state, and ``check()`` validates the settings before anything is traced.
+
+A ``Population`` composes samplers; it gives component i the key
+``fold_in(key, i)``, so adding a component does not change what the others
+draw. The plant gets the sampled values; the controller keeps the nominal J,
+Ta and td of ``sc`` and sees only noisy measurements.
+
+Samples are indexed: sample i of a run with seed s uses ``fold_in(key(s), i)``,
+so the same seed gives the same samples whatever the chunk size or device
+count (``sample_batch``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .plant import Disturbance
+from .references import DEG
+from .scenario import Scenario
+from .validation import DSUDEInputError, channels
+
+_TAU_D_PARTS = ("const", "amp", "freq", "phase")
+
+
+def _check_range(owner: str, name: str, lo_hi, low: float = 0.0, low_inclusive: bool = True, high=math.inf):
+    lo, hi = (float(v) for v in lo_hi)
+    ok_lo = lo >= low if low_inclusive else lo > low
+    if not (math.isfinite(lo) and math.isfinite(hi) and ok_lo and lo <= hi <= high):
+        bracket = "[" if low_inclusive else "("
+        raise DSUDEInputError(
+            f"population.{owner}.{name}: need low <= high inside {bracket}{low:g}, {high:g}], got {tuple(lo_hi)!r}"
+        )
+
+
+def _uniform(key, lo, hi, shape=(3,)):
+    return jax.random.uniform(key, shape, minval=lo, maxval=hi)
+
+
+@dataclasses.dataclass(frozen=True)
+class Inertia:
+    """Per-axis inertia J = J_nominal * U(1 - spread, 1 + spread) (default +-20%)."""
+
+    spread: float = 0.2
+
+    def check(self, sc: Scenario) -> None:
+        _check_range("Inertia", "spread", (self.spread, self.spread), high=0.99)
+
+    def __call__(self, key, sc: Scenario) -> dict:
+        J = jnp.asarray(channels(sc.J, "J"))
+        return {"J": J * _uniform(key, 1 - self.spread, 1 + self.spread)}
+
+
+@dataclasses.dataclass(frozen=True)
+class ActuatorLag:
+    """Actuator time constant Ta ~ U(low, high) [s] (default 30-70 ms around the nominal 50 ms),
+    one value for all three channels unless ``per_channel``."""
+
+    low: float = 0.03
+    high: float = 0.07
+    per_channel: bool = False
+
+    def check(self, sc: Scenario) -> None:
+        _check_range("ActuatorLag", "(low, high)", (self.low, self.high), low_inclusive=False)
+
+    def __call__(self, key, sc: Scenario) -> dict:
+        Ta = _uniform(key, self.low, self.high, (3,) if self.per_channel else (1,))
+        return {"Ta": jnp.broadcast_to(Ta, (3,))}
+
+
+@dataclasses.dataclass(frozen=True)
+class DeadTime:
+    """Dead time td uniform on the grid {low, low + step, ..., high} [s] (default 20-60 ms
+    in 5 ms steps; td must be a multiple of every dt it runs at), one value for all channels."""
+
+    low: float = 0.02
+    high: float = 0.06
+    step: float = 0.005
+
+    def check(self, sc: Scenario) -> None:
+        _check_range("DeadTime", "(low, high)", (self.low, self.high), high=sc.T)
+        _check_range("DeadTime", "step", (self.step, self.step), low_inclusive=False)
+        for name, v in (("low", self.low), ("high", self.high)):
+            if abs(v / self.step - round(v / self.step)) > 1e-6:
+                raise DSUDEInputError(f"population.DeadTime.{name}: must be a multiple of step = {self.step:g} s")
+
+    @property
+    def max_td(self) -> float:
+        return self.high
+
+    def __call__(self, key, sc: Scenario) -> dict:
+        n_lo, n_hi = round(self.low / self.step), round(self.high / self.step)
+        n = jax.random.randint(key, (1,), n_lo, n_hi + 1)
+        return {"td": jnp.broadcast_to(n * self.step, (3,))}
+
+
+@dataclasses.dataclass(frozen=True)
+class ConstantTorque:
+    """Constant external torque tau_d.const ~ U(-magnitude, magnitude) per axis [N m] (default 0.1,
+    twice the paper's largest component)."""
+
+    magnitude: float = 0.1
+
+    def check(self, sc: Scenario) -> None:
+        _check_range("ConstantTorque", "magnitude", (self.magnitude, self.magnitude))
+
+    def __call__(self, key, sc: Scenario) -> dict:
+        return {"tau_d.const": _uniform(key, -self.magnitude, self.magnitude)}
+
+
+@dataclasses.dataclass(frozen=True)
+class SinusoidalTorque:
+    """tau_d.amp ~ U(amp) [N m], freq log-uniform in ``freq`` [Hz], phase ~ U(0, 2 pi), per axis
+    (default amplitude 0-0.05 N m, 0.1-2 Hz)."""
+
+    amp: tuple = (0.0, 0.05)
+    freq: tuple = (0.1, 2.0)
+
+    def check(self, sc: Scenario) -> None:
+        _check_range("SinusoidalTorque", "amp", self.amp)
+        _check_range("SinusoidalTorque", "freq", self.freq, low_inclusive=False)
+
+    def __call__(self, key, sc: Scenario) -> dict:
+        ka, kf, kp = jax.random.split(key, 3)
+        log_f = _uniform(kf, math.log(self.freq[0]), math.log(self.freq[1]))
+        return {
+            "tau_d.amp": _uniform(ka, *self.amp),
+            "tau_d.freq": jnp.exp(log_f),
+            "tau_d.phase": _uniform(kp, 0.0, 2 * math.pi),
+        }
+
+
+@dataclasses.dataclass(frozen=True)
+class BandLimitedTorque:
+    """Ornstein-Uhlenbeck disturbance torque (see ``noise``): stationary std ~ U(std) per axis [N m],
+    correlation time tc [s] (default 0-0.03 N m, tc = 0.1 s: flat up to 1.6 Hz)."""
+
+    std: tuple = (0.0, 0.03)
+    tc: float = 0.1
+
+    def check(self, sc: Scenario) -> None:
+        _check_range("BandLimitedTorque", "std", self.std)
+        _check_range("BandLimitedTorque", "tc", (self.tc, self.tc), low_inclusive=False)
+
+    def __call__(self, key, sc: Scenario) -> dict:
+        return {"tau_noise": _uniform(key, *self.std), "tau_noise_tc": jnp.full((3,), self.tc)}
+
+
+@dataclasses.dataclass(frozen=True)
+class ActuatorBias:
+    """Actuator disturbance d_a ~ U(-magnitude, magnitude) per axis [N m] (default 0.02)."""
+
+    magnitude: float = 0.02
+
+    def check(self, sc: Scenario) -> None:
+        _check_range("ActuatorBias", "magnitude", (self.magnitude, self.magnitude))
+
+    def __call__(self, key, sc: Scenario) -> dict:
+        return {"d_a": _uniform(key, -self.magnitude, self.magnitude)}
+
+
+@dataclasses.dataclass(frozen=True)
+class SensorNoise:
+    """White measurement noise, std per sample: angles [rad] (default 0.1 deg), rates [rad/s]
+    (default 0.5 deg/s). Fixed levels; the draws come from each sample's noise key."""
+
+    Theta: float = 0.1 * DEG
+    omega: float = 0.5 * DEG
+
+    def check(self, sc: Scenario) -> None:
+        _check_range("SensorNoise", "Theta", (self.Theta, self.Theta))
+        _check_range("SensorNoise", "omega", (self.omega, self.omega))
+
+    def __call__(self, key, sc: Scenario) -> dict:
+        return {"Theta_noise": jnp.full((3,), self.Theta), "omega_noise": jnp.full((3,), self.omega)}
+
+
+@dataclasses.dataclass(frozen=True)
+class InitialState:
+    """Initial attitude ~ U(-Theta, Theta) [rad] and rates ~ U(-omega, omega) [rad/s] per axis
+    (default 5 deg, 10 deg/s)."""
+
+    Theta: float = 5 * DEG
+    omega: float = 10 * DEG
+
+    def check(self, sc: Scenario) -> None:
+        _check_range("InitialState", "Theta", (self.Theta, self.Theta), high=sc.theta_limit)
+        _check_range("InitialState", "omega", (self.omega, self.omega))
+
+    def __call__(self, key, sc: Scenario) -> dict:
+        k1, k2 = jax.random.split(key)
+        return {"Theta0": _uniform(k1, -self.Theta, self.Theta), "omega0": _uniform(k2, -self.omega, self.omega)}
+
+
+@dataclasses.dataclass(frozen=True)
+class TorqueLimit:
+    """Actuator saturation |u_a| <= u_limit, u_limit ~ U(low, high) [N m], per axis (default 2-4 N m:
+    the paper's yaw command peaks at 15.7 N m at the 8 s switch, roll and pitch stay under 1)."""
+
+    low: float = 2.0
+    high: float = 4.0
+
+    def check(self, sc: Scenario) -> None:
+        _check_range("TorqueLimit", "(low, high)", (self.low, self.high), low_inclusive=False)
+
+    def __call__(self, key, sc: Scenario) -> dict:
+        return {"u_limit": _uniform(key, self.low, self.high)}
+
+
+@dataclasses.dataclass(frozen=True)
+class RateLimit:
+    """Actuator slew limit |tau_dot| <= rate_limit ~ U(low, high) [N m/s], per axis (default 50-200)."""
+
+    low: float = 50.0
+    high: float = 200.0
+
+    def check(self, sc: Scenario) -> None:
+        _check_range("RateLimit", "(low, high)", (self.low, self.high), low_inclusive=False)
+
+    def __call__(self, key, sc: Scenario) -> dict:
+        return {"rate_limit": _uniform(key, self.low, self.high)}
+
+
+SAMPLERS = {
+    cls.__name__: cls
+    for cls in (
+        Inertia,
+        ActuatorLag,
+        DeadTime,
+        ConstantTorque,
+        SinusoidalTorque,
+        BandLimitedTorque,
+        ActuatorBias,
+        SensorNoise,
+        InitialState,
+        TorqueLimit,
+        RateLimit,
+    )
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Population:
+    """Samplers composed: each draws its own fields from ``fold_in(key, i)``; no field twice."""
+
+    components: tuple = ()
+
+    def check(self, sc: Scenario) -> None:
+        seen: dict[str, str] = {}
+        key = jax.random.key(0)
+        for c in self.components:
+            name = type(c).__name__
+            if not callable(c) or not hasattr(c, "check"):
+                raise DSUDEInputError(f"population: {c!r} is not a sampler (see dsude_jax.uncertainty.SAMPLERS)")
+            c.check(sc)
+            for field in jax.eval_shape(lambda k, c=c: c(k, sc), key):
+                if field in seen:
+                    raise DSUDEInputError(f"population: {name} and {seen[field]} both sample {field}")
+                seen[field] = name
+
+    def __call__(self, key, sc: Scenario) -> dict:
+        out = {}
+        for i, c in enumerate(self.components):
+            out.update(c(jax.random.fold_in(key, i), sc))
+        return out
+
+    @property
+    def max_td(self) -> float:
+        return max([c.max_td for c in self.components if hasattr(c, "max_td")], default=0.0)
+
+    def describe(self) -> list[dict]:
+        return [{"sampler": type(c).__name__, **dataclasses.asdict(c)} for c in self.components]
+
+
+def default_population() -> Population:
+    """Every uncertainty model at its documented default (the README's robustness population)."""
+    return Population(tuple(cls() for cls in SAMPLERS.values()))
+
+
+def population_from_config(cfg: dict[str, Any]) -> Population:
+    """``{"Inertia": {"spread": 0.3}, "TorqueLimit": false, ...}``: the default population with
+    components changed (a table of settings) or removed (false). Unknown names are refused."""
+    comps = {name: cls() for name, cls in SAMPLERS.items()}
+    for name, value in cfg.items():
+        if name not in SAMPLERS:
+            raise DSUDEInputError(f"population: unknown sampler {name!r}; choose from {sorted(SAMPLERS)}")
+        if value is False:
+            comps.pop(name)
+        elif value is True:
+            continue
+        elif isinstance(value, dict):
+            fields = {f.name for f in dataclasses.fields(SAMPLERS[name])}
+            bad = set(value) - fields
+            if bad:
+                raise DSUDEInputError(f"population.{name}: unknown setting(s) {sorted(bad)}; allowed {sorted(fields)}")
+            value = {k: tuple(v) if isinstance(v, list) else v for k, v in value.items()}
+            comps[name] = SAMPLERS[name](**value)
+        else:
+            raise DSUDEInputError(f"population.{name}: expected a table of settings or false, got {value!r}")
+    return Population(tuple(comps.values()))
+
+
+def sample_keys(seed: int, index: np.ndarray):
+    """Per-sample keys ``fold_in(key(seed), i)`` for global sample indices i."""
+    base = jax.random.key(seed)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(index, jnp.uint32))
+
+
+@functools.partial(jax.jit, static_argnames=("pop", "sc"))
+def _draw(pop: Population, sc: Scenario, keys):
+    def one(k):
+        k_params, k_noise = jax.random.split(k)
+        return pop(k_params, sc), jax.random.key_data(k_noise)
+
+    return jax.vmap(one)(keys)
+
+
+def sample_batch(pop: Population, sc: Scenario, seed: int, index: np.ndarray) -> tuple[dict, np.ndarray]:
+    """Draws for global sample indices ``index``: ({field: (n, 3) float64}, noise key data (n, 2))."""
+    with jax.default_device(jax.devices("cpu")[0]):
+        draws, noise = _draw(pop, _hashable(sc), sample_keys(seed, index))
+    out = {k: np.asarray(v, np.float64) for k, v in draws.items()}
+    if "td" in out:  # float32 draws: put them back on the grid exactly
+        out["td"] = np.round(out["td"], 9)
+    return out, np.asarray(noise)
+
+
+def _hashable(sc: Scenario) -> Scenario:
+    """Samplers read only the nominal J and static fields; a jit static argument must hash."""
+    J = tuple(float(x) for x in np.broadcast_to(np.asarray(sc.J, np.float64), (3,)))
+    return Scenario(J=J, dt=sc.dt, T=sc.T, theta_limit=sc.theta_limit)
+
+
+def apply(sc: Scenario, draws: dict, noise_key: np.ndarray) -> Scenario:
+    """The batch of airframes: the plant takes the draws, the controller keeps ``sc``'s nominal model."""
+    tau_d = sc.tau_d if isinstance(sc.tau_d, Disturbance) else Disturbance(sc.tau_d, 0.0, 0.0, 0.0)
+    n = noise_key.shape[0]
+    parts = {p: draws.get(f"tau_d.{p}", np.broadcast_to(channels(getattr(tau_d, p), p), (n, 3))) for p in _TAU_D_PARTS}
+    fields = {k: v for k, v in draws.items() if not k.startswith("tau_d.")}
+    return sc.replace(
+        J_nom=sc.J if sc.J_nom is None else sc.J_nom,
+        Ta_nom=sc.Ta if sc.Ta_nom is None else sc.Ta_nom,
+        td_nom=sc.td if sc.td_nom is None else sc.td_nom,
+        tau_d=Disturbance(**parts),
+        noise_seed=noise_key,
+        **fields,
+    )
