@@ -346,10 +346,13 @@ def _spearman(x: np.ndarray, y: np.ndarray) -> float | None:
 
 def format_table(summary: dict) -> str:
     """A plain-text comparison: failure rate and RMS / peak quantiles per configuration."""
+    w, pa = summary.get("rms_window", (14.0, 16.0)), summary.get("peak_after", 5.0)
+    lim = summary.get("peak_limit_deg")
     lines = [
-        f"{summary['n']} runs{'' if summary['complete'] else ' (incomplete)'}",
-        f"{'config':<14}{'failures [95% CI]':>22}  {'RMS 14-16 s p50/p95 [deg] roll pitch yaw':<48}"
-        "peak after 5 s p95 [deg]",
+        f"{summary['n']} runs{'' if summary['complete'] else ' (incomplete)'}; failure = diverged or left the "
+        f"domain{f', or peak > {lim:g} deg' if lim else ''} (rates with Wilson 95% intervals)",
+        f"{'config':<14}{'failures [95% CI]':>22}  {f'RMS {w[0]:g}-{w[1]:g} s p50/p95 [deg] roll pitch yaw':<48}"
+        f"peak after {pa:g} s p95 [deg]",
     ]
     for name, s in summary["configs"].items():
         fr = f"{s['failure_rate'] * 100:.2f}% [{s['wilson95'][0] * 100:.2f}, {s['wilson95'][1] * 100:.2f}]"
@@ -406,7 +409,16 @@ def plots(results: dict, summary: dict, out: str, max_params: int = 9) -> list[s
                 rate = np.array([b["rate"] for b in bins]) * 100
                 lo = rate - np.array([b["wilson95"][0] for b in bins]) * 100
                 hi = np.array([b["wilson95"][1] for b in bins]) * 100 - rate
-                ax.errorbar(mid, rate, yerr=[lo, hi], marker="o", ms=3, capsize=2, color=f"C{j}", label=name)
+                ax.errorbar(
+                    mid,
+                    rate,
+                    yerr=[np.maximum(lo, 0), np.maximum(hi, 0)],
+                    marker="o",
+                    ms=3,
+                    capsize=2,
+                    color=f"C{j}",
+                    label=name,
+                )
                 med = [b["median_rms_deg"] if b["median_rms_deg"] is not None else np.nan for b in bins]
                 ax2.plot(mid, med, ls=":", color=f"C{j}")
             ax.set_xlabel(c)

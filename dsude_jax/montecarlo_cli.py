@@ -1,0 +1,276 @@
+"""montecarlo.py: how do given gains hold up across a population of uncertain airframes?
+
+Draws N airframes (inertia, actuator lag and dead time, constant, sinusoidal and
+band-limited disturbance torques, actuator bias, sensor noise, initial state,
+torque and slew limits: dsude_jax.uncertainty, documented defaults) and runs
+every configuration on the same samples, in chunks sharded over all devices.
+The controller keeps the nominal model and sees noisy measurements.
+
+Examples:
+  montecarlo.py --preset paper                          # Table 1, Table 3, RDSUDE; 10,000 runs
+  montecarlo.py --n 100000 --configs table1 --out runs/mc100k
+  montecarlo.py --gains runs/tune/gains.json            # adds the tuned gains as "tuned"
+  montecarlo.py --set population.SensorNoise=false --set run.peak_limit_deg=5
+  montecarlo.py --out runs/mc --resume                  # continue an interrupted run
+
+Configurations (--configs, comma separated): table1, table3 (DSUDE with the
+paper's gains), rdsude (RDSUDE, Table 1), tuned (DSUDE with --gains), or
+CONTROLLER:GAINS with GAINS one of table1, table3, tuned. Each runs at the
+scenario's dt, or finer where its gains need it (recommended_dt).
+
+Outputs in --out: results.npz (sampled parameters and metrics per run),
+summary.json (per config: failure rate with a Wilson 95% interval, mean, std,
+p50/p95/p99 of RMS, peaks, effort; worst cases with their parameters; failure
+rate and median RMS binned per parameter), summary.txt, cdf.png,
+failure_vs_param.png, worst_cases.png; chunks/ and manifest.json for --resume.
+Ctrl-C finishes the chunk in progress and writes everything so far (exit 130);
+--resume continues. Exit codes: 0 done, 2 bad configuration, 130 interrupted.
+
+Config file (TOML), every key optional:
+  [scenario]    Ta, td, dt, T, J, tau_d, integrator, rms_window, peak_after, noise_period
+  [population]  one table per sampler to change its settings, or NAME = false to drop it:
+                Inertia, ActuatorLag, DeadTime, ConstantTorque, SinusoidalTorque,
+                BandLimitedTorque, ActuatorBias, SensorNoise, InitialState, TorqueLimit, RateLimit
+  [run]         n, seed, chunk, configs (list), peak_limit_deg (default 20: a run whose
+                |error| after peak_after exceeds it counts as a failure; 0 = only divergence)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tomllib
+
+from .tune_cli import ConfigError, _parse_value
+
+PRESETS = {
+    "paper": {
+        # Sensor noise redrawn every 5 ms (a 200 Hz attitude estimate) whatever dt a config runs at.
+        "scenario": {"noise_period": 5e-3},
+        "population": {},
+        "run": {
+            "n": 10000,
+            "seed": 0,
+            "chunk": 4096,
+            "configs": ["table1", "table3", "rdsude"],
+            # A run whose error still exceeds 20 deg after peak_after is a failure, bounded or not.
+            "peak_limit_deg": 20.0,
+        },
+    }
+}
+SCENARIO_KEYS = {"Ta", "td", "dt", "T", "J", "tau_d", "integrator", "rms_window", "peak_after", "noise_period"}
+GAIN_SETS = ("table1", "table3", "tuned")
+
+
+def load_config(args) -> dict:
+    cfg = json.loads(json.dumps(PRESETS[args.preset]))
+    if args.config:
+        try:
+            with open(args.config, "rb") as f:
+                user = tomllib.load(f)
+        except (OSError, tomllib.TOMLDecodeError) as e:
+            raise ConfigError(f"--config {args.config}: {e}") from None
+        for section, values in user.items():
+            if section not in cfg or not isinstance(values, dict):
+                raise ConfigError(
+                    f"{args.config}: unknown section [{section}]; allowed [scenario], [population], [run]"
+                )
+            cfg[section].update(values)
+    for item in args.set or []:
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise ConfigError(f"--set {item!r}: expected section.key=value, e.g. run.n=1000")
+        key, value = item.split("=", 1)
+        section, name = key.split(".", 1)
+        if section not in cfg:
+            raise ConfigError(f"--set {item!r}: unknown section {section!r}; allowed scenario, population, run")
+        if section == "population" and "." in name:  # population.Inertia.spread=0.3
+            sampler, field = name.split(".", 1)
+            entry = cfg["population"].get(sampler)
+            cfg["population"][sampler] = {**(entry if isinstance(entry, dict) else {}), field: _parse_value(value)}
+        else:
+            cfg[section][name] = _parse_value(value)
+    for flag in ("n", "seed", "chunk"):
+        if getattr(args, flag) is not None:
+            cfg["run"][flag] = getattr(args, flag)
+    if args.configs:
+        cfg["run"]["configs"] = [c.strip() for c in args.configs.split(",") if c.strip()]
+    if (
+        args.gains
+        and "tuned" not in cfg["run"]["configs"]
+        and not any(c.endswith(":tuned") for c in cfg["run"]["configs"])
+    ):
+        cfg["run"]["configs"].append("tuned")
+    unknown = set(cfg["scenario"]) - SCENARIO_KEYS
+    if unknown:
+        raise ConfigError(f"[scenario]: unknown key(s) {sorted(unknown)}; allowed {sorted(SCENARIO_KEYS)}")
+    unknown = set(cfg["run"]) - set(PRESETS["paper"]["run"])
+    if unknown:
+        raise ConfigError(f"[run]: unknown key(s) {sorted(unknown)}; allowed {sorted(PRESETS['paper']['run'])}")
+    r = cfg["run"]
+    for name, lo in (("n", 1), ("chunk", 1), ("seed", 0)):
+        if not isinstance(r[name], int) or isinstance(r[name], bool) or r[name] < lo:
+            raise ConfigError(f"run.{name}: must be an integer >= {lo}, got {r[name]!r}")
+    if r["peak_limit_deg"] is not None and not (
+        isinstance(r["peak_limit_deg"], (int, float)) and r["peak_limit_deg"] > 0
+    ):
+        raise ConfigError(f"run.peak_limit_deg: must be a number > 0 (or absent), got {r['peak_limit_deg']!r}")
+    if not isinstance(r["configs"], list) or not r["configs"]:
+        raise ConfigError(f"run.configs: a non-empty list of configurations, got {r['configs']!r}")
+    return cfg
+
+
+def make_configs(names: list[str], gains_file: str | None):
+    """Config names -> montecarlo.Config list (see the module docstring)."""
+    import dsude_jax as dj
+    from dsude_jax.controllers import CONTROLLERS
+    from dsude_jax.montecarlo import Config
+
+    out = []
+    for name in names:
+        controller, gset = (
+            name.split(":", 1) if ":" in name else {"rdsude": ("rdsude", "table1")}.get(name, ("dsude", name))
+        )
+        if controller not in CONTROLLERS or gset not in GAIN_SETS:
+            raise ConfigError(
+                f"run.configs: unknown {name!r}; use table1, table3, rdsude, tuned or CONTROLLER:GAINS "
+                f"with CONTROLLER in {sorted(CONTROLLERS)} and GAINS in {list(GAIN_SETS)}"
+            )
+        if gset == "tuned":
+            if not gains_file:
+                raise ConfigError(f"run.configs: {name!r} needs --gains FILE (a gains.json from tune.py)")
+            try:
+                gains = dj.DSUDEGains.load(gains_file)
+            except (OSError, ValueError) as e:
+                raise ConfigError(f"--gains: {e}") from None
+        else:
+            gains = getattr(dj.DSUDEGains, gset)()
+        out.append(Config(name.replace(":", "-"), gains, controller))
+    return out
+
+
+def scenario_from(cfg: dict):
+    import dsude_jax as dj
+
+    s = dict(cfg["scenario"])
+    if "tau_d" in s and isinstance(s["tau_d"], dict):
+        s["tau_d"] = dj.Disturbance(**{k: s["tau_d"].get(k, 0.0) for k in ("const", "amp", "freq", "phase")})
+    return dj.paper_scenario(**s)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="montecarlo.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--preset", choices=sorted(PRESETS), default="paper", help="starting configuration (default paper)")
+    ap.add_argument("--config", help="TOML file overriding the preset")
+    ap.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override one key, repeatable")
+    ap.add_argument("--out", default="runs/montecarlo", help="run folder (default runs/montecarlo)")
+    ap.add_argument("--n", type=int, help="number of sampled airframes")
+    ap.add_argument("--seed", type=int, help="seed of the population (default 0)")
+    ap.add_argument("--chunk", type=int, help="samples per chunk (memory; default 4096)")
+    ap.add_argument("--configs", help="comma-separated configurations (default table1,table3,rdsude)")
+    ap.add_argument("--gains", help="gains.json (from tune.py) to assess as 'tuned'")
+    ap.add_argument("--resume", action="store_true", help="continue the run in --out")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = ap.parse_args(argv)
+    try:
+        cfg = load_config(args)
+    except ConfigError as e:
+        print(f"montecarlo.py: {e}", file=sys.stderr)
+        return 2
+
+    import dsude_jax as dj
+
+    dj.use_host_devices()
+    from dsude_jax.uncertainty import population_from_config
+
+    try:
+        configs = make_configs(cfg["run"]["configs"], args.gains)
+        sc = scenario_from(cfg)
+        pop = population_from_config(cfg["population"])
+        return run_job(sc, configs, pop, cfg, args.out, args.resume, not args.no_progress)
+    except ConfigError as e:
+        print(f"montecarlo.py: {e}", file=sys.stderr)
+        return 2
+    except dj.DSUDEInputError as e:
+        print(f"montecarlo.py: {e}", file=sys.stderr)
+        return 2
+
+
+def run_job(sc, configs, pop, cfg: dict, out: str, resume: bool, progress: bool) -> int:
+    import signal
+    import threading
+    import time
+
+    import numpy as np
+    from tqdm import tqdm
+
+    from dsude_jax import montecarlo as mc
+
+    r = cfg["run"]
+    os.makedirs(out, exist_ok=True)
+    bar = tqdm(total=r["n"], disable=not progress, desc="monte carlo", unit="run", smoothing=0.1)
+    fails = {c.name: 0 for c in configs}
+
+    def on_progress(done, res):
+        for name in fails:
+            if f"{name}/status" in res:
+                fails[name] += int(np.sum(res[f"{name}/status"] != 0))
+        bar.n = done
+        bar.set_postfix(failed=" ".join(f"{k}:{v}" for k, v in fails.items()), refresh=False)
+        bar.refresh()
+
+    stop = []
+
+    def on_sigint(signum, frame):
+        print(
+            "montecarlo.py: interrupted; finishing this chunk, then writing what is done "
+            "(continue with --resume; Ctrl-C again to abort)",
+            file=sys.stderr,
+        )
+        stop.append(True)
+        signal.signal(signal.SIGINT, previous)
+
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, on_sigint) if main_thread else None
+    t0 = time.perf_counter()
+    try:
+        results = mc.run(
+            sc,
+            configs,
+            pop,
+            r["n"],
+            seed=r["seed"],
+            out=out,
+            chunk=r["chunk"],
+            resume=resume,
+            progress=on_progress,
+            should_stop=lambda: bool(stop),
+        )
+    finally:
+        bar.close()
+        if main_thread:
+            signal.signal(signal.SIGINT, previous)
+    wall = time.perf_counter() - t0
+    if not results:
+        print("montecarlo.py: interrupted before the first chunk finished; nothing to summarize", file=sys.stderr)
+        return 130
+    summary = mc.summarize(results, peak_limit_deg=r["peak_limit_deg"])
+    summary["population"] = pop.describe()
+    summary["rms_window"], summary["peak_after"] = list(sc.rms_window), sc.peak_after
+    summary["dt"] = {c.name: mc.resolve_dt(sc, c, pop) for c in configs}
+    summary["wall_s_this_process"] = round(wall, 2)
+    mc.write_summary(summary, out)
+    table = mc.format_table(summary)
+    with open(os.path.join(out, "summary.txt"), "w") as f:
+        f.write(table + "\n")
+    print(table)
+    files = mc.plots(results, summary, out)
+    print(f"wrote {out}/results.npz, summary.json, summary.txt, " + ", ".join(os.path.basename(p) for p in files))
+    return 0 if summary["complete"] else 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

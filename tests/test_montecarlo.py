@@ -1,0 +1,239 @@
+"""Monte Carlo: samplers, reproducibility under chunking / devices / resume, failures, statistics, CLI."""
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+import dsude_jax as dj
+from dsude_jax import montecarlo as mc
+from dsude_jax import uncertainty as U
+
+ROOT = os.path.join(os.path.dirname(__file__), "..")
+SHORT = dict(T=2.0, rms_window=(1.0, 2.0), peak_after=1.0, noise_period=5e-3)
+CONFIGS = [mc.Config("table1", dj.DSUDEGains.table1()), mc.Config("rdsude", dj.DSUDEGains.table1(), "rdsude")]
+
+
+def test_samplers_respect_their_ranges_and_seeds():
+    sc = dj.paper_scenario()
+    pop = U.default_population()
+    d, key = U.sample_batch(pop, sc, seed=3, index=np.arange(4000))
+    J = np.asarray(sc.J)
+    assert np.all((d["J"] >= 0.8 * J - 1e-7) & (d["J"] <= 1.2 * J + 1e-7))
+    assert np.all((d["Ta"] >= 0.03) & (d["Ta"] <= 0.07)) and np.all(d["Ta"] == d["Ta"][:, :1])
+    steps = d["td"] / 0.005
+    np.testing.assert_allclose(steps, np.round(steps), atol=1e-9)
+    assert set(np.unique(np.round(d["td"][:, 0], 6))) == {round(0.02 + 0.005 * k, 6) for k in range(9)}
+    assert np.all(np.abs(d["tau_d.const"]) <= 0.1) and np.all(np.abs(d["d_a"]) <= 0.02)
+    assert np.all((d["tau_d.freq"] >= 0.1 - 1e-6) & (d["tau_d.freq"] <= 2.0 + 1e-6))
+    assert np.all(np.abs(d["Theta0"]) <= 5 * dj.DEG + 1e-9) and np.all((d["u_limit"] >= 2) & (d["u_limit"] <= 4))
+    assert abs(np.mean(d["J"] / J) - 1) < 0.01  # uniform around nominal
+    # Same seed and index, same draw; another seed, another draw; index i is the same sample in any batch.
+    d2, key2 = U.sample_batch(pop, sc, seed=3, index=np.arange(10, 20))
+    np.testing.assert_array_equal(d2["J"], d["J"][10:20])
+    np.testing.assert_array_equal(key2, key[10:20])
+    d3, _ = U.sample_batch(pop, sc, seed=4, index=np.arange(10))
+    assert not np.any(d3["J"] == d["J"][:10])
+    # Dropping a component does not change what the others draw.
+    smaller = U.Population(tuple(c for c in pop.components if not isinstance(c, U.ActuatorLag)))
+    d4, _ = U.sample_batch(smaller, sc, seed=3, index=np.arange(10))
+    assert "Ta" not in d4 and np.all(d4["J"] == d["J"][:10])
+
+
+@pytest.mark.parametrize(
+    "pop, match",
+    [
+        (U.Population((U.Inertia(spread=1.5),)), r"population\.Inertia\.spread"),
+        (U.Population((U.ActuatorLag(low=0.08, high=0.05),)), r"population\.ActuatorLag"),
+        (U.Population((U.DeadTime(low=0.021),)), r"population\.DeadTime\.low: must be a multiple"),
+        (U.Population((U.Inertia(), U.Inertia())), r"Inertia and Inertia both sample J"),
+        (U.Population((U.DeadTime(step=0.0025),)), r"population\.DeadTime\.step = 0.0025 s must be a multiple"),
+    ],
+)
+def test_bad_population_is_refused(pop, match):
+    with pytest.raises(dj.DSUDEInputError, match=match):
+        mc.run(dj.paper_scenario(**SHORT), [CONFIGS[0]._replace(dt=5e-3)], pop, 4)
+
+
+def test_dt_follows_the_gains_and_the_td_grid():
+    sc, pop = dj.paper_scenario(noise_period=5e-3), U.default_population()
+    assert mc.resolve_dt(sc, CONFIGS[0], pop) == 5e-3
+    # Table 3 needs <= 0.8 ms; 0.5 ms is the largest nice step that also divides 5 ms.
+    assert mc.resolve_dt(sc, mc.Config("t3", dj.DSUDEGains.table3()), pop) == 5e-4
+    fine = U.Population((U.DeadTime(step=0.0025),))
+    assert mc.resolve_dt(dj.paper_scenario(), CONFIGS[0], fine) == 2.5e-3
+
+
+def test_chunking_does_not_change_results():
+    sc, pop = dj.paper_scenario(**SHORT), U.default_population()
+    whole = mc.run(sc, CONFIGS, pop, 40, seed=1, chunk=40)
+    pieces = mc.run(sc, CONFIGS, pop, 40, seed=1, chunk=16)  # 16 + 16 + 8 (padded to 16)
+    assert bool(pieces["complete"])
+    for k in whole:
+        np.testing.assert_allclose(pieces[k], whole[k], rtol=1e-5, err_msg=k)
+    assert pieces["index"].tolist() == list(range(40))
+
+
+def test_resumed_run_equals_uninterrupted(tmp_path):
+    sc, pop = dj.paper_scenario(**SHORT), U.default_population()
+    full = mc.run(sc, CONFIGS, pop, 30, seed=2, chunk=10, out=str(tmp_path / "a"))
+    calls = []
+    part = mc.run(
+        sc,
+        CONFIGS,
+        pop,
+        30,
+        seed=2,
+        chunk=10,
+        out=str(tmp_path / "b"),
+        should_stop=lambda: calls.append(1) or len(calls) > 1,
+    )
+    assert not bool(part["complete"]) and len(part["index"]) == 10
+    with pytest.raises(dj.DSUDEInputError, match="already holds a run"):
+        mc.run(sc, CONFIGS, pop, 30, seed=2, chunk=10, out=str(tmp_path / "b"))
+    with pytest.raises(dj.DSUDEInputError, match="different seed"):
+        mc.run(sc, CONFIGS, pop, 30, seed=5, chunk=10, out=str(tmp_path / "b"), resume=True)
+    resumed = mc.run(sc, CONFIGS, pop, 30, seed=2, chunk=10, out=str(tmp_path / "b"), resume=True)
+    assert bool(resumed["complete"])
+    for k in full:
+        np.testing.assert_array_equal(resumed[k], full[k], err_msg=k)
+    on_disk = mc.load_results(str(tmp_path / "b"))
+    np.testing.assert_array_equal(on_disk["table1/rms"], full["table1/rms"])
+
+
+def test_destabilizing_samples_are_failures_not_nans():
+    """Dead times of 150-250 ms (Table 1's critical td is ~0.1 s) make most runs tip over."""
+    sc = dj.paper_scenario(T=6.0, rms_window=(4.0, 6.0), peak_after=2.0)
+    pop = U.Population((U.DeadTime(low=0.0, high=0.25, step=0.05), U.Inertia()))
+    res = mc.run(sc, CONFIGS[:1], pop, 48, seed=0, chunk=48)
+    s = mc.summarize(res)
+    c = s["configs"]["table1"]
+    td = res["param/td"][:, 0]
+    bad = res["table1/status"] != dj.OK
+    assert bad[td >= 0.15].all() and not bad[td <= 0.05].any()
+    assert c["failures"] == int(bad.sum()) and 0 < c["failure_rate"] < 1
+    assert c["worst"][0]["status"] != "ok" and c["worst"][0]["params"]["td"] >= 0.15
+    rows = c["sensitivity"]["td"]["bins"]
+    assert rows[-1]["rate"] == 1.0 and rows[0]["rate"] == 0.0
+    text = json.dumps(s, allow_nan=False)  # raises on NaN or inf anywhere
+    assert "NaN" not in text
+    assert np.all(np.isfinite(c["metrics"]["rms_deg"]["p99"]))
+
+
+def test_wilson_interval_on_known_counts():
+    # Textbook values (Wilson 1927 / Agresti & Coull 1998), z = 1.96.
+    np.testing.assert_allclose(mc.wilson(0, 10), (0.0, 0.2775), atol=1e-4)
+    np.testing.assert_allclose(mc.wilson(5, 10), (0.2366, 0.7634), atol=1e-4)
+    np.testing.assert_allclose(mc.wilson(10, 10), (0.7225, 1.0), atol=1e-4)
+    # 1/1000 by hand: center (0.001 + 1.92e-3) / 1.00384 = 2.910e-3, half-width 2.733e-3.
+    lo, hi = mc.wilson(1, 1000)
+    assert math.isclose(lo, 1.765e-4, rel_tol=2e-3) and math.isclose(hi, 5.643e-3, rel_tol=1e-3)
+
+
+TWO_DEVICES = textwrap.dedent(
+    """
+    import os, sys, json
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np, dsude_jax as dj
+    from dsude_jax import montecarlo as mc, uncertainty as U
+    assert jax.device_count() == 2
+    sc = dj.paper_scenario(**json.loads(sys.argv[1]))
+    res = mc.run(sc, [mc.Config("table1", dj.DSUDEGains.table1())], U.default_population(), 21, seed=4, chunk=7)
+    print(json.dumps({k: np.asarray(v).tolist() for k, v in res.items() if k.startswith("table1/")}))
+    """
+)
+
+
+def test_device_count_does_not_change_results():
+    kw = dict(SHORT, dtype="float64")
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    out = subprocess.run(
+        [sys.executable, "-c", TWO_DEVICES, json.dumps(kw)], capture_output=True, text=True, env=env, timeout=300
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    two = json.loads(out.stdout.strip().splitlines()[-1])
+    one = mc.run(dj.paper_scenario(**kw), CONFIGS[:1], U.default_population(), 21, seed=4, chunk=21)
+    for k, v in two.items():
+        np.testing.assert_allclose(np.asarray(v), one[k], rtol=1e-10, err_msg=k)
+
+
+def _cli(*args, **kw):
+    return subprocess.run(
+        [sys.executable, os.path.join(ROOT, "tuning", "montecarlo.py"), *args],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        **kw,
+    )
+
+
+SHORT_SET = ["--set", "scenario.T=2.0", "--set", "scenario.rms_window=[1.0, 2.0]", "--set", "scenario.peak_after=1.0"]
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--n", "0"], "run.n: must be an integer >= 1"),
+        (["--set", "population.Wobble=false"], "unknown sampler 'Wobble'"),
+        (["--set", "population.Inertia.spread=2.0"], r"population\.Inertia\.spread"),
+        (["--configs", "table1,pid"], "run.configs: unknown 'pid'"),
+        (["--configs", "tuned"], "needs --gains FILE"),
+        (["--set", "run.colour=1"], r"\[run\]: unknown key"),
+        (["--set", "scenario.Ta=-1"], r"Scenario\.Ta: allowed range"),
+    ],
+)
+def test_cli_bad_config_exits_2(tmp_path, args, match):
+    res = _cli(*args, "--out", str(tmp_path / "x"), "--no-progress")
+    assert res.returncode == 2, res.stderr[-2000:]
+    assert match.replace("\\", "") in res.stderr or __import__("re").search(match, res.stderr), res.stderr
+
+
+def test_cli_outputs_and_gains_file(tmp_path):
+    gains = tmp_path / "g.json"
+    dj.DSUDEGains.table1()._replace(k1=2.5).save(gains)
+    out = tmp_path / "run"
+    res = _cli("--n", "24", "--chunk", "12", "--configs", "table1", "--gains", str(gains), *SHORT_SET,
+               "--out", str(out), "--no-progress")  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert set(s["configs"]) == {"table1", "tuned"} and s["n"] == 24 and s["complete"]
+    for name in s["configs"]:
+        assert s["configs"][name]["metrics"]["rms_deg"]["p95"][1] > 0
+    for f in ("results.npz", "summary.txt", "cdf.png", "failure_vs_param.png", "worst_cases.png"):
+        assert (out / f).exists(), f
+    assert "table1" in res.stdout and "tuned" in res.stdout
+
+
+def test_cli_ctrl_c_keeps_chunks_and_resumes(tmp_path):
+    out = tmp_path / "run"
+    args = ["--n", "20000", "--chunk", "64", "--configs", "table1", *SHORT_SET, "--out", str(out), "--no-progress"]
+    proc = subprocess.Popen(
+        [sys.executable, os.path.join(ROOT, "tuning", "montecarlo.py"), *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.time() + 240
+    while not list((out / "chunks").glob("000001.npz")) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=240)
+    assert proc.returncode == 130, err[-2000:]
+    assert "interrupted" in err
+    s = json.loads((out / "summary.json").read_text())
+    assert not s["complete"] and 0 < s["n"] < 20000 and s["n"] % 64 == 0
+    n_done = len(list((out / "chunks").glob("*.npz")))
+    assert n_done == s["n"] // 64
+    res = _cli(*args, "--resume")
+    assert res.returncode == 0, res.stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["complete"] and s["n"] == 20000 and len(list((out / "chunks").glob("*.npz"))) == 313 > n_done
