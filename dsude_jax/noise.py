@@ -20,8 +20,13 @@ step see the same values and the integrator keeps its order between them.
   held over each period; eta_0 is drawn from the stationary law. Its spectrum is
   flat below 1 / (2 pi tc) Hz and falls off as 1/f^2 above.
 
-Stream layout: ``fold_in(key, 0)`` gives eta_0; ``fold_in(key, m + 1)`` gives
-period m's (3, 3) standard normals: rows n_Theta, n_omega, z.
+Stream layout: ``fold_in(key, m + 1)`` gives period m's (3, 3) standard normals,
+rows n_Theta, n_omega and the OU increment (for m = 0: eta_0 / sigma_tau).
+
+The values for the coming step travel in the scan carry, drawn once at the end
+of the step before: computed inside the step instead, XLA's CPU fusion
+recomputed them in every Runge-Kutta stage that read them, and noisy runs were
+3x slower than clean ones (benchmarks/montecarlo.py).
 """
 
 from __future__ import annotations
@@ -43,23 +48,30 @@ def _key(key_data: jax.Array):
     return jax.random.wrap_key_data(key_data)
 
 
-def eta_init(p: NoiseParams, key_data: jax.Array) -> jax.Array:
-    """eta_0 from the stationary law N(0, sigma_tau^2) [N m]."""
-    z = jax.random.normal(jax.random.fold_in(_key(key_data), 0), (3,), p.tau.dtype)
-    return p.tau * z
+def init(p: NoiseParams, key_data: jax.Array) -> jax.Array:
+    """The random inputs over period 0, (3, 3): rows n_Theta, n_omega, eta_0 (stationary law)."""
+    z = jax.random.normal(jax.random.fold_in(_key(key_data), 1), (3, 3), p.tau.dtype)
+    return jnp.stack([p.Theta * z[0], p.omega * z[1], p.tau * z[2]])
 
 
-def draw(p: NoiseParams, key_data: jax.Array, n, eta: jax.Array, dt: float, every: int):
-    """Sensor noise (n_Theta, n_omega) over step n, and eta after step n.
+def advance(p: NoiseParams, key_data: jax.Array, n_next, nz: jax.Array, dt: float, every: int) -> jax.Array:
+    """The random inputs over step ``n_next``: redrawn when it starts a period, else ``nz`` held.
 
-    Step n lies in period m = n // every; eta advances after a period's last step.
+    ``n_next`` is the scan's step counter, the same for every sample of a batch,
+    so under vmap ``lax.cond`` stays a real branch and the draw is skipped
+    inside a period.
     """
-    m = n // every
-    z = jax.random.normal(jax.random.fold_in(_key(key_data), m + 1), (3, 3), p.tau.dtype)
-    a = jnp.exp(-(every * dt) / p.tau_tc)
-    advanced = a * eta + p.tau * jnp.sqrt(1.0 - a * a) * z[2]
-    eta_next = advanced if every == 1 else jnp.where((n + 1) % every == 0, advanced, eta)
-    return p.Theta * z[0], p.omega * z[1], eta_next
+
+    def redraw(nz):
+        m = n_next // every
+        z = jax.random.normal(jax.random.fold_in(_key(key_data), m + 1), (3, 3), p.tau.dtype)
+        a = jnp.exp(-(every * dt) / p.tau_tc)
+        eta = a * nz[2] + p.tau * jnp.sqrt(1.0 - a * a) * z[2]
+        return jnp.stack([p.Theta * z[0], p.omega * z[1], eta])
+
+    if every == 1:
+        return redraw(nz)
+    return jax.lax.cond(n_next % every == 0, redraw, lambda nz: nz, nz)
 
 
 def seed_key(seed) -> jax.Array:

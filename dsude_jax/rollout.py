@@ -24,11 +24,11 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from . import noise as noise_mod
 from .actuator import delay_init, delay_read, delay_steps, delay_write, torque_rate
 from .controllers import CONTROLLERS, DSUDEGains, DSUDEState, Measurement
 from .integrators import TABLEAUS
 from .metrics import DIVERGED, LEFT_DOMAIN, OK, Metrics, acc_command, acc_error, acc_init, finalize
-from .noise import draw, eta_init
 from .plant import PlantState, body_rates_dot, euler_rates
 from .scenario import Scenario, SimParams, Static, prepare
 
@@ -46,7 +46,7 @@ class SimState(NamedTuple):
     hist: jax.Array  # (slots, stages, 3) past stage commands [N m]
     status: jax.Array  # () int32, see metrics
     t_fail: jax.Array  # () [s]
-    eta: jax.Array  # (3,) band-limited disturbance torque over the coming step [N m] (see noise)
+    nz: jax.Array  # (3, 3) random inputs over the coming step: n_Theta, n_omega, eta (see noise)
 
 
 class Trajectory(NamedTuple):
@@ -149,15 +149,11 @@ def _build(static: Static):
         t = n * jnp.asarray(h, p.Theta0.dtype)
         u_del = delay_read(st.hist, n, N)
         u_nom = delay_read(st.hist, n, N_nom) if model_xi else None
-        if static.noise:
-            n_Theta, n_omega, eta_next = draw(p.noise, p.key, n, st.eta, h, static.noise_every)
-        else:
-            n_Theta = n_omega = eta_next = jnp.zeros_like(st.eta)
-        return t, u_del, u_nom, (n_Theta, n_omega, st.eta), eta_next
+        return t, u_del, u_nom, (st.nz[0], st.nz[1], st.nz[2])
 
     def step(p: SimParams, N, N_nom, carry, n):
         st, acc = carry
-        t, u_del, u_nom, nz, eta_next = stage0(p, st, n, N, N_nom)
+        t, u_del, u_nom, nz = stage0(p, st, n, N, N_nom)
         seg = t + 0.5 * h
         ks, us = [], []
         for i in range(tab.stages):
@@ -188,7 +184,8 @@ def _build(static: Static):
         ref_next = p.reference(t_next, t_next + 0.5 * h)
         acc = acc_command(acc, us[0], live_before, h)
         acc = acc_error(acc, unpack(y_new).plant.Theta - ref_next.x1d, n + 1, live, static)
-        return (SimState(y_new, hist, status, t_fail, eta_next), acc), log
+        nz_next = noise_mod.advance(p.noise, p.key, n + 1, st.nz, h, static.noise_every) if static.noise else st.nz
+        return (SimState(y_new, hist, status, t_fail, nz_next), acc), log
 
     def init(p: SimParams):
         dtype = p.Theta0.dtype
@@ -196,20 +193,20 @@ def _build(static: Static):
         ref0 = p.reference(jnp.zeros((), dtype), jnp.asarray(0.5 * h, dtype))
         ctrl0 = ctrl.init(p.ctrl, Measurement(p.Theta0, p.omega0, z), ref0)
         y0 = Y(PlantState(p.Theta0, p.omega0, z), ctrl0, z if model_xi else None)
-        eta0 = eta_init(p.noise, p.key) if static.noise else z
+        nz0 = noise_mod.init(p.noise, p.key) if static.noise else jnp.zeros((3, 3), dtype)
         st = SimState(
             pack(y0),
             delay_init(static.slots, tab.stages, dtype),
             jnp.array(OK, jnp.int32),
             jnp.array(jnp.inf, dtype),
-            eta0,
+            nz0,
         )
         acc = acc_error(acc_init(z), p.Theta0 - ref0.x1d, 0, True, static)
         return st, acc
 
     def final_log(p: SimParams, st: SimState, N, N_nom):
         n = jnp.array(static.n_steps, jnp.int32)
-        t, u_del, u_nom, nz, _ = stage0(p, st, n, N, N_nom)
+        t, u_del, u_nom, nz = stage0(p, st, n, N, N_nom)
         y = unpack(st.y)
         k, u, aux = deriv(p, y, t, t + 0.5 * h, u_del[0], None if u_nom is None else u_nom[0], N, N_nom, nz)
         return observe(p, t, y, k, u, aux, nz[2])
