@@ -1,4 +1,4 @@
-"""DSUDE, eqs. (9)-(50), and the reduced RDSUDE, for one airframe (three channels).
+"""DSUDE, eqs. (9)-(50), the reduced RDSUDE, back-stepping UDE and cascaded PID, for one airframe.
 
 Controllers are shaped like optax transformations: a ``Controller`` is a pair
 of pure functions and holds no state of its own.
@@ -13,11 +13,22 @@ of pure functions and holds no state of its own.
 Each UDE is a PI term on its surface error; ``x2d_dot`` and ``xid_dot`` come
 from the dynamic-surface filters themselves (Remark 3), so nothing is
 differentiated numerically.
+
+Every controller shares this interface, declares its gains and state types and
+how many reference derivatives it needs, so the rollout, metrics, Monte Carlo
+and tuning treat them alike:
+
+- ``dsude`` / ``rdsude``: the paper's (DSUDEGains);
+- ``bsude``: back-stepping with the same UDE loops and no dynamic-surface
+  filters; the virtual-control derivatives that DSC exists to avoid are
+  computed exactly by ``jax.jvp`` (DSUDEGains; Ts2, Ts3 unused);
+- ``pid``: the cascaded angle-P / rate-PID structure of flight stacks (PIDGains).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Callable
 from typing import NamedTuple
@@ -120,8 +131,21 @@ class Info(NamedTuple):
 
 
 class Controller(NamedTuple):
+    """A controller: pure ``init`` / ``update`` plus what the rollout needs to know about it.
+
+    gains_cls: the gains type it takes; state_cls: its state type (integrated
+    with the plant); ref_order: reference derivatives it reads (1: x1d_dot; 3:
+    up to x1d_dddot); rates: ``rates(gains, Ta_nom) -> |eigenvalues|`` of its
+    linear error dynamics (numpy, for ``recommended_dt`` and the dt check), or
+    None where there is no such analysis (then dt is the user's choice).
+    """
+
     init: Callable
     update: Callable
+    gains_cls: type = DSUDEGains
+    state_cls: type = DSUDEState
+    ref_order: int = 1
+    rates: Callable | None = None
 
 
 def _loops12(g: DSUDEGains, st: DSUDEState, meas: Measurement, ref: RefSample):
@@ -168,7 +192,169 @@ def _rdsude_update(params: ControllerParams, st: DSUDEState, meas: Measurement, 
     return params.J * st.xid, dst, Info(f1_hat, f2_hat, z, x2z, xiz)
 
 
-dsude = Controller(init=_init, update=_dsude_update)
-rdsude = Controller(init=_init, update=_rdsude_update)
+def _dsc_rates(g, Ta_nom):
+    from .linear import fastest_rate
 
-CONTROLLERS = {"dsude": dsude, "rdsude": rdsude}
+    return fastest_rate(g, Ta_nom)
+
+
+def _rdsude_rates(g, Ta_nom):
+    # No loop 3: neutralise its entries in DSUDE's error matrix.
+    return _dsc_rates(g._replace(k3=np.ones_like(g.k3), Tfa=np.full_like(g.Tfa, 1e3)), Ta_nom)
+
+
+dsude = Controller(init=_init, update=_dsude_update, rates=_dsc_rates)
+rdsude = Controller(init=_init, update=_rdsude_update, rates=_rdsude_rates)
+
+
+# --- Back-stepping UDE with exact virtual-control derivatives -------------------------------
+
+
+class BSUDEState(NamedTuple):
+    I1: jax.Array  # integral of s1 (UDE of loop 1)
+    I2: jax.Array  # integral of s2 (UDE of loop 2)
+    I3: jax.Array  # integral of s3 (UDE of loop 3)
+
+
+def bsude_virtual(params: ControllerParams, st: BSUDEState, meas: Measurement, ref: RefSample):
+    """Virtual controls and their exact time derivatives along the model flow.
+
+    Back-stepping uses x2d = x2z and xid = xiz directly and needs x2z_dot and
+    xiz_dot. Written out by hand these are the "explosion of complexity" that
+    the paper's DSC filters (16), (30) avoid. Here the loops are ordinary
+    functions of z = (Theta, omega, I1, I2) and time, and the derivatives are
+    forward-mode derivatives along the model the controller believes,
+        Theta_dot = omega + f1_hat,  omega_dot = xi + f2_hat,  I1_dot = s1,  I2_dot = s2,
+    with the reference locally its third-order Taylor polynomial (exact
+    derivatives at the current instant). xiz contains x2z_dot, so xiz_dot is a
+    jvp of a jvp. Returns (x2z, x2z_dot, xiz, xiz_dot, s1, s2, f1_hat, f2_hat).
+    """
+    g = params.gains
+    xi = meas.xi
+
+    def x1d(tau):
+        return ref.x1d + tau * (ref.x1d_dot + tau * (ref.x1d_ddot / 2 + tau * ref.x1d_dddot / 6))
+
+    def x1d_dot(tau):
+        return ref.x1d_dot + tau * (ref.x1d_ddot + tau * ref.x1d_dddot / 2)
+
+    def loop1(z, tau):
+        Theta, omega, I1, I2 = z
+        s1 = x1d(tau) - Theta
+        f1_hat = -(s1 + g.k1 * I1) / g.Tf1  # (15)
+        return g.k1 * s1 + x1d_dot(tau) - f1_hat, s1, f1_hat  # (11)
+
+    def loop2(z, tau):
+        x2z, s1, f1_hat = loop1(z, tau)
+        s2 = x2z - z[1]
+        f2_hat = -(s2 + g.k2 * z[3]) / g.Tf2  # (29)
+        return x2z, s1, f1_hat, s2, f2_hat
+
+    def flow(z, tau):
+        _, s1, f1_hat, s2, f2_hat = loop2(z, tau)
+        return (z[1] + f1_hat, xi + f2_hat, s1, s2)
+
+    def along(f, z, tau):
+        """f(z, tau) and its derivative along the model flow."""
+        return jax.jvp(f, (z, tau), (flow(z, tau), jnp.ones_like(tau)))
+
+    def xiz(z, tau):
+        x2z_dot = along(lambda z, t: loop1(z, t)[0], z, tau)[1]
+        _, _, _, s2, f2_hat = loop2(z, tau)
+        return g.k2 * s2 + x2z_dot - f2_hat, x2z_dot  # (25) with x2d = x2z
+
+    z = (meas.Theta, meas.omega, st.I1, st.I2)
+    tau0 = jnp.zeros_like(meas.Theta[0])
+    x2z, s1, f1_hat, s2, f2_hat = loop2(z, tau0)
+    (xiz_v, x2z_dot), (xiz_dot, _) = along(xiz, z, tau0)
+    return x2z, x2z_dot, xiz_v, xiz_dot, s1, s2, f1_hat, f2_hat
+
+
+def _bsude_init(params: ControllerParams, meas: Measurement, ref: RefSample) -> BSUDEState:
+    z = jnp.zeros_like(meas.Theta)
+    return BSUDEState(z, z, z)
+
+
+def _bsude_update(params: ControllerParams, st: BSUDEState, meas: Measurement, ref: RefSample):
+    """Loop 3 as DSUDE's (46), (50) with xid = xiz and the exact xid_dot = xiz_dot."""
+    g, Ta = params.gains, params.Ta
+    x2z, _, xiz, xiz_dot, s1, s2, f1_hat, f2_hat = bsude_virtual(params, st, meas, ref)
+    s3 = xiz - meas.xi
+    fa_hat = -(Ta / g.Tfa) * (s3 + g.k3 * st.I3)  # (50)
+    u = Ta * g.k3 * s3 + Ta * xiz_dot + meas.xi - fa_hat  # (46)
+    return params.J * u, BSUDEState(s1, s2, s3), Info(f1_hat, f2_hat, fa_hat, x2z, xiz)
+
+
+bsude = Controller(init=_bsude_init, update=_bsude_update, state_cls=BSUDEState, ref_order=3)
+
+
+# --- Cascaded PID -----------------------------------------------------------------------------
+
+
+class PIDGains(NamedTuple):
+    """Cascaded attitude controller of flight stacks, each field scalar, (3,) or (B, 3).
+
+    Angle loop: omega_ref = Kp_att (x1d - Theta) + x1d_dot. Rate loop (on body
+    rates, per channel): v = Kp_rate e + Ki_rate I + Kd_rate D, e = omega_ref - omega,
+    D = derivative of -omega through a first-order filter Tf_d (derivative on the
+    measurement: no kick on reference steps), u_a = J_nom sat(v). Anti-windup by
+    back-calculation: I_dot = e + Kaw (sat(v) - v) / Ki_rate, with sat at the
+    controller's torque limit u_max [N m] (inf: none).
+
+    Kp_att [1/s], Kp_rate [1/s], Ki_rate [1/s^2], Kd_rate [-], Tf_d [s], Kaw [1/s], u_max [N m].
+    """
+
+    Kp_att: jax.Array
+    Kp_rate: jax.Array
+    Ki_rate: jax.Array
+    Kd_rate: jax.Array
+    Tf_d: jax.Array
+    Kaw: jax.Array
+    u_max: jax.Array
+
+    # Fields that may be zero (the others must be > 0); u_max may be inf.
+    NONNEGATIVE = ("Ki_rate", "Kd_rate", "Kaw")
+    MAY_BE_INF = ("u_max",)
+
+    @classmethod
+    def default(cls) -> PIDGains:
+        """Hand-placed for the paper's airframe (loop crossover ~5 rad/s, below the 0.09 s lag +
+        dead time); ``tune.py --set tuning.controller=pid`` improves them on a given scenario."""
+        return cls(Kp_att=2.0, Kp_rate=6.0, Ki_rate=4.0, Kd_rate=0.05, Tf_d=0.02, Kaw=3.0, u_max=math.inf)
+
+    def per_channel(self) -> PIDGains:
+        return PIDGains(*(np.asarray(channels(v, f"gains.{n}"), np.float64) for n, v in zip(self._fields, self)))
+
+
+class PIDState(NamedTuple):
+    I: jax.Array  # integral of the rate error [rad]
+    w_f: jax.Array  # filtered body rate, for the derivative term [rad/s]
+
+
+def _pid_terms(params: ControllerParams, st: PIDState, meas: Measurement, ref: RefSample):
+    g = params.gains
+    omega_ref = g.Kp_att * (ref.x1d - meas.Theta) + ref.x1d_dot
+    e = omega_ref - meas.omega
+    w_f_dot = (meas.omega - st.w_f) / g.Tf_d
+    v = g.Kp_rate * e + g.Ki_rate * st.I - g.Kd_rate * w_f_dot
+    v_max = g.u_max / params.J
+    v_sat = jnp.clip(v, -v_max, v_max)
+    return e, w_f_dot, v, v_sat
+
+
+def _pid_init(params: ControllerParams, meas: Measurement, ref: RefSample) -> PIDState:
+    return PIDState(I=jnp.zeros_like(meas.Theta), w_f=meas.omega)
+
+
+def _pid_update(params: ControllerParams, st: PIDState, meas: Measurement, ref: RefSample):
+    g = params.gains
+    e, w_f_dot, v, v_sat = _pid_terms(params, st, meas, ref)
+    # Back-calculation; with Ki_rate = 0 the integrator is unused, keep its derivative finite.
+    I_dot = e + g.Kaw * (v_sat - v) / jnp.where(g.Ki_rate > 0, g.Ki_rate, 1.0)
+    z = jnp.zeros_like(e)
+    return params.J * v_sat, PIDState(I_dot, w_f_dot), Info(z, z, z, z, z)
+
+
+pid = Controller(init=_pid_init, update=_pid_update, gains_cls=PIDGains, state_cls=PIDState)
+
+CONTROLLERS = {"dsude": dsude, "rdsude": rdsude, "bsude": bsude, "pid": pid}

@@ -30,7 +30,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from .controllers import DSUDEGains
+from .controllers import CONTROLLERS, DSUDEGains
 from .metrics import DIVERGED, LEFT_DOMAIN, OK, STATUS_NAMES
 from .rollout import evaluate
 from .scenario import _NICE, Scenario, recommended_dt
@@ -62,6 +62,8 @@ def resolve_dt(sc: Scenario, cfg: Config, pop: Population) -> float:
     on_grid = lambda dt: all(abs(st / dt - round(st / dt)) <= 1e-6 for _, st in steps)  # noqa: E731
     if cfg.dt is not None:
         dt = float(cfg.dt)
+    elif CONTROLLERS[cfg.controller].rates is None:  # no linear analysis: the scenario's dt
+        dt = float(sc.dt)
     else:
         rec = recommended_dt(sc.replace(dt_check="off"), cfg.gains, cfg.controller)
         dt = min(float(sc.dt), rec)

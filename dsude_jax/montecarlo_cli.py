@@ -14,7 +14,8 @@ Examples:
   montecarlo.py --out runs/mc --resume                  # continue an interrupted run
 
 Configurations (--configs, comma separated): table1, table3 (DSUDE with the
-paper's gains), rdsude (RDSUDE, Table 1), tuned (DSUDE with --gains), or
+paper's gains), rdsude (RDSUDE, Table 1), bsude (back-stepping UDE, Table 1),
+pid (cascaded PID, PIDGains.default()), tuned (DSUDE with --gains), or
 CONTROLLER:GAINS with GAINS one of table1, table3, tuned. Each runs at the
 scenario's dt, or finer where its gains need it (recommended_dt).
 
@@ -124,19 +125,23 @@ def load_config(args) -> dict:
 def make_configs(names: list[str], gains_file: str | None):
     """Config names -> montecarlo.Config list (see the module docstring)."""
     import dsude_jax as dj
-    from dsude_jax.controllers import CONTROLLERS
+    from dsude_jax.controllers import CONTROLLERS, PIDGains
     from dsude_jax.montecarlo import Config
 
+    named = {"rdsude": ("rdsude", "table1"), "bsude": ("bsude", "table1"), "pid": ("pid", "default")}
     out = []
     for name in names:
-        controller, gset = (
-            name.split(":", 1) if ":" in name else {"rdsude": ("rdsude", "table1")}.get(name, ("dsude", name))
-        )
-        if controller not in CONTROLLERS or gset not in GAIN_SETS:
+        controller, gset = name.split(":", 1) if ":" in name else named.get(name, ("dsude", name))
+        family = "default" if controller == "pid" else GAIN_SETS
+        if controller not in CONTROLLERS or gset not in family:
             raise ConfigError(
-                f"run.configs: unknown {name!r}; use table1, table3, rdsude, tuned or CONTROLLER:GAINS "
-                f"with CONTROLLER in {sorted(CONTROLLERS)} and GAINS in {list(GAIN_SETS)}"
+                f"run.configs: unknown {name!r}; use table1, table3, rdsude, bsude, pid, tuned or "
+                f"CONTROLLER:GAINS with CONTROLLER in {sorted(CONTROLLERS)} and GAINS in {list(GAIN_SETS)} "
+                "(pid: default)"
             )
+        if gset == "default":
+            out.append(Config(name.replace(":", "-"), PIDGains.default(), controller))
+            continue
         if gset == "tuned":
             if not gains_file:
                 raise ConfigError(f"run.configs: {name!r} needs --gains FILE (a gains.json from tune.py)")

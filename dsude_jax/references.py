@@ -31,10 +31,35 @@ DEG = np.pi / 180.0
 
 
 class RefSample(NamedTuple):
-    """Desired angles and their time derivatives, shape (3,) each."""
+    """Desired angles and their time derivatives, shape (3,) each.
+
+    ``x1d_ddot`` and ``x1d_dddot`` are filled in (by ``with_derivatives``) only
+    for controllers that need them (back-stepping differentiates its virtual
+    controls exactly); otherwise None.
+    """
 
     x1d: jax.Array  # desired Euler angles (phi, theta, psi) [rad]
     x1d_dot: jax.Array  # their time derivatives [rad/s]
+    x1d_ddot: jax.Array | None = None  # [rad/s^2]
+    x1d_dddot: jax.Array | None = None  # [rad/s^3]
+
+
+def with_derivatives(ref, t, seg, order: int) -> RefSample:
+    """``ref(t, seg)`` with time derivatives up to ``order`` (1..3), by nested ``jax.jvp`` in t.
+
+    The branch stays fixed by ``seg``, so each derivative is the one of the
+    branch the step integrates (no delta at a switch, as for x1d_dot itself).
+    """
+    if order <= 1:
+        return ref(t, seg)
+
+    def d(f):
+        return lambda tt: jax.jvp(f, (tt,), (jnp.ones_like(tt),))[1]
+
+    f1 = lambda tt: ref(tt, seg).x1d_dot  # noqa: E731
+    f2 = d(f1)
+    out = ref(t, seg)._replace(x1d_ddot=f2(t))
+    return out._replace(x1d_dddot=d(f2)(t)) if order >= 3 else out
 
 
 def _static_dataclass(cls):

@@ -26,10 +26,11 @@ from jax.sharding import PartitionSpec as P
 
 from . import noise as noise_mod
 from .actuator import delay_init, delay_read, delay_steps, delay_write, torque_rate
-from .controllers import CONTROLLERS, DSUDEGains, DSUDEState, Measurement
+from .controllers import CONTROLLERS, DSUDEGains, Measurement
 from .integrators import TABLEAUS
 from .metrics import DIVERGED, LEFT_DOMAIN, OK, Metrics, acc_command, acc_error, acc_init, finalize
 from .plant import PlantState, body_rates_dot, euler_rates
+from .references import with_derivatives
 from .scenario import Scenario, SimParams, Static, prepare
 
 
@@ -37,7 +38,7 @@ class Y(NamedTuple):
     """The integrated state of one airframe and its controller."""
 
     plant: PlantState
-    ctrl: DSUDEState
+    ctrl: Any  # the controller's state (DSUDEState, BSUDEState, PIDState, ...)
     tau_hat: Any  # nominal actuator model output [N m] (xi_source="model"), else None
 
 
@@ -98,7 +99,8 @@ def _build(static: Static):
     # stage computations into every leaf's update, and one array made the scan
     # body about 1.3x faster (benchmarks/throughput.py). Plant and controller
     # still see the named pytree.
-    y_def = jax.tree_util.tree_structure(Y(PlantState(0, 0, 0), DSUDEState(0, 0, 0, 0, 0), 0 if model_xi else None))
+    ctrl_zero = ctrl.state_cls(*(0 for _ in ctrl.state_cls._fields))
+    y_def = jax.tree_util.tree_structure(Y(PlantState(0, 0, 0), ctrl_zero, 0 if model_xi else None))
 
     def pack(y: Y) -> jax.Array:
         return jnp.stack(jax.tree_util.tree_leaves(y))
@@ -108,7 +110,7 @@ def _build(static: Static):
 
     def deriv(p: SimParams, y: Y, t, seg, u_del, u_del_nom, N, N_nom, nz):
         n_Theta, n_omega, eta = nz
-        ref = p.reference(t, seg)
+        ref = with_derivatives(p.reference, t, seg, ctrl.ref_order)
         tau_seen = y.tau_hat if model_xi else y.plant.tau
         meas = Measurement(y.plant.Theta + n_Theta, y.plant.omega + n_omega, tau_seen / p.ctrl.J)
         u_a, dctrl, info = ctrl.update(p.ctrl, y.ctrl, meas, ref)
@@ -190,7 +192,7 @@ def _build(static: Static):
     def init(p: SimParams):
         dtype = p.Theta0.dtype
         z = jnp.zeros_like(p.Theta0)
-        ref0 = p.reference(jnp.zeros((), dtype), jnp.asarray(0.5 * h, dtype))
+        ref0 = with_derivatives(p.reference, jnp.zeros((), dtype), jnp.asarray(0.5 * h, dtype), ctrl.ref_order)
         ctrl0 = ctrl.init(p.ctrl, Measurement(p.Theta0, p.omega0, z), ref0)
         y0 = Y(PlantState(p.Theta0, p.omega0, z), ctrl0, z if model_xi else None)
         nz0 = noise_mod.init(p.noise, p.key) if static.noise else jnp.zeros((3, 3), dtype)

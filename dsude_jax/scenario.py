@@ -26,7 +26,6 @@ import numpy as np
 from .actuator import ActuatorParams
 from .controllers import CONTROLLERS, ControllerParams, DSUDEGains
 from .integrators import TABLEAUS
-from .linear import fastest_rate
 from .noise import NoiseParams, seed_key
 from .plant import Disturbance, PlantParams
 from .references import DEG, PaperReference, _static
@@ -235,12 +234,18 @@ def _leaves_with_names(prefix: str, tree):
 
 
 def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepared:
-    """Check everything, split static config from traced parameters, find the batch axis."""
+    """Check everything, split static config from traced parameters, find the batch axis.
+
+    ``gains`` is the controller's gains type (``CONTROLLERS[controller].gains_cls``).
+    """
     if not isinstance(sc, Scenario):
         raise DSUDEInputError(f"scenario: expected a dsude_jax.Scenario, got {type(sc).__name__}")
-    if not isinstance(gains, DSUDEGains):
-        raise DSUDEInputError(f"gains: expected a dsude_jax.DSUDEGains, got {type(gains).__name__}")
     _check_static(sc, controller)
+    want = CONTROLLERS[controller].gains_cls
+    if not isinstance(gains, want):
+        raise DSUDEInputError(
+            f"gains: controller {controller!r} takes dsude_jax.{want.__name__}, got {type(gains).__name__}"
+        )
     dt, T = float(sc.dt), float(sc.T)
     n_steps = _steps("Scenario.T", T, dt)
     if n_steps % sc.save_every:
@@ -307,7 +312,7 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
                     "all batched fields must share the leading axis"
                 )
             batch, batch_from = leaf.shape[0], name
-        _check_leaf(name, leaf, sc)
+        _check_leaf(name, leaf, sc, want)
         leaves.append(leaf)
 
     params = jax.tree_util.tree_unflatten(treedef, leaves)
@@ -376,9 +381,13 @@ def _key(seed, batch: int | None, batch_from: str | None):
     return key, batch
 
 
-def _check_leaf(name: str, leaf, sc: Scenario) -> None:
+def _check_leaf(name: str, leaf, sc: Scenario, gains_cls: type) -> None:
     field = name.split(".")[-1] if name.startswith("gains.") else name
-    if name.startswith("gains.") or field in (
+    if name.startswith("gains.") and field in getattr(gains_cls, "MAY_BE_INF", ()):
+        check_values(name, leaf, 0.0, False, allow_inf=True)
+    elif name.startswith("gains.") and field in getattr(gains_cls, "NONNEGATIVE", ()):
+        check_values(name, leaf, 0.0, True)
+    elif name.startswith("gains.") or field in (
         "Scenario.J",
         "Scenario.J_nom",
         "Scenario.Ta",
@@ -424,14 +433,13 @@ def _slots(sc: Scenario, params: SimParams) -> int:
 
 
 def _fastest(params: SimParams, controller: str) -> float | None:
-    """Fastest closed-loop rate over the batch and channels [1/s]; None for traced values."""
+    """Fastest closed-loop rate over the batch and channels [1/s]; None for traced values
+    and for controllers without a linear rate analysis (``Controller.rates``)."""
     g, Ta_nom, Ta = params.ctrl.gains, params.ctrl.Ta, params.act.Ta
-    if any(is_tracer(x) for x in (*g, Ta_nom, Ta)):
+    rates = CONTROLLERS[controller].rates
+    if rates is None or any(is_tracer(x) for x in (*g, Ta_nom, Ta)):
         return None
-    g = DSUDEGains(*(np.asarray(x) for x in g))
-    if controller == "rdsude":  # no loop 3: neutralise its entries
-        g = g._replace(k3=np.ones_like(g.k3), Tfa=np.full_like(g.Tfa, 1e3))
-    rate = fastest_rate(g, np.asarray(Ta_nom))
+    rate = rates(type(g)(*(np.asarray(x) for x in g)), np.asarray(Ta_nom))
     return float(np.max(np.maximum(rate, 1.0 / np.asarray(Ta))))
 
 
@@ -454,6 +462,11 @@ def recommended_dt(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -
     """
     prep = prepare(sc.replace(dt_check="off", dt=_NICE[-1]), gains, controller)
     rate = _fastest(prep.params, controller)
+    if rate is None and CONTROLLERS[controller].rates is None:
+        raise DSUDEInputError(
+            f"recommended_dt: controller {controller!r} has no linear rate analysis; choose dt yourself "
+            "(halve it until the metrics stop changing)"
+        )
     if rate is None:
         raise DSUDEInputError("recommended_dt: needs concrete gains and time constants, not traced values")
     bound = _dt_bound(sc, rate)

@@ -185,7 +185,7 @@ SHORT_SET = ["--set", "scenario.T=2.0", "--set", "scenario.rms_window=[1.0, 2.0]
         (["--n", "0"], "run.n: must be an integer >= 1"),
         (["--set", "population.Wobble=false"], "unknown sampler 'Wobble'"),
         (["--set", "population.Inertia.spread=2.0"], r"population\.Inertia\.spread"),
-        (["--configs", "table1,pid"], "run.configs: unknown 'pid'"),
+        (["--configs", "table1,lqr"], "run.configs: unknown 'lqr'"),
         (["--configs", "tuned"], "needs --gains FILE"),
         (["--set", "run.colour=1"], r"\[run\]: unknown key"),
         (["--set", "scenario.Ta=-1"], r"Scenario\.Ta: allowed range"),

@@ -41,7 +41,7 @@ SC = dj.paper_scenario()
         (dict(noise_seed=1.5), {}, "dsude", r"Scenario\.noise_seed: expected an integer"),
         (dict(noise_seed=-1), {}, "dsude", r"Scenario\.noise_seed: integer seeds must lie in"),
         (dict(noise_seed=np.arange(3)), dict(k1=np.ones((5, 1))), "dsude", r"noise_seed: batch size 3 differs"),
-        ({}, {}, "pid", r"controller: unknown 'pid'; choose one of \['dsude', 'rdsude'\]"),
+        ({}, {}, "lqr", r"controller: unknown 'lqr'; choose one of \['bsude', 'dsude', 'pid', 'rdsude'\]"),
     ],
 )
 def test_bad_input_raises_before_compiling(sc_kw, g_kw, controller, match):
