@@ -30,7 +30,7 @@ import numpy as np
 import optax
 
 from . import stability as st
-from .controllers import DSUDEGains
+from .controllers import CONTROLLERS, DSUDEGains, PIDGains
 from .linear import fastest_rate
 from .metrics import OK
 from .rollout import evaluate
@@ -45,6 +45,7 @@ class Constraint55:
     """The (55)-by-construction map z -> gains, and its inverse. margin in [0, 1)."""
 
     margin: float = 0.05
+    gains_cls = DSUDEGains
 
     def gains(self, z: DSUDEGains) -> DSUDEGains:
         pos = {f: jnp.exp(getattr(z, f)) for f in POSITIVE}
@@ -65,6 +66,28 @@ class Constraint55:
                 )
         logit = lambda f: np.log(f) - np.log1p(-f)  # noqa: E731
         return DSUDEGains(Ts2=logit(f2), Ts3=logit(f3), **{f: np.log(getattr(g, f)) for f in POSITIVE})
+
+
+@dataclasses.dataclass(frozen=True)
+class LogGains:
+    """For controllers without (55) (cascaded PID): gains = exp(z), so they stay positive and
+    steps are scale-free; fields that may be infinite (``MAY_BE_INF``, e.g. u_max) are held fixed."""
+
+    gains_cls: type = PIDGains
+
+    def gains(self, z):
+        fixed = getattr(self.gains_cls, "MAY_BE_INF", ())
+        return self.gains_cls(
+            *(jax.lax.stop_gradient(v) if f in fixed else jnp.exp(v) for f, v in zip(self.gains_cls._fields, z))
+        )
+
+    def params(self, g):
+        g = g.per_channel()
+        fixed = getattr(self.gains_cls, "MAY_BE_INF", ())
+        for f, v in zip(g._fields, g):
+            if f not in fixed and np.any(v <= 0):
+                raise DSUDEInputError(f"gains.{f}: must be > 0 to be tuned (log scale), got {np.min(v):g}")
+        return self.gains_cls(*(v if f in fixed else np.log(v) for f, v in zip(g._fields, g)))
 
 
 class LossWeights(NamedTuple):
@@ -186,7 +209,7 @@ class TuneState(NamedTuple):
 @dataclasses.dataclass
 class Tuner:
     scenario: Scenario
-    constraint: Constraint55 = Constraint55()
+    constraint: Any = None  # Constraint55() for DSUDE-gain controllers, LogGains otherwise
     weights: LossWeights = LossWeights()
     optimizer: str = "adam"
     learning_rate: float = 0.05
@@ -199,6 +222,13 @@ class Tuner:
     risk: str = "mean"  # robust mode: "mean" or "cvar"
 
     def __post_init__(self):
+        if self.controller not in CONTROLLERS:
+            raise DSUDEInputError(f"controller: unknown {self.controller!r}; choose one of {sorted(CONTROLLERS)}")
+        cls = CONTROLLERS[self.controller].gains_cls
+        if self.constraint is None:
+            self.constraint = Constraint55() if cls is DSUDEGains else LogGains(cls)
+        if self.constraint.gains_cls is not cls:
+            raise DSUDEInputError(f"constraint: {type(self.constraint).__name__} does not map to {cls.__name__}")
         if self.optimizer not in ("adam", "adamw", "sgd", "lion", "rmsprop", "adabelief"):
             raise DSUDEInputError(
                 f"optimizer: unknown {self.optimizer!r}; choose adam, adamw, sgd, lion, rmsprop or adabelief"
@@ -224,13 +254,20 @@ class Tuner:
 
     def init(self, starts: list[DSUDEGains]) -> TuneState:
         zs = [self.constraint.params(g) for g in starts]
-        z = DSUDEGains(*(jnp.asarray(np.stack([getattr(zi, f) for zi in zs])) for f in DSUDEGains._fields))
+        cls = self.constraint.gains_cls
+        z = cls(*(jnp.asarray(np.stack([getattr(zi, f) for zi in zs])) for f in cls._fields))
         per, _ = self._loss(z)
         per = np.asarray(per)
         return TuneState(z, self.tx.init(z), np.ones(len(starts)), 0, z, per)
 
-    def admissible(self, g: DSUDEGains, m) -> np.ndarray:
-        """(S,) True where a candidate is simulated OK, delay-aware stable and resolved at the run's dt."""
+    def admissible(self, g, m) -> np.ndarray:
+        """(S,) True where a candidate is simulated OK, delay-aware stable and resolved at the run's dt.
+
+        The linear checks are DSUDE's linearization (stability.py), so they apply to
+        dsude and rdsude; other controllers are checked by the simulation alone.
+        """
+        if self.controller not in ("dsude", "rdsude"):
+            return np.asarray(m.status) == OK
         g = DSUDEGains(*(np.asarray(v, np.float64) for v in g))
         sc = self.scenario
         # The controller's Ta and the worst (largest) dead time of the scenario or population.
@@ -263,10 +300,10 @@ class Tuner:
         info = dict(loss=per_new, accepted=ok, metrics=m_new)
         return TuneState(z, opt_state, lr_scale, s.step + 1, best_z, best_loss), info
 
-    def best(self, s: TuneState) -> tuple[DSUDEGains, float]:
+    def best(self, s: TuneState):
         i = int(np.argmin(s.best_loss))
         g = self.constraint.gains(jax.tree_util.tree_map(lambda x: x[i : i + 1], s.best_z))
-        return DSUDEGains(*(np.asarray(v[0], np.float64) for v in g)), float(s.best_loss[i])
+        return self.constraint.gains_cls(*(np.asarray(v[0], np.float64) for v in g)), float(s.best_loss[i])
 
 
 def save_state(path: str, s: TuneState) -> None:
@@ -300,22 +337,24 @@ def random_search(tuner: Tuner, start: DSUDEGains, seconds: float, batch: int = 
     """Gradient-free baseline: a (1+lambda) search in z, Gaussian steps of size sigma around the best
     admissible point, same loss and constraints, for a fixed wall time. Returns (gains, loss, evaluations)."""
     rng = np.random.default_rng(seed)
+    cls = tuner.constraint.gains_cls
     z0 = tuner.constraint.params(start)
-    best = np.stack([np.asarray(v) for v in z0])  # (8, 3)
-    best_z = DSUDEGains(*(jnp.asarray(b[None]) for b in best))
+    best = np.stack([np.asarray(v) for v in z0])  # (n_fields, 3)
+    best_z = cls(*(jnp.asarray(b[None]) for b in best))
     best_loss = float(np.asarray(tuner._loss(best_z)[0])[0])
     n_eval, t0 = 1, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         cand = best[None] + sigma * rng.standard_normal((batch,) + best.shape)
-        z = DSUDEGains(*(jnp.asarray(cand[:, i]) for i in range(8)))
+        cand[:, ~np.isfinite(best)] = best[~np.isfinite(best)]  # fixed infinite fields stay put
+        z = cls(*(jnp.asarray(cand[:, i]) for i in range(len(cls._fields))))
         per, m = tuner._loss(z)
         per = np.where(tuner.admissible(tuner.constraint.gains(z), m), np.asarray(per), np.inf)
         n_eval += batch
         i = int(np.argmin(per))
         if per[i] < best_loss:
             best_loss, best = float(per[i]), cand[i]
-    g = tuner.constraint.gains(DSUDEGains(*(jnp.asarray(b[None]) for b in best)))
-    return DSUDEGains(*(np.asarray(v[0], np.float64) for v in g)), best_loss, n_eval
+    g = tuner.constraint.gains(cls(*(jnp.asarray(b[None]) for b in best)))
+    return cls(*(np.asarray(v[0], np.float64) for v in g)), best_loss, n_eval
 
 
 # ---------------------------------------------------------------- the tune.py job
@@ -336,20 +375,19 @@ def _evaluate_report(sc: Scenario, named: dict, controller: str) -> list[dict]:
     td = float(np.max(np.asarray(sc.td)))
     for name, g in named.items():
         m = evaluate(sc.replace(dt_check="off"), g, controller)
-        c = st.conditions_55(g)
-        rows.append(
-            dict(
-                name=name,
-                rms=np.degrees(np.asarray(m.rms)),
-                peak=np.degrees(np.asarray(m.peak)),
-                status=int(m.status),
+        row = dict(
+            name=name, rms=np.degrees(np.asarray(m.rms)), peak=np.degrees(np.asarray(m.peak)), status=int(m.status)
+        )
+        if controller in ("dsude", "rdsude"):  # (55) and the linearization are DSUDE's
+            c = st.conditions_55(g)
+            row.update(
                 c4=float(np.min(c.c4)),
                 c5=float(np.min(c.c5)),
                 holds55=bool(c.holds.all()),
                 alpha0=float(np.max(st.spectral_abscissa(g, Ta))),
                 alpha_td=float(np.max(st.spectral_abscissa(g, Ta, td))),
             )
-        )
+        rows.append(row)
     return rows
 
 
@@ -361,9 +399,15 @@ def _format_report(rows: list[dict], sc: Scenario) -> str:
     ]
     for r in rows:
         f = lambda a: " ".join(f"{x:8.4f}" for x in a)  # noqa: E731
+        if "holds55" in r:
+            lin = (
+                f"{'yes' if r['holds55'] else 'NO':>4s} {r['c4']:7.3f} {r['c5']:8.2f} | "
+                f"{r['alpha0']:7.3f} {r['alpha_td']:8.3f}"
+            )
+        else:
+            lin = f"{'-':>4s} {'-':>7s} {'-':>8s} | {'-':>7s} {'-':>8s}"
         out.append(
-            f"{r['name']:>10s} | {f(r['rms']):>26s} | {f(r['peak']):>26s} | {'yes' if r['holds55'] else 'NO':>4s} "
-            f"{r['c4']:7.3f} {r['c5']:8.2f} | {r['alpha0']:7.3f} {r['alpha_td']:8.3f} | "
+            f"{r['name']:>10s} | {f(r['rms']):>26s} | {f(r['peak']):>26s} | {lin} | "
             f"{'ok' if r['status'] == OK else 'FAILED'}"
         )
     return "\n".join(out)
@@ -382,15 +426,20 @@ def run_tuning(cfg: dict, out: str, gains_file: str | None = None, resume: bool 
     t = cfg["tuning"]
     sc = _scenario_from(cfg)
     os.makedirs(out, exist_ok=True)
-    g1, g3 = DSUDEGains.table1(), DSUDEGains.table3()
-    before = _evaluate_report(sc, {"Table 1": g1, "Table 3": g3}, t["controller"])
+    cls = CONTROLLERS[t["controller"]].gains_cls if t["controller"] in CONTROLLERS else DSUDEGains
+    if cls is DSUDEGains:
+        g1, g3 = DSUDEGains.table1(), DSUDEGains.table3()
+        reference_gains = {"Table 1": g1, "Table 3": g3}
+    else:
+        reference_gains = {"hand-placed": cls.hand_placed()}
+    before = _evaluate_report(sc, reference_gains, t["controller"])
     cap = tuple(float(x) * t["peak_cap_factor"] for x in before[0]["peak"]) if t["peak_cap_factor"] > 0 else None
     sc_tune = population(sc, int(t["robust"]), seed=t["seed"]) if t.get("robust") else sc
     tuner = Tuner(
         sc_tune,
         robust=bool(t.get("robust")),
         risk=t.get("risk", "mean"),
-        constraint=Constraint55(t["margin"]),
+        constraint=Constraint55(t["margin"]) if cls is DSUDEGains else None,
         weights=LossWeights(peak=t["peak_weight"], effort=t["effort_weight"], peak_cap=cap),
         optimizer=t["optimizer"],
         learning_rate=t["learning_rate"],
@@ -401,13 +450,13 @@ def run_tuning(cfg: dict, out: str, gains_file: str | None = None, resume: bool 
     )
 
     # Starts: the user's gains or Tables 1 and 3, then seeded perturbations of the first (in z).
-    base = [DSUDEGains.load(gains_file)] if gains_file else [g3, g1]
+    base = [cls.load(gains_file)] if gains_file else list(reference_gains.values())[::-1]
     rng = np.random.default_rng(t["seed"])
     starts = list(base)
     z0 = tuner.constraint.params(base[0])
     while len(starts) < t["starts"]:
-        z = DSUDEGains(*(v + 0.2 * rng.standard_normal(np.shape(v)) for v in z0))
-        starts.append(DSUDEGains(*(np.asarray(v) for v in tuner.constraint.gains(z))))
+        z = cls(*(v + 0.2 * rng.standard_normal(np.shape(v)) * np.isfinite(v) for v in z0))
+        starts.append(cls(*(np.asarray(v) for v in tuner.constraint.gains(z))))
     starts = starts[: t["starts"]]
     state = tuner.init(starts)
     ckpt, hist_path = os.path.join(out, "checkpoint.npz"), os.path.join(out, "history.csv")
@@ -478,7 +527,7 @@ def run_tuning(cfg: dict, out: str, gains_file: str | None = None, resume: bool 
     with open(os.path.join(out, "report.txt"), "w") as f:
         f.write(report + "\n")
     print(report)
-    _plots(out, sc, history, {"Table 1": g1, "Table 3": g3, "tuned": g_best}, t["controller"])
+    _plots(out, sc, history, {**reference_gains, "tuned": g_best}, t["controller"])
     print(f"wrote {out}/gains.json, report.txt, history.csv, loss.png, errors.png")
     return 130 if interrupted else 0
 

@@ -83,6 +83,25 @@ def test_short_tuning_reduces_the_loss_and_stays_admissible():
     assert np.all(st.spectral_abscissa(g, 0.05, 0.04) < 0)
 
 
+@pytest.mark.parametrize("controller", ["pid", "bsude"])
+def test_other_controllers_tune_through_the_same_machinery(controller):
+    """PID in log-gains (u_max = inf held fixed), back-stepping UDE in the (55) map; both descend."""
+    from dsude_jax.controllers import PIDGains
+
+    sc = dj.paper_scenario(**SMALL)
+    tn = tu.Tuner(sc, controller=controller, steps=6, learning_rate=0.05)
+    start = PIDGains.hand_placed() if controller == "pid" else dj.DSUDEGains.table1()
+    s = tn.init([start])
+    first = s.best_loss.copy()
+    for _ in range(6):
+        s, _ = tn.step(s)
+    assert np.all(s.best_loss < first)
+    g, _ = tn.best(s)
+    assert isinstance(g, type(start))
+    if controller == "pid":
+        assert np.all(np.isinf(g.u_max)) and np.all(np.asarray(g.Kp_att) > 0)
+
+
 def test_resume_continues_the_same_trajectory(tmp_path):
     tn = _tuner()
     starts = [dj.DSUDEGains.table1(), dj.DSUDEGains.table1()._replace(Tf2=0.3)]
