@@ -335,8 +335,19 @@ class PIDGains(NamedTuple):
     @classmethod
     def default(cls) -> PIDGains:
         """``hand_placed`` tuned on the paper's scenario by the same machinery as DSUDE:
-        ``tune.py --set tuning.controller=pid --set scenario.dt=5e-3`` (150 Adam steps, 4 starts)."""
-        return cls.hand_placed()
+        ``tune.py --set tuning.controller=pid --set scenario.dt=5e-3`` (150 Adam steps, 4 starts,
+        51.8 s; RMS 0.134 / 0.138 / 0.161 deg vs 0.778 / 1.218 / 1.655 hand-placed), rounded to
+        4 digits. Tuned for the nominal airframe only: it fails at td = 0.06 s (Table 1 DSUDE
+        holds to 0.08 s; benchmarks/bsude_vs_dsude.py, the Monte Carlo notebook)."""
+        return cls(
+            Kp_att=(17.17, 13.14, 15.89),
+            Kp_rate=(11.66, 14.89, 9.781),
+            Ki_rate=(7.644, 0.2661, 12.74),
+            Kd_rate=(1.082, 0.5555, 1.295),
+            Tf_d=(0.02004, 0.02166, 0.03877),
+            Kaw=(2.632, 2.923, 3.509),
+            u_max=math.inf,
+        )
 
     def per_channel(self) -> PIDGains:
         return PIDGains(*(np.asarray(channels(v, f"gains.{n}"), np.float64) for n, v in zip(self._fields, self)))
