@@ -94,7 +94,7 @@ def _pid_linear_roll(g: PIDGains, Jx: float, Ta: float, r: float, t: np.ndarray)
 
 
 def test_pid_on_a_linear_plant_matches_the_hand_solved_response():
-    g = PIDGains.default()
+    g = PIDGains.hand_placed()
     r = 0.1
     sc = dj.paper_scenario(
         J=(0.1, 0.1, 0.1), td=0.0, tau_d=(0.0, 0.0, 0.0), dt=1e-3, dtype="float64",
