@@ -179,6 +179,15 @@ def main(argv=None) -> int:
     ap.add_argument("--gains", help="gains.json (from tune.py) to assess as 'tuned'")
     ap.add_argument("--resume", action="store_true", help="continue the run in --out")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument(
+        "--distributed",
+        action="store_true",
+        help="one process per host: jax.distributed.initialize() (Slurm, Open MPI and TPU detected; else give "
+        "--coordinator, --num-processes, --process-id) and shard over every host's devices; only process 0 writes",
+    )
+    ap.add_argument("--coordinator", help="with --distributed: host:port of process 0")
+    ap.add_argument("--num-processes", type=int, help="with --distributed: number of processes")
+    ap.add_argument("--process-id", type=int, help="with --distributed: this process's id")
     args = ap.parse_args(argv)
     try:
         cfg = load_config(args)
@@ -188,7 +197,15 @@ def main(argv=None) -> int:
 
     import dsude_jax as dj
 
-    dj.use_host_devices()
+    if args.distributed:
+        import jax
+
+        jax.distributed.initialize(
+            coordinator_address=args.coordinator, num_processes=args.num_processes, process_id=args.process_id
+        )
+        args.no_progress = args.no_progress or jax.process_index() != 0
+    else:
+        dj.use_host_devices()
     from dsude_jax.uncertainty import population_from_config
 
     try:

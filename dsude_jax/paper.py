@@ -36,6 +36,102 @@ def table2(sc=None):
     return np.degrees(np.asarray(out.metrics.rms)), out, dt
 
 
+def claims() -> list[dict]:
+    """Section 4's claims, each checked on this simulator: what the paper says, what we get, verdict.
+
+    Verdicts: "agrees", "differs", "partly", "not reproducible". docs/paper_claims.md
+    explains each; tests/test_paper_claims.py asserts the measured side.
+    """
+    sc = paper_scenario()
+    g1, g3 = DSUDEGains.table1(), DSUDEGains.table3()
+    out = []
+
+    tas = np.array([[0.02], [0.05], [0.1]])
+    ds, rd = evaluate(sc.replace(Ta=tas), g1, "dsude"), evaluate(sc.replace(Ta=tas), g1, "rdsude")
+    r_ds, r_rd = np.degrees(np.asarray(ds.rms)), np.degrees(np.asarray(rd.rms))
+    out.append(
+        dict(
+            claim="Fig. 4: RDSUDE cannot make the error converge at Ta = 0.1; DSUDE does",
+            here=f"RMS 14-16 s pitch at Ta = 0.02 / 0.05 / 0.1: DSUDE {r_ds[:, 1].round(3)}, "
+            f"RDSUDE {r_rd[:, 1].round(3)} deg",
+            verdict="agrees" if r_rd[2, 1] > 10 * r_ds[2, 1] and r_rd[0, 1] < 1.1 * r_ds[0, 1] else "differs",
+        )
+    )
+
+    rms, tr, dt = table2(sc)
+    pitch_yaw_fall = bool(np.all(np.diff(rms[:, 1]) > 0) and np.all(np.diff(rms[:, 2]) > 0))
+    roll_fall = bool(np.all(np.diff(rms[:, 0]) > 0))
+    out.append(
+        dict(
+            claim="Table 2: smaller Ts gives a lower 14-16 s RMS",
+            here=f"pitch {rms[:, 1].round(4)}, yaw {rms[:, 2].round(4)} fall with Ts; roll {rms[:, 0].round(4)} "
+            f"{'falls' if roll_fall else 'is flat / rises slightly'} (Ts = {TABLE2_TS})",
+            verdict="agrees" if pitch_yaw_fall and roll_fall else ("partly" if pitch_yaw_fall else "differs"),
+        )
+    )
+    rel = rms / TABLE2_PAPER - 1
+    out.append(
+        dict(
+            claim="Table 2: the RMS values themselves",
+            here=f"relative difference roll {rel[:, 0].min():+.0%}..{rel[:, 0].max():+.0%}, pitch "
+            f"{rel[:, 1].min():+.0%}..{rel[:, 1].max():+.0%}, yaw {rel[:, 2].min():+.0%}..{rel[:, 2].max():+.0%}",
+            verdict="differs",
+        )
+    )
+    t = np.asarray(tr.t[0])
+    e = np.degrees(np.abs(np.asarray(tr.error)))
+    jump = (t > 8.0) & (t < 9.5)
+    over = e[:, jump, 2].max(axis=1)
+    out.append(
+        dict(
+            claim="Fig. 5: a smaller Ts gives a larger overshoot where the reference changes discontinuously (8 s)",
+            here=f"peak |yaw error| in 8-9.5 s for Ts = {TABLE2_TS}: {over.round(3)} deg",
+            verdict="agrees" if np.all(np.diff(over) < 0) else "differs",
+        )
+    )
+    early = (t > 0.5) & (t < 5.0)
+    osc = e[:, early, :].max(axis=(1, 2))
+    out.append(
+        dict(
+            claim="Fig. 5: a larger Ts gives a more severe oscillation of the error",
+            here=f"peak |error| 0.5-5 s for Ts = {TABLE2_TS}: {osc.round(3)} deg",
+            verdict="agrees" if np.all(np.diff(osc) > 0) else ("partly" if osc[-1] > osc[0] else "differs"),
+        )
+    )
+
+    sc3 = sc.replace(dt=recommended_dt(sc, g3))
+    m1, m3 = evaluate(sc, g1), evaluate(sc3, g3)
+    r1, r3 = np.degrees(np.asarray(m1.rms)), np.degrees(np.asarray(m3.rms))
+    out.append(
+        dict(
+            claim="Fig. 6: the smaller parameters of Table 3 (Tf1 < Tf2) stay stable and track more accurately",
+            here=f"RMS Table 1 {r1.round(4)}, Table 3 {r3.round(4)} deg; Table 3 needs dt = {sc3.dt:g} s",
+            verdict="agrees" if int(m3.status) == 0 and np.all(r3 < r1) else "differs",
+        )
+    )
+    zc = []
+    for g, s_ in ((g1, sc), (g3, sc3)):
+        x = simulate(s_, g)
+        tt, ee = np.asarray(x.t), np.asarray(x.error)
+        sel = (tt > 0.3) & (tt < 5.0)
+        zc.append([int((np.diff(np.sign(ee[sel, c])) != 0).sum()) for c in range(3)])
+    out.append(
+        dict(
+            claim="Fig. 6: with the smaller parameters the transient oscillation can be significant",
+            here=f"zero crossings of the error in 0.3-5 s (roll, pitch, yaw): Table 1 {zc[0]}, Table 3 {zc[1]}",
+            verdict="agrees" if sum(zc[1]) > sum(zc[0]) else "differs",
+        )
+    )
+    out.append(
+        dict(
+            claim="Figs. 6, 7: DSUDE vs CMUDE (similar errors with Table 1; CMUDE unstable with Table 3)",
+            here="CMUDE's equations are not in the paper's text (EQUATIONS.md): not simulated, not approximated",
+            verdict="not reproducible",
+        )
+    )
+    return out
+
+
 def _error_figure(curves, title, path, ylabel="{} error [deg]"):
     """Three stacked panels (roll, pitch, yaw), one line per (label, t, values (n, 3)) curve."""
     import matplotlib.pyplot as plt
@@ -83,6 +179,9 @@ def main(argv=None) -> int:
     for name, m in (("Table 1", m1), ("Table 3", m3)):
         r, p = np.degrees(np.asarray(m.rms)), np.degrees(np.asarray(m.peak))
         print(f"  {name}: RMS {r.round(4)}  peak {p.round(3)}  ({m.summary()})")
+    print("\nSection 4's claims, checked here (docs/paper_claims.md):")
+    for c in claims():
+        print(f"  [{c['verdict']}] {c['claim']}\n      here: {c['here']}")
     print(f"\n(simulated in {time.perf_counter() - t0:.1f} s including compilation)")
 
     import matplotlib

@@ -27,13 +27,10 @@ still exceeds 20 deg after 5 s.""",
     ),
     (
         "code",
-        """import json
-
-import numpy as np
-
-import dsude_jax as dj
+        """import dsude_jax as dj
 from dsude_jax import montecarlo as mc
 from dsude_jax import uncertainty as U
+from dsude_jax.controllers import PIDGains
 
 sc = dj.paper_scenario(noise_period=5e-3)
 pop = U.default_population()
@@ -45,6 +42,8 @@ configs = [
     mc.Config("Table 3", dj.DSUDEGains.table3()),
     mc.Config("RDSUDE", dj.DSUDEGains.table1(), "rdsude"),
     mc.Config("tuned", tuned),
+    mc.Config("BSUDE", dj.DSUDEGains.table1(), "bsude"),
+    mc.Config("PID", PIDGains.default(), "pid"),
 ]
 for c in configs:
     print(f"{c.name}: dt = {mc.resolve_dt(sc, c, pop) * 1e3:g} ms")""",
@@ -66,8 +65,7 @@ binned along the parameters that matter most.""",
     ),
     (
         "code",
-        """import os
-import tempfile
+        """import tempfile
 
 from IPython.display import Image, display
 
@@ -98,7 +96,7 @@ for name in summary["configs"]:
     ),
     (
         "code",
-        """for name in ("Table 1", "Table 3", "RDSUDE", "tuned"):
+        """for name in summary["configs"]:
     w = summary["configs"][name]["worst"][0]
     keep = {k: round(v, 4) for k, v in w["params"].items() if k in ("td", "Ta") or k.startswith("J[")}
     print(f"{name}: sample {w['index']}, {w['status']}, peak {w['peak_deg']}, {keep}")

@@ -29,3 +29,38 @@ def test_stability_notebook_runs(tmp_path):
 def test_committed_notebook_has_outputs():
     nb = nbformat.read(os.path.join(ROOT, "notebooks", "stability_maps.ipynb"), 4)
     assert all(c.get("outputs") for c in nb.cells if c.cell_type == "code")
+
+
+def _run_builder(script, tmp_path, *args):
+    out = tmp_path / "nb.ipynb"
+    res = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "notebooks", script), *args, "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    nb = nbformat.read(str(out), 4)
+    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
+    assert not [o for o in outputs if o.get("output_type") == "error"]
+    return "".join(o.get("text", "") for o in outputs), outputs
+
+
+def test_monte_carlo_notebook_runs(tmp_path):
+    text, outputs = _run_builder("make_monte_carlo.py", tmp_path, "--small")
+    assert "128 airframes" in text and "Wilson" in text
+    for name in ("Table 1", "Table 3", "RDSUDE", "tuned", "BSUDE", "PID"):
+        assert name in text, name
+    assert any("image/png" in o.get("data", {}) for o in outputs)
+
+
+def test_reproduce_paper_notebook_runs(tmp_path):
+    text, outputs = _run_builder("make_reproduce_paper.py", tmp_path)
+    assert "Table 2" in text and "[agrees]" in text and "[not reproducible]" in text
+    assert sum("image/png" in o.get("data", {}) for o in outputs) == 5
+
+
+def test_committed_notebooks_have_outputs():
+    for name in ("monte_carlo.ipynb", "reproduce_paper.ipynb"):
+        nb = nbformat.read(os.path.join(ROOT, "notebooks", name), 4)
+        assert all(c.get("outputs") for c in nb.cells if c.cell_type == "code"), name

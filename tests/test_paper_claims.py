@@ -57,3 +57,12 @@ def test_paper_command_writes_every_figure(tmp_path):
     assert paper.main(["--out", str(tmp_path)]) == 0
     for name in ("ts_sweep", "fig3_references", "fig4_ta_sweep", "fig6_tables", "fig7_ude_errors"):
         assert (tmp_path / f"{name}.png").stat().st_size > 10_000, name
+
+
+def test_claim_by_claim_verdicts():
+    """The verdicts docs/paper_claims.md reports, recomputed: a change in the model that flips
+    one of them fails here (and the page must be updated)."""
+    from dsude_jax import paper
+
+    verdicts = [c["verdict"] for c in paper.claims()]
+    assert verdicts == ["agrees", "partly", "differs", "differs", "partly", "agrees", "agrees", "not reproducible"]
