@@ -105,11 +105,16 @@ print("Table 3 failure rate per td bin:", [(round(b['low'], 3), round(b['rate'],
     ),
     (
         "md",
-        """Reading the results: the printed tables above are the evidence; the prose only points at
-them. Table 1 keeps every run bounded and close to its nominal accuracy; RDSUDE, which ignores
-the actuator, has a heavier tail in roll; the tuned gains, optimized for the nominal airframe
-only, trade robustness for nominal accuracy (compare their p95 with their p50). Tuning for the
-population instead is `tune.py --set tuning.robust=K` (mean or CVaR over K sampled airframes).""",
+        """Reading the results (the printed tables are the evidence; the prose only points at them):
+Table 1 keeps every run bounded and close to its nominal accuracy. Back-stepping UDE with the
+same gains also stays bounded in this population (its dead times stay below what it tolerates,
+`benchmarks/bsude_vs_dsude.py`), with larger late peaks. RDSUDE, which ignores the actuator,
+has a heavy tail in roll. Table 3 fails mostly through sensor noise: without it the failure
+rate drops by an order of magnitude. The two sets tuned for the nominal airframe only, the
+DSUDE `tuned` gains and the tuned PID (`PIDGains.default()`, the most accurate of all on the
+nominal airframe), trade robustness for nominal accuracy: they fail in a fifth and in half of
+the runs, the PID's failures independent of the sensor noise. Tuning for the population
+instead is `tune.py --set tuning.robust=K` (mean or CVaR over K sampled airframes).""",
     ),
 ]
 
