@@ -32,7 +32,7 @@ from dsude_jax import montecarlo as mc
 from dsude_jax import uncertainty as U
 from dsude_jax.controllers import PIDGains
 
-sc = dj.paper_scenario(noise_period=5e-3)
+sc = dj.paper_scenario(noise_period=5e-3, **SC_KW)
 pop = U.default_population()
 for d in pop.describe():
     print(d)
@@ -121,15 +121,22 @@ instead is `tune.py --set tuning.robust=K` (mean or CVaR over K sampled airframe
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--small", action="store_true", help="128 airframes (for the test suite)")
+    ap.add_argument("--small", action="store_true", help="32 airframes, 4 s horizon (for the test suite)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "monte_carlo.ipynb"))
     args = ap.parse_args()
     nb = nbformat.v4.new_notebook()
-    n = 128 if args.small else 2000
+    n = 32 if args.small else 2000
     nb.cells = [
         nbformat.v4.new_markdown_cell(src) if kind == "md" else nbformat.v4.new_code_cell(src) for kind, src in CELLS
     ]
-    nb.cells.insert(1, nbformat.v4.new_code_cell(f"N = {n}  # sampled airframes\nprint(N, 'airframes')"))
+    # The small mode (test suite) also shortens the horizon; the committed notebook runs the paper's 20 s.
+    kw = "dict(T=4.0, rms_window=(3.0, 4.0), peak_after=2.0)" if args.small else "{}"
+    nb.cells.insert(
+        1,
+        nbformat.v4.new_code_cell(
+            f"N = {n}  # sampled airframes\nSC_KW = {kw}  # scenario overrides\nprint(N, 'airframes', SC_KW)"
+        ),
+    )
     here = os.path.dirname(os.path.abspath(__file__))
     NotebookClient(nb, timeout=1200, kernel_name="python3", resources={"metadata": {"path": here}}).execute()
     nbformat.write(nb, args.out)

@@ -48,7 +48,7 @@ def _run_builder(script, tmp_path, *args):
 
 def test_monte_carlo_notebook_runs(tmp_path):
     text, outputs = _run_builder("make_monte_carlo.py", tmp_path, "--small")
-    assert "128 airframes" in text and "Wilson" in text
+    assert "32 airframes" in text and "Wilson" in text
     for name in ("Table 1", "Table 3", "RDSUDE", "tuned", "BSUDE", "PID"):
         assert name in text, name
     assert any("image/png" in o.get("data", {}) for o in outputs)

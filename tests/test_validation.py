@@ -54,7 +54,7 @@ def test_bad_input_raises_before_compiling(sc_kw, g_kw, controller, match):
 
 
 def test_wrong_types():
-    with pytest.raises(dj.DSUDEInputError, match="gains: expected a dsude_jax.DSUDEGains"):
+    with pytest.raises(dj.DSUDEInputError, match="gains: controller .dsude. takes dsude_jax.DSUDEGains"):
         dj.evaluate(SC, {"k1": 1.0})
     with pytest.raises(dj.DSUDEInputError, match="paper_scenario: unknown field"):
         dj.paper_scenario(Ta2=0.1)
