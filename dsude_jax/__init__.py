@@ -4,11 +4,27 @@ for quadrotor attitude tracking under first-order-plus-dead-time actuators.
 Layout: ``plant`` (1)-(3), ``actuator`` (5)-(7) and the dead-time buffer,
 ``controllers`` (9)-(50), ``references`` (Fig. 3), ``scenario`` (Section 4 and
 input checks), ``integrators``, ``rollout`` (scan + vmap), ``metrics``,
-``linear`` (error dynamics, EQUATIONS.md section 5).
+``linear`` (error dynamics, EQUATIONS.md section 5), ``noise`` (sensor noise,
+band-limited torque), ``stability``, ``tuning``, ``uncertainty`` and
+``montecarlo`` (robustness runs), ``paper`` (Section 4).
 """
 
-from . import stability
-from .controllers import CONTROLLERS, Controller, ControllerParams, DSUDEGains, DSUDEState, Measurement, dsude, rdsude
+from . import montecarlo, stability, uncertainty
+from .controllers import (
+    CONTROLLERS,
+    BSUDEState,
+    Controller,
+    ControllerParams,
+    DSUDEGains,
+    DSUDEState,
+    Measurement,
+    PIDGains,
+    PIDState,
+    bsude,
+    dsude,
+    pid,
+    rdsude,
+)
 from .devices import enable_compilation_cache, use_host_devices
 from .metrics import DIVERGED, LEFT_DOMAIN, OK, Metrics
 from .plant import Disturbance
@@ -26,6 +42,11 @@ __all__ = [
     "Measurement",
     "dsude",
     "rdsude",
+    "bsude",
+    "pid",
+    "BSUDEState",
+    "PIDGains",
+    "PIDState",
     "DIVERGED",
     "LEFT_DOMAIN",
     "OK",
@@ -51,6 +72,8 @@ __all__ = [
     "use_host_devices",
     "batch_mesh",
     "stability",
+    "montecarlo",
+    "uncertainty",
 ]
 
 __version__ = "0.1.0"

@@ -357,7 +357,8 @@ def simulate(sc: Scenario, gains: DSUDEGains, controller: str = "dsude", devices
     Args:
       sc: the scenario (``paper_scenario()`` or your own).
       gains: ``DSUDEGains``; each field a scalar, (3,) or (B, 3).
-      controller: "dsude" or "rdsude".
+      controller: a name in ``CONTROLLERS``: "dsude", "rdsude", "bsude" (gains: DSUDEGains)
+        or "pid" (gains: PIDGains).
       devices: where a batch runs, sharded along its leading axis (default: all
         devices JAX sees; a list of one device to keep it on one).
     Returns:
