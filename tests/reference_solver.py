@@ -1,4 +1,4 @@
-"""An independent reference: the full loop integrated by scipy's adaptive DOP853.
+"""An independent reference: the full loop integrated by scipy's adaptive DOP853 (or Radau).
 
 Written from EQUATIONS.md alone, sharing no code with dsude_jax. The dead
 time is handled by the method of steps: the horizon is cut at every multiple
@@ -123,8 +123,8 @@ class Loop:
         y[18:21] = g["k2"] * s2 + s2 / g["Tf2"]
         return y
 
-    def solve(self, T=20.0, rtol=1e-10, atol=1e-12):
-        """Integrate to T; returns a callable y(t, side) on [0, T] (side=+1 right limit)."""
+    def solve(self, T=20.0, rtol=1e-10, atol=1e-12, method="DOP853"):
+        """Integrate to T with scipy's ``method`` (DOP853; Radau for stiff gains); returns self."""
         cuts = {0.0, T}
         if self.td > 0:
             cuts |= {k * self.td for k in range(1, int(T / self.td) + 1)}
@@ -148,7 +148,7 @@ class Loop:
                 lambda t, y, br=branch, ud=u_delayed: self.rhs(t, y, br, ud),
                 (a, b),
                 y,
-                method="DOP853",
+                method=method,
                 rtol=rtol,
                 atol=atol,
                 dense_output=True,
@@ -175,9 +175,10 @@ class Loop:
         """Right-limit state at times t (array)."""
         t = np.atleast_1d(t)
         out = np.empty((t.size, 27))
-        for i, ti in enumerate(t):
-            j = min(bisect.bisect_right(self.grid, ti) - 1, len(self.sols) - 1)
-            out[i] = self.sols[j](ti)
+        piece = np.minimum(np.searchsorted(self.grid, t, side="right") - 1, len(self.sols) - 1)
+        for j in np.unique(piece):  # one dense-output call per piece, not per time
+            sel = piece == j
+            out[sel] = self.sols[j](t[sel]).T
         return out
 
     def error(self, t):

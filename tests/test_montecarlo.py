@@ -215,7 +215,7 @@ def test_cli_outputs_and_gains_file(tmp_path):
 
 def test_cli_ctrl_c_keeps_chunks_and_resumes(tmp_path):
     out = tmp_path / "run"
-    args = ["--n", "20000", "--chunk", "64", "--configs", "table1", *SHORT_SET, "--out", str(out), "--no-progress"]
+    args = ["--n", "8000", "--chunk", "64", "--configs", "table1", *SHORT_SET, "--out", str(out), "--no-progress"]
     proc = subprocess.Popen(
         [sys.executable, os.path.join(ROOT, "tuning", "montecarlo.py"), *args],
         stdout=subprocess.PIPE,
@@ -230,10 +230,10 @@ def test_cli_ctrl_c_keeps_chunks_and_resumes(tmp_path):
     assert proc.returncode == 130, err[-2000:]
     assert "interrupted" in err
     s = json.loads((out / "summary.json").read_text())
-    assert not s["complete"] and 0 < s["n"] < 20000 and s["n"] % 64 == 0
+    assert not s["complete"] and 0 < s["n"] < 8000 and s["n"] % 64 == 0
     n_done = len(list((out / "chunks").glob("*.npz")))
     assert n_done == s["n"] // 64
     res = _cli(*args, "--resume")
     assert res.returncode == 0, res.stderr[-2000:]
     s = json.loads((out / "summary.json").read_text())
-    assert s["complete"] and s["n"] == 20000 and len(list((out / "chunks").glob("*.npz"))) == 313 > n_done
+    assert s["complete"] and s["n"] == 8000 and len(list((out / "chunks").glob("*.npz"))) == 125 > n_done

@@ -50,19 +50,15 @@ def test_table3_lower_steady_state_rms_than_table1():
     assert np.all(np.asarray(m3.rms) < np.asarray(m1.rms))
 
 
-def test_paper_command_writes_every_figure(tmp_path):
-    """Smoke test of `python -m dsude_jax.paper`: it runs and writes each figure."""
+def test_paper_command_writes_every_figure_and_the_claim_verdicts(tmp_path, capsys):
+    """`python -m dsude_jax.paper` runs, writes each figure, and prints the verdicts that
+    docs/paper_claims.md reports: a change in the model that flips one fails here (and the
+    page must be updated)."""
     from dsude_jax import paper
 
     assert paper.main(["--out", str(tmp_path)]) == 0
     for name in ("ts_sweep", "fig3_references", "fig4_ta_sweep", "fig6_tables", "fig7_ude_errors"):
         assert (tmp_path / f"{name}.png").stat().st_size > 10_000, name
-
-
-def test_claim_by_claim_verdicts():
-    """The verdicts docs/paper_claims.md reports, recomputed: a change in the model that flips
-    one of them fails here (and the page must be updated)."""
-    from dsude_jax import paper
-
-    verdicts = [c["verdict"] for c in paper.claims()]
+    text = capsys.readouterr().out
+    verdicts = [line.split("]")[0].strip(" [") for line in text.splitlines() if line.startswith("  [")]
     assert verdicts == ["agrees", "partly", "differs", "differs", "partly", "agrees", "agrees", "not reproducible"]

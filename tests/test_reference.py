@@ -1,4 +1,4 @@
-"""dsude_jax against the independent adaptive solver (scipy DOP853, method of steps).
+"""dsude_jax against the independent adaptive solver (scipy DOP853, or Radau where stiff; method of steps).
 
 Bar from the core issue: within 0.5% on the 14-16 s RMS and on the peak |error|
 after 5 s, at the default dt (Table 3 at the dt the simulator recommends).
@@ -43,11 +43,11 @@ CASES = {
 }
 
 
-def _reference(gains, controller, ref_kw):
+def _reference(gains, controller, ref_kw, method="DOP853"):
     kw = dict(J=J, Ta=0.05, td=0.04, tau_d=TAU_D)
     kw.update(ref_kw)
     g = {k: np.asarray(v, float) for k, v in gains._asdict().items()}
-    return Loop(g, controller=controller, **kw).solve(rtol=1e-9, atol=1e-11).metrics()
+    return Loop(g, controller=controller, **kw).solve(rtol=1e-9, atol=1e-11, method=method).metrics()
 
 
 @pytest.mark.parametrize("name", list(CASES))
@@ -60,7 +60,10 @@ def test_against_adaptive_solver(name, dtype, ref_cache={}):  # noqa: B006 (cach
         assert dt < sc.dt, "Table 3 is stiffer than the default dt allows"
         sc = sc.replace(dt=dt)
     if name not in ref_cache:
-        ref_cache[name] = _reference(gains, controller, ref_kw)
+        # Table 3's 1 ms filters make the loop stiff: DOP853 needed 32,000 steps (43 s); the
+        # implicit Radau gives the same metrics to 7 digits in 11 s.
+        method = "Radau" if name.startswith("table3") else "DOP853"
+        ref_cache[name] = _reference(gains, controller, ref_kw, method)
     rms_ref, peak_ref = ref_cache[name]
     m = dj.evaluate(sc, gains, controller)
     assert int(m.status) == dj.OK
