@@ -33,7 +33,7 @@ import numpy as np
 from .controllers import CONTROLLERS, DSUDEGains
 from .metrics import DIVERGED, LEFT_DOMAIN, OK, STATUS_NAMES
 from .rollout import evaluate
-from .scenario import _NICE, Scenario, recommended_dt
+from .scenario import _NICE, Scenario, prepare, recommended_dt
 from .uncertainty import Population, apply, sample_batch
 from .validation import DSUDEInputError
 
@@ -145,6 +145,8 @@ def run(
     names = [c.name for c in configs]
     if len(set(names)) != len(names) or any("/" in x or not x for x in names):
         raise DSUDEInputError(f"configs: names must be unique, non-empty and without '/', got {names}")
+    if prepare(sc.replace(dt_check="off"), configs[0].gains, configs[0].controller).batch is not None:
+        raise DSUDEInputError("scenario: a Monte Carlo run's nominal scenario must be one airframe (no batch axis)")
     pop.check(sc)
     chunk = min(chunk, n)
     configs = [c._replace(dt=resolve_dt(sc, c, pop)) for c in configs]

@@ -47,6 +47,11 @@ def test_samplers_respect_their_ranges_and_seeds():
     assert "Ta" not in d4 and np.all(d4["J"] == d["J"][:10])
 
 
+def test_batched_nominal_scenario_is_refused():
+    with pytest.raises(dj.DSUDEInputError, match="must be one airframe"):
+        mc.run(dj.paper_scenario(Ta=np.array([[0.05], [0.06]]), **SHORT), CONFIGS[:1], U.default_population(), 4)
+
+
 @pytest.mark.parametrize(
     "pop, match",
     [
