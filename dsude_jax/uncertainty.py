@@ -7,9 +7,9 @@ disturbance torque). Values are (3,) per channel. Samplers are frozen
 dataclasses: their settings are the documented defaults below, they hold no
 state, and ``check()`` validates the settings before anything is traced.
 
-A ``Population`` composes samplers; it gives component i the key
-``fold_in(key, i)``, so adding a component does not change what the others
-draw. The plant gets the sampled values; the controller keeps the nominal J,
+A ``Population`` composes samplers; it gives each component the key
+``fold_in(key, crc32(its class name))``, so adding, dropping or reordering
+components does not change what the others draw (one sampler of each kind). The plant gets the sampled values; the controller keeps the nominal J,
 Ta and td of ``sc`` and sees only noisy measurements.
 
 Samples are indexed: sample i of a run with seed s uses ``fold_in(key(s), i)``,
@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import zlib
 from typing import Any
 
 import jax
@@ -254,7 +255,7 @@ SAMPLERS = {
 
 @dataclasses.dataclass(frozen=True)
 class Population:
-    """Samplers composed: each draws its own fields from ``fold_in(key, i)``; no field twice."""
+    """Samplers composed: each draws its own fields from its own key stream; no field twice."""
 
     components: tuple = ()
 
@@ -273,8 +274,8 @@ class Population:
 
     def __call__(self, key, sc: Scenario) -> dict:
         out = {}
-        for i, c in enumerate(self.components):
-            out.update(c(jax.random.fold_in(key, i), sc))
+        for c in self.components:
+            out.update(c(jax.random.fold_in(key, _stream(type(c).__name__)), sc))
         return out
 
     @property
@@ -283,6 +284,12 @@ class Population:
 
     def describe(self) -> list[dict]:
         return [{"sampler": type(c).__name__, **dataclasses.asdict(c)} for c in self.components]
+
+
+def _stream(name: str) -> int:
+    """A sampler's key stream, from its name (not its position): adding, dropping or reordering
+    components leaves every other component's draws unchanged."""
+    return zlib.crc32(name.encode()) & 0x7FFFFFFF
 
 
 def default_population() -> Population:

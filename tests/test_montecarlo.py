@@ -41,10 +41,12 @@ def test_samplers_respect_their_ranges_and_seeds():
     np.testing.assert_array_equal(key2, key[10:20])
     d3, _ = U.sample_batch(pop, sc, seed=4, index=np.arange(10))
     assert not np.any(d3["J"] == d["J"][:10])
-    # Dropping a component does not change what the others draw.
-    smaller = U.Population(tuple(c for c in pop.components if not isinstance(c, U.ActuatorLag)))
+    # Dropping or reordering components does not change what the others draw.
+    smaller = U.Population(tuple(c for c in pop.components if not isinstance(c, U.ActuatorLag))[::-1])
     d4, _ = U.sample_batch(smaller, sc, seed=3, index=np.arange(10))
-    assert "Ta" not in d4 and np.all(d4["J"] == d["J"][:10])
+    assert "Ta" not in d4
+    for field in ("J", "td", "Theta0", "u_limit", "rate_limit", "tau_d.const"):
+        np.testing.assert_array_equal(d4[field], d[field][:10], err_msg=field)
 
 
 def test_batched_nominal_scenario_is_refused():
