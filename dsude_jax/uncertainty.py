@@ -9,8 +9,9 @@ state, and ``check()`` validates the settings before anything is traced.
 
 A ``Population`` composes samplers; it gives each component the key
 ``fold_in(key, crc32(its class name))``, so adding, dropping or reordering
-components does not change what the others draw (one sampler of each kind). The plant gets the sampled values; the controller keeps the nominal J,
-Ta and td of ``sc`` and sees only noisy measurements.
+components does not change what the others draw (one sampler of each kind).
+The plant gets the sampled values; the controller keeps the nominal J, Ta and
+td of ``sc`` and sees only noisy measurements.
 
 Samples are indexed: sample i of a run with seed s uses ``fold_in(key(s), i)``,
 so the same seed gives the same samples whatever the chunk size or device
