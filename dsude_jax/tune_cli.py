@@ -21,7 +21,9 @@ the best gains so far. Exit codes: 0 done, 2 bad configuration, 130 interrupted.
 Config file (TOML), every key optional:
   [scenario]   Ta, td, dt, T, J, tau_d, integrator, rms_window, peak_after
   [tuning]     steps, learning_rate, optimizer (adam|adamw|sgd|lion|rmsprop|adabelief),
-               schedule (constant|cosine), clip, margin, starts, seed, controller,
+               schedule (constant|cosine), clip, margin, starts, seed,
+               controller (dsude|rdsude|bsude|pid; pid tunes PIDGains in log scale from
+               PIDGains.hand_placed(), candidates checked by simulation only),
                peak_weight, effort_weight, peak_cap_factor, baseline_seconds (-1: same wall
                time as the gradient run), robust (K > 0: tune for a population of K
                uncertain airframes: inertia +-20%, Ta 30-70 ms, td 30-50 ms, disturbance
