@@ -1,0 +1,63 @@
+"""What the Monte Carlo population costs: evaluations/s of one batch with and without its parts.
+
+Same batch size, same gains (Table 1), paper scenario, all host devices, in one
+process: a clean batch (only the inertia batched), the default population,
+the population without its random inputs (sensor noise and band-limited
+torque set to zero), and the random inputs alone. Best of 3 after compiling.
+
+    python benchmarks/noise_cost.py [--batch 4096]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+import warnings
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--batch", type=int, default=4096)
+    args = ap.parse_args()
+
+    import dsude_jax as dj
+
+    dj.use_host_devices()
+    import jax
+    import numpy as np
+
+    from dsude_jax import uncertainty as U
+
+    warnings.simplefilter("ignore", dj.DtWarning)
+    B = args.batch
+    sc = dj.paper_scenario(noise_period=5e-3, max_delay_steps=16)
+    g = dj.DSUDEGains.table1()
+    print(f"jax {jax.__version__}, {jax.device_count()} {jax.devices()[0].platform} devices; batch {B}, dt {sc.dt}")
+    draws, keys = U.sample_batch(U.default_population(), sc, 0, np.arange(B))
+    full = U.apply(sc, draws, keys)
+    quiet = full.replace(Theta_noise=0.0, omega_noise=0.0, tau_noise=0.0)
+    J = np.broadcast_to(np.asarray(sc.J), (B, 3))
+    cases = {
+        "clean batch (J batched only)": sc.replace(J=J),
+        "default population": full,
+        "population without random inputs": quiet,
+        "random inputs only (sensor + OU)": sc.replace(
+            J=J, Theta_noise=1e-3, omega_noise=1e-2, tau_noise=0.01, noise_seed=keys
+        ),
+    }
+    for name, s in cases.items():
+        dj.evaluate(s, g).rms.block_until_ready()
+        ts = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            dj.evaluate(s, g).rms.block_until_ready()
+            ts.append(time.perf_counter() - t0)
+        print(f"  {name:36s} {B / min(ts):7.0f} eval/s")
+
+
+if __name__ == "__main__":
+    main()
