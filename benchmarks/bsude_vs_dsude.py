@@ -34,8 +34,15 @@ def main() -> None:
     print(f"jax {jax.__version__}, {jax.device_count()} {jax.devices()[0].platform} devices; dt {sc.dt}, {sc.dtype}")
     print("\nnominal (Table 1 gains): RMS 14-16 s and peak after 5 s [deg], roll pitch yaw")
     for c in ("dsude", "bsude", "rdsude"):
-        m = dj.evaluate(sc, g, c)
-        print(f"  {c:7s} RMS {np.round(np.degrees(m.rms), 4)}  peak {np.round(np.degrees(m.peak), 4)}")
+        out = dj.simulate(sc, g, c)
+        m = out.metrics
+        t, e = np.asarray(out.t), np.abs(np.asarray(out.error))
+        late = t >= sc.peak_after
+        t_peak = t[late][np.argmax(e[late], axis=0)]
+        print(
+            f"  {c:7s} RMS {np.round(np.degrees(m.rms), 4)}  peak {np.round(np.degrees(m.peak), 4)} "
+            f"at t = {np.round(t_peak, 2)} s  max |u_a| {np.round(np.asarray(m.u_max), 2)} N m"
+        )
 
     tds = np.round(np.arange(0.0, 0.201, 0.005), 4)
     print("\nlargest tolerated dead time [s] (fail or peak after 5 s > 3 deg beyond it)")
