@@ -101,7 +101,7 @@ for name in summary["configs"]:
     keep = {k: round(v, 4) for k, v in w["params"].items() if k in ("td", "Ta") or k.startswith("J[")}
     print(f"{name}: sample {w['index']}, {w['status']}, peak {w['peak_deg']}, {keep}")
 c = summary["configs"]["Table 3"]["sensitivity"]["td"]
-print("Table 3 failure rate per td bin:", [(round(b['low'], 3), round(b['rate'], 2)) for b in c["bins"]])""",
+print("Table 3 failure rate per td bin:", [(round(b["low"], 3), round(b["rate"], 2)) for b in c["bins"]])""",
     ),
     (
         "md",
@@ -134,7 +134,7 @@ def main():
     nb.cells.insert(
         1,
         nbformat.v4.new_code_cell(
-            f"N = {n}  # sampled airframes\nSC_KW = {kw}  # scenario overrides\nprint(N, 'airframes', SC_KW)"
+            f'N = {n}  # sampled airframes\nSC_KW = {kw}  # scenario overrides\nprint(N, "airframes", SC_KW)'
         ),
     )
     here = os.path.dirname(os.path.abspath(__file__))
