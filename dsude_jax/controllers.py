@@ -72,7 +72,7 @@ class DSUDEGains(NamedTuple):
 
     def per_channel(self) -> DSUDEGains:
         """Every field as a float64 numpy array of shape (3,) or (B, 3); bad shapes name the field."""
-        return DSUDEGains(*(np.asarray(channels(v, f"gains.{n}"), np.float64) for n, v in zip(self._fields, self)))
+        return _per_channel(self)
 
     def save(self, path: str | os.PathLike) -> None:
         """Write ``{"k1": [roll, pitch, yaw], ...}``; unbatched gains only."""
@@ -82,6 +82,10 @@ class DSUDEGains(NamedTuple):
     def load(cls, path: str | os.PathLike) -> DSUDEGains:
         """Read a ``gains.json`` (eight fields, a number or one value per channel)."""
         return _load(cls, path)
+
+
+def _per_channel(g):
+    return type(g)(*(np.asarray(channels(v, f"gains.{n}"), np.float64) for n, v in zip(g._fields, g)))
 
 
 def _save(g, path) -> None:
@@ -337,8 +341,8 @@ class PIDGains(NamedTuple):
         """``hand_placed`` tuned on the paper's scenario by the same machinery as DSUDE:
         ``tune.py --set tuning.controller=pid --set scenario.dt=5e-3`` (150 Adam steps, 4 starts,
         51.8 s; RMS 0.134 / 0.138 / 0.161 deg vs 0.778 / 1.218 / 1.655 hand-placed), rounded to
-        4 digits. Tuned for the nominal airframe only: it fails at td = 0.06 s (Table 1 DSUDE
-        holds to 0.08 s; benchmarks/bsude_vs_dsude.py, the Monte Carlo notebook)."""
+        4 digits. Tuned for the nominal airframe only: it fails in 48% of the Monte Carlo
+        notebook's airframes, where Table 1 DSUDE fails in none (notebooks/monte_carlo.ipynb)."""
         return cls(
             Kp_att=(17.17, 13.14, 15.89),
             Kp_rate=(11.66, 14.89, 9.781),
@@ -350,7 +354,7 @@ class PIDGains(NamedTuple):
         )
 
     def per_channel(self) -> PIDGains:
-        return PIDGains(*(np.asarray(channels(v, f"gains.{n}"), np.float64) for n, v in zip(self._fields, self)))
+        return _per_channel(self)
 
     def save(self, path: str | os.PathLike) -> None:
         _save(self, path)

@@ -93,8 +93,13 @@ def _fingerprint(sc: Scenario, configs, pop: Population, n: int, seed: int, chun
         chunk=chunk,
         population=pop.describe(),
         configs=[
-            dict(name=c.name, controller=c.controller, dt=dt, gains={k: np.asarray(v).tolist() for k, v in g.items()})
-            for c, dt, g in ((c, c.dt, c.gains.per_channel()._asdict()) for c in configs)
+            dict(
+                name=c.name,
+                controller=c.controller,
+                dt=c.dt,
+                gains={k: v.tolist() for k, v in c.gains.per_channel()._asdict().items()},
+            )
+            for c in configs
         ],
         scenario=repr(sc),
     )

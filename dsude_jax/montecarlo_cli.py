@@ -39,12 +39,10 @@ Config file (TOML), every key optional:
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
-import tomllib
 
-from .tune_cli import ConfigError, _parse_value
+from .cli_common import ConfigError, check_keys, merge_config, stop_on_sigint
 
 PRESETS = {
     "paper": {
@@ -66,32 +64,8 @@ GAIN_SETS = ("table1", "table3", "tuned")
 
 
 def load_config(args) -> dict:
-    cfg = json.loads(json.dumps(PRESETS[args.preset]))
-    if args.config:
-        try:
-            with open(args.config, "rb") as f:
-                user = tomllib.load(f)
-        except (OSError, tomllib.TOMLDecodeError) as e:
-            raise ConfigError(f"--config {args.config}: {e}") from None
-        for section, values in user.items():
-            if section not in cfg or not isinstance(values, dict):
-                raise ConfigError(
-                    f"{args.config}: unknown section [{section}]; allowed [scenario], [population], [run]"
-                )
-            cfg[section].update(values)
-    for item in args.set or []:
-        if "=" not in item or "." not in item.split("=", 1)[0]:
-            raise ConfigError(f"--set {item!r}: expected section.key=value, e.g. run.n=1000")
-        key, value = item.split("=", 1)
-        section, name = key.split(".", 1)
-        if section not in cfg:
-            raise ConfigError(f"--set {item!r}: unknown section {section!r}; allowed scenario, population, run")
-        if section == "population" and "." in name:  # population.Inertia.spread=0.3
-            sampler, field = name.split(".", 1)
-            entry = cfg["population"].get(sampler)
-            cfg["population"][sampler] = {**(entry if isinstance(entry, dict) else {}), field: _parse_value(value)}
-        else:
-            cfg[section][name] = _parse_value(value)
+    # population.Inertia.spread=0.3 sets one setting of a sampler (merge_config's table keys).
+    cfg = merge_config(PRESETS[args.preset], args.config, args.set, "run.n=1000")
     for flag in ("n", "seed", "chunk"):
         if getattr(args, flag) is not None:
             cfg["run"][flag] = getattr(args, flag)
@@ -103,20 +77,16 @@ def load_config(args) -> dict:
         and not any(c.endswith(":tuned") for c in cfg["run"]["configs"])
     ):
         cfg["run"]["configs"].append("tuned")
-    unknown = set(cfg["scenario"]) - SCENARIO_KEYS
-    if unknown:
-        raise ConfigError(f"[scenario]: unknown key(s) {sorted(unknown)}; allowed {sorted(SCENARIO_KEYS)}")
-    unknown = set(cfg["run"]) - set(PRESETS["paper"]["run"])
-    if unknown:
-        raise ConfigError(f"[run]: unknown key(s) {sorted(unknown)}; allowed {sorted(PRESETS['paper']['run'])}")
+    check_keys(cfg, "scenario", SCENARIO_KEYS)
+    check_keys(cfg, "run", PRESETS["paper"]["run"])
     r = cfg["run"]
     for name, lo in (("n", 1), ("chunk", 1), ("seed", 0)):
         if not isinstance(r[name], int) or isinstance(r[name], bool) or r[name] < lo:
             raise ConfigError(f"run.{name}: must be an integer >= {lo}, got {r[name]!r}")
-    if r["peak_limit_deg"] is not None and not (
-        isinstance(r["peak_limit_deg"], (int, float)) and r["peak_limit_deg"] > 0
-    ):
-        raise ConfigError(f"run.peak_limit_deg: must be a number > 0 (or absent), got {r['peak_limit_deg']!r}")
+    lim = r["peak_limit_deg"]
+    if lim is not None and (isinstance(lim, bool) or not isinstance(lim, (int, float)) or lim < 0):
+        raise ConfigError(f"run.peak_limit_deg: must be a number >= 0 (0: only divergence counts), got {lim!r}")
+    r["peak_limit_deg"] = float(lim) if lim else None
     if not isinstance(r["configs"], list) or not r["configs"]:
         raise ConfigError(f"run.configs: a non-empty list of configurations, got {r['configs']!r}")
     return cfg
@@ -222,8 +192,6 @@ def main(argv=None) -> int:
 
 
 def run_job(sc, configs, pop, cfg: dict, out: str, resume: bool, progress: bool) -> int:
-    import signal
-    import threading
     import time
 
     import numpy as np
@@ -244,37 +212,27 @@ def run_job(sc, configs, pop, cfg: dict, out: str, resume: bool, progress: bool)
         bar.set_postfix(failed=" ".join(f"{k}:{v}" for k, v in fails.items()), refresh=False)
         bar.refresh()
 
-    stop = []
-
-    def on_sigint(signum, frame):
-        print(
-            "montecarlo.py: interrupted; finishing this chunk, then writing what is done "
-            "(continue with --resume; Ctrl-C again to abort)",
-            file=sys.stderr,
-        )
-        stop.append(True)
-        signal.signal(signal.SIGINT, previous)
-
-    main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGINT, on_sigint) if main_thread else None
+    message = (
+        "montecarlo.py: interrupted; finishing this chunk, then writing what is done "
+        "(continue with --resume; Ctrl-C again to abort)"
+    )
     t0 = time.perf_counter()
     try:
-        results = mc.run(
-            sc,
-            configs,
-            pop,
-            r["n"],
-            seed=r["seed"],
-            out=out,
-            chunk=r["chunk"],
-            resume=resume,
-            progress=on_progress,
-            should_stop=lambda: bool(stop),
-        )
+        with stop_on_sigint(message) as stop:
+            results = mc.run(
+                sc,
+                configs,
+                pop,
+                r["n"],
+                seed=r["seed"],
+                out=out,
+                chunk=r["chunk"],
+                resume=resume,
+                progress=on_progress,
+                should_stop=lambda: bool(stop),
+            )
     finally:
         bar.close()
-        if main_thread:
-            signal.signal(signal.SIGINT, previous)
     wall = time.perf_counter() - t0
     if not results:
         print("montecarlo.py: interrupted before the first chunk finished; nothing to summarize", file=sys.stderr)

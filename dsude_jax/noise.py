@@ -26,7 +26,7 @@ rows n_Theta, n_omega and the OU increment (for m = 0: eta_0 / sigma_tau).
 The values for the coming step travel in the scan carry, drawn once at the end
 of the step before: drawn inside the step instead, XLA's CPU fusion appeared to
 recompute them for every Runge-Kutta stage that read them, and moving them to
-the carry made noisy runs 1.45x faster (measured during development). What
+the carry made noisy runs faster (measured during development). What
 remains is threefry itself: nine normals per step cost about as much as the
 RK4 step (benchmarks/noise_cost.py).
 """

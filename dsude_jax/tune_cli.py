@@ -33,9 +33,9 @@ Config file (TOML), every key optional:
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-import tomllib
+
+from .cli_common import ConfigError, check_keys, merge_config
 
 PRESETS = {
     "paper": {
@@ -62,37 +62,8 @@ PRESETS = {
 SCENARIO_KEYS = {"Ta", "td", "dt", "T", "J", "tau_d", "integrator", "rms_window", "peak_after"}
 
 
-class ConfigError(Exception):
-    pass
-
-
-def _parse_value(text: str):
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        return text
-
-
 def load_config(args) -> dict:
-    cfg = json.loads(json.dumps(PRESETS[args.preset]))
-    if args.config:
-        try:
-            with open(args.config, "rb") as f:
-                user = tomllib.load(f)
-        except (OSError, tomllib.TOMLDecodeError) as e:
-            raise ConfigError(f"--config {args.config}: {e}") from None
-        for section, values in user.items():
-            if section not in cfg or not isinstance(values, dict):
-                raise ConfigError(f"{args.config}: unknown section [{section}]; allowed [scenario], [tuning]")
-            cfg[section].update(values)
-    for item in args.set or []:
-        if "=" not in item or "." not in item.split("=", 1)[0]:
-            raise ConfigError(f"--set {item!r}: expected section.key=value, e.g. tuning.steps=50")
-        key, value = item.split("=", 1)
-        section, name = key.split(".", 1)
-        if section not in cfg:
-            raise ConfigError(f"--set {item!r}: unknown section {section!r}; allowed scenario, tuning")
-        cfg[section][name] = _parse_value(value)
+    cfg = merge_config(PRESETS[args.preset], args.config, args.set, "tuning.steps=50")
     for flag, name in (
         ("steps", "steps"),
         ("lr", "learning_rate"),
@@ -102,12 +73,8 @@ def load_config(args) -> dict:
     ):
         if getattr(args, flag) is not None:
             cfg["tuning"][name] = getattr(args, flag)
-    unknown = set(cfg["scenario"]) - SCENARIO_KEYS
-    if unknown:
-        raise ConfigError(f"[scenario]: unknown key(s) {sorted(unknown)}; allowed {sorted(SCENARIO_KEYS)}")
-    unknown = set(cfg["tuning"]) - set(PRESETS["paper"]["tuning"])
-    if unknown:
-        raise ConfigError(f"[tuning]: unknown key(s) {sorted(unknown)}; allowed {sorted(PRESETS['paper']['tuning'])}")
+    check_keys(cfg, "scenario", SCENARIO_KEYS)
+    check_keys(cfg, "tuning", PRESETS["paper"]["tuning"])
     t = cfg["tuning"]
     for name, lo in (("steps", 1), ("starts", 1)):
         if not isinstance(t[name], int) or t[name] < lo:

@@ -30,6 +30,7 @@ import numpy as np
 import optax
 
 from . import stability as st
+from .cli_common import stop_on_sigint
 from .controllers import CONTROLLERS, DSUDEGains, PIDGains
 from .linear import fastest_rate
 from .metrics import OK
@@ -417,9 +418,6 @@ def run_tuning(cfg: dict, out: str, gains_file: str | None = None, resume: bool 
     """The tune.py job: returns the exit code (0 done, 130 interrupted)."""
     import csv
     import os
-    import signal
-    import sys
-    import threading
 
     from tqdm import tqdm
 
@@ -471,42 +469,32 @@ def run_tuning(cfg: dict, out: str, gains_file: str | None = None, resume: bool 
     bar = tqdm(total=t["steps"], initial=state.step, disable=not progress, desc="tuning", unit="step")
     # The first Ctrl-C only asks the loop to stop after the step in progress, so the
     # checkpoint and history always describe the same step; a second one aborts.
-    stop = []
-
-    def on_sigint(signum, frame):
-        print(
-            "tune.py: interrupted; finishing this step, then writing the best gains so far "
-            "(resume with --resume; Ctrl-C again to abort)",
-            file=sys.stderr,
-        )
-        stop.append(True)
-        signal.signal(signal.SIGINT, previous)
-
-    main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGINT, on_sigint) if main_thread else None
+    message = (
+        "tune.py: interrupted; finishing this step, then writing the best gains so far "
+        "(resume with --resume; Ctrl-C again to abort)"
+    )
     try:
-        while state.step < t["steps"] and not stop:
-            state, info = tuner.step(state)
-            g_best, loss_best = tuner.best(state)
-            i = int(np.argmin(state.best_loss))
-            row = dict(
-                step=state.step,
-                time_s=round(time.perf_counter() - t_start, 3),
-                best_loss=loss_best,
-                accepted=int(np.sum(info["accepted"])),
-                **{f"loss_{k}": float(v) for k, v in enumerate(info["loss"])},
-            )
-            rms = np.degrees(np.asarray(info["metrics"].rms[i]))
-            history.append(row)
-            bar.set_postfix(loss=f"{loss_best:.4f}", rms=" ".join(f"{x:.3f}" for x in rms))
-            bar.update(1)
-            if state.step % 10 == 0 or state.step == t["steps"]:
-                save_state(ckpt, state)
-                _write_history(hist_path, history)
+        with stop_on_sigint(message) as stop:
+            while state.step < t["steps"] and not stop:
+                state, info = tuner.step(state)
+                g_best, loss_best = tuner.best(state)
+                i = int(np.argmin(state.best_loss))
+                row = dict(
+                    step=state.step,
+                    time_s=round(time.perf_counter() - t_start, 3),
+                    best_loss=loss_best,
+                    accepted=int(np.sum(info["accepted"])),
+                    **{f"loss_{k}": float(v) for k, v in enumerate(info["loss"])},
+                )
+                rms = np.degrees(np.asarray(info["metrics"].rms[i]))
+                history.append(row)
+                bar.set_postfix(loss=f"{loss_best:.4f}", rms=" ".join(f"{x:.3f}" for x in rms))
+                bar.update(1)
+                if state.step % 10 == 0 or state.step == t["steps"]:
+                    save_state(ckpt, state)
+                    _write_history(hist_path, history)
     finally:
         bar.close()
-        if main_thread:
-            signal.signal(signal.SIGINT, previous)
     interrupted = bool(stop)
     save_state(ckpt, state)
     _write_history(hist_path, history)

@@ -6,8 +6,7 @@ python notebooks/make_monte_carlo.py [--small]
 import argparse
 import os
 
-import nbformat
-from nbclient import NotebookClient
+from _build import build_and_run
 
 CELLS = [
     (
@@ -124,23 +123,11 @@ def main():
     ap.add_argument("--small", action="store_true", help="32 airframes, 4 s horizon (for the test suite)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "monte_carlo.ipynb"))
     args = ap.parse_args()
-    nb = nbformat.v4.new_notebook()
     n = 32 if args.small else 2000
-    nb.cells = [
-        nbformat.v4.new_markdown_cell(src) if kind == "md" else nbformat.v4.new_code_cell(src) for kind, src in CELLS
-    ]
     # The small mode (test suite) also shortens the horizon; the committed notebook runs the paper's 20 s.
     kw = "dict(T=4.0, rms_window=(3.0, 4.0), peak_after=2.0)" if args.small else "{}"
-    nb.cells.insert(
-        1,
-        nbformat.v4.new_code_cell(
-            f'N = {n}  # sampled airframes\nSC_KW = {kw}  # scenario overrides\nprint(N, "airframes", SC_KW)'
-        ),
-    )
-    here = os.path.dirname(os.path.abspath(__file__))
-    NotebookClient(nb, timeout=1200, kernel_name="python3", resources={"metadata": {"path": here}}).execute()
-    nbformat.write(nb, args.out)
-    print(f"wrote {args.out}")
+    first = ("code", f'N = {n}  # sampled airframes\nSC_KW = {kw}  # scenario overrides\nprint(N, "airframes", SC_KW)')
+    build_and_run([CELLS[0], first, *CELLS[1:]], args.out, timeout=1200)
 
 
 if __name__ == "__main__":

@@ -6,8 +6,7 @@ python notebooks/make_reproduce_paper.py
 import argparse
 import os
 
-import nbformat
-from nbclient import NotebookClient
+from _build import build_and_run
 
 CELLS = [
     (
@@ -97,14 +96,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "reproduce_paper.ipynb"))
     args = ap.parse_args()
-    nb = nbformat.v4.new_notebook()
-    nb.cells = [
-        nbformat.v4.new_markdown_cell(src) if kind == "md" else nbformat.v4.new_code_cell(src) for kind, src in CELLS
-    ]
-    here = os.path.dirname(os.path.abspath(__file__))
-    NotebookClient(nb, timeout=900, kernel_name="python3", resources={"metadata": {"path": here}}).execute()
-    nbformat.write(nb, args.out)
-    print(f"wrote {args.out}")
+    build_and_run(CELLS, args.out, timeout=900)
 
 
 if __name__ == "__main__":

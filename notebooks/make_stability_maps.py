@@ -6,8 +6,7 @@ python notebooks/make_stability_maps.py [--small]
 import argparse
 import os
 
-import nbformat
-from nbclient import NotebookClient
+from _build import build_and_run
 
 CELLS = [
     (
@@ -84,15 +83,9 @@ def main():
     ap.add_argument("--small", action="store_true", help="a 16 x 16 map (for the test suite)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "stability_maps.ipynb"))
     args = ap.parse_args()
-    nb = nbformat.v4.new_notebook()
     n = 16 if args.small else 64
-    nb.cells = [
-        nbformat.v4.new_markdown_cell(src) if kind == "md" else nbformat.v4.new_code_cell(src) for kind, src in CELLS
-    ]
-    nb.cells.insert(1, nbformat.v4.new_code_cell(f"N = {n}  # grid resolution of the map below\nprint(N, 'x', N)"))
-    NotebookClient(nb, timeout=600, kernel_name="python3").execute()
-    nbformat.write(nb, args.out)
-    print(f"wrote {args.out}")
+    first = ("code", f"N = {n}  # grid resolution of the map below\nprint(N, 'x', N)")
+    build_and_run([CELLS[0], first, *CELLS[1:]], args.out, timeout=600)
 
 
 if __name__ == "__main__":
