@@ -4,6 +4,9 @@ Same batch size, same gains (Table 1), paper scenario, all host devices, in one
 process: a clean batch (only the inertia batched), the default population,
 the population without its random inputs (sensor noise and band-limited
 torque set to zero), and the random inputs alone. Best of 3 after compiling.
+Then the draws alone, per sample and step on one device, a scan of 4000
+periods x 128 keys: the simulator's stream (``noise.normals``: five Threefry
+blocks, Box-Muller) beside ``jax.random.normal(fold_in(key, m), (3, 3))``.
 
     python benchmarks/noise_cost.py [--batch 4096]
 """
@@ -57,6 +60,37 @@ def main() -> None:
             dj.evaluate(s, g).rms.block_until_ready()
             ts.append(time.perf_counter() - t0)
         print(f"  {name:36s} {B / min(ts):7.0f} eval/s")
+
+    import jax.numpy as jnp
+
+    from dsude_jax import noise
+
+    def jax_random(kd, m):
+        return jax.random.normal(jax.random.fold_in(jax.random.wrap_key_data(kd), m), (3, 3), jnp.float32)
+
+    def stream(kd, m):
+        return noise.normals(kd, m, jnp.float32)
+
+    kd = jnp.tile(noise.seed_key(np.arange(128))[None], (16, 1, 1))
+    steps = 4000
+    per = {}
+    for name, draw in [("jax.random.normal + fold_in", jax_random), ("noise.normals (simulator)", stream)]:
+
+        def one(k, draw=draw):
+            body = lambda c, m: (c + draw(k, m), None)  # noqa: E731
+            return jax.lax.scan(body, jnp.zeros((3, 3)), jnp.arange(steps))[0]
+
+        f = jax.jit(lambda K, one=one: jax.lax.map(jax.vmap(one), K), device=jax.devices()[0])
+        f(kd).block_until_ready()
+        ts = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            f(kd).block_until_ready()
+            ts.append(time.perf_counter() - t0)
+        per[name] = min(ts) / (kd.shape[0] * kd.shape[1] * steps)
+        print(f"  draws alone, {name:28s} {per[name] * 1e9:6.1f} ns per sample-step (9 normals, 1 device)")
+    a, b = per.values()
+    print(f"  ratio {a / b:.2f}x")
 
 
 if __name__ == "__main__":

@@ -140,6 +140,8 @@ def run(
     plus ``complete`` (bool). With ``out``, chunks go to ``out/chunks/`` and the
     merged arrays to ``out/results.npz``. ``progress(done, last_chunk_results)``
     is called after each chunk; ``should_stop()`` is polled between chunks.
+    ``chunk`` is the most samples per chunk; the run uses ceil(n / chunk) chunks
+    of equal size (the last one padded up to it).
     """
     if not isinstance(n, int) or n < 1:
         raise DSUDEInputError(f"n: must be an integer >= 1, got {n!r}")
@@ -153,7 +155,10 @@ def run(
     if prepare(sc.replace(dt_check="off"), configs[0].gains, configs[0].controller).batch is not None:
         raise DSUDEInputError("scenario: a Monte Carlo run's nominal scenario must be one airframe (no batch axis)")
     pop.check(sc)
-    chunk = min(chunk, n)
+    # As many chunks as ``chunk`` asks for, all of one size (one compile), that
+    # size as small as covers n: 100,000 in chunks of 8192 would otherwise run
+    # 13 x 8192 = 106,496 samples, the last chunk mostly padding.
+    chunk = -(-n // -(-n // chunk))
     configs = [c._replace(dt=resolve_dt(sc, c, pop)) for c in configs]
     scen = {c.name: sc.replace(dt=c.dt, max_delay_steps=_slots(pop, sc, c.dt)) for c in configs}
     fp = _fingerprint(sc, configs, pop, n, seed, chunk)

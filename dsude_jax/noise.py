@@ -20,23 +20,38 @@ step see the same values and the integrator keeps its order between them.
   held over each period; eta_0 is drawn from the stationary law. Its spectrum is
   flat below 1 / (2 pi tc) Hz and falls off as 1/f^2 above.
 
-Stream layout: ``fold_in(key, m + 1)`` gives period m's (3, 3) standard normals,
-rows n_Theta, n_omega and the OU increment (for m = 0: eta_0 / sigma_tau).
+Stream layout: period m's nine standard normals come from the Threefry-2x32-20
+counter-based generator (Random123; the hash behind ``jax.random``) keyed by the
+sample's key data, five blocks with counters (m, j), j = 0..4, each block's two
+32-bit words turned into two normals by Box-Muller (the tenth is unused): rows
+n_Theta, n_omega and the OU increment (for m = 0: eta_0 / sigma_tau).
+Uniforms carry 24 bits, u = ((w >> 8) + 1/2) 2^-24 in (0, 1), so the
+Box-Muller radius reaches 5.89: the law is exact but for the radii beyond,
+a tail of probability 2^-25 = 3e-8.
+
+Why not ``jax.random.normal(fold_in(key, m), (3, 3))``: with JAX's partitionable
+threefry it costs ten hashes (one per word plus the fold-in) and an erfinv per
+normal, and these draws cost about as much as the RK4 step of the whole model.
+The counter layout above needs five hashes of the same generator and no
+erfinv: 2.2x cheaper per step (186 vs 413 ns per sample and step on one
+device here; benchmarks/noise_cost.py prints both). tests/test_noise_limits.py
+checks the stream against an independent pure-Python Threefry (with
+Random123's known-answer vectors), and its moments, tails and correlations.
 
 The values for the coming step travel in the scan carry, drawn once at the end
 of the step before: drawn inside the step instead, XLA's CPU fusion appeared to
 recompute them for every Runge-Kutta stage that read them, and moving them to
-the carry made noisy runs faster (measured during development). What
-remains is threefry itself: nine normals per step cost about as much as the
-RK4 step (benchmarks/noise_cost.py).
+the carry made noisy runs faster (measured during development).
 """
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.extend.random import threefry_2x32
 
 
 class NoiseParams(NamedTuple):
@@ -46,13 +61,20 @@ class NoiseParams(NamedTuple):
     tau_tc: jax.Array  # its correlation time [s], (3,)
 
 
-def _key(key_data: jax.Array):
-    return jax.random.wrap_key_data(key_data)
+def normals(key_data: jax.Array, m, dtype) -> jax.Array:
+    """Period m's standard normals, (3, 3), from the sample's key data (see the stream layout above)."""
+    m = jnp.asarray(m, jnp.uint32)
+    count = jnp.concatenate([jnp.broadcast_to(m, (5,)), jnp.arange(5, dtype=jnp.uint32)])
+    w = threefry_2x32(key_data, count)  # words 0..4: first word of blocks 0..4; 5..9: second word
+    u = ((w >> 8).astype(dtype) + 0.5) * 2.0**-24
+    r = jnp.sqrt(-2.0 * jnp.log(u[:5]))
+    a = (2.0 * math.pi) * u[5:]
+    return jnp.concatenate([r * jnp.cos(a), r * jnp.sin(a)])[:9].reshape(3, 3)
 
 
 def init(p: NoiseParams, key_data: jax.Array) -> jax.Array:
     """The random inputs over period 0, (3, 3): rows n_Theta, n_omega, eta_0 (stationary law)."""
-    z = jax.random.normal(jax.random.fold_in(_key(key_data), 1), (3, 3), p.tau.dtype)
+    z = normals(key_data, 0, p.tau.dtype)
     return jnp.stack([p.Theta * z[0], p.omega * z[1], p.tau * z[2]])
 
 
@@ -66,7 +88,7 @@ def advance(p: NoiseParams, key_data: jax.Array, n_next, nz: jax.Array, dt: floa
 
     def redraw(nz):
         m = n_next // every
-        z = jax.random.normal(jax.random.fold_in(_key(key_data), m + 1), (3, 3), p.tau.dtype)
+        z = normals(key_data, m, p.tau.dtype)
         a = jnp.exp(-(every * dt) / p.tau_tc)
         eta = a * nz[2] + p.tau * jnp.sqrt(1.0 - a * a) * z[2]
         return jnp.stack([p.Theta * z[0], p.omega * z[1], eta])
@@ -80,5 +102,5 @@ def seed_key(seed) -> jax.Array:
     """Raw key data, (2,) uint32, from an integer seed (or (B, 2) from (B,) seeds)."""
     seed = jnp.asarray(seed)
     if seed.ndim == 0:
-        return jax.random.key_data(jax.random.key(seed))
-    return jax.vmap(lambda s: jax.random.key_data(jax.random.key(s)))(seed)
+        return jax.random.key_data(jax.random.key(seed, impl="threefry2x32"))
+    return jax.vmap(lambda s: jax.random.key_data(jax.random.key(s, impl="threefry2x32")))(seed)

@@ -323,7 +323,7 @@ def population_from_config(cfg: dict[str, Any]) -> Population:
 
 def sample_keys(seed: int, index: np.ndarray):
     """Per-sample keys ``fold_in(key(seed), i)`` for global sample indices i."""
-    base = jax.random.key(seed)
+    base = jax.random.key(seed, impl="threefry2x32")  # noise keys are Threefry key data
     return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(index, jnp.uint32))
 
 

@@ -86,3 +86,74 @@ def test_noise_period_makes_the_realization_independent_of_dt():
     # Held over the period: the four fine steps inside one period carry the same draw.
     eta = np.asarray(fine.tau_noise)[:-1].reshape(-1, 5, 3)
     assert np.all(eta == eta[:, :1])
+
+
+def _threefry2x32(key, ctr):
+    """Threefry-2x32-20 in plain Python integers, from the Random123 specification."""
+    mask = 0xFFFFFFFF
+    rot = ((13, 15, 26, 6), (17, 29, 16, 24))
+    ks = (key[0], key[1], key[0] ^ key[1] ^ 0x1BD11BDA)
+    x0, x1 = (ctr[0] + ks[0]) & mask, (ctr[1] + ks[1]) & mask
+    for g in range(5):
+        for r in rot[g % 2]:
+            x0 = (x0 + x1) & mask
+            x1 = ((x1 << r) | (x1 >> (32 - r))) & mask
+            x1 ^= x0
+        x0 = (x0 + ks[(g + 1) % 3]) & mask
+        x1 = (x1 + ks[(g + 2) % 3] + g + 1) & mask
+    return x0, x1
+
+
+def test_threefry_reference_matches_random123_known_answers():
+    assert _threefry2x32((0, 0), (0, 0)) == (0x6B200159, 0x99BA4EFE)
+    m = 0xFFFFFFFF
+    assert _threefry2x32((m, m), (m, m)) == (0x1CB996FC, 0xBB002BE7)
+    assert _threefry2x32((0x13198A2E, 0x03707344), (0x243F6A88, 0x85A308D3)) == (0xC4923A9C, 0x483DF7A0)
+
+
+def test_noise_stream_is_threefry_blocks_through_box_muller():
+    """noise.normals against the same stream built here independently (float64)."""
+    from dsude_jax import noise
+
+    key = np.asarray(noise.seed_key(12345))
+    for m in (0, 1, 4999, 2**31 + 7):
+        got = np.asarray(noise.normals(key, m, np.float64)).ravel()
+        z = []
+        for j in range(5):
+            w0, w1 = _threefry2x32((int(key[0]), int(key[1])), (m, j))
+            u1, u2 = ((w0 >> 8) + 0.5) / 2**24, ((w1 >> 8) + 0.5) / 2**24
+            r = np.sqrt(-2 * np.log(u1))
+            z.append((r * np.cos(2 * np.pi * u2), r * np.sin(2 * np.pi * u2)))
+        want = np.array([c for c, _ in z] + [s for _, s in z])[:9]
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+def test_noise_stream_moments_tails_and_correlations():
+    """400 keys x 500 periods x 9 components (1.8M normals), float32 as in the simulator."""
+    import jax
+    from scipy import stats
+
+    from dsude_jax import noise
+
+    keys = noise.seed_key(np.arange(400))
+    z = jax.jit(jax.vmap(jax.vmap(lambda k, m: noise.normals(k, m, np.float32), (None, 0)), (0, None)))(
+        keys, np.arange(500)
+    )
+    z = np.asarray(z, np.float64).reshape(400, 500, 9)
+    flat = z.ravel()
+    n = flat.size
+    assert abs(flat.mean()) < 4 / np.sqrt(n)
+    assert abs(flat.var() - 1) < 4 * np.sqrt(2 / n)
+    assert abs(stats.kurtosis(flat)) < 4 * np.sqrt(24 / n)
+    assert stats.kstest(flat, "norm").pvalue > 1e-3
+    # Tail counts beyond 3 and 4 sigma within 4 standard errors of the normal law.
+    for c in (3.0, 4.0):
+        p = 2 * stats.norm.sf(c)
+        assert abs(np.mean(np.abs(flat) > c) - p) < 4 * np.sqrt(p / n)
+    # Components of one period (incl. the cos/sin pair of a block), successive periods, different keys.
+    cm = np.corrcoef(z.reshape(-1, 9).T)
+    assert np.max(np.abs(cm - np.eye(9))) < 4 / np.sqrt(400 * 500)
+    lag = np.mean(z[:, 1:] * z[:, :-1])
+    assert abs(lag) < 4 / np.sqrt(400 * 499 * 9)
+    cross = np.mean(z[1:] * z[:-1])
+    assert abs(cross) < 4 / np.sqrt(399 * 500 * 9)
