@@ -7,7 +7,7 @@ same process: the same runs one airframe at a time (the jitted single-sample
 rollout in a Python loop, what a one-case-at-a-time tool does), timed on
 --baseline-n samples after its compile.
 
-    python benchmarks/montecarlo.py [--n 100000] [--chunk 8192] [--baseline-n 200] [--drop SensorNoise ...]
+    python benchmarks/montecarlo.py [--n 100000] [--chunk 16384] [--baseline-n 200] [--drop SensorNoise ...]
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=100_000)
-    ap.add_argument("--chunk", type=int, default=8192)
+    ap.add_argument("--chunk", type=int, default=16384)
     ap.add_argument("--baseline-n", type=int, default=200)
     ap.add_argument("--devices", type=int, default=None, help="host CPU devices (default: one per core)")
     ap.add_argument("--drop", action="append", default=[], metavar="SAMPLER", help="leave a sampler out, repeatable")
