@@ -80,7 +80,7 @@ def main() -> None:
             body = lambda c, m: (c + draw(k, m), None)  # noqa: E731
             return jax.lax.scan(body, jnp.zeros((3, 3)), jnp.arange(steps))[0]
 
-        f = jax.jit(lambda K, one=one: jax.lax.map(jax.vmap(one), K), device=jax.devices()[0])
+        f = jax.jit(lambda K, one=one: jax.lax.map(jax.vmap(one), K))  # kd lives on device 0: runs there
         f(kd).block_until_ready()
         ts = []
         for _ in range(3):
