@@ -8,10 +8,11 @@ noise and a random torque. Here N samples of the default population run
 under Table 1 gains with each fixed-step scheme at the Monte Carlo dt (5 ms),
 RK4 also at 2.5 ms, and as the limit RK4 at 0.5 ms, all in float64 with the
 same noise realization (the noise period stays 5 ms). Prints per scheme the largest and the 99th-percentile relative
-error over the samples (every sample and channel) and how many samples changed
-status.
+error over the samples (every sample and channel), how many samples changed
+status, the share of airframes with a peak off by more than 0.5%, and the
+worst case's actuator parameters.
 
-    python benchmarks/mc_accuracy.py [--n 512]
+    python benchmarks/mc_accuracy.py [--n 512] [--runs rk4:5e-3 ...] [--drop TorqueLimit ...]
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ def main() -> None:
     ap.add_argument(
         "--runs", nargs="+", default=["rk4:5e-3", "rk4:2.5e-3", "rk3:5e-3", "heun:5e-3"], help="SCHEME:DT pairs"
     )
+    ap.add_argument("--drop", action="append", default=[], metavar="SAMPLER", help="leave a sampler out, repeatable")
     args = ap.parse_args()
 
     import numpy as np
@@ -47,10 +49,12 @@ def main() -> None:
     dt = 5e-3
     sc = dj.paper_scenario(noise_period=5e-3, dtype="float64", max_delay_steps=16)
     g = dj.DSUDEGains.table1()
-    draws, keys = U.sample_batch(U.default_population(), sc, 0, np.arange(args.n))
+    pop = U.Population(tuple(c for c in U.default_population().components if type(c).__name__ not in args.drop))
+    draws, keys = U.sample_batch(pop, sc, 0, np.arange(args.n))
     batch = U.apply(sc, draws, keys)
     print(
-        f"# {platform.machine()}, jax {jax.__version__}, float64; {args.n} samples of the default population, "
+        f"# {platform.machine()}, jax {jax.__version__}, float64; {args.n} samples of "
+        f"{', '.join(d['sampler'] for d in pop.describe())}; "
         f"Table 1; limit: rk4 at dt = {dt / 10:g} s (max_delay_steps scaled)"
     )
     ref = dj.evaluate(batch.replace(dt=dt / 10, max_delay_steps=160), g)
@@ -66,9 +70,15 @@ def main() -> None:
         e_rms = np.abs(np.asarray(m.rms)[both] / np.asarray(ref.rms)[both] - 1)
         e_peak = np.abs(np.asarray(m.peak)[both] / np.asarray(ref.peak)[both] - 1)
         changed = int(np.sum(np.asarray(m.status) != np.asarray(ref.status)))
+        over = np.mean(np.max(e_peak, axis=1) > 5e-3)
+        i, ch = np.unravel_index(np.argmax(e_peak), e_peak.shape)
+        worst = {k: float(np.asarray(v)[np.flatnonzero(both)[i], ch]) for k, v in draws.items()}
+        worst = {k: worst.get(k, float("inf")) for k in ("td", "Ta", "u_limit", "rate_limit")} | worst
         print(
             f"{integ:8s} {step:6g} {e_rms.max():9.2e} {np.quantile(e_rms, 0.99):9.2e} "
-            f"{e_peak.max():9.2e} {np.quantile(e_peak, 0.99):9.2e} {changed:15d}"
+            f"{e_peak.max():9.2e} {np.quantile(e_peak, 0.99):9.2e} {changed:15d}   "
+            f"{over:.1%} of airframes with a peak off by > 0.5%; worst: channel {ch}, td {worst['td']:g} s, "
+            f"Ta {worst['Ta']:.3f} s, u_limit {worst['u_limit']:.2f} N m, rate_limit {worst['rate_limit']:.0f} N m/s"
         )
     print("# bar: 5.00e-03 on RMS and peak")
 
