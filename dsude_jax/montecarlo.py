@@ -220,6 +220,71 @@ def run(
     return merged
 
 
+def step_check(sc: Scenario, configs: list[Config], pop: Population, n: int, seed: int = 0, devices=None) -> dict:
+    """Estimate the step-size error of a run: samples 0..n-1 at each config's dt and at dt / 2.
+
+    ``resolve_dt`` sizes dt from the linear closed-loop modes. The torque and
+    slew limits put kinks inside steps, where Runge-Kutta loses its order, so
+    under a population with limits that dt can miss the 0.5% accuracy bar on
+    peaks (benchmarks/mc_accuracy.py: RK4 at 5 ms, up to 1.2% for 5.7% of the
+    default population). The relative difference between dt and dt / 2
+    estimates the error at dt. Returns per config: dt, n_compared (samples OK at
+    both steps), status_changed, and for "rms" and "peak" the largest and the
+    99th-percentile relative difference and the share of samples with a
+    channel over 0.5%.
+    """
+    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+        raise DSUDEInputError(f"step_check: n must be an integer >= 1, got {n!r}")
+    draws, noise_key = sample_batch(pop, sc, seed, np.arange(n))
+    out = {}
+    for c in configs:
+        dt = resolve_dt(sc, c, pop)
+        m = [
+            evaluate(
+                apply(sc.replace(dt=h, max_delay_steps=_slots(pop, sc, h)), draws, noise_key),
+                c.gains,
+                c.controller,
+                devices=devices,
+            )  # fmt: skip
+            for h in (dt, dt / 2)
+        ]
+        ok = np.asarray(m[0].ok) & np.asarray(m[1].ok)
+        entry = {
+            "dt": dt,
+            "n_compared": int(ok.sum()),
+            "status_changed": int(np.sum(np.asarray(m[0].status) != np.asarray(m[1].status))),
+        }
+        for field in ("rms", "peak"):
+            a, b = (np.asarray(getattr(x, field), np.float64)[ok] for x in m)
+            rel = np.abs(a / np.where(b == 0, 1.0, b) - 1) if ok.any() else np.zeros((0, 3))
+            entry[field] = (
+                {
+                    "max": float(rel.max()),
+                    "p99": float(np.quantile(rel, 0.99)),
+                    "share_over_0.5%": float(np.mean(rel.max(axis=1) > 5e-3)),
+                }
+                if rel.size
+                else None
+            )
+        out[c.name] = entry
+    return out
+
+
+def format_step_check(check: dict) -> str:
+    """One line per config: the dt vs dt / 2 differences (see ``step_check``)."""
+    lines = ["step-size check: relative difference of the metrics at dt and dt / 2 (the accuracy bar is 0.5%)"]
+    for name, e in check.items():
+        if e["rms"] is None:
+            lines.append(f"{name:12s} dt {e['dt']:g} s: no sample stayed OK at both steps")
+            continue
+        lines.append(
+            f"{name:12s} dt {e['dt']:g} s, {e['n_compared']} samples: RMS max {e['rms']['max']:.2e}, "
+            f"peak max {e['peak']['max']:.2e} (p99 {e['peak']['p99']:.2e}, "
+            f"{e['peak']['share_over_0.5%']:.1%} of samples over 0.5%); status changed in {e['status_changed']}"
+        )
+    return "\n".join(lines)
+
+
 def _merge(chunks: list[dict]) -> dict:
     if not chunks:
         return {}

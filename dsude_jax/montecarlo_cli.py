@@ -33,7 +33,10 @@ Config file (TOML), every key optional:
                 Inertia, ActuatorLag, DeadTime, ConstantTorque, SinusoidalTorque,
                 BandLimitedTorque, ActuatorBias, SensorNoise, InitialState, TorqueLimit, RateLimit
   [run]         n, seed, chunk, configs (list), peak_limit_deg (default 20: a run whose
-                |error| after peak_after exceeds it counts as a failure; 0 = only divergence)
+                |error| after peak_after exceeds it counts as a failure; 0 = only divergence),
+                step_check (default 0: after the run, re-run that many samples at dt and
+                dt / 2 and report the difference, an estimate of the step-size error, in
+                summary.json / summary.txt; worth doing when TorqueLimit / RateLimit bind)
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ PRESETS = {
             "configs": ["table1", "table3", "rdsude"],
             # A run whose error still exceeds 20 deg after peak_after is a failure, bounded or not.
             "peak_limit_deg": 20.0,
+            "step_check": 0,
         },
     }
 }
@@ -66,7 +70,7 @@ GAIN_SETS = ("table1", "table3", "tuned")
 def load_config(args) -> dict:
     # population.Inertia.spread=0.3 sets one setting of a sampler (merge_config's table keys).
     cfg = merge_config(PRESETS[args.preset], args.config, args.set, "run.n=1000")
-    for flag in ("n", "seed", "chunk"):
+    for flag in ("n", "seed", "chunk", "step_check"):
         if getattr(args, flag) is not None:
             cfg["run"][flag] = getattr(args, flag)
     if args.configs:
@@ -80,7 +84,7 @@ def load_config(args) -> dict:
     check_keys(cfg, "scenario", SCENARIO_KEYS)
     check_keys(cfg, "run", PRESETS["paper"]["run"])
     r = cfg["run"]
-    for name, lo in (("n", 1), ("chunk", 1), ("seed", 0)):
+    for name, lo in (("n", 1), ("chunk", 1), ("seed", 0), ("step_check", 0)):
         if not isinstance(r[name], int) or isinstance(r[name], bool) or r[name] < lo:
             raise ConfigError(f"run.{name}: must be an integer >= {lo}, got {r[name]!r}")
     lim = r["peak_limit_deg"]
@@ -147,6 +151,12 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk", type=int, help="samples per chunk (memory; default 4096)")
     ap.add_argument("--configs", help="comma-separated configurations (default table1,table3,rdsude)")
     ap.add_argument("--gains", help="gains.json (from tune.py) to assess as 'tuned'")
+    ap.add_argument(
+        "--step-check",
+        type=int,
+        metavar="K",
+        help="after the run, re-run K samples at dt and dt / 2 and report the difference (step-size error)",
+    )
     ap.add_argument("--resume", action="store_true", help="continue the run in --out")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument(
@@ -242,8 +252,11 @@ def run_job(sc, configs, pop, cfg: dict, out: str, resume: bool, progress: bool)
     summary["rms_window"], summary["peak_after"] = list(sc.rms_window), sc.peak_after
     summary["dt"] = {c.name: mc.resolve_dt(sc, c, pop) for c in configs}
     summary["wall_s_this_process"] = round(wall, 2)
-    mc.write_summary(summary, out)
     table = mc.format_table(summary)
+    if r["step_check"] and summary["complete"]:
+        summary["step_check"] = mc.step_check(sc, configs, pop, r["step_check"], seed=r["seed"])
+        table += "\n" + mc.format_step_check(summary["step_check"])
+    mc.write_summary(summary, out)
     with open(os.path.join(out, "summary.txt"), "w") as f:
         f.write(table + "\n")
     print(table)

@@ -90,6 +90,23 @@ def test_chunking_does_not_change_results():
     assert pieces["index"].tolist() == list(range(40))
 
 
+def test_step_check_compares_dt_with_half_dt():
+    sc = dj.paper_scenario(**SHORT)
+    smooth = U.Population(tuple(c for c in U.default_population().components
+                                if type(c).__name__ not in ("TorqueLimit", "RateLimit")))  # fmt: skip
+    check = mc.step_check(sc, CONFIGS, smooth, 6, seed=3)
+    assert set(check) == {"table1", "rdsude"}
+    json.dumps(check, allow_nan=False)
+    for name, e in check.items():
+        assert e["dt"] == mc.resolve_dt(sc, CONFIGS[0], smooth) and e["n_compared"] == 6 and e["status_changed"] == 0
+        # Without kinks RK4 at 5 ms is well inside the 0.5% bar (benchmarks/mc_accuracy.py: 1.4e-3 on peaks).
+        assert 0 <= e["rms"]["max"] < 5e-3 and 0 <= e["peak"]["max"] < 5e-3, (name, e)
+        assert e["peak"]["share_over_0.5%"] == 0.0
+    assert "rdsude" in mc.format_step_check(check)
+    with pytest.raises(dj.DSUDEInputError, match="step_check: n must be"):
+        mc.step_check(sc, CONFIGS, smooth, 0)
+
+
 def test_resumed_run_equals_uninterrupted(tmp_path):
     sc, pop = dj.paper_scenario(**SHORT), U.default_population()
     full = mc.run(sc, CONFIGS, pop, 30, seed=2, chunk=10, out=str(tmp_path / "a"))
@@ -211,10 +228,12 @@ def test_cli_outputs_and_gains_file(tmp_path):
     dj.DSUDEGains.table1()._replace(k1=2.5).save(gains)
     out = tmp_path / "run"
     res = _cli("--n", "24", "--chunk", "12", "--configs", "table1", "--gains", str(gains), *SHORT_SET,
-               "--out", str(out), "--no-progress")  # fmt: skip
+               "--step-check", "4", "--out", str(out), "--no-progress")  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]
     s = json.loads((out / "summary.json").read_text())
     assert set(s["configs"]) == {"table1", "tuned"} and s["n"] == 24 and s["complete"]
+    assert set(s["step_check"]) == {"table1", "tuned"} and s["step_check"]["table1"]["n_compared"] == 4
+    assert "step-size check" in res.stdout and "step-size check" in (out / "summary.txt").read_text()
     for name in s["configs"]:
         assert s["configs"][name]["metrics"]["rms_deg"]["p95"][1] > 0
     for f in ("results.npz", "summary.txt", "cdf.png", "failure_vs_param.png", "worst_cases.png"):
