@@ -42,6 +42,7 @@ def main() -> None:
     import numpy as np
 
     import dsude_jax as dj
+    from dsude_jax import montecarlo as mc
     from dsude_jax import uncertainty as U
 
     dj.use_host_devices()
@@ -57,7 +58,7 @@ def main() -> None:
         f"{', '.join(d['sampler'] for d in pop.describe())}; "
         f"Table 1; limit: rk4 at dt = {dt / 10:g} s (max_delay_steps scaled)"
     )
-    ref = dj.evaluate(batch.replace(dt=dt / 10, max_delay_steps=160), g)
+    ref = dj.evaluate(batch.replace(dt=dt / 10, max_delay_steps=16 * 10), g)
     ok = np.asarray(ref.ok)
     print(f"# reference: {ok.sum()} of {args.n} samples stay OK")
     cols = ("RMS max", "RMS p99", "peak max", "peak p99")
@@ -66,19 +67,17 @@ def main() -> None:
         integ, step = run.split(":")
         step = float(step)
         m = dj.evaluate(batch.replace(dt=step, integrator=integ, max_delay_steps=int(round(16 * dt / step))), g)
-        both = ok & np.asarray(m.ok)
-        e_rms = np.abs(np.asarray(m.rms)[both] / np.asarray(ref.rms)[both] - 1)
-        e_peak = np.abs(np.asarray(m.peak)[both] / np.asarray(ref.peak)[both] - 1)
-        changed = int(np.sum(np.asarray(m.status) != np.asarray(ref.status)))
-        over = np.mean(np.max(e_peak, axis=1) > 5e-3)
-        i, ch = np.unravel_index(np.argmax(e_peak), e_peak.shape)
-        worst = {k: float(np.asarray(v)[np.flatnonzero(both)[i], ch]) for k, v in draws.items()}
-        worst = {k: worst.get(k, float("inf")) for k in ("td", "Ta", "u_limit", "rate_limit")} | worst
+        c = mc.compare_metrics(m, ref)
+        i, ch = c["worst_peak"]
+        worst = {k: float(np.asarray(v)[i, ch]) for k, v in draws.items()}
+        worst = {k: worst.get(k, float("inf")) for k in ("td", "Ta", "u_limit", "rate_limit")}
+        r, p = c["rms"], c["peak"]
         print(
-            f"{integ:8s} {step:6g} {e_rms.max():9.2e} {np.quantile(e_rms, 0.99):9.2e} "
-            f"{e_peak.max():9.2e} {np.quantile(e_peak, 0.99):9.2e} {changed:15d}   "
-            f"{over:.1%} of airframes with a peak off by > 0.5%; worst: channel {ch}, td {worst['td']:g} s, "
-            f"Ta {worst['Ta']:.3f} s, u_limit {worst['u_limit']:.2f} N m, rate_limit {worst['rate_limit']:.0f} N m/s"
+            f"{integ:8s} {step:6g} {r['max']:9.2e} {r['p99']:9.2e} "
+            f"{p['max']:9.2e} {p['p99']:9.2e} {c['status_changed']:15d}   "
+            f"{p['share_over_0.5%']:.1%} of airframes with a peak off by > 0.5%; worst: channel {ch}, "
+            f"td {worst['td']:g} s, Ta {worst['Ta']:.3f} s, u_limit {worst['u_limit']:.2f} N m, "
+            f"rate_limit {worst['rate_limit']:.0f} N m/s"
         )
     print("# bar: 5.00e-03 on RMS and peak")
 

@@ -228,10 +228,8 @@ def step_check(sc: Scenario, configs: list[Config], pop: Population, n: int, see
     under a population with limits that dt can miss the 0.5% accuracy bar on
     peaks (benchmarks/mc_accuracy.py: RK4 at 5 ms, up to 1.2% for 5.7% of the
     default population). The relative difference between dt and dt / 2
-    estimates the error at dt. Returns per config: dt, n_compared (samples OK at
-    both steps), status_changed, and for "rms" and "peak" the largest and the
-    99th-percentile relative difference and the share of samples with a
-    channel over 0.5%.
+    estimates the error at dt. Returns per config: dt and ``compare_metrics``
+    of the dt run against the dt / 2 one.
     """
     if not isinstance(n, int) or isinstance(n, bool) or n < 1:
         raise DSUDEInputError(f"step_check: n must be an integer >= 1, got {n!r}")
@@ -245,28 +243,42 @@ def step_check(sc: Scenario, configs: list[Config], pop: Population, n: int, see
                 c.gains,
                 c.controller,
                 devices=devices,
-            )  # fmt: skip
+            )
             for h in (dt, dt / 2)
         ]
-        ok = np.asarray(m[0].ok) & np.asarray(m[1].ok)
-        entry = {
-            "dt": dt,
-            "n_compared": int(ok.sum()),
-            "status_changed": int(np.sum(np.asarray(m[0].status) != np.asarray(m[1].status))),
-        }
-        for field in ("rms", "peak"):
-            a, b = (np.asarray(getattr(x, field), np.float64)[ok] for x in m)
-            rel = np.abs(a / np.where(b == 0, 1.0, b) - 1) if ok.any() else np.zeros((0, 3))
-            entry[field] = (
-                {
-                    "max": float(rel.max()),
-                    "p99": float(np.quantile(rel, 0.99)),
-                    "share_over_0.5%": float(np.mean(rel.max(axis=1) > 5e-3)),
-                }
-                if rel.size
-                else None
-            )
-        out[c.name] = entry
+        out[c.name] = {"dt": dt, **compare_metrics(m[0], m[1])}
+    return out
+
+
+def compare_metrics(m, ref, bar: float = 5e-3) -> dict:
+    """Relative difference of two runs of the same samples (``Metrics``), ``m`` against ``ref``.
+
+    Over the samples OK in both: for "rms" and "peak" the largest and the 99th
+    percentile relative difference (every sample and channel) and the share of
+    samples with a channel over ``bar``; also n_compared, status_changed, and
+    worst_peak = [sample, channel] of the largest peak difference (None when
+    no sample compares).
+    """
+    ok = np.asarray(m.ok) & np.asarray(ref.ok)
+    out = {
+        "n_compared": int(ok.sum()),
+        "status_changed": int(np.sum(np.asarray(m.status) != np.asarray(ref.status))),
+    }
+    for field in ("rms", "peak"):
+        a, b = (np.asarray(getattr(x, field), np.float64)[ok] for x in (m, ref))
+        rel = np.abs(a / np.where(b == 0, 1.0, b) - 1)
+        out[field] = (
+            {
+                "max": float(rel.max()),
+                "p99": float(np.quantile(rel, 0.99)),
+                f"share_over_{bar * 100:g}%": float(np.mean(rel.max(axis=1) > bar)),
+            }
+            if rel.size
+            else None
+        )
+        if field == "peak":
+            i, ch = np.unravel_index(np.argmax(rel), rel.shape) if rel.size else (None, None)
+            out["worst_peak"] = None if i is None else [int(np.flatnonzero(ok)[i]), int(ch)]
     return out
 
 
