@@ -27,6 +27,33 @@ class Disturbance(NamedTuple):
     def __call__(self, t) -> jax.Array:
         return self.const + self.amp * jnp.sin(2.0 * jnp.pi * self.freq * t + self.phase)
 
+    def rotations(self, offsets) -> tuple[jax.Array, jax.Array]:
+        """cos and sin of 2 pi freq dt_k for time offsets dt_k, each (len(offsets), 3).
+
+        They carry the sinusoid from a step's start to its stage times (``at_offsets``)
+        and depend on the parameters only, so the rollout computes them once, not per step.
+        """
+        a = 2.0 * jnp.pi * self.freq[None, :] * jnp.asarray(offsets, self.freq.dtype)[:, None]
+        return jnp.cos(a), jnp.sin(a)
+
+    def phasor(self, t) -> jax.Array:
+        """sin and cos of the sinusoid's argument at t, (2, 3), whole cycles taken out first.
+
+        Why the reduction: with the argument growing to 2 pi freq T (250 rad
+        for 2 Hz over 20 s) XLA's CPU sine spends most of its time reducing it
+        (7 ns against 2.7 near zero). It loses nothing: freq t carries the same
+        float error as the radian argument did.
+        """
+        cycles = self.freq * t + self.phase / (2.0 * jnp.pi)
+        arg = 2.0 * jnp.pi * (cycles - jnp.floor(cycles))  # floor: jnp.round was slower on CPU
+        return jnp.stack([jnp.sin(arg), jnp.cos(arg)])
+
+    def at_offsets(self, phasor: jax.Array, rot: tuple[jax.Array, jax.Array]) -> jax.Array:
+        """tau_d(t + dt_k) for every offset of ``rot``, (len(offsets), 3), from ``phasor(t)``
+        by angle addition: no trigonometry per stage."""
+        cos_k, sin_k = rot
+        return self.const[None] + self.amp[None] * (phasor[0][None] * cos_k + phasor[1][None] * sin_k)
+
 
 class PlantParams(NamedTuple):
     J: jax.Array  # principal moments of inertia (Jx, Jy, Jz) [kg m^2]
@@ -54,13 +81,14 @@ def euler_rates(Theta: jax.Array, omega: jax.Array, theta_limit: float) -> jax.A
     return jnp.stack([p + a * jnp.tan(theta), q * cphi - r * sphi, a / jnp.cos(theta)])
 
 
-def body_rates_dot(params: PlantParams, omega: jax.Array, tau: jax.Array, t, tau_ext=0.0) -> jax.Array:
+def body_rates_dot(params: PlantParams, omega: jax.Array, tau: jax.Array, tau_ext: jax.Array) -> jax.Array:
     """Eq. (2): rigid-body rotational dynamics with gyroscopic coupling.
 
-    ``tau_ext`` is an extra disturbance torque that is not a function of t
-    alone (the random band-limited torque of ``noise``) [N m].
+    ``tau_ext`` is the external torque at this instant [N m]: ``params.tau_d``
+    at the stage time (the rollout evaluates it once per step for all stages,
+    see ``Disturbance.at_offsets``) plus the random band-limited torque of ``noise``.
     """
     J = params.J
     p, q, r = omega[0], omega[1], omega[2]
     coupling = jnp.stack([(J[1] - J[2]) * q * r, (J[2] - J[0]) * p * r, (J[0] - J[1]) * p * q])
-    return (tau + coupling + params.tau_d(t) + tau_ext) / J
+    return (tau + coupling + tau_ext) / J

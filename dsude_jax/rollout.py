@@ -48,6 +48,15 @@ class SimState(NamedTuple):
     status: jax.Array  # () int32, see metrics
     t_fail: jax.Array  # () [s]
     nz: jax.Array  # (3, 3) random inputs over the coming step: n_Theta, n_omega, eta (see noise)
+    tau_d: jax.Array  # (offsets, 3) external torque at the coming step's stage offsets [N m]
+
+
+class Invariants(NamedTuple):
+    """What a step needs that depends on the parameters only, computed once before the scan."""
+
+    N: jax.Array  # actuator dead time in steps, (3,)
+    N_nom: jax.Array  # the nominal model's dead time in steps, (3,)
+    rot: tuple  # Disturbance.rotations at the tableau's distinct stage offsets
 
 
 class Trajectory(NamedTuple):
@@ -108,7 +117,17 @@ def _build(static: Static):
     def unpack(a: jax.Array) -> Y:
         return jax.tree_util.tree_unflatten(y_def, list(a))
 
-    def deriv(p: SimParams, y: Y, t, seg, u_del, u_del_nom, N, N_nom, nz):
+    # Stage times t + c h take few distinct values (RK4: 0, h/2, h); the
+    # disturbance torque is evaluated once per step at each (see at_offsets).
+    offsets = sorted(set(tab.c))
+    slot = [offsets.index(c) for c in tab.c]
+
+    def invariants(p: SimParams) -> Invariants:
+        N = delay_steps(p.act.td, h)
+        N_nom = delay_steps(p.td_nom, h)
+        return Invariants(N, N_nom, p.plant.tau_d.rotations([c * h for c in offsets]))
+
+    def deriv(p: SimParams, y: Y, t, seg, u_del, u_del_nom, N, N_nom, nz, tau_d):
         n_Theta, n_omega, eta = nz
         ref = with_derivatives(p.reference, t, seg, ctrl.ref_order)
         tau_seen = y.tau_hat if model_xi else y.plant.tau
@@ -118,7 +137,7 @@ def _build(static: Static):
         u_in = jnp.where(N == 0, u_a, u_del)
         dplant = PlantState(
             Theta=euler_rates(y.plant.Theta, y.plant.omega, static.theta_limit),
-            omega=body_rates_dot(p.plant, y.plant.omega, y.plant.tau, t, eta),
+            omega=body_rates_dot(p.plant, y.plant.omega, y.plant.tau, tau_d + eta),
             tau=torque_rate(p.act.Ta, y.plant.tau, u_in, p.act.d_a, p.act.u_limit, p.act.rate_limit),
         )
         dtau_hat = None
@@ -147,22 +166,22 @@ def _build(static: Static):
             tau_noise=eta,
         )
 
-    def stage0(p, st: SimState, n, N, N_nom):
+    def stage0(p, inv: Invariants, st: SimState, n):
         t = n * jnp.asarray(h, p.Theta0.dtype)
-        u_del = delay_read(st.hist, n, N)
-        u_nom = delay_read(st.hist, n, N_nom) if model_xi else None
-        return t, u_del, u_nom, (st.nz[0], st.nz[1], st.nz[2])
+        u_del = delay_read(st.hist, n, inv.N)
+        u_nom = delay_read(st.hist, n, inv.N_nom) if model_xi else None
+        return t, u_del, u_nom, (st.nz[0], st.nz[1], st.nz[2]), st.tau_d
 
-    def step(p: SimParams, N, N_nom, carry, n):
+    def step(p: SimParams, inv: Invariants, carry, n):
         st, acc = carry
-        t, u_del, u_nom, nz = stage0(p, st, n, N, N_nom)
+        N, N_nom = inv.N, inv.N_nom
+        t, u_del, u_nom, nz, tau_d = stage0(p, inv, st, n)
         seg = t + 0.5 * h
         ks, us = [], []
         for i in range(tab.stages):
             yi = _axpy(st.y, [(h * a, k) for a, k in zip(tab.a[i], ks)])
-            k, u, aux = deriv(
-                p, unpack(yi), t + tab.c[i] * h, seg, u_del[i], None if u_nom is None else u_nom[i], N, N_nom, nz
-            )
+            u_nom_i = None if u_nom is None else u_nom[i]
+            k, u, aux = deriv(p, unpack(yi), t + tab.c[i] * h, seg, u_del[i], u_nom_i, N, N_nom, nz, tau_d[slot[i]])
             if i == 0:
                 log = observe(p, t, unpack(st.y), k, u, aux, nz[2])
             ks.append(pack(k))
@@ -187,9 +206,15 @@ def _build(static: Static):
         acc = acc_command(acc, us[0], live_before, h)
         acc = acc_error(acc, unpack(y_new).plant.Theta - ref_next.x1d, n + 1, live, static)
         nz_next = noise_mod.advance(p.noise, p.key, n + 1, st.nz, h, static.noise_every) if static.noise else st.nz
-        return (SimState(y_new, hist, status, t_fail, nz_next), acc), log
+        # The disturbance sinusoid's sin and cos at the next step's start, carried
+        # like the noise: evaluated inside the step that reads them, XLA's CPU
+        # fusion recomputed the per-sample sine in every consumer (each stage,
+        # each offset), and a population with random sinusoids ran 1155 against
+        # 1318 evaluations/s (the stage values come from them by angle addition).
+        tau_d_next = p.plant.tau_d.at_offsets(p.plant.tau_d.phasor(t_next), inv.rot)
+        return (SimState(y_new, hist, status, t_fail, nz_next, tau_d_next), acc), log
 
-    def init(p: SimParams):
+    def init(p: SimParams, inv: Invariants):
         dtype = p.Theta0.dtype
         z = jnp.zeros_like(p.Theta0)
         ref0 = with_derivatives(p.reference, jnp.zeros((), dtype), jnp.asarray(0.5 * h, dtype), ctrl.ref_order)
@@ -202,18 +227,20 @@ def _build(static: Static):
             jnp.array(OK, jnp.int32),
             jnp.array(jnp.inf, dtype),
             nz0,
+            p.plant.tau_d.at_offsets(p.plant.tau_d.phasor(jnp.zeros((), dtype)), inv.rot),
         )
         acc = acc_error(acc_init(z), p.Theta0 - ref0.x1d, 0, True, static)
         return st, acc
 
-    def final_log(p: SimParams, st: SimState, N, N_nom):
+    def final_log(p: SimParams, inv: Invariants, st: SimState):
         n = jnp.array(static.n_steps, jnp.int32)
-        t, u_del, u_nom, nz = stage0(p, st, n, N, N_nom)
+        t, u_del, u_nom, nz, tau_d = stage0(p, inv, st, n)
         y = unpack(st.y)
-        k, u, aux = deriv(p, y, t, t + 0.5 * h, u_del[0], None if u_nom is None else u_nom[0], N, N_nom, nz)
+        u_nom_0 = None if u_nom is None else u_nom[0]
+        k, u, aux = deriv(p, y, t, t + 0.5 * h, u_del[0], u_nom_0, inv.N, inv.N_nom, nz, tau_d[slot[0]])
         return observe(p, t, y, k, u, aux, nz[2])
 
-    return init, step, final_log, unpack
+    return init, invariants, step, final_log, unpack
 
 
 def _chunk_length(n: int) -> int:
@@ -223,11 +250,10 @@ def _chunk_length(n: int) -> int:
 
 
 def _run_single(static: Static, with_traj: bool, p: SimParams):
-    init, step, final_log, _ = _build(static)
-    N = delay_steps(p.act.td, static.dt)
-    N_nom = delay_steps(p.td_nom, static.dt)
-    carry = init(p)
-    body = functools.partial(step, p, N, N_nom)
+    init, invariants, step, final_log, _ = _build(static)
+    inv = invariants(p)
+    carry = init(p, inv)
+    body = functools.partial(step, p, inv)
     if not with_traj:
         # Two-level scan, the outer level rematerialized: reverse mode then keeps
         # one carry per chunk plus one chunk's per-step residuals, O(sqrt(N))
@@ -251,7 +277,7 @@ def _run_single(static: Static, with_traj: bool, p: SimParams):
         return c, jax.tree_util.tree_map(lambda x: x[0], logs)
 
     (st, acc), logs = jax.lax.scan(chunk, carry, ns)
-    last = final_log(p, st, N, N_nom)
+    last = final_log(p, inv, st)
     logs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), logs, last)
     return Trajectory(**logs, metrics=finalize(acc, st.status, st.t_fail, static))
 

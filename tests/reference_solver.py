@@ -57,7 +57,8 @@ class Loop:
         self.J = np.asarray(J, float)
         self.Ta = np.broadcast_to(np.asarray(Ta, float), (3,))
         self.td = float(td)
-        self.tau_d = np.asarray(tau_d, float)
+        # A constant torque (3,), or a callable t -> (3,) (the sinusoidal disturbance).
+        self.tau_d = tau_d if callable(tau_d) else np.asarray(tau_d, float)
         self.J_nom = self.J if J_nom is None else np.asarray(J_nom, float)
         self.Ta_nom = self.Ta if Ta_nom is None else np.broadcast_to(np.asarray(Ta_nom, float), (3,))
         self.controller = controller
@@ -105,9 +106,8 @@ class Loop:
             (q * sphi + r * cphi) / math.cos(theta),
         ]
         tau = y[6:9]
-        domega = (
-            tau + np.array([(J[1] - J[2]) * q * r, (J[2] - J[0]) * p * r, (J[0] - J[1]) * p * q]) + self.tau_d
-        ) / J
+        tau_d = self.tau_d(t) if callable(self.tau_d) else self.tau_d
+        domega = (tau + np.array([(J[1] - J[2]) * q * r, (J[2] - J[0]) * p * r, (J[0] - J[1]) * p * q]) + tau_d) / J
         dtau = np.clip((-tau + np.clip(ud, -self.u_limit, self.u_limit)) / self.Ta, -self.rate_limit, self.rate_limit)
         dtau_hat = (-y[24:27] + ud) / self.Ta_nom if self.model_xi else np.zeros(3)
         return np.concatenate([dTheta, domega, dtau, dI1, dx2d, dI2, dxid, dI3, dtau_hat])

@@ -71,6 +71,21 @@ def test_against_adaptive_solver(name, dtype, ref_cache={}):  # noqa: B006 (cach
     np.testing.assert_allclose(m.peak, peak_ref, rtol=TOL, err_msg=f"{name} peak after 5 s")
 
 
+def test_sinusoidal_disturbance_against_adaptive_solver():
+    """A per-channel sinusoidal torque (what the Monte Carlo population samples) at float32:
+    the rollout evaluates it once per step and reaches the stage times by angle addition."""
+    const, amp, freq, phase = (0.02, -0.01, 0.03), (0.04, 0.05, 0.03), (0.3, 1.7, 0.9), (0.5, 2.0, 4.0)
+    sc = dj.paper_scenario(tau_d=dj.Disturbance(const, amp, freq, phase))
+    c, a, f, ph = (np.asarray(v) for v in (const, amp, freq, phase))
+    tau_d = lambda t: c + a * np.sin(2 * np.pi * f * t + ph)  # noqa: E731
+    g = {k: np.asarray(v, float) for k, v in dj.DSUDEGains.table1()._asdict().items()}
+    loop = Loop(g, J=J, Ta=0.05, td=0.04, tau_d=tau_d)
+    rms_ref, peak_ref = loop.solve(rtol=1e-9, atol=1e-11).metrics()
+    m = dj.evaluate(sc, dj.DSUDEGains.table1())
+    np.testing.assert_allclose(m.rms, rms_ref, rtol=TOL, err_msg="RMS 14-16 s")
+    np.testing.assert_allclose(m.peak, peak_ref, rtol=TOL, err_msg="peak after 5 s")
+
+
 def test_sanity_anchor():
     """EQUATIONS.md section 4's published anchor (DOP853, rtol 1e-10), in degrees.
 
