@@ -39,13 +39,10 @@ tests/test_noise_limits.py checks the stream against an independent
 pure-Python Threefry (with Random123's known-answer vectors), and its
 moments, tails and correlations.
 
-The rollout draws the standard normals for a block of steps at a time (one
-chunk of its two-level scan, ``rollout._build``'s ``draws``) and feeds them to
-the steps as scan inputs; the scaled values for the coming step travel in the
-scan carry, made at the end of the step before: drawn inside the step instead,
-XLA's CPU fusion appeared to recompute them for every Runge-Kutta stage that
-read them, and moving them to the carry made noisy runs faster (measured
-during development).
+The values for the coming step travel in the scan carry, drawn once at the end
+of the step before: drawn inside the step instead, XLA's CPU fusion appeared to
+recompute them for every Runge-Kutta stage that read them, and moving them to
+the carry made noisy runs faster (measured during development).
 """
 
 from __future__ import annotations
@@ -66,24 +63,14 @@ class NoiseParams(NamedTuple):
 
 
 def normals(key_data: jax.Array, m, dtype) -> jax.Array:
-    """Standard normals of period m, m.shape + (3, 3), from the sample's key data (stream layout above).
-
-    m may be an array of periods: the rollout draws a block of steps at once,
-    with the counters laid out (block j, period) so that the period axis is the
-    minor one. Drawn one period at a time under vmap, the hash and Box-Muller
-    ran on (batch, 5) arrays; a block of 100 was 1.3x cheaper per draw
-    (measured during development). Each period's values are the same either way.
-    """
+    """Period m's standard normals, (3, 3), from the sample's key data (see the stream layout above)."""
     m = jnp.asarray(m, jnp.uint32)
-    flat = m.reshape(-1)
-    k = flat.shape[0]
-    count = jnp.concatenate([jnp.tile(flat, 5), jnp.repeat(jnp.arange(5, dtype=jnp.uint32), k)])
-    w = threefry_2x32(key_data, count).reshape(2, 5, k)  # first and second words of blocks (j, m)
+    count = jnp.concatenate([jnp.broadcast_to(m, (5,)), jnp.arange(5, dtype=jnp.uint32)])
+    w = threefry_2x32(key_data, count)  # words 0..4: first word of blocks 0..4; 5..9: second word
     u = ((w >> 8).astype(dtype) + 0.5) * 2.0**-24
-    r = jnp.sqrt(-2.0 * jnp.log(u[0]))
-    a = (2.0 * math.pi) * u[1]
-    z = jnp.concatenate([r * jnp.cos(a), r * jnp.sin(a)])[:9]  # (9, k)
-    return z.T.reshape(*m.shape, 3, 3)
+    r = jnp.sqrt(-2.0 * jnp.log(u[:5]))
+    a = (2.0 * math.pi) * u[5:]
+    return jnp.concatenate([r * jnp.cos(a), r * jnp.sin(a)])[:9].reshape(3, 3)
 
 
 def init(p: NoiseParams, key_data: jax.Array) -> jax.Array:
@@ -92,15 +79,17 @@ def init(p: NoiseParams, key_data: jax.Array) -> jax.Array:
     return jnp.stack([p.Theta * z[0], p.omega * z[1], p.tau * z[2]])
 
 
-def advance(p: NoiseParams, z: jax.Array, n_next, nz: jax.Array, dt: float, every: int) -> jax.Array:
-    """The random inputs over step ``n_next``: redrawn from ``z`` (the standard normals of
-    period n_next // every) when it starts a period, else ``nz`` held.
+def advance(p: NoiseParams, key_data: jax.Array, n_next, nz: jax.Array, dt: float, every: int) -> jax.Array:
+    """The random inputs over step ``n_next``: redrawn when it starts a period, else ``nz`` held.
 
     ``n_next`` is the scan's step counter, the same for every sample of a batch,
-    so under vmap ``lax.cond`` stays a real branch.
+    so under vmap ``lax.cond`` stays a real branch and the draw is skipped
+    inside a period.
     """
 
     def redraw(nz):
+        m = n_next // every
+        z = normals(key_data, m, p.tau.dtype)
         a = jnp.exp(-(every * dt) / p.tau_tc)
         eta = a * nz[2] + p.tau * jnp.sqrt(1.0 - a * a) * z[2]
         return jnp.stack([p.Theta * z[0], p.omega * z[1], eta])

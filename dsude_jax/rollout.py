@@ -172,16 +172,7 @@ def _build(static: Static):
         u_nom = delay_read(st.hist, n, inv.N_nom) if model_xi else None
         return t, u_del, u_nom, (st.nz[0], st.nz[1], st.nz[2]), st.tau_d
 
-    def draws(p: SimParams, n):
-        """Standard normals for steps n (any shape): period (n + 1) // every, what the
-        end of step n draws for the next one (None without random inputs)."""
-        if not static.noise:
-            return None
-        return noise_mod.normals(p.key, (n + 1) // static.noise_every, p.Theta0.dtype)
-
-    def step(p: SimParams, inv: Invariants, carry, x):
-        """One step; x = (n, draws(p, n))."""
-        n, z_next = x
+    def step(p: SimParams, inv: Invariants, carry, n):
         st, acc = carry
         N, N_nom = inv.N, inv.N_nom
         t, u_del, u_nom, nz, tau_d = stage0(p, inv, st, n)
@@ -214,7 +205,7 @@ def _build(static: Static):
         ref_next = p.reference(t_next, t_next + 0.5 * h)
         acc = acc_command(acc, us[0], live_before, h)
         acc = acc_error(acc, unpack(y_new).plant.Theta - ref_next.x1d, n + 1, live, static)
-        nz_next = noise_mod.advance(p.noise, z_next, n + 1, st.nz, h, static.noise_every) if static.noise else st.nz
+        nz_next = noise_mod.advance(p.noise, p.key, n + 1, st.nz, h, static.noise_every) if static.noise else st.nz
         # The disturbance sinusoid's sin and cos at the next step's start, carried
         # like the noise: evaluated inside the step that reads them, XLA's CPU
         # fusion recomputed the per-sample sine in every consumer (each stage,
@@ -249,7 +240,7 @@ def _build(static: Static):
         k, u, aux = deriv(p, y, t, t + 0.5 * h, u_del[0], u_nom_0, inv.N, inv.N_nom, nz, tau_d[slot[0]])
         return observe(p, t, y, k, u, aux, nz[2])
 
-    return init, invariants, draws, step, final_log, unpack
+    return init, invariants, step, final_log, unpack
 
 
 def _chunk_length(n: int) -> int:
@@ -259,7 +250,7 @@ def _chunk_length(n: int) -> int:
 
 
 def _run_single(static: Static, with_traj: bool, p: SimParams):
-    init, invariants, draws, step, final_log, _ = _build(static)
+    init, invariants, step, final_log, _ = _build(static)
     inv = invariants(p)
     carry = init(p, inv)
     body = functools.partial(step, p, inv)
@@ -270,10 +261,9 @@ def _run_single(static: Static, with_traj: bool, p: SimParams):
         # pass alone is unchanged (checkpoint only matters when differentiated).
         k = _chunk_length(static.n_steps)
 
-        # The noise is drawn per chunk, a block of steps at once (see noise.normals).
         @jax.checkpoint
         def chunk(c, ns):
-            return jax.lax.scan(lambda c, x: (body(c, x)[0], None), c, (ns, draws(p, ns)))[0], None
+            return jax.lax.scan(lambda c, n: (body(c, n)[0], None), c, ns)[0], None
 
         ns = jnp.arange(static.n_steps, dtype=jnp.int32).reshape(-1, k)
         st, acc = jax.lax.scan(chunk, carry, ns)[0]
@@ -283,7 +273,7 @@ def _run_single(static: Static, with_traj: bool, p: SimParams):
     ns = jnp.arange(static.n_steps, dtype=jnp.int32).reshape(-1, se)
 
     def chunk(c, n_chunk):
-        c, logs = jax.lax.scan(body, c, (n_chunk, draws(p, n_chunk)))
+        c, logs = jax.lax.scan(body, c, n_chunk)
         return c, jax.tree_util.tree_map(lambda x: x[0], logs)
 
     (st, acc), logs = jax.lax.scan(chunk, carry, ns)

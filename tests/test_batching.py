@@ -57,12 +57,12 @@ def test_scan_equals_python_loop_of_steps():
     """The scanned step equals calling the same step function in a Python loop."""
     sc = dj.paper_scenario(dtype="float64", T=0.1, rms_window=(0.05, 0.1), peak_after=0.05)
     prep = prepare(sc, dj.DSUDEGains.table1())
-    init, invariants, draws, step, _, unpack = rollout._build(prep.static)
+    init, invariants, step, _, unpack = rollout._build(prep.static)
     p = prep.params
     inv = invariants(p)
     carry = init(p, inv)
     for n in range(prep.static.n_steps):
-        carry, _ = step(p, inv, carry, (jnp.int32(n), draws(p, jnp.int32(n))))
+        carry, _ = step(p, inv, carry, jnp.int32(n))
     out = dj.simulate(sc, dj.DSUDEGains.table1())
     y = unpack(carry[0].y)
     np.testing.assert_allclose(y.plant.Theta, out.Theta[-1], rtol=1e-12)
