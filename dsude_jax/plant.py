@@ -15,8 +15,10 @@ import jax.numpy as jnp
 class Disturbance(NamedTuple):
     """External disturbance torque ``tau_d(t) = const + amp sin(2 pi freq t + phase)`` [N m].
 
-    The paper uses a constant (amp = 0). The sinusoid is here so that robustness
-    studies need no new compile; all fields are (3,) and traced.
+    The paper uses a constant (amp = 0). All fields are (3,) and traced: changing
+    them never recompiles, except that switching the sinusoid on (amp from all
+    zero to nonzero) compiles once, because a constant torque skips its
+    trigonometry (``Static.sinusoid``).
     """
 
     const: jax.Array  # constant part [N m]

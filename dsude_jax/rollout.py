@@ -48,7 +48,7 @@ class SimState(NamedTuple):
     status: jax.Array  # () int32, see metrics
     t_fail: jax.Array  # () [s]
     nz: jax.Array  # (3, 3) random inputs over the coming step: n_Theta, n_omega, eta (see noise)
-    tau_d: jax.Array  # (offsets, 3) external torque at the coming step's stage offsets [N m]
+    tau_d: jax.Array  # (offsets, 3) external torque at the coming step's stage offsets [N m] (carry_tau_d), else ()
 
 
 class Invariants(NamedTuple):
@@ -127,6 +127,12 @@ def _build(static: Static):
         N_nom = delay_steps(p.td_nom, h)
         return Invariants(N, N_nom, p.plant.tau_d.rotations([c * h for c in offsets]))
 
+    def tau_d_at(p: SimParams, inv: Invariants, t):
+        """The disturbance torque at the step's stage offsets, (offsets, 3)."""
+        if not static.sinusoid:  # the paper's constant torque: no trigonometry at all
+            return jnp.broadcast_to(p.plant.tau_d.const, (len(offsets), 3))
+        return p.plant.tau_d.at_offsets(p.plant.tau_d.phasor(t), inv.rot)
+
     def deriv(p: SimParams, y: Y, t, seg, u_del, u_del_nom, N, N_nom, nz, tau_d):
         n_Theta, n_omega, eta = nz
         ref = with_derivatives(p.reference, t, seg, ctrl.ref_order)
@@ -170,7 +176,8 @@ def _build(static: Static):
         t = n * jnp.asarray(h, p.Theta0.dtype)
         u_del = delay_read(st.hist, n, inv.N)
         u_nom = delay_read(st.hist, n, inv.N_nom) if model_xi else None
-        return t, u_del, u_nom, (st.nz[0], st.nz[1], st.nz[2]), st.tau_d
+        tau_d = st.tau_d if static.carry_tau_d else tau_d_at(p, inv, t)
+        return t, u_del, u_nom, (st.nz[0], st.nz[1], st.nz[2]), tau_d
 
     def step(p: SimParams, inv: Invariants, carry, n):
         st, acc = carry
@@ -206,12 +213,11 @@ def _build(static: Static):
         acc = acc_command(acc, us[0], live_before, h)
         acc = acc_error(acc, unpack(y_new).plant.Theta - ref_next.x1d, n + 1, live, static)
         nz_next = noise_mod.advance(p.noise, p.key, n + 1, st.nz, h, static.noise_every) if static.noise else st.nz
-        # The disturbance sinusoid's sin and cos at the next step's start, carried
-        # like the noise: evaluated inside the step that reads them, XLA's CPU
-        # fusion recomputed the per-sample sine in every consumer (each stage,
-        # each offset), and a population with random sinusoids ran 1155 against
-        # 1318 evaluations/s (the stage values come from them by angle addition).
-        tau_d_next = p.plant.tau_d.at_offsets(p.plant.tau_d.phasor(t_next), inv.rot)
+        # With per-sample sinusoids in a batch (static.carry_tau_d), the next step's
+        # disturbance torque is made here and carried like the noise: evaluated
+        # in the step that reads it, XLA's CPU fusion recomputed the per-sample
+        # sine in every consumer (see Static.carry_tau_d for the figures).
+        tau_d_next = tau_d_at(p, inv, t_next) if static.carry_tau_d else st.tau_d
         return (SimState(y_new, hist, status, t_fail, nz_next, tau_d_next), acc), log
 
     def init(p: SimParams, inv: Invariants):
@@ -227,7 +233,7 @@ def _build(static: Static):
             jnp.array(OK, jnp.int32),
             jnp.array(jnp.inf, dtype),
             nz0,
-            p.plant.tau_d.at_offsets(p.plant.tau_d.phasor(jnp.zeros((), dtype)), inv.rot),
+            tau_d_at(p, inv, jnp.zeros((), dtype)) if static.carry_tau_d else jnp.zeros((), dtype),
         )
         acc = acc_error(acc_init(z), p.Theta0 - ref0.x1d, 0, True, static)
         return st, acc

@@ -172,6 +172,8 @@ class Static(NamedTuple):
     save_every: int
     noise_every: int  # random inputs are redrawn every noise_every steps and held in between
     noise: bool  # any random input present (else the noise draws are left out of the step)
+    sinusoid: bool  # tau_d has a sinusoidal part (else only its constant is evaluated)
+    carry_tau_d: bool  # the disturbance torque travels in the scan carry (see rollout.SimState)
 
 
 class Prepared(NamedTuple):
@@ -349,6 +351,16 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
         save_every=int(sc.save_every),
         noise_every=1 if sc.noise_period is None else _steps("Scenario.noise_period", float(sc.noise_period), dt),
         noise=noise,
+        # Per-sample sinusoids in a batch of several: carried (1363 vs 1121 eval/s for
+        # the population without random inputs, batch 4096). Shared by the batch, or a
+        # batch of one: evaluated in the step (one population sample per call took
+        # 18 ms that way, 42 ms carried). Measured during development.
+        sinusoid=is_tracer(params.plant.tau_d.amp) or bool(np.any(np.asarray(params.plant.tau_d.amp) != 0)),
+        carry_tau_d=bool(
+            batch is not None
+            and batch > 1
+            and (params.plant.tau_d.freq.ndim == 2 or params.plant.tau_d.phase.ndim == 2)
+        ),
     )
     return Prepared(static, params, batched, batch)
 

@@ -43,6 +43,25 @@ def test_per_channel_td():
         assert abs(first - (td + sc.dt)) < 1e-9, (c, first, td)
 
 
+def test_per_sample_sinusoids_carried_equal_one_at_a_time():
+    """A batch with per-sample sinusoidal torques carries them through the scan
+    (Static.carry_tau_d); one sample per call evaluates them in the step. Same numbers."""
+    sc = dj.paper_scenario(dtype="float64", **SHORT)
+    amp = np.array([[0.05, 0.0, 0.03], [0.02, 0.04, 0.0], [0.0, 0.01, 0.05]])
+    freq = np.array([[0.3, 1.0, 2.0], [1.7, 0.2, 0.5], [0.9, 0.9, 0.1]])
+    phase = np.array([[0.0, 1.0, 2.0], [3.0, 4.0, 5.0], [6.0, 0.5, 1.5]])
+    const = np.array([[0.01, -0.02, 0.0], [0.0, 0.03, 0.01], [-0.01, 0.0, 0.02]])
+    batched = sc.replace(tau_d=dj.Disturbance(const, amp, freq, phase))
+    assert prepare(batched, dj.DSUDEGains.table1()).static.carry_tau_d
+    m = dj.evaluate(batched, dj.DSUDEGains.table1())
+    for i in range(3):
+        one = sc.replace(tau_d=dj.Disturbance(const[i], amp[i], freq[i], phase[i]))
+        assert not prepare(one, dj.DSUDEGains.table1()).static.carry_tau_d
+        mi = dj.evaluate(one, dj.DSUDEGains.table1())
+        np.testing.assert_allclose(m.rms[i], mi.rms, rtol=1e-12)
+        np.testing.assert_allclose(m.peak[i], mi.peak, rtol=1e-12)
+
+
 def test_jit_equals_no_jit():
     sc = dj.paper_scenario(dtype="float64", T=0.2, rms_window=(0.1, 0.2), peak_after=0.1)
     prep = prepare(sc, dj.DSUDEGains.table1())
@@ -75,8 +94,12 @@ def test_no_recompile_when_only_values_change():
     dj.evaluate(sc, g)
     before = rollout._core._cache_size()
     dj.evaluate(sc.replace(Ta=0.07, td=0.03, J=(0.1, 0.09, 0.12)), g._replace(k1=2.5, Ts2=0.012))
-    dj.evaluate(sc.replace(tau_d=dj.Disturbance(0.01, 0.02, 1.0, 0.3)), g._replace(Tfa=0.06))
     assert rollout._core._cache_size() == before
+    # Switching a sinusoidal torque on compiles once (like switching noise on); its values do not.
+    dj.evaluate(sc.replace(tau_d=dj.Disturbance(0.01, 0.02, 1.0, 0.3)), g._replace(Tfa=0.06))
+    with_sine = rollout._core._cache_size()
+    dj.evaluate(sc.replace(tau_d=dj.Disturbance(0.03, -0.01, 0.4, 2.0)), g)
+    assert rollout._core._cache_size() == with_sine
 
 
 def test_batch_of_gains_only_broadcasts_scenario():
