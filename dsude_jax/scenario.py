@@ -335,6 +335,8 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
     params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)._replace(key=key)
     noisy = [params.noise.Theta, params.noise.omega, params.noise.tau]
     noise = any(is_tracer(x) or bool(np.any(np.asarray(x) != 0)) for x in noisy)
+    amp = params.plant.tau_d.amp
+    sinusoid = is_tracer(amp) or bool(np.any(np.asarray(amp) != 0))
     batched = tuple(x.ndim == 2 for x in jax.tree_util.tree_leaves(params))
     static = Static(
         controller=controller,
@@ -351,13 +353,14 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
         save_every=int(sc.save_every),
         noise_every=1 if sc.noise_period is None else _steps("Scenario.noise_period", float(sc.noise_period), dt),
         noise=noise,
+        sinusoid=sinusoid,
         # Per-sample sinusoids in a batch of several: carried (1363 vs 1121 eval/s for
         # the population without random inputs, batch 4096). Shared by the batch, or a
         # batch of one: evaluated in the step (one population sample per call took
         # 18 ms that way, 42 ms carried). Measured during development.
-        sinusoid=is_tracer(params.plant.tau_d.amp) or bool(np.any(np.asarray(params.plant.tau_d.amp) != 0)),
         carry_tau_d=bool(
-            batch is not None
+            sinusoid
+            and batch is not None
             and batch > 1
             and (params.plant.tau_d.freq.ndim == 2 or params.plant.tau_d.phase.ndim == 2)
         ),
