@@ -250,6 +250,26 @@ def step_check(sc: Scenario, configs: list[Config], pop: Population, n: int, see
     return out
 
 
+# Samplers whose clips put kinks inside steps (see step_check).
+KINKED = ("TorqueLimit", "RateLimit")
+
+
+def accuracy_note(pop: Population, step_check: int) -> str | None:
+    """A line for the summary of a run with torque or slew limits and no step check, else None.
+
+    resolve_dt does not see the kinks, so the run's own step-size error is
+    unknown unless it was measured; the note says how.
+    """
+    kinked = [type(c).__name__ for c in pop.components if type(c).__name__ in KINKED]
+    if not kinked or step_check:
+        return None
+    return (
+        f"note: {' and '.join(kinked)} put kinks inside steps, where Runge-Kutta loses its order, so peaks "
+        "can carry a step-size error above the 0.5% bar (README: Accuracy under the population); "
+        "--step-check K measures it for this run"
+    )
+
+
 def compare_metrics(m, ref, bar: float = 5e-3) -> dict:
     """Relative difference of two runs of the same samples (``Metrics``), ``m`` against ``ref``.
 

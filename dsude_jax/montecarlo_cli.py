@@ -256,6 +256,10 @@ def run_job(sc, configs, pop, cfg: dict, out: str, resume: bool, progress: bool)
     if r["step_check"] and summary["complete"]:
         summary["step_check"] = mc.step_check(sc, configs, pop, r["step_check"], seed=r["seed"])
         table += "\n" + mc.format_step_check(summary["step_check"])
+    note = mc.accuracy_note(pop, r["step_check"])
+    if note:
+        summary["notes"] = [note]
+        table += "\n" + note
     mc.write_summary(summary, out)
     with open(os.path.join(out, "summary.txt"), "w") as f:
         f.write(table + "\n")

@@ -90,6 +90,16 @@ def test_chunking_does_not_change_results():
     assert pieces["index"].tolist() == list(range(40))
 
 
+def test_accuracy_note_only_with_limits_and_no_step_check():
+    pop = U.default_population()
+    note = mc.accuracy_note(pop, 0)
+    assert "TorqueLimit and RateLimit" in note and "--step-check" in note
+    assert mc.accuracy_note(pop, 16) is None
+    smooth = U.Population(tuple(c for c in pop.components if type(c).__name__ not in mc.KINKED))
+    assert mc.accuracy_note(smooth, 0) is None
+    assert "RateLimit put" in mc.accuracy_note(U.Population((U.Inertia(), U.RateLimit())), 0)
+
+
 def test_step_check_compares_dt_with_half_dt():
     sc = dj.paper_scenario(**SHORT)
     smooth = U.Population(tuple(c for c in U.default_population().components
