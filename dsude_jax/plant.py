@@ -43,7 +43,7 @@ class Disturbance(NamedTuple):
 
         Why the reduction: with the argument growing to 2 pi freq T (250 rad
         for 2 Hz over 20 s) XLA's CPU sine spends most of its time reducing it
-        (7 ns against 2.7 near zero). It loses nothing: freq t carries the same
+        (7 ns against 2.7 near zero, measured during development). It loses nothing: freq t carries the same
         float error as the radian argument did.
         """
         cycles = self.freq * t + self.phase / (2.0 * jnp.pi)

@@ -56,7 +56,7 @@ class Invariants(NamedTuple):
 
     N: jax.Array  # actuator dead time in steps, (3,)
     N_nom: jax.Array  # the nominal model's dead time in steps, (3,)
-    rot: tuple  # Disturbance.rotations at the tableau's distinct stage offsets
+    rot: tuple | None  # Disturbance.rotations at the tableau's distinct stage offsets (None: no sinusoid)
 
 
 class Trajectory(NamedTuple):
@@ -125,7 +125,8 @@ def _build(static: Static):
     def invariants(p: SimParams) -> Invariants:
         N = delay_steps(p.act.td, h)
         N_nom = delay_steps(p.td_nom, h)
-        return Invariants(N, N_nom, p.plant.tau_d.rotations([c * h for c in offsets]))
+        rot = p.plant.tau_d.rotations([c * h for c in offsets]) if static.sinusoid else None
+        return Invariants(N, N_nom, rot)
 
     def tau_d_at(p: SimParams, inv: Invariants, t):
         """The disturbance torque at the step's stage offsets, (offsets, 3)."""

@@ -6,6 +6,7 @@ The measured agreement is ~1e-5, so the assertions use 0.1% to catch regressions
 well before they reach the bar.
 """
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from reference_solver import Loop
@@ -69,6 +70,17 @@ def test_against_adaptive_solver(name, dtype, ref_cache={}):  # noqa: B006 (cach
     assert int(m.status) == dj.OK
     np.testing.assert_allclose(m.rms, rms_ref, rtol=TOL, err_msg=f"{name} RMS 14-16 s")
     np.testing.assert_allclose(m.peak, peak_ref, rtol=TOL, err_msg=f"{name} peak after 5 s")
+
+
+def test_disturbance_by_angle_addition_equals_its_formula():
+    """at_offsets(phasor(t), rotations(dt_k)) = tau_d(t + dt_k), also late in a run (large arguments)."""
+    d = dj.Disturbance(*(jnp.asarray(v, jnp.float64) for v in ((0.02, -0.01, 0.03), (0.04, 0.05, 0.03),
+                                                                (0.3, 1.7, 2.0), (0.5, 2.0, 6.0))))  # fmt: skip
+    offsets = (0.0, 0.0025, 0.005)
+    rot = d.rotations(offsets)
+    for t in (0.0, 1.234, 19.995):
+        want = np.stack([d(t + o) for o in offsets])
+        np.testing.assert_allclose(d.at_offsets(d.phasor(jnp.asarray(t)), rot), want, rtol=0, atol=1e-13)
 
 
 def test_sinusoidal_disturbance_against_adaptive_solver():
