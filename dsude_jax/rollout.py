@@ -26,6 +26,7 @@ from jax.sharding import PartitionSpec as P
 
 from . import noise as noise_mod
 from .actuator import delay_init, delay_read, delay_steps, delay_write, torque_rate
+from .arrays import unstack
 from .controllers import CONTROLLERS, DSUDEGains, Measurement
 from .integrators import TABLEAUS
 from .metrics import DIVERGED, LEFT_DOMAIN, OK, Metrics, acc_command, acc_error, acc_init, finalize
@@ -115,7 +116,11 @@ def _build(static: Static):
         return jnp.stack(jax.tree_util.tree_leaves(y))
 
     def unpack(a: jax.Array) -> Y:
-        return jax.tree_util.tree_unflatten(y_def, list(a))
+        # unstack, not list(a): reverse mode then gathers the leaves' cotangents
+        # with one concatenate instead of adding up one zero-padded (n_leaves, 3)
+        # copy per leaf and stage; the gradient took 2.1 s instead of 3.2 s
+        # (batch 256, benchmarks/gradients.py), the forward is unchanged.
+        return jax.tree_util.tree_unflatten(y_def, list(unstack(a)))
 
     # Stage times t + c h take few distinct values (RK4: 0, h/2, h); the
     # disturbance torque is evaluated once per step at each (see at_offsets).
@@ -139,18 +144,21 @@ def _build(static: Static):
         ref = with_derivatives(p.reference, t, seg, ctrl.ref_order)
         tau_seen = y.tau_hat if model_xi else y.plant.tau
         meas = Measurement(y.plant.Theta + n_Theta, y.plant.omega + n_omega, tau_seen / p.ctrl.J)
+        u_limit = p.act.u_limit if static.clip_command else None  # None: no clip at all
+        rate_limit = p.act.rate_limit if static.clip_rate else None
         u_a, dctrl, info = ctrl.update(p.ctrl, y.ctrl, meas, ref)
         # td = 0 has no past to read: the actuator sees this stage's own command.
-        u_in = jnp.where(N == 0, u_a, u_del)
+        u_in = jnp.where(N == 0, u_a, u_del) if static.zero_delay else u_del
         dplant = PlantState(
             Theta=euler_rates(y.plant.Theta, y.plant.omega, static.theta_limit),
             omega=body_rates_dot(p.plant, y.plant.omega, y.plant.tau, tau_d + eta),
-            tau=torque_rate(p.act.Ta, y.plant.tau, u_in, p.act.d_a, p.act.u_limit, p.act.rate_limit),
+            tau=torque_rate(p.act.Ta, y.plant.tau, u_in, p.act.d_a, u_limit, rate_limit),
         )
         dtau_hat = None
         if model_xi:
             # The nominal model of Remark 2 knows neither the saturation nor the slew limit.
-            dtau_hat = torque_rate(p.ctrl.Ta, y.tau_hat, jnp.where(N_nom == 0, u_a, u_del_nom), 0.0)
+            u_in_nom = jnp.where(N_nom == 0, u_a, u_del_nom) if static.zero_delay else u_del_nom
+            dtau_hat = torque_rate(p.ctrl.Ta, y.tau_hat, u_in_nom, 0.0)
         return Y(dplant, dctrl, dtau_hat), u_a, (ref, meas, info)
 
     def observe(p: SimParams, t, y: Y, dy: Y, u_a, aux, eta):
