@@ -58,6 +58,7 @@ class Invariants(NamedTuple):
     N: jax.Array  # actuator dead time in steps, (3,)
     N_nom: jax.Array  # the nominal model's dead time in steps, (3,)
     rot: tuple | None  # Disturbance.rotations at the tableau's distinct stage offsets (None: no sinusoid)
+    ref: Any  # RefSample, fields (n_steps + 1, offsets, 3): the reference at every stage (static.ref_table)
 
 
 class Trajectory(NamedTuple):
@@ -91,6 +92,11 @@ class Trajectory(NamedTuple):
     def error(self) -> jax.Array:
         """Tracking error x1 - x1d [rad]."""
         return self.Theta - self.Theta_d
+
+
+def _row(ref, i: int):
+    """Row i of a RefSample of stacked arrays (the reference at one stage offset)."""
+    return jax.tree_util.tree_map(lambda a: a[i], ref)
 
 
 def _axpy(y, terms):
@@ -127,11 +133,28 @@ def _build(static: Static):
     offsets = sorted(set(tab.c))
     slot = [offsets.index(c) for c in tab.c]
 
+    def ref_at(p: SimParams, n):
+        """The reference at step n's distinct stage offsets, fields (offsets, 3)."""
+        t = n * jnp.asarray(h, p.Theta0.dtype)
+        rows = [with_derivatives(p.reference, t + c * h, t + 0.5 * h, ctrl.ref_order) for c in offsets]
+        return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *rows)
+
     def invariants(p: SimParams) -> Invariants:
         N = delay_steps(p.act.td, h)
         N_nom = delay_steps(p.td_nom, h)
         rot = p.plant.tau_d.rotations([c * h for c in offsets]) if static.sinusoid else None
-        return Invariants(N, N_nom, rot)
+        # A reference shared by the batch is the same for every sample: tabulated
+        # here, once, instead of evaluated in every step of every sample, where
+        # XLA's CPU fusion copied its sines into the batched consumers. Forward 7%
+        # faster at batch 1024 (1.10 -> 1.02 s, one device); the gradient unchanged.
+        ref = jax.vmap(lambda n: ref_at(p, n))(jnp.arange(static.n_steps + 1)) if static.ref_table else None
+        return Invariants(N, N_nom, rot, ref)
+
+    def ref_rows(p: SimParams, inv: Invariants, n):
+        """The reference at step n's stage offsets, from the table or evaluated here."""
+        if static.ref_table:
+            return jax.tree_util.tree_map(lambda a: jax.lax.dynamic_index_in_dim(a, n, keepdims=False), inv.ref)
+        return ref_at(p, n)
 
     def tau_d_at(p: SimParams, inv: Invariants, t):
         """The disturbance torque at the step's stage offsets, (offsets, 3)."""
@@ -139,26 +162,22 @@ def _build(static: Static):
             return jnp.broadcast_to(p.plant.tau_d.const, (len(offsets), 3))
         return p.plant.tau_d.at_offsets(p.plant.tau_d.phasor(t), inv.rot)
 
-    def deriv(p: SimParams, y: Y, t, seg, u_del, u_del_nom, N, N_nom, nz, tau_d):
+    def deriv(p: SimParams, y: Y, ref, u_del, u_del_nom, N, N_nom, nz, tau_d):
         n_Theta, n_omega, eta = nz
-        ref = with_derivatives(p.reference, t, seg, ctrl.ref_order)
         tau_seen = y.tau_hat if model_xi else y.plant.tau
         meas = Measurement(y.plant.Theta + n_Theta, y.plant.omega + n_omega, tau_seen / p.ctrl.J)
-        u_limit = p.act.u_limit if static.clip_command else None  # None: no clip at all
-        rate_limit = p.act.rate_limit if static.clip_rate else None
         u_a, dctrl, info = ctrl.update(p.ctrl, y.ctrl, meas, ref)
         # td = 0 has no past to read: the actuator sees this stage's own command.
-        u_in = jnp.where(N == 0, u_a, u_del) if static.zero_delay else u_del
+        u_in = jnp.where(N == 0, u_a, u_del)
         dplant = PlantState(
             Theta=euler_rates(y.plant.Theta, y.plant.omega, static.theta_limit),
             omega=body_rates_dot(p.plant, y.plant.omega, y.plant.tau, tau_d + eta),
-            tau=torque_rate(p.act.Ta, y.plant.tau, u_in, p.act.d_a, u_limit, rate_limit),
+            tau=torque_rate(p.act.Ta, y.plant.tau, u_in, p.act.d_a, p.act.u_limit, p.act.rate_limit),
         )
         dtau_hat = None
         if model_xi:
             # The nominal model of Remark 2 knows neither the saturation nor the slew limit.
-            u_in_nom = jnp.where(N_nom == 0, u_a, u_del_nom) if static.zero_delay else u_del_nom
-            dtau_hat = torque_rate(p.ctrl.Ta, y.tau_hat, u_in_nom, 0.0)
+            dtau_hat = torque_rate(p.ctrl.Ta, y.tau_hat, jnp.where(N_nom == 0, u_a, u_del_nom), 0.0)
         return Y(dplant, dctrl, dtau_hat), u_a, (ref, meas, info)
 
     def observe(p: SimParams, t, y: Y, dy: Y, u_a, aux, eta):
@@ -186,18 +205,18 @@ def _build(static: Static):
         u_del = delay_read(st.hist, n, inv.N)
         u_nom = delay_read(st.hist, n, inv.N_nom) if model_xi else None
         tau_d = st.tau_d if static.carry_tau_d else tau_d_at(p, inv, t)
-        return t, u_del, u_nom, (st.nz[0], st.nz[1], st.nz[2]), tau_d
+        return t, u_del, u_nom, (st.nz[0], st.nz[1], st.nz[2]), tau_d, ref_rows(p, inv, n)
 
     def step(p: SimParams, inv: Invariants, carry, n):
         st, acc = carry
         N, N_nom = inv.N, inv.N_nom
-        t, u_del, u_nom, nz, tau_d = stage0(p, inv, st, n)
-        seg = t + 0.5 * h
+        t, u_del, u_nom, nz, tau_d, ref = stage0(p, inv, st, n)
         ks, us = [], []
         for i in range(tab.stages):
             yi = _axpy(st.y, [(h * a, k) for a, k in zip(tab.a[i], ks)])
             u_nom_i = None if u_nom is None else u_nom[i]
-            k, u, aux = deriv(p, unpack(yi), t + tab.c[i] * h, seg, u_del[i], u_nom_i, N, N_nom, nz, tau_d[slot[i]])
+            ref_i = _row(ref, slot[i])
+            k, u, aux = deriv(p, unpack(yi), ref_i, u_del[i], u_nom_i, N, N_nom, nz, tau_d[slot[i]])
             if i == 0:
                 log = observe(p, t, unpack(st.y), k, u, aux, nz[2])
             ks.append(pack(k))
@@ -218,9 +237,12 @@ def _build(static: Static):
         y_new = jnp.where(live, y_new, st.y)
         hist = delay_write(st.hist, n, jnp.where(live, jnp.stack(us), 0.0))
 
-        ref_next = p.reference(t_next, t_next + 0.5 * h)
+        if static.ref_table:
+            x1d_next = jax.lax.dynamic_index_in_dim(inv.ref.x1d, n + 1, keepdims=False)[0]
+        else:
+            x1d_next = p.reference(t_next, t_next + 0.5 * h).x1d
         acc = acc_command(acc, us[0], live_before, h)
-        acc = acc_error(acc, unpack(y_new).plant.Theta - ref_next.x1d, n + 1, live, static)
+        acc = acc_error(acc, unpack(y_new).plant.Theta - x1d_next, n + 1, live, static)
         nz_next = noise_mod.advance(p.noise, p.key, n + 1, st.nz, h, static.noise_every) if static.noise else st.nz
         # With per-sample sinusoids in a batch (static.carry_tau_d), the next step's
         # disturbance torque is made here and carried like the noise: evaluated
@@ -249,10 +271,10 @@ def _build(static: Static):
 
     def final_log(p: SimParams, inv: Invariants, st: SimState):
         n = jnp.array(static.n_steps, jnp.int32)
-        t, u_del, u_nom, nz, tau_d = stage0(p, inv, st, n)
+        t, u_del, u_nom, nz, tau_d, ref = stage0(p, inv, st, n)
         y = unpack(st.y)
         u_nom_0 = None if u_nom is None else u_nom[0]
-        k, u, aux = deriv(p, y, t, t + 0.5 * h, u_del[0], u_nom_0, inv.N, inv.N_nom, nz, tau_d[slot[0]])
+        k, u, aux = deriv(p, y, _row(ref, slot[0]), u_del[0], u_nom_0, inv.N, inv.N_nom, nz, tau_d[slot[0]])
         return observe(p, t, y, k, u, aux, nz[2])
 
     return init, invariants, step, final_log, unpack

@@ -174,13 +174,7 @@ class Static(NamedTuple):
     noise: bool  # any random input present (else the noise draws are left out of the step)
     sinusoid: bool  # tau_d has a sinusoidal part (else only its constant is evaluated)
     carry_tau_d: bool  # the disturbance torque travels in the scan carry (see rollout.SimState)
-    # The rollout leaves out what cannot act: the command clip when every u_limit is
-    # inf, the slew clip when every rate_limit is inf, the "td = 0 reads its own
-    # command" branch when no dead time is zero. Left in, they cost the gradient
-    # 13% and 7% (benchmarks/gradients.py); the forward is unchanged.
-    clip_command: bool  # some u_limit is finite (or traced)
-    clip_rate: bool  # some rate_limit is finite (or traced)
-    zero_delay: bool  # some td (or td_nom, xi_source="model") is zero (or traced)
+    ref_table: bool  # the reference is the same for the whole batch: tabulated before the scan (see rollout)
 
 
 class Prepared(NamedTuple):
@@ -338,15 +332,14 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
     if sc.dt_check != "off":
         _check_dt(sc, params, controller)
 
-    dtype = jnp.dtype(sc.dtype)
-    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)._replace(key=key)
+    # The static flags below read the values as given (numbers, or tracers from the
+    # caller's transformation), before the conversion to the scenario's dtype: under
+    # an outer jit that conversion is itself traced, and every flag would read
+    # "traced" (noise, sinusoid, limits: all on; the tuner's jitted loss ran that way).
     noisy = [params.noise.Theta, params.noise.omega, params.noise.tau]
     noise = any(is_tracer(x) or bool(np.any(np.asarray(x) != 0)) for x in noisy)
     amp = params.plant.tau_d.amp
     sinusoid = is_tracer(amp) or bool(np.any(np.asarray(amp) != 0))
-    batched = tuple(x.ndim == 2 for x in jax.tree_util.tree_leaves(params))
-    finite = lambda x: is_tracer(x) or bool(np.any(np.isfinite(np.asarray(x))))  # noqa: E731
-    tds = [params.act.td] + ([params.td_nom] if sc.xi_source == "model" else [])
     static = Static(
         controller=controller,
         dt=dt,
@@ -373,10 +366,11 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
             and batch > 1
             and (params.plant.tau_d.freq.ndim == 2 or params.plant.tau_d.phase.ndim == 2)
         ),
-        clip_command=finite(params.act.u_limit),
-        clip_rate=finite(params.act.rate_limit),
-        zero_delay=any(is_tracer(x) or bool(np.any(np.asarray(x) == 0)) for x in tds),
+        ref_table=not any(x.ndim == 2 for x in jax.tree_util.tree_leaves(params.reference)),
     )
+    dtype = jnp.dtype(sc.dtype)
+    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)._replace(key=key)
+    batched = tuple(x.ndim == 2 for x in jax.tree_util.tree_leaves(params))
     return Prepared(static, params, batched, batch)
 
 

@@ -100,31 +100,19 @@ def test_no_recompile_when_only_values_change():
     with_sine = rollout._core._cache_size()
     dj.evaluate(sc.replace(tau_d=dj.Disturbance(0.03, -0.01, 0.4, 2.0)), g)
     assert rollout._core._cache_size() == with_sine
-    # So do the actuator limits (inf -> finite) and a zero dead time; their values do not.
-    dj.evaluate(sc.replace(u_limit=0.5, rate_limit=20.0), g)
-    with_limits = rollout._core._cache_size()
-    dj.evaluate(sc.replace(u_limit=(0.3, 0.4, 0.2), rate_limit=5.0), g)
-    assert rollout._core._cache_size() == with_limits
-    dj.evaluate(sc.replace(td=(0.0, 0.04, 0.02)), g)  # same buffer length as td = 0.04
-    with_zero_td = rollout._core._cache_size()
-    dj.evaluate(sc.replace(td=(0.03, 0.0, 0.04)), g)
-    assert rollout._core._cache_size() == with_zero_td
 
 
-def test_limits_left_out_only_where_they_cannot_act():
-    """Limits too large to bind run the clipped path (Static.clip_*); they equal the
-    unlimited path, which leaves the clips out, in values and in gradient."""
-    sc = dj.paper_scenario(dtype="float64", **SHORT)
+def test_static_flags_same_inside_jit():
+    """The static configuration (noise, sinusoid, reference table, ...) read from the
+    scenario's values must not change when the caller traces the gains: the flags
+    once read the dtype-converted (traced) values, and a jitted loss ran every
+    optional path with zero amplitudes."""
+    sc = dj.paper_scenario(**SHORT)
     g = dj.DSUDEGains.table1()
-    assert prepare(sc, g).static[-3:] == (False, False, False)
-    big = sc.replace(u_limit=1e30, rate_limit=1e30)
-    assert prepare(big, g).static.clip_command and prepare(big, g).static.clip_rate
-    loss = lambda s, g: jnp.sum(dj.evaluate(s, g).rms)  # noqa: E731
-    a, b = dj.evaluate(big, g), dj.evaluate(sc, g)
-    for field in ("rms", "peak", "iae", "effort", "u_max"):
-        np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
-    for x, y in zip(jax.grad(loss, argnums=1)(big, g), jax.grad(loss, argnums=1)(sc, g)):
-        np.testing.assert_allclose(x, y, rtol=1e-13, atol=0)
+    seen = []
+    jax.jit(lambda k1: seen.append(prepare(sc, g._replace(k1=k1)).static) or k1)(2.0)
+    assert seen[0] == prepare(sc, g).static
+    assert not (seen[0].noise or seen[0].sinusoid) and seen[0].ref_table
 
 
 def test_batch_of_gains_only_broadcasts_scenario():
