@@ -108,9 +108,9 @@ def test_static_flags_same_inside_jit():
     once read the dtype-converted (traced) values, and a jitted loss ran every
     optional path with zero amplitudes."""
     sc = dj.paper_scenario(**SHORT)
-    g = dj.DSUDEGains.table1()
+    g = dj.DSUDEGains.table1()._replace(k1=np.full((4, 3), 2.0))
     seen = []
-    jax.jit(lambda k1: seen.append(prepare(sc, g._replace(k1=k1)).static) or k1)(2.0)
+    jax.jit(lambda k1: seen.append(prepare(sc, g._replace(k1=k1)).static) or k1)(g.k1)
     assert seen[0] == prepare(sc, g).static
     assert not (seen[0].noise or seen[0].sinusoid) and seen[0].ref_table
 
