@@ -58,7 +58,6 @@ class Invariants(NamedTuple):
     N: jax.Array  # actuator dead time in steps, (3,)
     N_nom: jax.Array  # the nominal model's dead time in steps, (3,)
     rot: tuple | None  # Disturbance.rotations at the tableau's distinct stage offsets (None: no sinusoid)
-    ref: Any  # RefSample, fields (n_steps + 1, offsets, 3): the reference at every stage (static.ref_table)
 
 
 class Trajectory(NamedTuple):
@@ -143,18 +142,7 @@ def _build(static: Static):
         N = delay_steps(p.act.td, h)
         N_nom = delay_steps(p.td_nom, h)
         rot = p.plant.tau_d.rotations([c * h for c in offsets]) if static.sinusoid else None
-        # A reference shared by the batch is the same for every sample: tabulated
-        # here, once, instead of evaluated in every step of every sample, where
-        # XLA's CPU fusion copied its sines into the batched consumers. Forward 7%
-        # faster at batch 1024 (1.10 -> 1.02 s, one device); the gradient unchanged.
-        ref = jax.vmap(lambda n: ref_at(p, n))(jnp.arange(static.n_steps + 1)) if static.ref_table else None
-        return Invariants(N, N_nom, rot, ref)
-
-    def ref_rows(p: SimParams, inv: Invariants, n):
-        """The reference at step n's stage offsets, from the table or evaluated here."""
-        if static.ref_table:
-            return jax.tree_util.tree_map(lambda a: jax.lax.dynamic_index_in_dim(a, n, keepdims=False), inv.ref)
-        return ref_at(p, n)
+        return Invariants(N, N_nom, rot)
 
     def tau_d_at(p: SimParams, inv: Invariants, t):
         """The disturbance torque at the step's stage offsets, (offsets, 3)."""
@@ -205,7 +193,7 @@ def _build(static: Static):
         u_del = delay_read(st.hist, n, inv.N)
         u_nom = delay_read(st.hist, n, inv.N_nom) if model_xi else None
         tau_d = st.tau_d if static.carry_tau_d else tau_d_at(p, inv, t)
-        return t, u_del, u_nom, (st.nz[0], st.nz[1], st.nz[2]), tau_d, ref_rows(p, inv, n)
+        return t, u_del, u_nom, (st.nz[0], st.nz[1], st.nz[2]), tau_d, ref_at(p, n)
 
     def step(p: SimParams, inv: Invariants, carry, n):
         st, acc = carry
@@ -237,10 +225,7 @@ def _build(static: Static):
         y_new = jnp.where(live, y_new, st.y)
         hist = delay_write(st.hist, n, jnp.where(live, jnp.stack(us), 0.0))
 
-        if static.ref_table:
-            x1d_next = jax.lax.dynamic_index_in_dim(inv.ref.x1d, n + 1, keepdims=False)[0]
-        else:
-            x1d_next = p.reference(t_next, t_next + 0.5 * h).x1d
+        x1d_next = p.reference(t_next, t_next + 0.5 * h).x1d
         acc = acc_command(acc, us[0], live_before, h)
         acc = acc_error(acc, unpack(y_new).plant.Theta - x1d_next, n + 1, live, static)
         nz_next = noise_mod.advance(p.noise, p.key, n + 1, st.nz, h, static.noise_every) if static.noise else st.nz

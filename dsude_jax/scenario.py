@@ -174,7 +174,6 @@ class Static(NamedTuple):
     noise: bool  # any random input present (else the noise draws are left out of the step)
     sinusoid: bool  # tau_d has a sinusoidal part (else only its constant is evaluated)
     carry_tau_d: bool  # the disturbance torque travels in the scan carry (see rollout.SimState)
-    ref_table: bool  # a batch of several shares the reference: tabulated before the scan (see rollout)
 
 
 class Prepared(NamedTuple):
@@ -365,13 +364,6 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
             and batch is not None
             and batch > 1
             and (params.plant.tau_d.freq.ndim == 2 or params.plant.tau_d.phase.ndim == 2)
-        ),
-        # A batch of one evaluates its reference in the step: the table cost it
-        # 2 ms per call (10.5-11.8 vs 8.3-10 ms, measured during development).
-        ref_table=bool(
-            batch is not None
-            and batch > 1
-            and not any(x.ndim == 2 for x in jax.tree_util.tree_leaves(params.reference))
         ),
     )
     dtype = jnp.dtype(sc.dtype)

@@ -103,7 +103,7 @@ def test_no_recompile_when_only_values_change():
 
 
 def test_static_flags_same_inside_jit():
-    """The static configuration (noise, sinusoid, reference table, ...) read from the
+    """The static configuration (noise, sinusoid, carried torque, ...) read from the
     scenario's values must not change when the caller traces the gains: the flags
     once read the dtype-converted (traced) values, and a jitted loss ran every
     optional path with zero amplitudes."""
@@ -112,7 +112,7 @@ def test_static_flags_same_inside_jit():
     seen = []
     jax.jit(lambda k1: seen.append(prepare(sc, g._replace(k1=k1)).static) or k1)(g.k1)
     assert seen[0] == prepare(sc, g).static
-    assert not (seen[0].noise or seen[0].sinusoid) and seen[0].ref_table
+    assert not (seen[0].noise or seen[0].sinusoid or seen[0].carry_tau_d)
 
 
 def test_batch_of_gains_only_broadcasts_scenario():
