@@ -93,11 +93,6 @@ class Trajectory(NamedTuple):
         return self.Theta - self.Theta_d
 
 
-def _row(ref, i: int):
-    """Row i of a RefSample of stacked arrays (the reference at one stage offset)."""
-    return jax.tree_util.tree_map(lambda a: a[i], ref)
-
-
 def _axpy(y, terms):
     """y + sum(c * k for c, k in terms); terms with c == 0 are skipped statically."""
     return y + sum(c * k for c, k in terms if c != 0.0) if any(c != 0.0 for c, _ in terms) else y
@@ -132,11 +127,9 @@ def _build(static: Static):
     offsets = sorted(set(tab.c))
     slot = [offsets.index(c) for c in tab.c]
 
-    def ref_at(p: SimParams, n):
-        """The reference at step n's distinct stage offsets, fields (offsets, 3)."""
-        t = n * jnp.asarray(h, p.Theta0.dtype)
-        rows = [with_derivatives(p.reference, t + c * h, t + 0.5 * h, ctrl.ref_order) for c in offsets]
-        return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *rows)
+    def ref_at(p: SimParams, t):
+        """The reference at the distinct stage offsets of the step from t, one RefSample each."""
+        return [with_derivatives(p.reference, t + c * h, t + 0.5 * h, ctrl.ref_order) for c in offsets]
 
     def invariants(p: SimParams) -> Invariants:
         N = delay_steps(p.act.td, h)
@@ -193,7 +186,7 @@ def _build(static: Static):
         u_del = delay_read(st.hist, n, inv.N)
         u_nom = delay_read(st.hist, n, inv.N_nom) if model_xi else None
         tau_d = st.tau_d if static.carry_tau_d else tau_d_at(p, inv, t)
-        return t, u_del, u_nom, (st.nz[0], st.nz[1], st.nz[2]), tau_d, ref_at(p, n)
+        return t, u_del, u_nom, (st.nz[0], st.nz[1], st.nz[2]), tau_d, ref_at(p, t)
 
     def step(p: SimParams, inv: Invariants, carry, n):
         st, acc = carry
@@ -203,8 +196,7 @@ def _build(static: Static):
         for i in range(tab.stages):
             yi = _axpy(st.y, [(h * a, k) for a, k in zip(tab.a[i], ks)])
             u_nom_i = None if u_nom is None else u_nom[i]
-            ref_i = _row(ref, slot[i])
-            k, u, aux = deriv(p, unpack(yi), ref_i, u_del[i], u_nom_i, N, N_nom, nz, tau_d[slot[i]])
+            k, u, aux = deriv(p, unpack(yi), ref[slot[i]], u_del[i], u_nom_i, N, N_nom, nz, tau_d[slot[i]])
             if i == 0:
                 log = observe(p, t, unpack(st.y), k, u, aux, nz[2])
             ks.append(pack(k))
@@ -259,7 +251,7 @@ def _build(static: Static):
         t, u_del, u_nom, nz, tau_d, ref = stage0(p, inv, st, n)
         y = unpack(st.y)
         u_nom_0 = None if u_nom is None else u_nom[0]
-        k, u, aux = deriv(p, y, _row(ref, slot[0]), u_del[0], u_nom_0, inv.N, inv.N_nom, nz, tau_d[slot[0]])
+        k, u, aux = deriv(p, y, ref[slot[0]], u_del[0], u_nom_0, inv.N, inv.N_nom, nz, tau_d[slot[0]])
         return observe(p, t, y, k, u, aux, nz[2])
 
     return init, invariants, step, final_log, unpack

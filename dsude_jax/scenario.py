@@ -334,8 +334,8 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
     # The static flags below read the values as given (numbers, or tracers from the
     # caller's transformation), before the conversion to the scenario's dtype: under
     # an outer jit that conversion is itself traced, and every flag would read
-    # "traced": the tuner's jitted loss ran the noise draws and the sinusoid at zero
-    # amplitude: 0.41-0.49 s instead of 0.29 s per forward at batch 256 (README).
+    # "traced" (the tuner's jitted loss then ran the noise draws and the sinusoid at
+    # zero amplitude: 0.41-0.49 s instead of 0.29 s per forward at batch 256, README).
     noisy = [params.noise.Theta, params.noise.omega, params.noise.tau]
     noise = any(is_tracer(x) or bool(np.any(np.asarray(x) != 0)) for x in noisy)
     amp = params.plant.tau_d.amp
