@@ -1,8 +1,18 @@
-"""A plain numpy implementation of the same model, vectorized over the batch: the speed baseline.
+"""Plain numpy implementations of the same model, vectorized over the batch: the speed baselines.
 
-Same equations (EQUATIONS.md), same RK4 with the stage-exact dead-time buffer,
-DSUDE with measured xi, one td for the whole batch; arrays are (B, 3). Written
-separately from dsude_jax so the benchmark also cross-checks the numbers.
+Same equations (EQUATIONS.md), DSUDE with measured xi, one td for the whole
+batch; arrays are (B, 3). Written separately from dsude_jax so the benchmark
+also cross-checks the numbers. Two schemes:
+
+- ``scheme="stage"``: dsude_jax's own RK4 with the stage-exact dead-time
+  buffer (stage k reads stage k of the step one dead time back, and piecewise
+  references switch by the step's midpoint), so it meets the accuracy bar at
+  the same coarse dt. The strict baseline: same algorithm, other runtime.
+- ``scheme="plain"``: the straightforward RK4 of the performance issue: one
+  command per step goes into the ring buffer and the delayed command is held
+  over the step's stages; references switch at the true time. Its error is
+  first order in dt, so it needs a much finer dt for the same accuracy
+  (``python benchmarks/numpy_baseline.py`` prints how fine).
 """
 
 from __future__ import annotations
@@ -34,14 +44,22 @@ def run(
     tau_d=(0.05, 0.02, 0.01),
     window=(14.0, 16.0),
     dtype=np.float32,
+    scheme="stage",
+    peak_after=None,
 ):
-    """RMS over the window per sample and channel, (B, 3) [rad]. gains: name -> (B, 3) or scalar."""
+    """RMS over the window per sample and channel, (B, 3) [rad]. gains: name -> (B, 3) or scalar.
+
+    With ``peak_after`` (s) also the peak |error| on the step grid from then on, (B, 3) [rad].
+    """
+    if scheme not in ("stage", "plain"):
+        raise ValueError(f"scheme must be 'stage' or 'plain', got {scheme!r}")
+    plain = scheme == "plain"
     g = {k: np.broadcast_to(np.asarray(v, dtype), (B, 3)) for k, v in gains.items()}
     J = np.asarray(J, dtype)
     tau_d = np.asarray(tau_d, dtype)
     n_steps, N = int(round(T / dt)), int(round(td / dt))
     L = max(N, 1)
-    hist = np.zeros((L, 4, B, 3), dtype)
+    hist = np.zeros((L, 4, B, 3), dtype)  # plain: only [:, 0] is used
     Theta, omega, tau = (np.zeros((B, 3), dtype) for _ in range(3))
     I1, I2, I3 = (np.zeros((B, 3), dtype) for _ in range(3))
     x1d, x1d_dot = reference(0.0, 0.0)
@@ -77,19 +95,71 @@ def run(
         return [dTheta, domega, dtau, s1, x2d_dot, s2, xid_dot, s3], u_a
 
     n0, n1 = int(round(window[0] / dt)), int(round(window[1] / dt))
+    n_peak = n_steps + 1 if peak_after is None else int(round(peak_after / dt))
     sse = np.zeros((B, 3), dtype)
+    peak = np.zeros((B, 3), dtype)
     for n in range(n_steps):
         t = n * dt
-        seg = t + 0.5 * dt
         past = hist[(n - N) % L]
-        k1, u1 = f(y, t, seg, past[0])
-        k2, u2 = f([a + 0.5 * dt * b for a, b in zip(y, k1)], t + 0.5 * dt, seg, past[1])
-        k3, u3 = f([a + 0.5 * dt * b for a, b in zip(y, k2)], t + 0.5 * dt, seg, past[2])
-        k4, u4 = f([a + dt * b for a, b in zip(y, k3)], t + dt, seg, past[3])
+        if plain:  # the delayed command of the step start, held; the true time picks the branch
+            k1, u1 = f(y, t, t, past[0])
+            k2, _ = f([a + 0.5 * dt * b for a, b in zip(y, k1)], t + 0.5 * dt, t + 0.5 * dt, past[0])
+            k3, _ = f([a + 0.5 * dt * b for a, b in zip(y, k2)], t + 0.5 * dt, t + 0.5 * dt, past[0])
+            k4, _ = f([a + dt * b for a, b in zip(y, k3)], t + dt, t + dt, past[0])
+            hist[n % L, 0] = u1
+        else:
+            seg = t + 0.5 * dt
+            k1, u1 = f(y, t, seg, past[0])
+            k2, u2 = f([a + 0.5 * dt * b for a, b in zip(y, k1)], t + 0.5 * dt, seg, past[1])
+            k3, u3 = f([a + 0.5 * dt * b for a, b in zip(y, k2)], t + 0.5 * dt, seg, past[2])
+            k4, u4 = f([a + dt * b for a, b in zip(y, k3)], t + dt, seg, past[3])
+            hist[n % L] = (u1, u2, u3, u4)
         y = [a + dt / 6 * (b + 2 * c + 2 * d + e) for a, b, c, d, e in zip(y, k1, k2, k3, k4)]
-        hist[n % L] = (u1, u2, u3, u4)
         m = n + 1
-        if n0 <= m <= n1:
-            e = y[0] - reference(m * dt, m * dt + 0.5 * dt)[0]
-            sse += (0.5 if m in (n0, n1) else 1.0) * dt * e * e
-    return np.sqrt(sse / (window[1] - window[0]))
+        if n0 <= m <= n1 or m >= n_peak:
+            e = y[0] - reference(m * dt, m * dt + (0.0 if plain else 0.5 * dt))[0]
+            if n0 <= m <= n1:
+                sse += (0.5 if m in (n0, n1) else 1.0) * dt * e * e
+            if m >= n_peak:
+                peak = np.maximum(peak, np.abs(e))
+    rms = np.sqrt(sse / (window[1] - window[0]))
+    return rms if peak_after is None else (rms, peak)
+
+
+def main():
+    """Accuracy of both schemes vs dt: worst relative error of the 14-16 s RMS and of the
+    peak |error| after 5 s against the dt -> 0 limit (dsude_jax, RK4 at dt = 5e-5), float64,
+    over the gain sets benchmarks/throughput.py times (Table 1 scaled by 0.8-1.25 per gain)."""
+    import argparse
+    import platform
+    import warnings
+
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("--batch", type=int, default=8, help="gain sets checked")
+    ap.add_argument("--dts", type=float, nargs="+", default=[5e-3, 2e-3, 1e-3, 5e-4, 2.5e-4, 1e-4])
+    args = ap.parse_args()
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import dsude_jax as dj
+
+    warnings.simplefilter("ignore", dj.DtWarning)
+    print(f"# {platform.node()}: numpy {np.__version__}, jax {jax.__version__}, float64, batch {args.batch}")
+    rng = np.random.default_rng(0)
+    g = {
+        k: v * np.exp(rng.uniform(np.log(0.8), np.log(1.25), (args.batch, 3)))
+        for k, v in dj.DSUDEGains.table1()._asdict().items()
+    }
+    sc = dj.paper_scenario(dtype="float64", dt_check="off")
+    lim = dj.evaluate(sc.replace(dt=5e-5), dj.DSUDEGains(**g))
+    rms0, peak0 = np.asarray(lim.rms), np.asarray(lim.peak)
+    print(f"{'scheme':6s} {'dt':>8s} {'rms err':>9s} {'peak err':>9s}  within 0.5%")
+    for scheme in ("stage", "plain"):
+        for dt in args.dts:
+            rms, peak = run(g, args.batch, dt=dt, dtype=np.float64, scheme=scheme, peak_after=sc.peak_after)
+            er, ep = np.max(np.abs(rms / rms0 - 1)), np.max(np.abs(peak / peak0 - 1))
+            print(f"{scheme:6s} {dt:8.1e} {er:9.2e} {ep:9.2e}  {'yes' if max(er, ep) <= 5e-3 else 'no'}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,15 +1,24 @@
-"""Forward throughput of the batched rollout vs a numpy implementation of the same model.
+"""Forward throughput of the batched rollout vs numpy implementations of the same model.
 
 For each device count (a fresh process each, since JAX fixes it at start-up:
 1 device, then one host device per core via XLA_FLAGS) and each batch size:
 full 20 s paper-scenario evaluations per second (metrics only, default dt,
 float32), the median of --repeats timed runs after the first call (compile +
-run), and in the same process the numpy implementation vectorized over the
-same batch (benchmarks/numpy_baseline.py: same RK4, same stage-exact delay,
-timed on --numpy-T seconds and scaled per step). Also checks that both give
-the same RMS.
+run), and in the same process two numpy implementations vectorized over the
+same batch (benchmarks/numpy_baseline.py), each timed on a few hundred steps
+and scaled to the full horizon:
 
-    python benchmarks/throughput.py [--batches 1 16 256 1024 4096] [--repeats 5]
+- "numpy": the same RK4 with the same stage-exact delay at the same dt (the
+  same algorithm in another runtime; the strict comparison);
+- "plain": the straightforward RK4 of the performance issue (delayed command
+  held over each step) at --plain-dt (default 5e-4, the dt the issue quotes
+  for it). There its RMS is within 0.5% of the dt -> 0 limit but its peaks are
+  not (`python benchmarks/numpy_baseline.py` prints both), so the ratio to it
+  is a lower bound on the speed-up at equal accuracy.
+
+Also checks that the stage-exact numpy and dsude_jax give the same RMS.
+
+    python benchmarks/throughput.py [--batches 1 16 256 1024 4096] [--repeats 5] [--plain-dt 5e-4]
 """
 
 from __future__ import annotations
@@ -28,7 +37,7 @@ import numpy as np, jax
 import numpy_baseline
 import dsude_jax as dj
 warnings.simplefilter("ignore", dj.DtWarning)
-batches, repeats, numpy_T = json.loads(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
+batches, repeats, numpy_T, plain_dt = json.loads(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4]), float(sys.argv[5])
 sc = dj.paper_scenario()
 n_steps = int(round(sc.T / sc.dt))
 
@@ -48,13 +57,17 @@ for B in batches:
         t0 = time.perf_counter(); dj.evaluate(sc, g).rms.block_until_ready(); ts.append(time.perf_counter() - t0)
     t_jax = statistics.median(ts)
     gn = {k: np.asarray(v) for k, v in g._asdict().items()}
-    np_ts = []
-    for _ in range(max(1, repeats // 2)):
-        t0 = time.perf_counter()
-        numpy_baseline.run(gn, B, T=numpy_T, dt=sc.dt, window=(0.0, numpy_T))
-        np_ts.append(time.perf_counter() - t0)
-    t_np = statistics.median(np_ts) * n_steps / int(round(numpy_T / sc.dt))
-    print(json.dumps(dict(B=B, first=first, jax=B / t_jax, latency_ms=1e3 * t_jax, numpy=B / t_np)), flush=True)
+    rates = {}
+    for name, dt, scheme in (("numpy", sc.dt, "stage"), ("plain", plain_dt, "plain")):
+        # the same number of timed steps for both, scaled to the full horizon at that dt
+        T_run = numpy_T * dt / sc.dt
+        np_ts = []
+        for _ in range(max(1, repeats // 2)):
+            t0 = time.perf_counter()
+            numpy_baseline.run(gn, B, T=T_run, dt=dt, window=(0.0, T_run), scheme=scheme)
+            np_ts.append(time.perf_counter() - t0)
+        rates[name] = B / (statistics.median(np_ts) * int(round(sc.T / dt)) / int(round(T_run / dt)))
+    print(json.dumps(dict(B=B, first=first, jax=B / t_jax, latency_ms=1e3 * t_jax, **rates)), flush=True)
 g = gains_batch(4, seed=1)
 m = dj.evaluate(sc, g)
 ref = numpy_baseline.run({k: np.asarray(v) for k, v in g._asdict().items()}, 4, dt=sc.dt)
@@ -74,6 +87,7 @@ def run_child(n_dev, args):
         json.dumps(args.batches),
         str(args.repeats),
         str(args.numpy_T),
+        str(args.plain_dt),
     ]
     res = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if res.returncode:
@@ -85,7 +99,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 16, 256, 1024, 4096])
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--numpy-T", type=float, default=1.0, help="horizon of the numpy timing runs [s]")
+    ap.add_argument("--numpy-T", type=float, default=1.0, help="horizon of the numpy timing runs at the default dt [s]")
+    ap.add_argument("--plain-dt", type=float, default=5e-4, help="dt of the plain numpy RK4 [s]")
     ap.add_argument(
         "--devices",
         type=int,
@@ -102,18 +117,23 @@ def main():
     )
     print(
         f"# paper scenario, T = {info['T']:g} s, dt = {info['dt']:g} s, {info['integrator']}, {info['dtype']}, "
-        f"metrics only; medians of {args.repeats}; numpy measured in the same process as each JAX figure"
+        f"metrics only; medians of {args.repeats}; numpy measured in the same process as each JAX figure; "
+        f"plain numpy at dt = {args.plain_dt:g} s"
     )
     n_first = args.devices[0]
     head = "".join(f" {f'{n} dev eval/s':>13s} {'(1st s)':>8s}" for n in results)
-    print(f"{'batch':>6s}{head} {'numpy eval/s':>12s} {'best/numpy':>10s} {'speedup':>8s} {'latency ms':>10s}")
+    print(
+        f"{'batch':>6s}{head} {'numpy eval/s':>12s} {'best/numpy':>10s} {'plain eval/s':>12s} {'best/plain':>10s} "
+        f"{'speedup':>8s} {'latency ms':>10s}"
+    )
     for i, B in enumerate(args.batches):
         rows = {n: r[1 + i] for n, r in results.items()}
         best = max(rows.values(), key=lambda r: r["jax"])
         cells = "".join(f" {rows[n]['jax']:13.1f} {rows[n]['first']:8.2f}" for n in results)
         speedup = best["jax"] / rows[n_first]["jax"]
         print(
-            f"{B:6d}{cells} {best['numpy']:12.1f} {best['jax'] / best['numpy']:10.1f} {speedup:8.2f} "
+            f"{B:6d}{cells} {best['numpy']:12.1f} {best['jax'] / best['numpy']:10.1f} "
+            f"{best['plain']:12.2f} {best['jax'] / best['plain']:10.1f} {speedup:8.2f} "
             f"{rows[n_first]['latency_ms']:10.2f}"
         )
     for n, r in results.items():
