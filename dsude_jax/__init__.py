@@ -9,7 +9,7 @@ band-limited torque), ``stability``, ``tuning``, ``uncertainty`` and
 ``montecarlo`` (robustness runs), ``paper`` (Section 4).
 """
 
-from . import montecarlo, stability, uncertainty
+from . import devices, montecarlo, stability, uncertainty
 from .controllers import (
     CONTROLLERS,
     BSUDEState,
@@ -80,3 +80,7 @@ __version__ = "0.1.0"
 
 # A second process should not pay the compile again (opt out: DSUDE_JAX_CACHE=0).
 enable_compilation_cache()
+
+# Importing the modules above does not start JAX's backends, so this still comes
+# in time (XLA reads its flags once, when the first backend starts).
+devices.use_cpu_multi_output_fusion()

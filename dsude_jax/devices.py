@@ -41,6 +41,43 @@ def use_host_devices(n: int | None = None) -> int:
     return n
 
 
+# XLA's CPU backend leaves multi-output fusion off unless asked. Without it, a
+# value that several fusions consume is recomputed inside each of them rather
+# than computed once: in the gradient's residual-recording loop, each of the 146
+# residuals a step stores got its own fusion with the upstream stage arithmetic
+# copied in. With it, per time step and batch of 128 (benchmarks/gradient_hlo.py),
+# the forward fell from 216,350 to 137,730 element-ops, the recording loop from
+# 1,086,926 to 175,490 and the backward from 602,279 to 216,334; the gradient
+# of benchmarks/gradients.py ran 1.39-1.42 s instead of 1.83-1.87 s at batch 256.
+CPU_FUSION_KEY = "xla_cpu_use_multi_output_fusion"
+
+
+def use_cpu_multi_output_fusion() -> bool:
+    """Ask XLA's CPU compiler for multi-output fusion, if JAX has not started yet.
+
+    ``import dsude_jax`` calls this; ``DSUDE_JAX_CPU_FUSION=0`` opts out. It
+    adds the key to ``--xla_backend_extra_options`` in XLA_FLAGS (joining a
+    value the user set), which other backends ignore. Returns whether the
+    option is in effect for this process: False when opted out, or when JAX's
+    backends already existed without it (XLA reads its flags once).
+    """
+    from jax._src import xla_bridge
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if CPU_FUSION_KEY in flags:
+        return True
+    if os.environ.get("DSUDE_JAX_CPU_FUSION") == "0" or xla_bridge.backends_are_initialized():
+        return False
+    m = re.search(r"--xla_backend_extra_options=(\S*)", flags)
+    if m:
+        joined = f"{m.group(1)},{CPU_FUSION_KEY}" if m.group(1) else CPU_FUSION_KEY
+        flags = flags[: m.start(1)] + joined + flags[m.end(1) :]
+    else:
+        flags = f"{flags} --xla_backend_extra_options={CPU_FUSION_KEY}".strip()
+    os.environ["XLA_FLAGS"] = flags
+    return True
+
+
 def enable_compilation_cache(path: str | None = None) -> str | None:
     """Turn on JAX's persistent compilation cache so a second process skips compiling.
 

@@ -1,9 +1,15 @@
-"""The persistent compilation cache: a second process loads the compiled rollout instead of compiling."""
+"""Process-wide settings: the persistent compilation cache (a second process loads
+the compiled rollout instead of compiling) and XLA's CPU multi-output fusion
+(same numbers, less arithmetic)."""
 
+import json
 import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
+
+import numpy as np
 
 SCRIPT = textwrap.dedent(
     """
@@ -30,3 +36,53 @@ def test_second_process_hits_the_cache(tmp_path):
     assert _run(tmp_path) == 0
     assert any(tmp_path.iterdir()), "nothing was written to the cache"
     assert _run(tmp_path) >= 1
+
+
+FUSION_SCRIPT = textwrap.dedent(
+    """
+    import json, os, sys, warnings
+    import jax, jax.numpy as jnp, numpy as np
+    import dsude_jax as dj
+    sys.path.insert(0, sys.argv[1])
+    from gradient_hlo import loops
+    warnings.simplefilter("ignore", dj.DtWarning)
+    sc = dj.paper_scenario(T=1.0, rms_window=(0.5, 1.0), peak_after=0.5)
+    rng = np.random.default_rng(0)
+    g = dj.DSUDEGains(*(jnp.asarray(v * np.exp(rng.uniform(-0.2, 0.2, (8, 3))), jnp.float32)
+                        for v in dj.DSUDEGains.table1()))
+    loss = jax.jit(lambda g: jnp.sum(dj.evaluate(sc, g).rms))
+    grad = jax.jit(jax.grad(loss))
+    ops = sum(sum(v for k, v in c.items() if not k.startswith("#"))
+              for _, c in loops(grad.lower(g).compile().as_text(), 1000))
+    m = dj.evaluate(sc, g)
+    print("OUT", json.dumps(dict(
+        on=dj.devices.use_cpu_multi_output_fusion(), flags=os.environ.get("XLA_FLAGS", ""), ops=ops,
+        rms=np.asarray(m.rms).tolist(), peak=np.asarray(m.peak).tolist(),
+        grad=np.concatenate([np.ravel(x) for x in grad(g)]).tolist())))
+    """
+)
+
+
+def _fusion_run(opt_out: bool):
+    env = dict(os.environ, DSUDE_JAX_CACHE="0")
+    env.pop("XLA_FLAGS", None)
+    if opt_out:
+        env["DSUDE_JAX_CPU_FUSION"] = "0"
+    bench = str(Path(__file__).resolve().parents[1] / "benchmarks")
+    res = subprocess.run(
+        [sys.executable, "-c", FUSION_SCRIPT, bench], capture_output=True, text=True, env=env, timeout=300
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    return json.loads(res.stdout.split("OUT", 1)[1])
+
+
+def test_cpu_multi_output_fusion_same_numbers_less_arithmetic():
+    on, off = _fusion_run(opt_out=False), _fusion_run(opt_out=True)
+    assert on["on"] and "xla_cpu_use_multi_output_fusion" in on["flags"]
+    assert not off["on"] and "xla_cpu_use_multi_output_fusion" not in off["flags"]
+    # XLA takes the option: the gradient's scan bodies do clearly less work
+    # (about 2.4x less at the paper scenario; benchmarks/gradient_hlo.py).
+    assert on["ops"] < 0.8 * off["ops"], (on["ops"], off["ops"])
+    # Fusion regroups float32 arithmetic, nothing else.
+    for key in ("rms", "peak", "grad"):
+        np.testing.assert_allclose(on[key], off[key], rtol=1e-4, atol=1e-9, err_msg=key)
