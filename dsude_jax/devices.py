@@ -1,4 +1,4 @@
-"""Where runs happen: host CPU devices, the persistent compilation cache, several hosts.
+"""Where runs happen: host CPU devices, XLA's CPU fusion, the persistent compilation cache, several hosts.
 
 Batches are sharded along their leading axis over every device JAX sees (see
 ``rollout.batch_mesh``). On a CPU, XLA shows one device that mostly runs on one
