@@ -81,7 +81,7 @@ def test_cpu_multi_output_fusion_same_numbers_less_arithmetic():
     assert on["on"] and "xla_cpu_use_multi_output_fusion" in on["flags"]
     assert not off["on"] and "xla_cpu_use_multi_output_fusion" not in off["flags"]
     # XLA takes the option: the gradient's scan bodies do clearly less work
-    # (about 2.4x less at the paper scenario; benchmarks/gradient_hlo.py).
+    # (3.6x less at the paper scenario, batch 128: benchmarks/gradient_hlo.py).
     assert on["ops"] < 0.8 * off["ops"], (on["ops"], off["ops"])
     # Fusion regroups float32 arithmetic, nothing else.
     for key in ("rms", "peak", "grad"):
