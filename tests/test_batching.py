@@ -76,14 +76,14 @@ def test_scan_equals_python_loop_of_steps():
     """The scanned step equals calling the same step function in a Python loop."""
     sc = dj.paper_scenario(dtype="float64", T=0.1, rms_window=(0.05, 0.1), peak_after=0.05)
     prep = prepare(sc, dj.DSUDEGains.table1())
-    init, invariants, step, _, unpack = rollout._build(prep.static)
+    init, invariants, step, _ = rollout._build(prep.static)
     p = prep.params
     inv = invariants(p)
     carry = init(p, inv)
     for n in range(prep.static.n_steps):
         carry, _ = step(p, inv, carry, jnp.int32(n))
     out = dj.simulate(sc, dj.DSUDEGains.table1())
-    y = unpack(carry[0].y)
+    y = carry[0].y
     np.testing.assert_allclose(y.plant.Theta, out.Theta[-1], rtol=1e-12)
     np.testing.assert_allclose(y.plant.tau, out.tau[-1], rtol=1e-12)
 
