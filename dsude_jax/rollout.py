@@ -26,6 +26,7 @@ from jax.sharding import PartitionSpec as P
 
 from . import noise as noise_mod
 from .actuator import delay_init, delay_read, delay_steps, delay_write, torque_rate
+from .arrays import unstack
 from .controllers import CONTROLLERS, DSUDEGains, Measurement
 from .integrators import TABLEAUS
 from .metrics import DIVERGED, LEFT_DOMAIN, OK, Metrics, acc_command, acc_error, acc_init, finalize
@@ -43,7 +44,7 @@ class Y(NamedTuple):
 
 
 class SimState(NamedTuple):
-    y: Y  # the integrated state
+    y: Any  # the integrated state: Y, or its leaves stacked (n_leaves, 3) if static.stacked_state
     hist: jax.Array  # (slots, stages, 3) past stage commands [N m]
     status: jax.Array  # () int32, see metrics
     t_fail: jax.Array  # () [s]
@@ -92,8 +93,8 @@ class Trajectory(NamedTuple):
         return self.Theta - self.Theta_d
 
 
-def _axpy(y: Y, terms) -> Y:
-    """y + sum(c * k for c, k in terms), leaf by leaf; terms with c == 0 are skipped statically."""
+def _axpy(y, terms):
+    """y + sum(c * k for c, k in terms), leaf by leaf (Y or one array); terms with c == 0 are skipped statically."""
     terms = [(c, k) for c, k in terms if c != 0.0]
     if not terms:
         return y
@@ -109,12 +110,32 @@ def _build(static: Static):
     ctrl = CONTROLLERS[static.controller]
     h = static.dt
     model_xi = static.xi_source == "model"
-    # The integrator combines stages leaf by leaf on the Y pytree. Without
-    # multi-output fusion (devices.use_cpu_multi_output_fusion) XLA's CPU fusion
-    # duplicated the shared stage work into every leaf's update, and the state
-    # was stacked into one (n_leaves, 3) array instead; with it, that stacking's
-    # concatenations were the cost: the pytree ran the forward 1.4-1.5x faster
-    # and the gradient 1.4x (benchmarks/throughput.py, benchmarks/gradients.py).
+    # The integrator combines stages leaf by leaf (_axpy), on the Y pytree or,
+    # for small batches (static.stacked_state, see scenario.prepare), on its
+    # leaves stacked as one (n_leaves, 3) array. With CPU multi-output fusion
+    # (devices) the pytree is faster at batch >= 16, where the stacking's
+    # concatenations cost more than they save; at a few samples per call,
+    # where each fused kernel's fixed cost dominates, the stacked array's
+    # fewer kernels win. Plant and controller always see the named pytree.
+    if static.stacked_state:
+        ctrl_zero = ctrl.state_cls(*(0 for _ in ctrl.state_cls._fields))
+        y_def = jax.tree_util.tree_structure(Y(PlantState(0, 0, 0), ctrl_zero, 0 if model_xi else None))
+
+        def pack(y: Y) -> jax.Array:
+            return jnp.stack(jax.tree_util.tree_leaves(y))
+
+        def unpack(a: jax.Array) -> Y:
+            # unstack, not list(a): reverse mode then gathers the leaves' cotangents
+            # with one concatenate instead of adding up one zero-padded (n_leaves, 3)
+            # copy per leaf and stage (the gradient took 2.1 s instead of 3.2 s at
+            # batch 256 when this layout was used for every batch size).
+            return jax.tree_util.tree_unflatten(y_def, list(unstack(a)))
+    else:
+
+        def pack(y: Y) -> Y:
+            return y
+
+        unpack = pack
 
     # Stage times t + c h take few distinct values (RK4: 0, h/2, h); the
     # disturbance torque is evaluated once per step at each (see at_offsets).
@@ -190,17 +211,17 @@ def _build(static: Static):
         for i in range(tab.stages):
             yi = _axpy(st.y, [(h * a, k) for a, k in zip(tab.a[i], ks)])
             u_nom_i = None if u_nom is None else u_nom[i]
-            k, u, aux = deriv(p, yi, ref[slot[i]], u_del[i], u_nom_i, N, N_nom, nz, tau_d[slot[i]])
+            k, u, aux = deriv(p, unpack(yi), ref[slot[i]], u_del[i], u_nom_i, N, N_nom, nz, tau_d[slot[i]])
             if i == 0:
-                log = observe(p, t, st.y, k, u, aux, nz[2])
-            ks.append(k)
+                log = observe(p, t, unpack(st.y), k, u, aux, nz[2])
+            ks.append(pack(k))
             us.append(u)
         y_new = _axpy(st.y, [(h * b, k) for b, k in zip(tab.b, ks)])
 
         leaves = jax.tree_util.tree_leaves(y_new)
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in leaves]))
         big = jnp.max(jnp.stack([jnp.max(jnp.abs(v)) for v in leaves])) > static.state_bound
-        left = jnp.abs(y_new.plant.Theta[1]) > static.theta_limit
+        left = jnp.abs(unpack(y_new).plant.Theta[1]) > static.theta_limit
         event = jnp.where(~finite | big, DIVERGED, jnp.where(left, LEFT_DOMAIN, OK))
         live_before = st.status == OK
         status = jnp.where(live_before, event, st.status)
@@ -214,7 +235,7 @@ def _build(static: Static):
 
         x1d_next = p.reference(t_next, t_next + 0.5 * h).x1d
         acc = acc_command(acc, us[0], live_before, h)
-        acc = acc_error(acc, y_new.plant.Theta - x1d_next, n + 1, live, static)
+        acc = acc_error(acc, unpack(y_new).plant.Theta - x1d_next, n + 1, live, static)
         nz_next = noise_mod.advance(p.noise, p.key, n + 1, st.nz, h, static.noise_every) if static.noise else st.nz
         # With per-sample sinusoids in a batch (static.carry_tau_d), the next step's
         # disturbance torque is made here and carried like the noise: evaluated
@@ -231,7 +252,7 @@ def _build(static: Static):
         y0 = Y(PlantState(p.Theta0, p.omega0, z), ctrl0, z if model_xi else None)
         nz0 = noise_mod.init(p.noise, p.key) if static.noise else jnp.zeros((3, 3), dtype)
         st = SimState(
-            y0,
+            pack(y0),
             delay_init(static.slots, tab.stages, dtype),
             jnp.array(OK, jnp.int32),
             jnp.array(jnp.inf, dtype),
@@ -244,12 +265,12 @@ def _build(static: Static):
     def final_log(p: SimParams, inv: Invariants, st: SimState):
         n = jnp.array(static.n_steps, jnp.int32)
         t, u_del, u_nom, nz, tau_d, ref = stage0(p, inv, st, n)
-        y = st.y
+        y = unpack(st.y)
         u_nom_0 = None if u_nom is None else u_nom[0]
         k, u, aux = deriv(p, y, ref[slot[0]], u_del[0], u_nom_0, inv.N, inv.N_nom, nz, tau_d[slot[0]])
         return observe(p, t, y, k, u, aux, nz[2])
 
-    return init, invariants, step, final_log
+    return init, invariants, step, final_log, unpack
 
 
 def _chunk_length(n: int) -> int:
@@ -259,7 +280,7 @@ def _chunk_length(n: int) -> int:
 
 
 def _run_single(static: Static, with_traj: bool, p: SimParams):
-    init, invariants, step, final_log = _build(static)
+    init, invariants, step, final_log, _ = _build(static)
     inv = invariants(p)
     carry = init(p, inv)
     body = functools.partial(step, p, inv)

@@ -174,6 +174,13 @@ class Static(NamedTuple):
     noise: bool  # any random input present (else the noise draws are left out of the step)
     sinusoid: bool  # tau_d has a sinusoidal part (else only its constant is evaluated)
     carry_tau_d: bool  # the disturbance torque travels in the scan carry (see rollout.SimState)
+    stacked_state: bool  # the integrator's state as one stacked array (small batches; see rollout._build)
+
+
+# Below this batch size the rollout stacks its state into one array (rollout._build).
+# benchmarks/gradients.py, one device, stacked vs pytree: gradient 0.066-0.067 vs
+# 0.076-0.077 s at batch 4, 0.148 vs 0.131 s at 16, 0.401 vs 0.309 s at 64.
+STACKED_BELOW = 16
 
 
 class Prepared(NamedTuple):
@@ -366,6 +373,7 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
             and batch > 1
             and (params.plant.tau_d.freq.ndim == 2 or params.plant.tau_d.phase.ndim == 2)
         ),
+        stacked_state=batch is None or batch < STACKED_BELOW,
     )
     dtype = jnp.dtype(sc.dtype)
     params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)._replace(key=key)

@@ -32,6 +32,26 @@ def test_vmap_equals_loop_with_per_sample_td_and_Ta():
             np.testing.assert_allclose(getattr(batch, field)[i], getattr(one, field), rtol=1e-12, atol=1e-15)
 
 
+def test_pytree_state_of_a_batch_equals_stacked_state_one_at_a_time():
+    """A batch of 16 integrates the state as the Y pytree, one sample per call as one
+    stacked array (Static.stacked_state); same numbers, with the nominal actuator model's
+    extra state (xi_source="model") too."""
+    rng = np.random.default_rng(3)
+    base = dj.DSUDEGains.table1()
+    gains = [base._replace(k1=base.k1 * s, Ts2=base.Ts2 / s) for s in rng.uniform(0.7, 1.3, 16)]
+    tds = rng.choice([0.0, 0.02, 0.04], 16)
+    for xi_source in ("measured", "model"):
+        sc = dj.paper_scenario(dtype="float64", xi_source=xi_source, **SHORT)
+        batched = sc.replace(td=tds[:, None])
+        assert not prepare(batched, _stack(gains)).static.stacked_state
+        assert prepare(sc, gains[0]).static.stacked_state
+        m = dj.evaluate(batched, _stack(gains))
+        for i, g in enumerate(gains):
+            one = dj.evaluate(sc.replace(td=float(tds[i])), g)
+            for field in ("rms", "peak", "effort"):
+                np.testing.assert_allclose(getattr(m, field)[i], getattr(one, field), rtol=1e-12, atol=1e-15)
+
+
 def test_per_channel_td():
     """Different td per channel in one airframe: each channel reads its own offset, so its
     torque stays exactly zero (the command history before t = 0) until t = td, then moves."""
@@ -76,14 +96,14 @@ def test_scan_equals_python_loop_of_steps():
     """The scanned step equals calling the same step function in a Python loop."""
     sc = dj.paper_scenario(dtype="float64", T=0.1, rms_window=(0.05, 0.1), peak_after=0.05)
     prep = prepare(sc, dj.DSUDEGains.table1())
-    init, invariants, step, _ = rollout._build(prep.static)
+    init, invariants, step, _, unpack = rollout._build(prep.static)
     p = prep.params
     inv = invariants(p)
     carry = init(p, inv)
     for n in range(prep.static.n_steps):
         carry, _ = step(p, inv, carry, jnp.int32(n))
     out = dj.simulate(sc, dj.DSUDEGains.table1())
-    y = carry[0].y
+    y = unpack(carry[0].y)
     np.testing.assert_allclose(y.plant.Theta, out.Theta[-1], rtol=1e-12)
     np.testing.assert_allclose(y.plant.tau, out.tau[-1], rtol=1e-12)
 
