@@ -104,6 +104,17 @@ def _axpy(y, terms):
     )
 
 
+def _diverged(y, bound: float) -> jax.Array:
+    """Whether any state value is non-finite or above ``bound`` in magnitude, as one test.
+
+    NaN compares false and max propagates it. The leaves (all of one shape)
+    are combined elementwise before a single reduction: a reduction per leaf
+    was one kernel per leaf, a sixth of the forward step's kernels.
+    """
+    worst = jnp.max(functools.reduce(jnp.maximum, [jnp.abs(v) for v in jax.tree_util.tree_leaves(y)]))
+    return ~(worst <= bound)
+
+
 def _build(static: Static):
     """Construct the step function for one static configuration (branching on it only here)."""
     tab = TABLEAUS[static.integrator]
@@ -218,11 +229,9 @@ def _build(static: Static):
             us.append(u)
         y_new = _axpy(st.y, [(h * b, k) for b, k in zip(tab.b, ks)])
 
-        leaves = jax.tree_util.tree_leaves(y_new)
-        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in leaves]))
-        big = jnp.max(jnp.stack([jnp.max(jnp.abs(v)) for v in leaves])) > static.state_bound
+        diverged = _diverged(y_new, static.state_bound)
         left = jnp.abs(unpack(y_new).plant.Theta[1]) > static.theta_limit
-        event = jnp.where(~finite | big, DIVERGED, jnp.where(left, LEFT_DOMAIN, OK))
+        event = jnp.where(diverged, DIVERGED, jnp.where(left, LEFT_DOMAIN, OK))
         live_before = st.status == OK
         status = jnp.where(live_before, event, st.status)
         live = status == OK

@@ -82,3 +82,15 @@ def test_custom_and_builtin_references():
     np.testing.assert_allclose(a.rms, b.rms, rtol=1e-12)
     step = dj.evaluate(sc.replace(reference=dj.Step(value=0.1, t_step=0.5)), dj.DSUDEGains.table1())
     assert np.all(np.asarray(step.peak) > 0) and int(step.status) == dj.OK
+
+
+def test_diverged_test_catches_nan_inf_and_large():
+    """The rollout's one-reduction divergence test: NaN, +-inf and |x| > bound in any leaf."""
+    from dsude_jax.rollout import _diverged
+
+    ok = {"a": np.zeros(3), "b": np.full(3, 9.0)}
+    assert not bool(_diverged(ok, 10.0))
+    for bad in (np.nan, np.inf, -np.inf, -11.0):
+        y = {"a": np.zeros(3), "b": np.array([1.0, bad, 2.0])}
+        assert bool(_diverged(y, 10.0)), bad
+        assert bool(_diverged({"a": np.array([bad, 0.0, 0.0]), "b": np.zeros(3)}, 10.0)), bad
