@@ -52,6 +52,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.extend.random import threefry_2x32
 
 
@@ -105,3 +106,14 @@ def seed_key(seed) -> jax.Array:
     if seed.ndim == 0:
         return jax.random.key_data(jax.random.key(seed, impl="threefry2x32"))
     return jax.vmap(lambda s: jax.random.key_data(jax.random.key(s, impl="threefry2x32")))(seed)
+
+
+def seed_key_host(seed) -> np.ndarray:
+    """``seed_key`` of concrete seeds in [0, 2**32), computed with numpy.
+
+    A threefry2x32 key from a 32-bit seed is the pair (high word, low word) =
+    (0, seed). Built here without dispatching JAX ops (a third of ``prepare``'s
+    time for a single evaluation); tests check it against ``seed_key``.
+    """
+    lo = np.asarray(seed, np.uint32)
+    return np.stack([np.zeros_like(lo), lo], axis=-1)

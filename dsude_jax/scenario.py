@@ -26,7 +26,7 @@ import numpy as np
 from .actuator import ActuatorParams
 from .controllers import CONTROLLERS, ControllerParams, DSUDEGains
 from .integrators import TABLEAUS
-from .noise import NoiseParams, seed_key
+from .noise import NoiseParams, seed_key, seed_key_host
 from .plant import Disturbance, PlantParams
 from .references import DEG, PaperReference, _static
 from .validation import DSUDEInputError, channels, check_multiple, check_values, is_tracer
@@ -375,8 +375,12 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
         ),
         stacked_state=batch is None or batch < STACKED_BELOW,
     )
-    dtype = jnp.dtype(sc.dtype)
-    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)._replace(key=key)
+    # Concrete values stay numpy arrays: jit moves them to the device in its C++
+    # dispatch, where a jnp.asarray per leaf (27 of them) cost about 1 ms of a
+    # single evaluation's 8-9 ms (benchmarks/throughput.py, batch 1).
+    dtype = np.dtype(sc.dtype)
+    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype) if is_tracer(x) else np.asarray(x, dtype), params)
+    params = params._replace(key=key)
     batched = tuple(x.ndim == 2 for x in jax.tree_util.tree_leaves(params))
     return Prepared(static, params, batched, batch)
 
@@ -387,11 +391,11 @@ def _key(seed, batch: int | None, batch_from: str | None):
     if not is_tracer(seed):
         a = np.asarray(seed)
         if a.dtype == np.uint32 and a.ndim in (1, 2) and a.shape[-1] == 2:
-            key = jnp.asarray(a)
+            key = a
         elif a.ndim in (0, 1) and (np.issubdtype(a.dtype, np.integer) or a.dtype == bool):
             if np.any(a < 0) or np.any(a >= 2**32):
                 raise DSUDEInputError(f"{name}: integer seeds must lie in [0, 2**32), got {a.min()}..{a.max()}")
-            key = seed_key(a.astype(np.uint32))
+            key = seed_key_host(a)
         else:
             raise DSUDEInputError(
                 f"{name}: expected an integer, (B,) integers or uint32 key data (2,) / (B, 2), "

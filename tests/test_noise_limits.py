@@ -128,6 +128,18 @@ def test_noise_stream_is_threefry_blocks_through_box_muller():
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
 
 
+def test_host_seed_key_equals_jax_key_data():
+    """prepare builds keys of concrete seeds in numpy (noise.seed_key_host): the same data as jax.random.key."""
+    from dsude_jax import noise
+
+    seeds = np.array([0, 1, 12345, 2**31 - 1, 2**31, 2**32 - 1], np.uint32)
+    for s in seeds:
+        host = noise.seed_key_host(s)
+        assert host.dtype == np.uint32 and host.shape == (2,)
+        np.testing.assert_array_equal(host, np.asarray(noise.seed_key(s)))
+    np.testing.assert_array_equal(noise.seed_key_host(seeds), np.asarray(noise.seed_key(seeds)))
+
+
 def test_noise_stream_moments_tails_and_correlations():
     """400 keys x 500 periods x 9 components (1.8M normals), float32 as in the simulator."""
     import jax
