@@ -40,9 +40,10 @@ print(json.dumps(dict(first=first, time=statistics.median(ts), rss_mb=rss, finit
 """
 
 
-def run(mode, B, repeats):
+def run(mode, B, repeats, cpu_loops):
     env = dict(os.environ)
     env["DSUDE_JAX_CACHE"] = "0"  # measure compilation, not the persistent cache
+    env["DSUDE_JAX_CPU_LOOPS"] = "1" if cpu_loops == "on" else "0"  # dsude_jax.use_cpu_loop_kernels
     res = subprocess.run(
         [sys.executable, "-c", CHILD, mode, str(B), str(repeats)], capture_output=True, text=True, env=env
     )
@@ -55,6 +56,12 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument(
+        "--cpu-loops",
+        choices=("on", "off"),
+        default="on",
+        help="XLA CPU one-kernel loops (dsude_jax.use_cpu_loop_kernels), as the command-line tools use them",
+    )
     args = ap.parse_args()
     import jax
 
@@ -63,10 +70,11 @@ def main():
     sc = dj.paper_scenario()
     print(
         f"# {platform.node()}: {os.cpu_count()} CPUs; jax {jax.__version__}; batch {args.batch}; "
-        f"paper scenario {sc.T:g} s at dt = {sc.dt:g} s, {sc.integrator}, {sc.dtype}; 24 gains"
+        f"paper scenario {sc.T:g} s at dt = {sc.dt:g} s, {sc.integrator}, {sc.dtype}; 24 gains; "
+        f"CPU loop kernels {args.cpu_loops}"
     )
-    fwd = run("forward", args.batch, args.repeats)
-    grad = run("grad", args.batch, args.repeats)
+    fwd = run("forward", args.batch, args.repeats, args.cpu_loops)
+    grad = run("grad", args.batch, args.repeats, args.cpu_loops)
     for name, r in (("forward", fwd), ("gradient", grad)):
         print(
             f"{name:9s} first call {r['first']:6.2f} s   run {r['time']:7.3f} s   "

@@ -30,6 +30,8 @@ def main() -> None:
     import dsude_jax as dj
 
     dj.use_host_devices()
+
+    dj.use_cpu_loop_kernels()
     import jax
     import numpy as np
 

@@ -14,6 +14,8 @@ import dsude_jax as dj
 
 dj.use_host_devices()
 
+dj.use_cpu_loop_kernels()
+
 import jax  # noqa: E402
 
 from dsude_jax import stability as st  # noqa: E402

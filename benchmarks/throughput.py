@@ -79,6 +79,7 @@ def run_child(n_dev, args):
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n_dev}").strip()
     env["DSUDE_JAX_CACHE"] = "0"  # first-call times are compile times, not cache hits
+    env["DSUDE_JAX_CPU_LOOPS"] = "1" if args.cpu_loops == "on" else "0"  # dsude_jax.use_cpu_loop_kernels
     cmd = [
         sys.executable,
         "-c",
@@ -108,6 +109,12 @@ def main():
         default=[1, os.cpu_count() or 1],
         help="host device counts to compare (one process each)",
     )
+    ap.add_argument(
+        "--cpu-loops",
+        choices=("on", "off"),
+        default="on",
+        help="XLA CPU one-kernel loops (dsude_jax.use_cpu_loop_kernels), as the command-line tools use them",
+    )
     args = ap.parse_args()
     results = {n: run_child(n, args) for n in dict.fromkeys(args.devices)}
     info = next(iter(results.values()))[0]
@@ -118,7 +125,7 @@ def main():
     print(
         f"# paper scenario, T = {info['T']:g} s, dt = {info['dt']:g} s, {info['integrator']}, {info['dtype']}, "
         f"metrics only; medians of {args.repeats}; numpy measured in the same process as each JAX figure; "
-        f"plain numpy at dt = {args.plain_dt:g} s"
+        f"plain numpy at dt = {args.plain_dt:g} s; CPU loop kernels {args.cpu_loops}"
     )
     n_first = args.devices[0]
     head = "".join(f" {f'{n} dev eval/s':>13s} {'(1st s)':>8s}" for n in results)

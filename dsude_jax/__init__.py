@@ -9,6 +9,8 @@ band-limited torque), ``stability``, ``tuning``, ``uncertainty`` and
 ``montecarlo`` (robustness runs), ``paper`` (Section 4).
 """
 
+import os
+
 from . import devices, montecarlo, stability, uncertainty
 from .controllers import (
     CONTROLLERS,
@@ -25,7 +27,7 @@ from .controllers import (
     pid,
     rdsude,
 )
-from .devices import enable_compilation_cache, use_host_devices
+from .devices import enable_compilation_cache, use_cpu_loop_kernels, use_host_devices
 from .metrics import DIVERGED, LEFT_DOMAIN, OK, Metrics
 from .plant import Disturbance
 from .references import DEG, FromFunction, PaperReference, RefSample, Sinusoid, Step
@@ -70,6 +72,7 @@ __all__ = [
     "DSUDEInputError",
     "enable_compilation_cache",
     "use_host_devices",
+    "use_cpu_loop_kernels",
     "batch_mesh",
     "stability",
     "montecarlo",
@@ -84,3 +87,5 @@ enable_compilation_cache()
 # Importing the modules above does not start JAX's backends, so this still comes
 # in time (XLA reads its flags once, when the first backend starts).
 devices.use_cpu_multi_output_fusion()
+if os.environ.get("DSUDE_JAX_CPU_LOOPS") == "1":
+    devices.use_cpu_loop_kernels()

@@ -67,7 +67,38 @@ def delay_read(hist: jax.Array, n, N: jax.Array) -> jax.Array:
     return hist[idx, :, jnp.arange(3)].T
 
 
-def delay_write(hist: jax.Array, n, u_stages: jax.Array) -> jax.Array:
-    """Store step n's stage commands (stages, 3) in slot n mod L."""
+def delay_write(hist: jax.Array, n, u_stages: jax.Array, scatter: bool = False) -> jax.Array:
+    """Store step n's stage commands (stages, 3) in slot n mod L.
+
+    ``scatter`` (static) writes with a scatter instead of a dynamic-update-slice,
+    always; under differentiation the write is a scatter anyway (``_write``).
+    Same values either way. The reason is XLA's CPU compiler, see
+    ``devices.use_cpu_loop_kernels``: it compiles a small while loop into one
+    kernel unless the loop holds a scatter, and that one-kernel form is slow
+    for a loop that stacks per-step outputs (the trajectory of ``simulate``,
+    the residuals reverse mode records), so those loops must hold one.
+    """
     slot = jnp.mod(n, hist.shape[0])
+    return _scatter_write(hist, slot, u_stages) if scatter else _write(hist, slot, u_stages)
+
+
+def _scatter_write(hist, slot, u_stages):
+    # One (slot, channel) index pair per channel: XLA keeps this a scatter
+    # (a single slot index would be simplified to a dynamic-update-slice).
+    return hist.at[jnp.broadcast_to(slot, (3,)), :, jnp.arange(3)].set(u_stages.T, unique_indices=True)
+
+
+@jax.custom_jvp
+def _write(hist, slot, u_stages):
     return jax.lax.dynamic_update_index_in_dim(hist, u_stages, slot, axis=0)
+
+
+@_write.defjvp
+def _write_jvp(primals, tangents):
+    # The primal write becomes a scatter, which keeps the loops that reverse mode
+    # builds (the forward pass and the residual-recording loop of each chunk)
+    # out of XLA CPU's one-kernel loops (see delay_write); the tangent stays a
+    # dynamic-update-slice, as cheap as before to transpose.
+    hist, slot, u_stages = primals
+    d_hist, _, d_u = tangents
+    return _scatter_write(hist, slot, u_stages), jax.lax.dynamic_update_index_in_dim(d_hist, d_u, slot, axis=0)

@@ -61,19 +61,57 @@ def use_cpu_multi_output_fusion() -> bool:
     option is in effect for this process: False when opted out, or when JAX's
     backends already existed without it (XLA reads its flags once).
     """
+    if os.environ.get("DSUDE_JAX_CPU_FUSION") == "0" and CPU_FUSION_KEY not in os.environ.get("XLA_FLAGS", ""):
+        return False
+    return _add_backend_option(CPU_FUSION_KEY)
+
+
+# XLA's CPU runtime runs a loop body kernel by kernel ("thunks"), a fixed cost
+# per kernel that dominates a rollout step of a few hundred samples. A while
+# loop whose body touches fewer bytes than this threshold is instead compiled
+# into one function (XLA's SmallWhileLoopHoistingPass), unless it holds an op
+# that form cannot emit, such as a scatter. The default threshold is far below
+# our loops. Measured with benchmarks/throughput.py: see the README. But the
+# one-function form is slow for a loop that stacks per-step outputs into a big
+# buffer (its time grew with the buffer: simulate at batch 1, saving every
+# step, took 209 ms instead of 14 ms; the gradient's residual-recording loop
+# 2-4x as long), so every such loop of ours holds a scatter
+# (actuator.delay_write). Another program's loops in the same process get no
+# such care, hence opt-in: command-line tools and benchmarks turn it on.
+CPU_LOOP_KEY = "xla_cpu_small_while_loop_byte_threshold"
+CPU_LOOP_BYTES = 100_000_000
+
+
+def use_cpu_loop_kernels() -> bool:
+    """Let XLA's CPU compiler build each small while loop into one kernel, if JAX has not started yet.
+
+    Called by ``tuning/tune.py``, ``tuning/montecarlo.py`` and the benchmarks
+    before any JAX computation; call it yourself first thing for the same speed
+    in your own scripts, when your own JAX loops in that process do not stack
+    large outputs (see above). ``DSUDE_JAX_CPU_LOOPS=0`` turns the call into a
+    no-op, ``=1`` makes ``import dsude_jax`` call it. Returns whether the option
+    is in effect.
+    """
+    if os.environ.get("DSUDE_JAX_CPU_LOOPS") == "0" and CPU_LOOP_KEY not in os.environ.get("XLA_FLAGS", ""):
+        return False
+    return _add_backend_option(f"{CPU_LOOP_KEY}={CPU_LOOP_BYTES}", CPU_LOOP_KEY)
+
+
+def _add_backend_option(option: str, key: str | None = None) -> bool:
+    """Add ``option`` to ``--xla_backend_extra_options`` in XLA_FLAGS unless ``key`` is there already."""
     from jax._src import xla_bridge
 
     flags = os.environ.get("XLA_FLAGS", "")
-    if CPU_FUSION_KEY in flags:
+    if (key or option) in flags:
         return True
-    if os.environ.get("DSUDE_JAX_CPU_FUSION") == "0" or xla_bridge.backends_are_initialized():
+    if xla_bridge.backends_are_initialized():
         return False
     m = re.search(r"--xla_backend_extra_options=(\S*)", flags)
     if m:
-        joined = f"{m.group(1)},{CPU_FUSION_KEY}" if m.group(1) else CPU_FUSION_KEY
+        joined = f"{m.group(1)},{option}" if m.group(1) else option
         flags = flags[: m.start(1)] + joined + flags[m.end(1) :]
     else:
-        flags = f"{flags} --xla_backend_extra_options={CPU_FUSION_KEY}".strip()
+        flags = f"{flags} --xla_backend_extra_options={option}".strip()
     os.environ["XLA_FLAGS"] = flags
     return True
 

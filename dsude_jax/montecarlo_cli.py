@@ -177,6 +177,7 @@ def main(argv=None) -> int:
 
     import dsude_jax as dj
 
+    dj.use_cpu_loop_kernels()
     if args.distributed:
         import jax
 

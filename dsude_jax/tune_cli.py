@@ -110,6 +110,7 @@ def main(argv=None) -> int:
     import dsude_jax as dj
 
     dj.use_host_devices()
+    dj.use_cpu_loop_kernels()
     from dsude_jax.tuning import run_tuning
 
     try:

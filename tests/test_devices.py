@@ -1,6 +1,7 @@
 """Process-wide settings: the persistent compilation cache (a second process loads
-the compiled rollout instead of compiling) and XLA's CPU multi-output fusion
-(same numbers, less arithmetic)."""
+the compiled rollout instead of compiling), XLA's CPU multi-output fusion
+(same numbers, less arithmetic) and its one-kernel loops (same numbers; only
+in the loops where they pay)."""
 
 import json
 import os
@@ -85,4 +86,52 @@ def test_cpu_multi_output_fusion_same_numbers_less_arithmetic():
     assert on["ops"] < 0.8 * off["ops"], (on["ops"], off["ops"])
     # Fusion regroups float32 arithmetic, nothing else.
     for key in ("rms", "peak", "grad"):
+        np.testing.assert_allclose(on[key], off[key], rtol=1e-4, atol=1e-9, err_msg=key)
+
+
+LOOPS_SCRIPT = textwrap.dedent(
+    """
+    import json, os, warnings
+    import jax, jax.numpy as jnp, numpy as np
+    import dsude_jax as dj
+    warnings.simplefilter("ignore", dj.DtWarning)
+    on = dj.use_cpu_loop_kernels()
+    sc = dj.paper_scenario(T=1.0, rms_window=(0.5, 1.0), peak_after=0.5)
+    rng = np.random.default_rng(0)
+    g = dj.DSUDEGains(*(jnp.asarray(v * np.exp(rng.uniform(-0.2, 0.2, (8, 3))), jnp.float32)
+                        for v in dj.DSUDEGains.table1()))
+    loss = jax.jit(lambda g: jnp.sum(dj.evaluate(sc, g).rms))
+    grad = jax.jit(jax.grad(loss))
+    sim = jax.jit(lambda g: dj.simulate(sc, g).Theta)
+    kernels = lambda f: f.lower(g).compile().as_text().count('xla_cpu_small_call="true"')
+    m, tr = dj.evaluate(sc, g), dj.simulate(sc, g)
+    print("OUT", json.dumps(dict(
+        on=on, flags=os.environ.get("XLA_FLAGS", ""),
+        forward=kernels(loss), gradient=kernels(grad), simulate=kernels(sim),
+        rms=np.asarray(m.rms).tolist(), peak=np.asarray(m.peak).tolist(),
+        theta=np.asarray(tr.Theta[:, ::10]).tolist(),
+        grad=np.concatenate([np.ravel(x) for x in grad(g)]).tolist())))
+    """
+)
+
+
+def _loops_run(setting: str):
+    env = dict(os.environ, DSUDE_JAX_CACHE="0", DSUDE_JAX_CPU_LOOPS=setting)
+    env.pop("XLA_FLAGS", None)
+    res = subprocess.run([sys.executable, "-c", LOOPS_SCRIPT], capture_output=True, text=True, env=env, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    return json.loads(res.stdout.split("OUT", 1)[1])
+
+
+def test_cpu_loop_kernels_only_where_they_pay_and_same_numbers():
+    on, off = _loops_run("1"), _loops_run("0")
+    assert on["on"] and "xla_cpu_small_while_loop_byte_threshold" in on["flags"]
+    assert not off["on"] and "xla_cpu_small_while_loop_byte_threshold" not in off["flags"]
+    assert off["forward"] == off["gradient"] == off["simulate"] == 0
+    # XLA takes the option: the forward's loops become one kernel...
+    assert on["forward"] >= 1
+    # ...but not the loops that stack per-step outputs, where that form is slow
+    # (their ring-buffer write is a scatter, actuator.delay_write).
+    assert on["gradient"] == 0 and on["simulate"] == 0
+    for key in ("rms", "peak", "theta", "grad"):
         np.testing.assert_allclose(on[key], off[key], rtol=1e-4, atol=1e-9, err_msg=key)
