@@ -62,30 +62,50 @@ def delay_read(hist: jax.Array, n, N: jax.Array) -> jax.Array:
     For N = 0 this returns a stale slot; the caller substitutes the current
     stage's own command.
     """
-    slots = hist.shape[0]
-    idx = jnp.mod(n - N, slots)
+    return _read(hist, jnp.mod(n - N, hist.shape[0]))
+
+
+@jax.custom_jvp
+def _read(hist, idx):
     return hist[idx, :, jnp.arange(3)].T
 
 
-def delay_write(hist: jax.Array, n, u_stages: jax.Array, scatter: bool = False) -> jax.Array:
+@_read.defjvp
+def _read_jvp(primals, tangents):
+    # The read is a gather (one slot per channel), whose transpose in reverse mode
+    # is a scatter, which would keep the backward loop out of XLA CPU's one-kernel
+    # loops (devices.use_cpu_loop_kernels). The same tangent as a one-hot sum over
+    # the few slots (exact: one term is nonzero) transposes to a broadcast. With
+    # the slot trick in _write_jvp, the gradient at batch 4 / 16 took 0.047-0.048
+    # / 0.098-0.111 s instead of 0.067-0.070 / 0.138-0.144 s (benchmarks/
+    # gradients.py, two alternating runs); at batch 256 about the same.
+    hist, idx = primals
+    d_hist, _ = tangents
+    onehot = (jnp.arange(hist.shape[0])[:, None] == idx[None, :]).astype(d_hist.dtype)  # (slots, 3)
+    return _read(hist, idx), jnp.einsum("sc,skc->kc", onehot, d_hist)
+
+
+def delay_write(hist: jax.Array, n, u_stages: jax.Array, stacking: bool = False) -> jax.Array:
     """Store step n's stage commands (stages, 3) in slot n mod L.
 
-    ``scatter`` (static) writes with a scatter instead of a dynamic-update-slice,
-    always; under differentiation the write is a scatter anyway (``_write``).
-    Same values either way. The reason is XLA's CPU compiler, see
-    ``devices.use_cpu_loop_kernels``: it compiles a small while loop into one
-    kernel unless the loop holds a scatter, and that one-kernel form is slow
-    for a loop that stacks per-step outputs (the trajectory of ``simulate``,
-    the residuals reverse mode records), so those loops must hold one.
+    ``stacking`` (static): the loop that runs this step stacks per-step outputs
+    (``simulate``'s trajectory). Same values either way; the flag and the
+    custom JVP below only steer XLA's CPU compiler, which builds a small while
+    loop into one kernel (``devices.use_cpu_loop_kernels``) unless the loop
+    holds a scatter. That one-kernel form is slow for a loop that stacks
+    per-step outputs into a big buffer (its time grew with the buffer:
+    ``simulate`` at batch 1 saving every step took 209 ms instead of 14 ms;
+    the gradient at batch 16, its residual-recording loop as one kernel,
+    0.48 s instead of 0.14 s), so such loops compute the slot through a
+    scatter.
     """
     slot = jnp.mod(n, hist.shape[0])
-    return _scatter_write(hist, slot, u_stages) if scatter else _write(hist, slot, u_stages)
+    return _write(hist, _through_scatter(slot) if stacking else slot, u_stages)
 
 
-def _scatter_write(hist, slot, u_stages):
-    # One (slot, channel) index pair per channel: XLA keeps this a scatter
-    # (a single slot index would be simplified to a dynamic-update-slice).
-    return hist.at[jnp.broadcast_to(slot, (3,)), :, jnp.arange(3)].set(u_stages.T, unique_indices=True)
+def _through_scatter(i):
+    """The integer scalar ``i``, computed by a scatter (see ``delay_write``)."""
+    return jnp.zeros(3, i.dtype).at[jnp.arange(3)].set(jnp.broadcast_to(i, (3,)), unique_indices=True)[0]
 
 
 @jax.custom_jvp
@@ -95,10 +115,12 @@ def _write(hist, slot, u_stages):
 
 @_write.defjvp
 def _write_jvp(primals, tangents):
-    # The primal write becomes a scatter, which keeps the loops that reverse mode
-    # builds (the forward pass and the residual-recording loop of each chunk)
-    # out of XLA CPU's one-kernel loops (see delay_write); the tangent stays a
-    # dynamic-update-slice, as cheap as before to transpose.
+    # Reverse mode records, per chunk of steps, the values the backward pass
+    # needs (stacked per step), among them the tangent's slot. Computing that
+    # slot through a scatter keeps the recording loop thunk by thunk (see
+    # delay_write) and leaves the forward pass, which does not need it, free
+    # to become one kernel.
     hist, slot, u_stages = primals
     d_hist, _, d_u = tangents
-    return _scatter_write(hist, slot, u_stages), jax.lax.dynamic_update_index_in_dim(d_hist, d_u, slot, axis=0)
+    out = jax.lax.dynamic_update_index_in_dim(hist, u_stages, slot, axis=0)
+    return out, jax.lax.dynamic_update_index_in_dim(d_hist, d_u, _through_scatter(slot), axis=0)

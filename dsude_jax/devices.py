@@ -66,18 +66,21 @@ def use_cpu_multi_output_fusion() -> bool:
     return _add_backend_option(CPU_FUSION_KEY)
 
 
-# XLA's CPU runtime runs a loop body kernel by kernel ("thunks"), a fixed cost
-# per kernel that dominates a rollout step of a few hundred samples. A while
-# loop whose body touches fewer bytes than this threshold is instead compiled
-# into one function (XLA's SmallWhileLoopHoistingPass), unless it holds an op
-# that form cannot emit, such as a scatter. The default threshold is far below
-# our loops. Measured with benchmarks/throughput.py: see the README. But the
+# XLA's CPU runtime runs a loop body kernel by kernel ("thunks"), with a fixed
+# cost per kernel that is large next to a rollout step's arithmetic at a few
+# hundred samples. A while loop whose body touches fewer bytes than this
+# threshold is instead compiled into one function (XLA's
+# SmallWhileLoopHoistingPass), unless it holds an op that form cannot emit,
+# such as a scatter; at XLA's default threshold none of our loops qualifies
+# (tests/test_devices.py). The forward runs about 1.5x as fast this way
+# (benchmarks/throughput.py --cpu-loops on / off; figures in the README). But the
 # one-function form is slow for a loop that stacks per-step outputs into a big
 # buffer (its time grew with the buffer: simulate at batch 1, saving every
-# step, took 209 ms instead of 14 ms; the gradient's residual-recording loop
-# 2-4x as long), so every such loop of ours holds a scatter
-# (actuator.delay_write). Another program's loops in the same process get no
-# such care, hence opt-in: command-line tools and benchmarks turn it on.
+# step, took 209 ms instead of 14 ms; the gradient at batch 16, with its
+# residual-recording loop as one kernel, 0.48 s instead of 0.14 s), so each
+# such loop of ours holds a scatter (actuator.delay_write). Another program's
+# loops in the same process get no such care, hence opt-in: the command-line
+# tools and benchmarks turn it on.
 CPU_LOOP_KEY = "xla_cpu_small_while_loop_byte_threshold"
 CPU_LOOP_BYTES = 100_000_000
 

@@ -119,7 +119,7 @@ def _build(static: Static, with_traj: bool = False):
     """Construct the step function for one static configuration (branching on it only here).
 
     ``with_traj``: the step is scanned by ``simulate``, which stacks its outputs
-    (the ring buffer is then written by scatter, see ``actuator.delay_write``).
+    (see ``actuator.delay_write``).
     """
     tab = TABLEAUS[static.integrator]
     ctrl = CONTROLLERS[static.controller]
@@ -244,7 +244,7 @@ def _build(static: Static, with_traj: bool = False):
         # Freeze a failed sample at its last good state: its values stay finite,
         # so neither its metrics nor any gradient through the batch turn NaN.
         y_new = jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), y_new, st.y)
-        hist = delay_write(st.hist, n, jnp.where(live, jnp.stack(us), 0.0), scatter=with_traj)
+        hist = delay_write(st.hist, n, jnp.where(live, jnp.stack(us), 0.0), stacking=with_traj)
 
         x1d_next = p.reference(t_next, t_next + 0.5 * h).x1d
         acc = acc_command(acc, us[0], live_before, h)

@@ -11,6 +11,7 @@ import textwrap
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 SCRIPT = textwrap.dedent(
     """
@@ -91,19 +92,45 @@ def test_cpu_multi_output_fusion_same_numbers_less_arithmetic():
 
 LOOPS_SCRIPT = textwrap.dedent(
     """
-    import json, os, warnings
+    import json, os, re, sys, warnings
     import jax, jax.numpy as jnp, numpy as np
     import dsude_jax as dj
+    sys.path.insert(0, sys.argv[1])
+    from gradient_hlo import _computations
     warnings.simplefilter("ignore", dj.DtWarning)
     on = dj.use_cpu_loop_kernels()
     sc = dj.paper_scenario(T=1.0, rms_window=(0.5, 1.0), peak_after=0.5)
     rng = np.random.default_rng(0)
-    g = dj.DSUDEGains(*(jnp.asarray(v * np.exp(rng.uniform(-0.2, 0.2, (8, 3))), jnp.float32)
-                        for v in dj.DSUDEGains.table1()))
+    g = dj.DSUDEGains(*(jnp.asarray(v * np.exp(rng.uniform(-0.2, 0.2, (B, 3))), jnp.float32)
+                        for B in [int(sys.argv[2])] for v in dj.DSUDEGains.table1()))
     loss = jax.jit(lambda g: jnp.sum(dj.evaluate(sc, g).rms))
     grad = jax.jit(jax.grad(loss))
     sim = jax.jit(lambda g: dj.simulate(sc, g).Theta)
-    kernels = lambda f: f.lower(g).compile().as_text().count('xla_cpu_small_call="true"')
+
+    def reach(comps, name, follow):
+        seen, todo = set(), [name]
+        while todo:
+            c = todo.pop()
+            if c not in seen:
+                seen.add(c)
+                todo += [m for line in comps.get(c, []) for m in re.findall(follow + r"=%([\\w.\\-]+)", line)]
+        return seen
+
+    def kernels(f):
+        # (one-kernel loops, whether the loop stacking the most values per step is one of them)
+        comps = _computations(f.lower(g).compile().as_text())
+        hoisted = set()
+        for lines in comps.values():
+            for line in lines:
+                m = re.search(r"to_apply=%([\\w.\\-]+)", line)
+                if m and 'xla_cpu_small_call="true"' in line and " call(" in line:
+                    hoisted |= reach(comps, m.group(1), r"(?:calls|body|condition|to_apply)")
+        bodies = [m for lines in comps.values() for line in lines for m in re.findall(r"body=%([\\w.\\-]+)", line)]
+        dus = lambda b: sum(line.count("dynamic-update-slice(") for c in reach(comps, b, "calls") for line in comps[c])
+        stacker = max(bodies, key=dus)
+        n = sum(" call(" in line and 'xla_cpu_small_call="true"' in line for lines in comps.values() for line in lines)
+        return n, stacker in hoisted
+
     m, tr = dj.evaluate(sc, g), dj.simulate(sc, g)
     print("OUT", json.dumps(dict(
         on=on, flags=os.environ.get("XLA_FLAGS", ""),
@@ -115,23 +142,27 @@ LOOPS_SCRIPT = textwrap.dedent(
 )
 
 
-def _loops_run(setting: str):
+def _loops_run(setting: str, batch: int):
     env = dict(os.environ, DSUDE_JAX_CACHE="0", DSUDE_JAX_CPU_LOOPS=setting)
     env.pop("XLA_FLAGS", None)
-    res = subprocess.run([sys.executable, "-c", LOOPS_SCRIPT], capture_output=True, text=True, env=env, timeout=300)
+    bench = str(Path(__file__).resolve().parents[1] / "benchmarks")
+    res = subprocess.run(
+        [sys.executable, "-c", LOOPS_SCRIPT, bench, str(batch)], capture_output=True, text=True, env=env, timeout=300
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     return json.loads(res.stdout.split("OUT", 1)[1])
 
 
-def test_cpu_loop_kernels_only_where_they_pay_and_same_numbers():
-    on, off = _loops_run("1"), _loops_run("0")
+@pytest.mark.parametrize("batch", [4, 16])  # the stacked and the pytree state (scenario.STACKED_BELOW)
+def test_cpu_loop_kernels_only_where_they_pay_and_same_numbers(batch):
+    on, off = _loops_run("1", batch), _loops_run("0", batch)
     assert on["on"] and "xla_cpu_small_while_loop_byte_threshold" in on["flags"]
     assert not off["on"] and "xla_cpu_small_while_loop_byte_threshold" not in off["flags"]
-    assert off["forward"] == off["gradient"] == off["simulate"] == 0
-    # XLA takes the option: the forward's loops become one kernel...
-    assert on["forward"] >= 1
-    # ...but not the loops that stack per-step outputs, where that form is slow
-    # (their ring-buffer write is a scatter, actuator.delay_write).
-    assert on["gradient"] == 0 and on["simulate"] == 0
+    assert off["forward"][0] == off["gradient"][0] == off["simulate"][0] == 0
+    # XLA takes the option: loops of the forward and of the gradient become one kernel...
+    assert on["forward"][0] >= 1 and on["gradient"][0] >= 1
+    # ...but not the loop that stacks the most per step: the gradient's residual
+    # recording, simulate's trajectory, where that form is slow (actuator.delay_write).
+    assert not on["gradient"][1] and not on["simulate"][1]
     for key in ("rms", "peak", "theta", "grad"):
         np.testing.assert_allclose(on[key], off[key], rtol=1e-4, atol=1e-9, err_msg=key)
