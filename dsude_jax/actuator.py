@@ -93,11 +93,12 @@ def delay_write(hist: jax.Array, n, u_stages: jax.Array, stacking: bool = False)
     custom JVP below only steer XLA's CPU compiler, which builds a small while
     loop into one kernel (``devices.use_cpu_loop_kernels``) unless the loop
     holds a scatter. That one-kernel form is slow for a loop that stacks
-    per-step outputs into a big buffer (its time grew with the buffer:
-    ``simulate`` at batch 1 saving every step took 209 ms instead of 14 ms;
-    the gradient at batch 16, its residual-recording loop as one kernel,
-    0.48 s instead of 0.14 s), so such loops compute the slot through a
-    scatter.
+    per-step outputs into a big buffer (its time grew with the buffer; in
+    scratch runs during development ``simulate`` at batch 1 saving every step
+    took 209 ms instead of 14 ms, and the gradient at batch 16, its
+    residual-recording loop as one kernel, 0.48 s instead of 0.14 s), so such
+    loops compute the slot through a scatter. ``benchmarks/cpu_loops.py``
+    times these calls with the option off and on.
     """
     slot = jnp.mod(n, hist.shape[0])
     return _write(hist, _through_scatter(slot) if stacking else slot, u_stages)

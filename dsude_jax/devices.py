@@ -75,9 +75,9 @@ def use_cpu_multi_output_fusion() -> bool:
 # (tests/test_devices.py). The forward runs about 1.5x as fast this way
 # (benchmarks/throughput.py --cpu-loops on / off; figures in the README). But the
 # one-function form is slow for a loop that stacks per-step outputs into a big
-# buffer (its time grew with the buffer: simulate at batch 1, saving every
-# step, took 209 ms instead of 14 ms; the gradient at batch 16, with its
-# residual-recording loop as one kernel, 0.48 s instead of 0.14 s), so each
+# buffer (its time grew with the buffer; in scratch runs, simulate at batch 1
+# saving every step took 209 ms instead of 14 ms, the gradient at batch 16
+# with its residual-recording loop as one kernel 0.48 s instead of 0.14 s), so each
 # such loop of ours holds a scatter (actuator.delay_write). Another program's
 # loops in the same process get no such care, hence opt-in: the command-line
 # tools and benchmarks turn it on.

@@ -112,8 +112,8 @@ def seed_key_host(seed) -> np.ndarray:
     """``seed_key`` of concrete seeds in [0, 2**32), computed with numpy.
 
     A threefry2x32 key from a 32-bit seed is the pair (high word, low word) =
-    (0, seed). Built here without dispatching JAX ops (a third of ``prepare``'s
-    time for a single evaluation); tests check it against ``seed_key``.
+    (0, seed). Built here without dispatching JAX ops, which ``prepare`` would
+    pay on every call (see there); tests check it against ``seed_key``.
     """
     lo = np.asarray(seed, np.uint32)
     return np.stack([np.zeros_like(lo), lo], axis=-1)

@@ -376,8 +376,9 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
         stacked_state=batch is None or batch < STACKED_BELOW,
     )
     # Concrete values stay numpy arrays: jit moves them to the device in its C++
-    # dispatch, where a jnp.asarray per leaf (27 of them) cost about 1 ms of a
-    # single evaluation's 8-9 ms (benchmarks/throughput.py, batch 1).
+    # dispatch. A jnp.asarray per leaf (27 of them) and the seed key from
+    # jax.random cost 1-2 ms of a single evaluation: latency 8.7-10.1 ms before,
+    # 7.5-7.8 ms after (benchmarks/throughput.py --batches 1 16, alternating runs).
     dtype = np.dtype(sc.dtype)
     params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype) if is_tracer(x) else np.asarray(x, dtype), params)
     params = params._replace(key=key)
