@@ -93,10 +93,7 @@ def delay_write(hist: jax.Array, n, u_stages: jax.Array, stacking: bool = False)
     custom JVP below only steer XLA's CPU compiler, which builds a small while
     loop into one kernel (``devices.use_cpu_loop_kernels``) unless the loop
     holds a scatter. That one-kernel form is slow for a loop that stacks
-    per-step outputs into a big buffer (its time grew with the buffer; in
-    scratch runs during development ``simulate`` at batch 1 saving every step
-    took 209 ms instead of 14 ms, and the gradient at batch 16, its
-    residual-recording loop as one kernel, 0.48 s instead of 0.14 s), so such
+    per-step outputs into a big buffer (figures in ``devices``), so such
     loops compute the slot through a scatter. ``benchmarks/cpu_loops.py``
     times these calls with the option off and on.
     """

@@ -61,9 +61,7 @@ def use_cpu_multi_output_fusion() -> bool:
     option is in effect for this process: False when opted out, or when JAX's
     backends already existed without it (XLA reads its flags once).
     """
-    if os.environ.get("DSUDE_JAX_CPU_FUSION") == "0" and CPU_FUSION_KEY not in os.environ.get("XLA_FLAGS", ""):
-        return False
-    return _add_backend_option(CPU_FUSION_KEY)
+    return _add_backend_option(CPU_FUSION_KEY, opt_out="DSUDE_JAX_CPU_FUSION")
 
 
 # XLA's CPU runtime runs a loop body kernel by kernel ("thunks"), with a fixed
@@ -95,20 +93,23 @@ def use_cpu_loop_kernels() -> bool:
     no-op, ``=1`` makes ``import dsude_jax`` call it. Returns whether the option
     is in effect.
     """
-    if os.environ.get("DSUDE_JAX_CPU_LOOPS") == "0" and CPU_LOOP_KEY not in os.environ.get("XLA_FLAGS", ""):
-        return False
-    return _add_backend_option(f"{CPU_LOOP_KEY}={CPU_LOOP_BYTES}", CPU_LOOP_KEY)
+    return _add_backend_option(CPU_LOOP_KEY, CPU_LOOP_BYTES, opt_out="DSUDE_JAX_CPU_LOOPS")
 
 
-def _add_backend_option(option: str, key: str | None = None) -> bool:
-    """Add ``option`` to ``--xla_backend_extra_options`` in XLA_FLAGS unless ``key`` is there already."""
+def _add_backend_option(key: str, value=None, opt_out: str = "") -> bool:
+    """Add ``key`` (``key=value``) to ``--xla_backend_extra_options`` in XLA_FLAGS.
+
+    True if it is there already or was added; False if the environment
+    variable ``opt_out`` is "0" or JAX's backends already exist.
+    """
     from jax._src import xla_bridge
 
     flags = os.environ.get("XLA_FLAGS", "")
-    if (key or option) in flags:
+    if key in flags:
         return True
-    if xla_bridge.backends_are_initialized():
+    if os.environ.get(opt_out) == "0" or xla_bridge.backends_are_initialized():
         return False
+    option = key if value is None else f"{key}={value}"
     m = re.search(r"--xla_backend_extra_options=(\S*)", flags)
     if m:
         joined = f"{m.group(1)},{option}" if m.group(1) else option
