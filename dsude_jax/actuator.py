@@ -73,12 +73,13 @@ def _read(hist, idx):
 @_read.defjvp
 def _read_jvp(primals, tangents):
     # The read is a gather (one slot per channel), whose transpose in reverse mode
-    # is a scatter, which would keep the backward loop out of XLA CPU's one-kernel
-    # loops (devices.use_cpu_loop_kernels). The same tangent as a one-hot sum over
-    # the few slots (exact: one term is nonzero) transposes to a broadcast. With
-    # the slot trick in _write_jvp, the gradient at batch 4 / 16 took 0.047-0.048
-    # / 0.098-0.111 s instead of 0.067-0.070 / 0.138-0.144 s (benchmarks/
-    # gradients.py, two alternating runs); at batch 256 about the same.
+    # is a scatter, which would keep the gradient's backward walk (adjoint) out
+    # of XLA CPU's one-kernel loops (devices.use_cpu_loop_kernels). The same
+    # tangent as a one-hot sum over the few slots (exact: one term is nonzero)
+    # transposes to a broadcast. Scratch runs, loop kernels on, the gradient of
+    # the paper scenario's RMS (two alternating runs): batch 16 0.040-0.044 s
+    # with it, 0.186-0.197 s with the plain gather; batch 256 0.68-0.80 s vs
+    # 1.43-1.63 s.
     hist, idx = primals
     d_hist, _ = tangents
     onehot = (jnp.arange(hist.shape[0])[:, None] == idx[None, :]).astype(d_hist.dtype)  # (slots, 3)
@@ -89,36 +90,24 @@ def delay_write(hist: jax.Array, n, u_stages: jax.Array, stacking: bool = False)
     """Store step n's stage commands (stages, 3) in slot n mod L.
 
     ``stacking`` (static): the loop that runs this step stacks per-step outputs
-    (``simulate``'s trajectory). Same values either way; the flag and the
-    custom JVP below only steer XLA's CPU compiler, which builds a small while
-    loop into one kernel (``devices.use_cpu_loop_kernels``) unless the loop
-    holds a scatter. That one-kernel form is slow for a loop that stacks
-    per-step outputs into a big buffer (figures in ``devices``), so such
-    loops compute the slot through a scatter. ``benchmarks/cpu_loops.py``
-    times these calls with the option off and on.
+    (``simulate``'s trajectory). Same values either way; the flag only steers
+    XLA's CPU compiler, which builds a small while loop into one kernel
+    (``devices.use_cpu_loop_kernels``) unless the loop holds a scatter. That
+    one-kernel form is slow for a loop that stacks several per-step outputs
+    (figures in ``devices``), so such a loop computes the slot through a
+    scatter. (The gradient's loops stack at most one packed buffer, which
+    that form handles well: ``adjoint``.) ``benchmarks/cpu_loops.py`` times
+    these calls with the option off and on.
     """
-    slot = jnp.mod(n, hist.shape[0])
-    return _write(hist, _through_scatter(slot) if stacking else slot, u_stages)
+    slot = delay_slot(hist.shape[0], n)
+    return jax.lax.dynamic_update_index_in_dim(hist, u_stages, _through_scatter(slot) if stacking else slot, axis=0)
+
+
+def delay_slot(slots: int, n):
+    """The slot step n writes (and the only one it changes)."""
+    return jnp.mod(n, slots)
 
 
 def _through_scatter(i):
     """The integer scalar ``i``, computed by a scatter (see ``delay_write``)."""
     return jnp.zeros(3, i.dtype).at[jnp.arange(3)].set(jnp.broadcast_to(i, (3,)), unique_indices=True)[0]
-
-
-@jax.custom_jvp
-def _write(hist, slot, u_stages):
-    return jax.lax.dynamic_update_index_in_dim(hist, u_stages, slot, axis=0)
-
-
-@_write.defjvp
-def _write_jvp(primals, tangents):
-    # Reverse mode records, per chunk of steps, the values the backward pass
-    # needs (stacked per step), among them the tangent's slot. Computing that
-    # slot through a scatter keeps the recording loop thunk by thunk (see
-    # delay_write) and leaves the forward pass, which does not need it, free
-    # to become one kernel.
-    hist, slot, u_stages = primals
-    d_hist, _, d_u = tangents
-    out = jax.lax.dynamic_update_index_in_dim(hist, u_stages, slot, axis=0)
-    return out, jax.lax.dynamic_update_index_in_dim(d_hist, d_u, _through_scatter(slot), axis=0)

@@ -43,12 +43,12 @@ def use_host_devices(n: int | None = None) -> int:
 
 # XLA's CPU backend leaves multi-output fusion off unless asked. Without it, a
 # value that several fusions consume is recomputed inside each of them rather
-# than computed once: in the gradient's residual-recording loop, each of the 146
-# residuals a step stores got its own fusion with the upstream stage arithmetic
-# copied in. With it, per time step and batch of 128 (benchmarks/gradient_hlo.py),
-# the forward fell from 216,350 to 137,730 element-ops, the recording loop from
-# 1,086,926 to 175,490 and the backward from 602,279 to 216,334; the gradient
-# of benchmarks/gradients.py ran 1.39-1.42 s instead of 1.83-1.87 s at batch 256.
+# than computed once: in the gradient's residual-recording loop (jax.checkpoint,
+# before adjoint), each of the 146 residuals a step stores got its own fusion
+# with the upstream stage arithmetic copied in. With it, per time step and batch
+# of 128, the forward fell from 216,350 to 137,730 element-ops, the recording
+# loop from 1,086,926 to 175,490 and the backward from 602,279 to 216,334; the
+# gradient ran 1.39-1.42 s instead of 1.83-1.87 s at batch 256 (session notes).
 CPU_FUSION_KEY = "xla_cpu_use_multi_output_fusion"
 
 
@@ -72,12 +72,14 @@ def use_cpu_multi_output_fusion() -> bool:
 # such as a scatter; at XLA's default threshold none of our loops qualifies
 # (tests/test_devices.py). The forward runs about 1.5x as fast this way
 # (benchmarks/throughput.py --cpu-loops on / off; figures in the README). But the
-# one-function form is slow for a loop that stacks per-step outputs into a big
-# buffer (its time grew with the buffer; in scratch runs, simulate at batch 1
-# saving every step took 209 ms instead of 14 ms, the gradient at batch 16
-# with its residual-recording loop as one kernel 0.48 s instead of 0.14 s), so each
-# such loop of ours holds a scatter (actuator.delay_write). Another program's
-# loops in the same process get no such care, hence opt-in: the command-line
+# one-function form is slow for a loop that stacks several per-step outputs:
+# XLA fuses their writes into multi-output fusions that it does not update in
+# place there, so every step copies the whole stack (in scratch runs, simulate
+# at batch 1 saving every step took 209 ms instead of 14 ms; the gradient at
+# batch 128 with jax.checkpoint's residual recording as one kernel 3.4 s
+# instead of 0.47 s). So simulate's loop holds a scatter (actuator.delay_write)
+# and the gradient's loops write one packed buffer each (adjoint). Another
+# program's loops in the same process get no such care, hence opt-in: the command-line
 # tools and benchmarks turn it on.
 CPU_LOOP_KEY = "xla_cpu_small_while_loop_byte_threshold"
 CPU_LOOP_BYTES = 100_000_000

@@ -24,8 +24,9 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from . import adjoint
 from . import noise as noise_mod
-from .actuator import delay_init, delay_read, delay_steps, delay_write, torque_rate
+from .actuator import delay_init, delay_read, delay_slot, delay_steps, delay_write, torque_rate
 from .arrays import unstack
 from .controllers import CONTROLLERS, DSUDEGains, Measurement
 from .integrators import TABLEAUS
@@ -298,18 +299,17 @@ def _run_single(static: Static, with_traj: bool, p: SimParams):
     carry = init(p, inv)
     body = functools.partial(step, p, inv)
     if not with_traj:
-        # Two-level scan, the outer level rematerialized: reverse mode then keeps
-        # one carry per chunk plus one chunk's per-step residuals, O(sqrt(N))
-        # instead of O(N) memory, for about one extra forward pass. The forward
-        # pass alone is unchanged (checkpoint only matters when differentiated).
-        k = _chunk_length(static.n_steps)
-
-        @jax.checkpoint
-        def chunk(c, ns):
-            return jax.lax.scan(lambda c, n: (body(c, n)[0], None), c, ns)[0], None
-
-        ns = jnp.arange(static.n_steps, dtype=jnp.int32).reshape(-1, k)
-        st, acc = jax.lax.scan(chunk, carry, ns)[0]
+        # Two-level scan with a custom reverse mode (adjoint.scan): O(sqrt(N))
+        # carries of memory instead of O(N), every loop one kernel on a CPU.
+        # The forward pass alone is the plain two-level scan.
+        ring = adjoint.Ring(
+            split=lambda c: ((c[0]._replace(hist=None), c[1]), c[0].hist),
+            join=lambda rest, hist: (rest[0]._replace(hist=hist), rest[1]),
+            slot=lambda n: delay_slot(static.slots, n),
+        )
+        st, acc = adjoint.scan(
+            lambda pi, c, n: step(*pi, c, n)[0], (p, inv), carry, static.n_steps, _chunk_length(static.n_steps), ring
+        )
         return finalize(acc, st.status, st.t_fail, static)
 
     se = static.save_every

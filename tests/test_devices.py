@@ -117,7 +117,8 @@ LOOPS_SCRIPT = textwrap.dedent(
         return seen
 
     def kernels(f):
-        # (one-kernel loops, whether the loop stacking the most values per step is one of them)
+        # (one-kernel loops, whether the loop stacking the most values per step is one of them,
+        #  loop bodies left kernel by kernel, loop bodies)
         comps = _computations(f.lower(g).compile().as_text())
         hoisted = set()
         for lines in comps.values():
@@ -129,7 +130,7 @@ LOOPS_SCRIPT = textwrap.dedent(
         dus = lambda b: sum(line.count("dynamic-update-slice(") for c in reach(comps, b, "calls") for line in comps[c])
         stacker = max(bodies, key=dus)
         n = sum(" call(" in line and 'xla_cpu_small_call="true"' in line for lines in comps.values() for line in lines)
-        return n, stacker in hoisted
+        return n, stacker in hoisted, len(set(bodies) - hoisted), len(set(bodies))
 
     m, tr = dj.evaluate(sc, g), dj.simulate(sc, g)
     print("OUT", json.dumps(dict(
@@ -159,10 +160,14 @@ def test_cpu_loop_kernels_only_where_they_pay_and_same_numbers(batch):
     assert on["on"] and "xla_cpu_small_while_loop_byte_threshold" in on["flags"]
     assert not off["on"] and "xla_cpu_small_while_loop_byte_threshold" not in off["flags"]
     assert off["forward"][0] == off["gradient"][0] == off["simulate"][0] == 0
-    # XLA takes the option: loops of the forward and of the gradient become one kernel...
-    assert on["forward"][0] >= 1 and on["gradient"][0] >= 1
-    # ...but not the loop that stacks the most per step: the gradient's residual
-    # recording, simulate's trajectory, where that form is slow (actuator.delay_write).
-    assert not on["gradient"][1] and not on["simulate"][1]
+    # XLA takes the option: every loop of the forward and of the gradient becomes
+    # one kernel (the gradient's loops each write at most one packed buffer per
+    # step, see adjoint)...
+    assert on["forward"][0] >= 1 and on["forward"][2] == 0
+    assert on["gradient"][0] >= 3 and on["gradient"][2] == 0
+    # ...but not simulate's trajectory loop, where that form is slow (actuator.delay_write).
+    assert not on["simulate"][1]
     for key in ("rms", "peak", "theta", "grad"):
-        np.testing.assert_allclose(on[key], off[key], rtol=1e-4, atol=1e-9, err_msg=key)
+        # float32 regrouped: the gradient's tiny entries are judged against its largest
+        atol = 1e-5 * np.max(np.abs(off[key])) if key == "grad" else 1e-9
+        np.testing.assert_allclose(on[key], off[key], rtol=1e-4, atol=atol, err_msg=key)

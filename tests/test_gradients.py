@@ -64,3 +64,37 @@ def test_gradient_finite_for_diverging_sample():
     grads = jax.grad(batch_loss)(g)
     for x in grads:
         assert np.all(np.isfinite(np.asarray(x)))
+
+
+def test_gradient_in_scenario_fields_with_noise_matches_central_differences():
+    """Batched gains, unbatched inertia / actuator lag / sinusoid amplitude, noise on, nominal-model xi:
+    the custom reverse mode (adjoint.scan) sums each shared field's gradient over the batch."""
+    sc0 = SC.replace(
+        T=2.0,
+        rms_window=(1.0, 2.0),
+        xi_source="model",
+        Theta_noise=1e-4,
+        tau_noise=2e-3,
+        noise_seed=np.array([3, 4]),
+        tau_d=dj.Disturbance(const=(0.05, 0.02, 0.01), amp=0.02, freq=1.0, phase=0.3),
+    )
+    g = G0._replace(k1=np.array([[2.0, 2.2, 1.8], [1.6, 2.4, 2.0]]))
+    x0 = dict(J=np.array([0.1025, 0.0859, 0.115]), Ta=np.array([0.05, 0.06, 0.045]), amp=np.array(0.02))
+
+    def f(x):
+        sc = sc0.replace(J=x["J"], Ta=x["Ta"], tau_d=sc0.tau_d._replace(amp=x["amp"]))
+        return jnp.sum(dj.evaluate(sc, g).rms * np.array([[1.0, 2.0, 3.0]]))
+
+    grad = jax.grad(f)(x0)
+    for name, base in x0.items():
+        base = np.atleast_1d(np.asarray(base, float))
+        for c in range(base.size):
+            h = 1e-5 * base[c]
+            up, dn = base.copy(), base.copy()
+            up[c] += h
+            dn[c] -= h
+            shape = np.shape(x0[name])
+            fd = (float(f({**x0, name: up.reshape(shape)})) - float(f({**x0, name: dn.reshape(shape)}))) / (2 * h)
+            got = float(np.ravel(grad[name])[c])
+            assert abs(fd) > 1e-8, (name, c)
+            np.testing.assert_allclose(got, fd, rtol=5e-5, err_msg=f"{name}[{c}]")
