@@ -6,7 +6,8 @@ after its first call and the ratio off / on:
 
 - ``evaluate`` (the forward, metrics only) at a few batch sizes;
 - the gradient of the summed 14-16 s RMS w.r.t. the 24 gains, at small batches
-  (the tuner's) and at 256;
+  (the tuner's) and at 256 (each with the reverse-mode scheme that
+  rollout.reverse_mode picks: the checkpointed scan off, adjoint.scan on);
 - ``simulate`` (full trajectory), saving every step at batch 1 and every 10th
   at batch 64: loops that stack per-step outputs, which the option must leave
   as they were (see actuator.delay_write).

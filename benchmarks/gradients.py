@@ -6,7 +6,7 @@ gradient of the summed 14-16 s RMS at the same B over the full 20 s paper
 scenario (default dt, float32). Prints times (median of --repeats after
 compilation), compile times, and the gradient / forward ratio.
 
-    python benchmarks/gradients.py [--batch 256] [--repeats 3]
+    python benchmarks/gradients.py [--batch 256] [--repeats 3] [--cpu-loops on|off] [--reverse auto|adjoint|checkpoint]
 """
 
 import argparse
@@ -40,8 +40,8 @@ print(json.dumps(dict(first=first, time=statistics.median(ts), rss_mb=rss, finit
 """
 
 
-def run(mode, B, repeats, cpu_loops):
-    env = dict(os.environ)
+def run(mode, B, repeats, cpu_loops, reverse):
+    env = dict(os.environ, DSUDE_JAX_REVERSE=reverse)  # dsude_jax.rollout.reverse_mode
     env["DSUDE_JAX_CACHE"] = "0"  # measure compilation, not the persistent cache
     env["DSUDE_JAX_CPU_LOOPS"] = "1" if cpu_loops == "on" else "0"  # dsude_jax.use_cpu_loop_kernels
     res = subprocess.run(
@@ -62,6 +62,12 @@ def main():
         default="on",
         help="XLA CPU one-kernel loops (dsude_jax.use_cpu_loop_kernels), as the command-line tools use them",
     )
+    ap.add_argument(
+        "--reverse",
+        choices=("auto", "adjoint", "checkpoint"),
+        default="auto",
+        help="reverse-mode scheme (dsude_jax.rollout.reverse_mode; auto: adjoint with the loop kernels on)",
+    )
     args = ap.parse_args()
     import jax
 
@@ -71,10 +77,10 @@ def main():
     print(
         f"# {platform.node()}: {os.cpu_count()} CPUs; jax {jax.__version__}; batch {args.batch}; "
         f"paper scenario {sc.T:g} s at dt = {sc.dt:g} s, {sc.integrator}, {sc.dtype}; 24 gains; "
-        f"CPU loop kernels {args.cpu_loops}"
+        f"CPU loop kernels {args.cpu_loops}; reverse mode {args.reverse}"
     )
-    fwd = run("forward", args.batch, args.repeats, args.cpu_loops)
-    grad = run("grad", args.batch, args.repeats, args.cpu_loops)
+    fwd = run("forward", args.batch, args.repeats, args.cpu_loops, args.reverse)
+    grad = run("grad", args.batch, args.repeats, args.cpu_loops, args.reverse)
     for name, r in (("forward", fwd), ("gradient", grad)):
         print(
             f"{name:9s} first call {r['first']:6.2f} s   run {r['time']:7.3f} s   "

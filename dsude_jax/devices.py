@@ -98,6 +98,11 @@ def use_cpu_loop_kernels() -> bool:
     return _add_backend_option(CPU_LOOP_KEY, CPU_LOOP_BYTES, opt_out="DSUDE_JAX_CPU_LOOPS")
 
 
+def cpu_loop_kernels_active() -> bool:
+    """Whether ``use_cpu_loop_kernels`` (or the user, by hand) put the option in XLA_FLAGS."""
+    return CPU_LOOP_KEY in os.environ.get("XLA_FLAGS", "")
+
+
 def _add_backend_option(key: str, value=None, opt_out: str = "") -> bool:
     """Add ``key`` (``key=value``) to ``--xla_backend_extra_options`` in XLA_FLAGS.
 

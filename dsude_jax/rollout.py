@@ -29,11 +29,13 @@ from . import noise as noise_mod
 from .actuator import delay_init, delay_read, delay_slot, delay_steps, delay_write, torque_rate
 from .arrays import unstack
 from .controllers import CONTROLLERS, DSUDEGains, Measurement
+from .devices import cpu_loop_kernels_active
 from .integrators import TABLEAUS
 from .metrics import DIVERGED, LEFT_DOMAIN, OK, Metrics, acc_command, acc_error, acc_init, finalize
 from .plant import PlantState, body_rates_dot, euler_rates
 from .references import with_derivatives
 from .scenario import Scenario, SimParams, Static, prepare
+from .validation import DSUDEInputError
 
 
 class Y(NamedTuple):
@@ -293,23 +295,32 @@ def _chunk_length(n: int) -> int:
     return min(divisors + [n // d for d in divisors], key=lambda d: abs(d - n**0.5))
 
 
-def _run_single(static: Static, with_traj: bool, p: SimParams):
+def _run_single(static: Static, with_traj: bool, reverse: str, p: SimParams):
     init, invariants, step, final_log, _ = _build(static, with_traj)
     inv = invariants(p)
     carry = init(p, inv)
     body = functools.partial(step, p, inv)
     if not with_traj:
-        # Two-level scan with a custom reverse mode (adjoint.scan): O(sqrt(N))
-        # carries of memory instead of O(N), every loop one kernel on a CPU.
-        # The forward pass alone is the plain two-level scan.
-        ring = adjoint.Ring(
-            split=lambda c: ((c[0]._replace(hist=None), c[1]), c[0].hist),
-            join=lambda rest, hist: (rest[0]._replace(hist=hist), rest[1]),
-            slot=lambda n: delay_slot(static.slots, n),
-        )
-        st, acc = adjoint.scan(
-            lambda pi, c, n: step(*pi, c, n)[0], (p, inv), carry, static.n_steps, _chunk_length(static.n_steps), ring
-        )
+        # A two-level scan: reverse mode keeps one carry per chunk of about
+        # sqrt(N) steps plus one chunk's worth, O(sqrt(N)) memory instead of
+        # O(N), for about one extra forward pass. The forward pass alone is
+        # the plain two-level scan either way (see reverse_mode for which).
+        k = _chunk_length(static.n_steps)
+        if reverse == "adjoint":
+            ring = adjoint.Ring(
+                split=lambda c: ((c[0]._replace(hist=None), c[1]), c[0].hist),
+                join=lambda rest, hist: (rest[0]._replace(hist=hist), rest[1]),
+                slot=lambda n: delay_slot(static.slots, n),
+            )
+            st, acc = adjoint.scan(lambda pi, c, n: step(*pi, c, n)[0], (p, inv), carry, static.n_steps, k, ring)
+        else:
+
+            @jax.checkpoint
+            def chunk(c, ns):
+                return jax.lax.scan(lambda c, n: (body(c, n)[0], None), c, ns)[0], None
+
+            ns = jnp.arange(static.n_steps, dtype=jnp.int32).reshape(-1, k)
+            st, acc = jax.lax.scan(chunk, carry, ns)[0]
         return finalize(acc, st.status, st.t_fail, static)
 
     se = static.save_every
@@ -325,9 +336,9 @@ def _run_single(static: Static, with_traj: bool, p: SimParams):
     return Trajectory(**logs, metrics=finalize(acc, st.status, st.t_fail, static))
 
 
-@functools.partial(jax.jit, static_argnames=("static", "with_traj", "batched", "mesh", "chunk"))
-def _core(static: Static, with_traj: bool, batched: tuple, mesh, chunk, params: SimParams):
-    fn = functools.partial(_run_single, static, with_traj)
+@functools.partial(jax.jit, static_argnames=("static", "with_traj", "reverse", "batched", "mesh", "chunk"))
+def _core(static: Static, with_traj: bool, reverse: str, batched: tuple, mesh, chunk, params: SimParams):
+    fn = functools.partial(_run_single, static, with_traj, reverse)
     if not any(batched):
         return fn(params)
     treedef = jax.tree_util.tree_structure(params)
@@ -369,6 +380,26 @@ def _chunked(fn, batched, chunk):
 
 
 BATCH_AXIS = "batch"
+
+# How reverse mode runs through evaluate's time scan. "adjoint" (adjoint.scan)
+# where XLA's CPU loop kernels are on: there every one of its loops is one
+# kernel, and the gradient of benchmarks/gradients.py at batch 256 took 0.68 s
+# against 1.03 s with "checkpoint" (jax.checkpoint on each chunk). With the
+# kernels off, "checkpoint" is the faster (1.04 s against 1.44 s), and it is
+# the choice on other backends too, where the adjoint was not measured.
+# DSUDE_JAX_REVERSE=adjoint or =checkpoint overrides the choice.
+REVERSE = os.environ.get("DSUDE_JAX_REVERSE", "auto")
+REVERSE_MODES = ("auto", "adjoint", "checkpoint")
+
+
+def reverse_mode() -> str:
+    """The reverse-mode scheme ``evaluate`` uses in this process: "adjoint" or "checkpoint" (see REVERSE)."""
+    if REVERSE not in REVERSE_MODES:
+        raise DSUDEInputError(f"DSUDE_JAX_REVERSE: {REVERSE!r}; allowed: {', '.join(REVERSE_MODES)}")
+    if REVERSE != "auto":
+        return REVERSE
+    on_cpu = jax.default_backend() == "cpu"
+    return "adjoint" if on_cpu and cpu_loop_kernels_active() else "checkpoint"
 # Samples per sequential chunk on a CPU device; accelerators take the whole batch.
 # DSUDE_JAX_CPU_CHUNK=0 turns chunking off (to measure what it buys).
 CPU_CHUNK = int(os.environ.get("DSUDE_JAX_CPU_CHUNK", "128"))
@@ -410,13 +441,14 @@ def _pad_and_place(prep, padded: int, mesh):
 
 def _call(sc: Scenario, gains: DSUDEGains, controller: str, with_traj: bool, devices=None):
     prep = prepare(sc, gains, controller)
+    reverse = reverse_mode()
     if prep.batch is None:
-        return _core(prep.static, with_traj, prep.batched, None, None, prep.params)
+        return _core(prep.static, with_traj, reverse, prep.batched, None, None, prep.params)
     devices = jax.devices() if devices is None else list(devices)
     mesh = batch_mesh(devices)
     padded, chunk = _layout(prep.batch, devices)
     params = _pad_and_place(prep, padded, mesh)
-    out = _core(prep.static, with_traj, prep.batched, mesh, chunk, params)
+    out = _core(prep.static, with_traj, reverse, prep.batched, mesh, chunk, params)
     return jax.tree_util.tree_map(lambda x: x[: prep.batch], out) if padded != prep.batch else out
 
 

@@ -87,7 +87,7 @@ def test_jit_equals_no_jit():
     prep = prepare(sc, dj.DSUDEGains.table1())
     jitted = dj.evaluate(sc, dj.DSUDEGains.table1())
     with jax.disable_jit():
-        plain = rollout._run_single(prep.static, False, prep.params)
+        plain = rollout._run_single(prep.static, False, rollout.reverse_mode(), prep.params)
     for a, b in zip(jitted, plain):
         np.testing.assert_allclose(a, b, rtol=1e-12)
 

@@ -134,7 +134,7 @@ LOOPS_SCRIPT = textwrap.dedent(
 
     m, tr = dj.evaluate(sc, g), dj.simulate(sc, g)
     print("OUT", json.dumps(dict(
-        on=on, flags=os.environ.get("XLA_FLAGS", ""),
+        on=on, flags=os.environ.get("XLA_FLAGS", ""), reverse=dj.rollout.reverse_mode(),
         forward=kernels(loss), gradient=kernels(grad), simulate=kernels(sim),
         rms=np.asarray(m.rms).tolist(), peak=np.asarray(m.peak).tolist(),
         theta=np.asarray(tr.Theta[:, ::10]).tolist(),
@@ -160,6 +160,7 @@ def test_cpu_loop_kernels_only_where_they_pay_and_same_numbers(batch):
     assert on["on"] and "xla_cpu_small_while_loop_byte_threshold" in on["flags"]
     assert not off["on"] and "xla_cpu_small_while_loop_byte_threshold" not in off["flags"]
     assert off["forward"][0] == off["gradient"][0] == off["simulate"][0] == 0
+    assert (on["reverse"], off["reverse"]) == ("adjoint", "checkpoint")  # rollout.reverse_mode
     # XLA takes the option: every loop of the forward and of the gradient becomes
     # one kernel (the gradient's loops each write at most one packed buffer per
     # step, see adjoint)...

@@ -3,8 +3,18 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import dsude_jax as dj
+from dsude_jax import rollout
+
+# Both reverse-mode schemes (rollout.reverse_mode): the suite runs without CPU
+# loop kernels, where "auto" would pick the checkpoint one only.
+@pytest.fixture
+def reverse(request, monkeypatch):
+    monkeypatch.setattr(rollout, "REVERSE", request.param)
+    return request.param
+
 
 SC = dj.paper_scenario(
     dtype="float64", T=3.0, rms_window=(2.0, 3.0), peak_after=1.0, reference=dj.PaperReference(psi_switch=1.5)
@@ -31,7 +41,8 @@ def loss(g):
     return jnp.sum(m.rms * np.array([1.0, 2.0, 3.0]))  # weights make channels distinguishable
 
 
-def test_gradient_matches_central_differences():
+@pytest.mark.parametrize("reverse", ["adjoint", "checkpoint"], indirect=True)
+def test_gradient_matches_central_differences(reverse):
     grad = jax.grad(loss)(G0)
     flat = np.concatenate([np.asarray(x) for x in grad])
     fd = []
@@ -49,7 +60,8 @@ def test_gradient_matches_central_differences():
     np.testing.assert_allclose(flat, fd, rtol=2e-5, atol=1e-7 * np.max(np.abs(fd)))
 
 
-def test_gradient_finite_for_diverging_sample():
+@pytest.mark.parametrize("reverse", ["adjoint", "checkpoint"], indirect=True)
+def test_gradient_finite_for_diverging_sample(reverse):
     """A batch with one sample that leaves the domain: finite gradients for every sample."""
     # td = 0.3 s tips the airframe over at 1.9 s, before the RMS window (2-3 s): its sse stays 0
     sc = SC.replace(td=np.array([[0.04], [0.3]]))
@@ -66,7 +78,8 @@ def test_gradient_finite_for_diverging_sample():
         assert np.all(np.isfinite(np.asarray(x)))
 
 
-def test_gradient_in_scenario_fields_with_noise_matches_central_differences():
+@pytest.mark.parametrize("reverse", ["adjoint", "checkpoint"], indirect=True)
+def test_gradient_in_scenario_fields_with_noise_matches_central_differences(reverse):
     """Batched gains, unbatched inertia / actuator lag / sinusoid amplitude, noise on, nominal-model xi:
     the custom reverse mode (adjoint.scan) sums each shared field's gradient over the batch."""
     sc0 = SC.replace(

@@ -80,3 +80,11 @@ def test_float64_needs_x64():
             dj.evaluate(SC.replace(dtype="float64"), G)
     finally:
         jax.config.update("jax_enable_x64", True)
+
+
+def test_bad_reverse_mode_setting_raises_before_compiling(monkeypatch):
+    monkeypatch.setattr(rollout, "REVERSE", "fast")
+    before = rollout._core._cache_size()
+    with pytest.raises(dj.DSUDEInputError, match="DSUDE_JAX_REVERSE: 'fast'; allowed: auto, adjoint, checkpoint"):
+        dj.evaluate(SC, G)
+    assert rollout._core._cache_size() == before
