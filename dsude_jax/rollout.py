@@ -400,6 +400,8 @@ def reverse_mode() -> str:
         return REVERSE
     on_cpu = jax.default_backend() == "cpu"
     return "adjoint" if on_cpu and cpu_loop_kernels_active() else "checkpoint"
+
+
 # Samples per sequential chunk on a CPU device; accelerators take the whole batch.
 # DSUDE_JAX_CPU_CHUNK=0 turns chunking off (to measure what it buys).
 CPU_CHUNK = int(os.environ.get("DSUDE_JAX_CPU_CHUNK", "128"))

@@ -8,6 +8,7 @@ import pytest
 import dsude_jax as dj
 from dsude_jax import rollout
 
+
 # Both reverse-mode schemes (rollout.reverse_mode): the suite runs without CPU
 # loop kernels, where "auto" would pick the checkpoint one only.
 @pytest.fixture
