@@ -10,7 +10,7 @@ elements, the fusions and the dynamic-update-slices (one per stacked residual)
 per step. Timings on a shared CPU drift by +-5%; these counts do not, so a
 change to the gradient can be judged by them before it is timed.
 
-    python benchmarks/gradient_hlo.py [--batch 128]
+    python benchmarks/gradient_hlo.py [--batch 128] [--reverse adjoint|checkpoint]
 
 The count is an estimate of work, not of time: it leaves out memory traffic
 and weighs a division like an addition.
@@ -88,6 +88,12 @@ def loops(hlo: str, min_ops: int):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batch", type=int, default=128, help="samples (one CPU chunk by default)")
+    ap.add_argument(
+        "--reverse",
+        choices=("adjoint", "checkpoint"),
+        default="adjoint",
+        help="reverse-mode scheme (dsude_jax.rollout.reverse_mode; adjoint: what tune.py runs)",
+    )
     args = ap.parse_args()
     import jax
     import jax.numpy as jnp
@@ -96,6 +102,7 @@ def main():
     import dsude_jax as dj
 
     warnings.simplefilter("ignore", dj.DtWarning)
+    dj.rollout.REVERSE = args.reverse
     sc = dj.paper_scenario()
     rng = np.random.default_rng(0)
     g = dj.DSUDEGains(
@@ -104,7 +111,8 @@ def main():
     loss = lambda g: jnp.sum(dj.evaluate(sc, g).rms)  # noqa: E731
     print(
         f"# {platform.node()}: jax {jax.__version__} ({jax.devices()[0].platform}); batch {args.batch}; "
-        f"paper scenario at dt = {sc.dt:g} s, {sc.integrator}, {sc.dtype}; per time step, per loop"
+        f"paper scenario at dt = {sc.dt:g} s, {sc.integrator}, {sc.dtype}; reverse mode {args.reverse}; "
+        "per time step, per loop"
     )
     head = f"{'element-ops':>12s} {'per sample':>10s} {'sin/cos/tan':>11s} {'fusions':>8s} {'DUS':>5s}"
     print(f"{'':9s} {'loop':12s} {head}")
