@@ -112,3 +112,21 @@ def test_gradient_in_scenario_fields_with_noise_matches_central_differences(reve
             got = float(np.ravel(grad[name])[c])
             assert abs(fd) > 1e-8, (name, c)
             np.testing.assert_allclose(got, fd, rtol=5e-5, err_msg=f"{name}[{c}]")
+
+
+@pytest.mark.parametrize("controller", ["dsude", "rdsude", "bsude", "pid"])
+def test_both_reverse_schemes_agree_for_every_controller(controller, monkeypatch):
+    """adjoint.scan and the jax.checkpoint scan give the same gradient (float64), whatever the
+    controller's state; a batch of two with the gains scaled apart."""
+    sc = SC.replace(T=1.0, rms_window=(0.5, 1.0), peak_after=0.5)
+    g = dj.PIDGains.default() if controller == "pid" else dj.DSUDEGains.table1()
+    g = type(g)(*(np.broadcast_to(np.asarray(v, float), (2, 3)) * np.array([[1.0], [1.1]]) for v in g))
+    grads = {}
+    for mode in ("adjoint", "checkpoint"):
+        monkeypatch.setattr(rollout, "REVERSE", mode)
+        gr = jax.grad(lambda g: jnp.sum(dj.evaluate(sc, g, controller).rms))(g)
+        grads[mode] = np.concatenate([np.ravel(x) for x in gr])
+    assert np.max(np.abs(grads["checkpoint"])) > 0
+    np.testing.assert_allclose(
+        grads["adjoint"], grads["checkpoint"], rtol=1e-10, atol=1e-12 * np.max(np.abs(grads["checkpoint"]))
+    )
