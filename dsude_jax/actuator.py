@@ -89,18 +89,25 @@ def _read_jvp(primals, tangents):
 def delay_write(hist: jax.Array, n, u_stages: jax.Array, stacking: bool = False) -> jax.Array:
     """Store step n's stage commands (stages, 3) in slot n mod L.
 
-    ``stacking`` (static): the loop that runs this step stacks per-step outputs
-    (``simulate``'s trajectory). Same values either way; the flag only steers
-    XLA's CPU compiler, which builds a small while loop into one kernel
+    ``stacking`` (static): the loop that runs this step stacks per-step
+    outputs (``simulate``'s trajectory). Same values either way; the flag only
+    steers XLA's CPU compiler, which builds a small while loop into one kernel
     (``devices.use_cpu_loop_kernels``) unless the loop holds a scatter. That
-    one-kernel form is slow for a loop that stacks several per-step outputs
-    (figures in ``devices``), so such a loop computes the slot through a
-    scatter. (The gradient's loops stack at most one packed buffer, which
-    that form handles well: ``adjoint``.) ``benchmarks/cpu_loops.py`` times
-    these calls with the option off and on.
+    form is slow for a loop that stacks several per-step outputs. Simulate's
+    own loop stacks one packed row and is fine as one kernel, but reverse
+    mode through it records about 150 values per step, separately; so with
+    ``stacking`` the write differentiates through ``_write``, whose tangent
+    slot comes out of a scatter that reverse mode computes in that recording
+    loop, keeping it kernel by kernel (scratch runs, gradient of the RMS
+    through ``simulate`` at batch 4, saving every step: 63 ms with it, 7.2 s
+    without). ``evaluate`` needs none of this: its gradient has its own loops
+    (``adjoint``). ``benchmarks/cpu_loops.py`` times these calls with the
+    option off and on.
     """
     slot = delay_slot(hist.shape[0], n)
-    return jax.lax.dynamic_update_index_in_dim(hist, u_stages, _through_scatter(slot) if stacking else slot, axis=0)
+    if stacking:
+        return _write(hist, slot, u_stages)
+    return jax.lax.dynamic_update_index_in_dim(hist, u_stages, slot, axis=0)
 
 
 def delay_slot(slots: int, n):
@@ -111,3 +118,18 @@ def delay_slot(slots: int, n):
 def _through_scatter(i):
     """The integer scalar ``i``, computed by a scatter (see ``delay_write``)."""
     return jnp.zeros(3, i.dtype).at[jnp.arange(3)].set(jnp.broadcast_to(i, (3,)), unique_indices=True)[0]
+
+
+@jax.custom_jvp
+def _write(hist, slot, u_stages):
+    return jax.lax.dynamic_update_index_in_dim(hist, u_stages, slot, axis=0)
+
+
+@_write.defjvp
+def _write_jvp(primals, tangents):
+    # The primal stays a plain in-place write; only the tangent's slot goes
+    # through the scatter (see delay_write).
+    hist, slot, u_stages = primals
+    d_hist, _, d_u = tangents
+    out = jax.lax.dynamic_update_index_in_dim(hist, u_stages, slot, axis=0)
+    return out, jax.lax.dynamic_update_index_in_dim(d_hist, d_u, _through_scatter(slot), axis=0)

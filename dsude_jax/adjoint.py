@@ -44,6 +44,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .arrays import Packer
+
 
 class Ring(NamedTuple):
     """A part of the carry that step n changes at index ``slot(n)`` of its first axis only."""
@@ -79,62 +81,6 @@ class _Parts(NamedTuple):
         return jax.tree_util.tree_unflatten(self.treedef, [next(f) if m else next(o) for m in self.is_float])
 
 
-class _Packer(NamedTuple):
-    """Packs a list of arrays (floats and integers) into one 1-D row of ``dtype`` and back.
-
-    Integers travel bit for bit when their width matches the row's; otherwise
-    (int32 in a float64 row) as exact float values.
-    """
-
-    shapes: tuple
-    dtypes: tuple
-    dtype: object
-
-    @staticmethod
-    def like(arrays, dtype):
-        dtype = jnp.dtype(dtype)
-        dtypes = tuple(jnp.dtype(jnp.result_type(a)) for a in arrays)
-        for d in dtypes:
-            if d.itemsize > dtype.itemsize:  # would not survive the trip
-                raise TypeError(f"adjoint.scan: a {d} carry leaf does not fit a {dtype} row")
-        return _Packer(tuple(np.shape(a) for a in arrays), dtypes, dtype)
-
-    def _to(self, a):
-        a = jnp.asarray(a)
-        if a.dtype == self.dtype:
-            return a
-        if a.dtype == jnp.bool_:
-            a = a.astype(jnp.int32)
-        if a.dtype.itemsize == self.dtype.itemsize:
-            return jax.lax.bitcast_convert_type(a, self.dtype)
-        return a.astype(self.dtype)
-
-    def _from(self, a, dtype):
-        dtype = jnp.dtype(dtype)
-        if dtype == self.dtype:
-            return a
-        if dtype == jnp.bool_:
-            return self._from(a, jnp.int32).astype(jnp.bool_)
-        if dtype.itemsize == self.dtype.itemsize:
-            return jax.lax.bitcast_convert_type(a, dtype)
-        return a.astype(dtype)
-
-    @property
-    def width(self) -> int:
-        return int(sum(np.prod(s) for s in self.shapes))
-
-    def pack(self, arrays):
-        return jnp.concatenate([jnp.ravel(self._to(a)) for a in arrays])
-
-    def unpack(self, row):
-        sizes = [int(np.prod(s)) for s in self.shapes]
-        offsets = np.cumsum([0] + sizes)
-        return [
-            self._from(row[o : o + n], d).reshape(s)
-            for o, n, s, d in zip(offsets[:-1], sizes, self.shapes, self.dtypes)
-        ]
-
-
 def _zero_cotangent(x):
     return np.zeros(np.shape(x), jax.dtypes.float0)
 
@@ -145,9 +91,9 @@ class _Layout(NamedTuple):
     p: _Parts
     c: _Parts
     ring: Ring
-    chunk_row: _Packer  # a chunk's input carry: its floats, then its other leaves
+    chunk_row: Packer  # a chunk's input carry: its floats, then its other leaves
     rest: _Parts  # the carry without the ring buffer
-    step_row: _Packer  # a step's input carry: rest's floats, its other leaves, the ring slot
+    step_row: Packer  # a step's input carry: rest's floats, its other leaves, the ring slot
 
 
 def scan(step: Callable, p, carry, n_steps: int, chunk: int, ring: Ring):
@@ -167,9 +113,9 @@ def scan(step: Callable, p, carry, n_steps: int, chunk: int, ring: Ring):
         p_parts,
         c_parts,
         ring,
-        _Packer.like(c_f + c_o, dtype),
+        Packer.like(c_f + c_o, dtype),
         r_parts,
-        _Packer.like(r_f + r_o + [buf[0]], dtype),
+        Packer.like(r_f + r_o + [buf[0]], dtype),
     )
     c_f, c_o = _scan(step, layout, p_f, c_f, p_o, c_o, ns)
     return c_parts.merge(c_f, c_o)

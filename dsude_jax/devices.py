@@ -77,9 +77,10 @@ def use_cpu_multi_output_fusion() -> bool:
 # place there, so every step copies the whole stack (in scratch runs, simulate
 # at batch 1 saving every step took 209 ms instead of 14 ms; the gradient at
 # batch 128 with jax.checkpoint's residual recording as one kernel 3.4 s
-# instead of 0.47 s). So simulate's loop holds a scatter (actuator.delay_write)
-# and the gradient's loops write one packed buffer each (adjoint). Another
-# program's loops in the same process get no such care, hence opt-in: the command-line
+# instead of 0.47 s). So our loops write one packed buffer per step each
+# (adjoint, rollout.simulate), and reverse mode through simulate keeps its
+# recording loop kernel by kernel (actuator.delay_write). Another program's
+# loops in the same process get no such care, hence opt-in: the command-line
 # tools and benchmarks turn it on.
 CPU_LOOP_KEY = "xla_cpu_small_while_loop_byte_threshold"
 CPU_LOOP_BYTES = 100_000_000

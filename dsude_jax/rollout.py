@@ -27,7 +27,7 @@ from jax.sharding import PartitionSpec as P
 from . import adjoint
 from . import noise as noise_mod
 from .actuator import delay_init, delay_read, delay_slot, delay_steps, delay_write, torque_rate
-from .arrays import unstack
+from .arrays import Packer, unstack
 from .controllers import CONTROLLERS, DSUDEGains, Measurement
 from .devices import cpu_loop_kernels_active
 from .integrators import TABLEAUS
@@ -326,11 +326,22 @@ def _run_single(static: Static, with_traj: bool, reverse: str, p: SimParams):
     se = static.save_every
     ns = jnp.arange(static.n_steps, dtype=jnp.int32).reshape(-1, se)
 
-    def chunk(c, n_chunk):
-        c, logs = jax.lax.scan(body, c, n_chunk)
-        return c, jax.tree_util.tree_map(lambda x: x[0], logs)
+    # Each saved step's values go out as one packed row (arrays.Packer): a loop
+    # stacking one buffer can be one CPU kernel (devices.use_cpu_loop_kernels),
+    # one stacking each of the 15 fields cannot. The steps between saved ones
+    # run in a loop of their own that stacks nothing.
+    layout = {}
 
-    (st, acc), logs = jax.lax.scan(chunk, carry, ns)
+    def chunk(c, n_chunk):
+        c, log = body(c, n_chunk[0])
+        if se > 1:
+            c = jax.lax.scan(lambda c, n: (body(c, n)[0], None), c, n_chunk[1:])[0]
+        leaves, layout["treedef"] = jax.tree_util.tree_flatten(log)
+        layout["packer"] = Packer.like(leaves, jnp.result_type(*leaves))
+        return c, layout["packer"].pack(leaves)
+
+    (st, acc), rows = jax.lax.scan(chunk, carry, ns)
+    logs = jax.tree_util.tree_unflatten(layout["treedef"], jax.vmap(layout["packer"].unpack)(rows))
     last = final_log(p, inv, st)
     logs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), logs, last)
     return Trajectory(**logs, metrics=finalize(acc, st.status, st.t_fail, static))

@@ -106,6 +106,7 @@ LOOPS_SCRIPT = textwrap.dedent(
     loss = jax.jit(lambda g: jnp.sum(dj.evaluate(sc, g).rms))
     grad = jax.jit(jax.grad(loss))
     sim = jax.jit(lambda g: dj.simulate(sc, g).Theta)
+    sim_grad = jax.jit(jax.grad(lambda g: jnp.sum(dj.rms(dj.simulate(sc, g), 0.5, 1.0))))
 
     def reach(comps, name, follow):
         seen, todo = set(), [name]
@@ -135,7 +136,7 @@ LOOPS_SCRIPT = textwrap.dedent(
     m, tr = dj.evaluate(sc, g), dj.simulate(sc, g)
     print("OUT", json.dumps(dict(
         on=on, flags=os.environ.get("XLA_FLAGS", ""), reverse=dj.rollout.reverse_mode(),
-        forward=kernels(loss), gradient=kernels(grad), simulate=kernels(sim),
+        forward=kernels(loss), gradient=kernels(grad), simulate=kernels(sim), sim_grad=kernels(sim_grad),
         rms=np.asarray(m.rms).tolist(), peak=np.asarray(m.peak).tolist(),
         theta=np.asarray(tr.Theta[:, ::10]).tolist(),
         grad=np.concatenate([np.ravel(x) for x in grad(g)]).tolist())))
@@ -161,13 +162,15 @@ def test_cpu_loop_kernels_only_where_they_pay_and_same_numbers(batch):
     assert not off["on"] and "xla_cpu_small_while_loop_byte_threshold" not in off["flags"]
     assert off["forward"][0] == off["gradient"][0] == off["simulate"][0] == 0
     assert (on["reverse"], off["reverse"]) == ("adjoint", "checkpoint")  # rollout.reverse_mode
-    # XLA takes the option: every loop of the forward and of the gradient becomes
-    # one kernel (the gradient's loops each write at most one packed buffer per
-    # step, see adjoint)...
+    # XLA takes the option: every loop of the forward, of the gradient and of
+    # simulate becomes one kernel (each writes at most one packed buffer per
+    # step, see adjoint and rollout.simulate)...
     assert on["forward"][0] >= 1 and on["forward"][2] == 0
     assert on["gradient"][0] >= 3 and on["gradient"][2] == 0
-    # ...but not simulate's trajectory loop, where that form is slow (actuator.delay_write).
-    assert not on["simulate"][1]
+    assert on["simulate"][0] >= 1 and on["simulate"][2] == 0
+    # ...but not reverse mode's residual recording through simulate, where that
+    # form is slow (actuator.delay_write).
+    assert not on["sim_grad"][1]
     for key in ("rms", "peak", "theta", "grad"):
         # float32 regrouped: the gradient's tiny entries are judged against its largest
         atol = 1e-5 * np.max(np.abs(off[key])) if key == "grad" else 1e-9
