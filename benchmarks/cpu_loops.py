@@ -9,8 +9,8 @@ after its first call and the ratio off / on:
   (the tuner's) and at 256 (each with the reverse-mode scheme that
   rollout.reverse_mode picks: the checkpointed scan off, adjoint.scan on);
 - ``simulate`` (full trajectory), saving every step at batch 1 and every 10th
-  at batch 64: loops that stack per-step outputs, which the option must leave
-  as they were (see actuator.delay_write).
+  at batch 64: a loop that stacks one packed row per saved step (see
+  rollout.simulate and actuator.delay_write).
 
     python benchmarks/cpu_loops.py [--repeats 5]
 """
