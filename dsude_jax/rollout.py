@@ -9,6 +9,7 @@ Piecewise references switch branch by the step's midpoint ``seg``.
 
 Two ways out, from the same step function:
 - ``evaluate``: metrics only, accumulated in the carry (memory independent of T);
+  reverse mode through it by ``adjoint.scan`` or ``jax.checkpoint`` (``reverse_mode``);
 - ``simulate``: the full trajectory as well (every ``save_every`` steps).
 """
 
@@ -118,11 +119,12 @@ def _diverged(y, bound: float) -> jax.Array:
     return ~(worst <= bound)
 
 
-def _build(static: Static, with_traj: bool = False):
+def _build(static: Static, recorded: bool = False):
     """Construct the step function for one static configuration (branching on it only here).
 
-    ``with_traj``: the step is scanned by ``simulate``, which stacks its outputs
-    (see ``actuator.delay_write``).
+    ``recorded``: reverse mode through the loop that scans this step would
+    record its residuals JAX's way, one array at a time (``simulate``, or
+    ``evaluate`` under ``jax.checkpoint``; see ``actuator.delay_write``).
     """
     tab = TABLEAUS[static.integrator]
     ctrl = CONTROLLERS[static.controller]
@@ -247,7 +249,7 @@ def _build(static: Static, with_traj: bool = False):
         # Freeze a failed sample at its last good state: its values stay finite,
         # so neither its metrics nor any gradient through the batch turn NaN.
         y_new = jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), y_new, st.y)
-        hist = delay_write(st.hist, n, jnp.where(live, jnp.stack(us), 0.0), stacking=with_traj)
+        hist = delay_write(st.hist, n, jnp.where(live, jnp.stack(us), 0.0), stacking=recorded)
 
         x1d_next = p.reference(t_next, t_next + 0.5 * h).x1d
         acc = acc_command(acc, us[0], live_before, h)
@@ -296,7 +298,7 @@ def _chunk_length(n: int) -> int:
 
 
 def _run_single(static: Static, with_traj: bool, reverse: str, p: SimParams):
-    init, invariants, step, final_log, _ = _build(static, with_traj)
+    init, invariants, step, final_log, _ = _build(static, with_traj or reverse == "checkpoint")
     inv = invariants(p)
     carry = init(p, inv)
     body = functools.partial(step, p, inv)
@@ -395,9 +397,10 @@ BATCH_AXIS = "batch"
 # How reverse mode runs through evaluate's time scan. "adjoint" (adjoint.scan)
 # where XLA's CPU loop kernels are on: there every one of its loops is one
 # kernel, and the gradient of benchmarks/gradients.py at batch 256 took 0.68 s
-# against 1.03 s with "checkpoint" (jax.checkpoint on each chunk). With the
-# kernels off, "checkpoint" is the faster (1.04 s against 1.44 s), and it is
-# the choice on other backends too, where the adjoint was not measured.
+# against 1.03 s with "checkpoint" (jax.checkpoint on each chunk, whose
+# residual recording must stay kernel by kernel: actuator.delay_write). With
+# the kernels off, "checkpoint" is the faster (1.04 s against 1.44 s), and it
+# is the choice on other backends too, where the adjoint was not measured.
 # DSUDE_JAX_REVERSE=adjoint or =checkpoint overrides the choice.
 REVERSE = os.environ.get("DSUDE_JAX_REVERSE", "auto")
 REVERSE_MODES = ("auto", "adjoint", "checkpoint")
