@@ -86,28 +86,26 @@ def _read_jvp(primals, tangents):
     return _read(hist, idx), jnp.einsum("sc,skc->kc", onehot, d_hist)
 
 
-def delay_write(hist: jax.Array, n, u_stages: jax.Array, stacking: bool = False) -> jax.Array:
+def delay_write(hist: jax.Array, n, u_stages: jax.Array, recorded: bool = False) -> jax.Array:
     """Store step n's stage commands (stages, 3) in slot n mod L.
 
-    ``stacking`` (static): the loop that runs this step stacks per-step
-    outputs (``simulate``'s trajectory). Same values either way; the flag only
-    steers XLA's CPU compiler, which builds a small while loop into one kernel
-    (``devices.use_cpu_loop_kernels``) unless the loop holds a scatter. That
-    form is slow for a loop that stacks several per-step outputs. Simulate's
-    own loop stacks one packed row and is fine as one kernel, but reverse
-    mode through it records about 150 values per step, separately; so with
-    ``stacking`` the write differentiates through ``_write``, whose tangent
-    slot comes out of a scatter that reverse mode computes in that recording
-    loop, keeping it kernel by kernel (scratch runs, gradient of the RMS
-    through ``simulate`` at batch 4, saving every step: 63 ms with it, 7.2 s
-    without). ``evaluate`` needs none of this: its gradient has its own loops
-    (``adjoint``). ``benchmarks/cpu_loops.py`` times these calls with the
-    option off and on.
+    ``recorded`` (static): reverse mode through the loop that runs this step
+    records its residuals JAX's way, about 150 arrays per step written one by
+    one (``simulate``, or ``evaluate`` under ``jax.checkpoint``). Same values
+    either way; the flag only steers XLA's CPU compiler, which builds a small
+    while loop into one kernel (``devices.use_cpu_loop_kernels``) unless the
+    loop holds a scatter, and that form is slow for a loop writing several
+    per-step outputs. With ``recorded`` the write differentiates through
+    ``_write``, whose tangent slot comes out of a scatter that reverse mode
+    computes in that recording loop, keeping it kernel by kernel, while the
+    forward loop stays free to be one kernel (scratch runs, gradient of the
+    RMS through ``simulate`` at batch 4, saving every step: 63 ms with it,
+    7.2 s without). ``evaluate``'s own reverse mode (``adjoint``) needs none
+    of this. ``benchmarks/cpu_loops.py`` times these calls with the option
+    off and on.
     """
     slot = delay_slot(hist.shape[0], n)
-    if stacking:
-        return _write(hist, slot, u_stages)
-    return jax.lax.dynamic_update_index_in_dim(hist, u_stages, slot, axis=0)
+    return _write(hist, slot, u_stages) if recorded else _put(hist, slot, u_stages)
 
 
 def delay_slot(slots: int, n):
@@ -120,9 +118,11 @@ def _through_scatter(i):
     return jnp.zeros(3, i.dtype).at[jnp.arange(3)].set(jnp.broadcast_to(i, (3,)), unique_indices=True)[0]
 
 
-@jax.custom_jvp
-def _write(hist, slot, u_stages):
+def _put(hist, slot, u_stages):
     return jax.lax.dynamic_update_index_in_dim(hist, u_stages, slot, axis=0)
+
+
+_write = jax.custom_jvp(_put)
 
 
 @_write.defjvp
@@ -131,5 +131,4 @@ def _write_jvp(primals, tangents):
     # through the scatter (see delay_write).
     hist, slot, u_stages = primals
     d_hist, _, d_u = tangents
-    out = jax.lax.dynamic_update_index_in_dim(hist, u_stages, slot, axis=0)
-    return out, jax.lax.dynamic_update_index_in_dim(d_hist, d_u, _through_scatter(slot), axis=0)
+    return _put(hist, slot, u_stages), _put(d_hist, _through_scatter(slot), d_u)

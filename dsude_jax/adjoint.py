@@ -84,8 +84,9 @@ class _Parts(NamedTuple):
         return jax.tree_util.tree_unflatten(self.treedef, [next(f) if m else next(o) for m in self.is_float])
 
 
-def _zero_cotangent(x):
-    return np.zeros(np.shape(x), jax.dtypes.float0)
+def _zero_cotangents(shapes):
+    """Cotangents of integer inputs (JAX's float0 zeros)."""
+    return [np.zeros(s, jax.dtypes.float0) for s in shapes]
 
 
 class _Layout(NamedTuple):
@@ -203,9 +204,9 @@ def _scan_bwd(step, lay: _Layout, res, g):
 
     g0 = [jnp.zeros_like(x) for x in p_f]
     (g_c, g_p), _ = jax.lax.scan(chunk_back, (list(g_f), g0), (rows, ns), reverse=True)
-    zeros = lambda xs: [_zero_cotangent(x) for x in xs]
-    c_o_shapes = lay.chunk_row.shapes[n_f:]
-    return g_p, g_c, zeros(p_o), [np.zeros(s, jax.dtypes.float0) for s in c_o_shapes], _zero_cotangent(ns)
+    p_o_zeros = _zero_cotangents([np.shape(x) for x in p_o])
+    c_o_zeros = _zero_cotangents(lay.chunk_row.shapes[n_f:])
+    return g_p, g_c, p_o_zeros, c_o_zeros, _zero_cotangents([ns.shape])[0]
 
 
 _scan.defvjp(_scan_fwd, _scan_bwd)

@@ -249,7 +249,7 @@ def _build(static: Static, recorded: bool = False):
         # Freeze a failed sample at its last good state: its values stay finite,
         # so neither its metrics nor any gradient through the batch turn NaN.
         y_new = jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), y_new, st.y)
-        hist = delay_write(st.hist, n, jnp.where(live, jnp.stack(us), 0.0), stacking=recorded)
+        hist = delay_write(st.hist, n, jnp.where(live, jnp.stack(us), 0.0), recorded=recorded)
 
         x1d_next = p.reference(t_next, t_next + 0.5 * h).x1d
         acc = acc_command(acc, us[0], live_before, h)
