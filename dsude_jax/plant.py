@@ -11,6 +11,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .trig import sincos
+
 
 class Disturbance(NamedTuple):
     """External disturbance torque ``tau_d(t) = const + amp sin(2 pi freq t + phase)`` [N m].
@@ -42,13 +44,14 @@ class Disturbance(NamedTuple):
         """sin and cos of the sinusoid's argument at t, (2, 3), whole cycles taken out first.
 
         Why the reduction: with the argument growing to 2 pi freq T (250 rad
-        for 2 Hz over 20 s) XLA's CPU sine spends most of its time reducing it
-        (7 ns against 2.7 near zero, measured during development). It loses nothing: freq t carries the same
-        float error as the radian argument did.
+        for 2 Hz over 20 s) XLA's CPU sine spent most of its time reducing it
+        (7 ns against 2.7 near zero, measured during development, before
+        ``trig.sincos`` replaced it, which reduces cheaply itself). It loses
+        nothing: freq t carries the same float error as the radian argument did.
         """
         cycles = self.freq * t + self.phase / (2.0 * jnp.pi)
         arg = 2.0 * jnp.pi * (cycles - jnp.floor(cycles))  # floor: jnp.round was slower on CPU
-        return jnp.stack([jnp.sin(arg), jnp.cos(arg)])
+        return jnp.stack(sincos(arg))
 
     def at_offsets(self, phasor: jax.Array, rot: tuple[jax.Array, jax.Array]) -> jax.Array:
         """tau_d(t + dt_k) for every offset of ``rot``, (len(offsets), 3), from ``phasor(t)``
@@ -78,9 +81,11 @@ def euler_rates(Theta: jax.Array, omega: jax.Array, theta_limit: float) -> jax.A
     """
     phi, theta = Theta[0], jnp.clip(Theta[1], -theta_limit, theta_limit)
     p, q, r = omega[0], omega[1], omega[2]
-    sphi, cphi = jnp.sin(phi), jnp.cos(phi)
+    sphi, cphi = sincos(phi)
+    stheta, ctheta = sincos(theta)
     a = q * sphi + r * cphi
-    return jnp.stack([p + a * jnp.tan(theta), q * cphi - r * sphi, a / jnp.cos(theta)])
+    sec = 1.0 / ctheta
+    return jnp.stack([p + a * stheta * sec, q * cphi - r * sphi, a * sec])
 
 
 def body_rates_dot(params: PlantParams, omega: jax.Array, tau: jax.Array, tau_ext: jax.Array) -> jax.Array:
