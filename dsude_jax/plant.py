@@ -11,7 +11,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .trig import sincos
+from .trig import sin_cos
 
 
 class Disturbance(NamedTuple):
@@ -40,18 +40,19 @@ class Disturbance(NamedTuple):
         a = 2.0 * jnp.pi * self.freq[None, :] * jnp.asarray(offsets, self.freq.dtype)[:, None]
         return jnp.cos(a), jnp.sin(a)
 
-    def phasor(self, t) -> jax.Array:
+    def phasor(self, t, fast_trig: bool = False) -> jax.Array:
         """sin and cos of the sinusoid's argument at t, (2, 3), whole cycles taken out first.
 
         Why the reduction: with the argument growing to 2 pi freq T (250 rad
         for 2 Hz over 20 s) XLA's CPU sine spent most of its time reducing it
         (7 ns against 2.7 near zero, measured during development, before
-        ``trig.sincos`` replaced it, which reduces cheaply itself). It loses
-        nothing: freq t carries the same float error as the radian argument did.
+        ``trig.sincos``, which reduces cheaply itself). It loses nothing: freq t
+        carries the same float error as the radian argument did. ``fast_trig``
+        (static): ``trig.sin_cos``.
         """
         cycles = self.freq * t + self.phase / (2.0 * jnp.pi)
         arg = 2.0 * jnp.pi * (cycles - jnp.floor(cycles))  # floor: jnp.round was slower on CPU
-        return jnp.stack(sincos(arg))
+        return jnp.stack(sin_cos(arg, fast_trig))
 
     def at_offsets(self, phasor: jax.Array, rot: tuple[jax.Array, jax.Array]) -> jax.Array:
         """tau_d(t + dt_k) for every offset of ``rot``, (len(offsets), 3), from ``phasor(t)``
@@ -71,8 +72,8 @@ class PlantState(NamedTuple):
     tau: jax.Array  # actuator output torques [N m]
 
 
-def euler_rates(Theta: jax.Array, omega: jax.Array, theta_limit: float) -> jax.Array:
-    """Eq. (1): Theta_dot from body rates.
+def euler_rates(Theta: jax.Array, omega: jax.Array, theta_limit: float, fast_trig: bool = False) -> jax.Array:
+    """Eq. (1): Theta_dot from body rates; ``fast_trig`` (static): see ``trig.sin_cos``.
 
     ``tan(theta)`` and ``1/cos(theta)`` are singular at +-90 deg. The pitch fed
     to them is clipped at ``theta_limit`` so a sample that leaves the model's
@@ -81,8 +82,8 @@ def euler_rates(Theta: jax.Array, omega: jax.Array, theta_limit: float) -> jax.A
     """
     phi, theta = Theta[0], jnp.clip(Theta[1], -theta_limit, theta_limit)
     p, q, r = omega[0], omega[1], omega[2]
-    sphi, cphi = sincos(phi)
-    stheta, ctheta = sincos(theta)
+    sphi, cphi = sin_cos(phi, fast_trig)
+    stheta, ctheta = sin_cos(theta, fast_trig)
     a = q * sphi + r * cphi
     sec = 1.0 / ctheta
     return jnp.stack([p + a * stheta * sec, q * cphi - r * sphi, a * sec])

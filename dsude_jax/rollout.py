@@ -176,7 +176,7 @@ def _build(static: Static, recorded: bool = False):
         """The disturbance torque at the step's stage offsets, (offsets, 3)."""
         if not static.sinusoid:  # the paper's constant torque: no trigonometry at all
             return jnp.broadcast_to(p.plant.tau_d.const, (len(offsets), 3))
-        return p.plant.tau_d.at_offsets(p.plant.tau_d.phasor(t), inv.rot)
+        return p.plant.tau_d.at_offsets(p.plant.tau_d.phasor(t, static.fast_trig), inv.rot)
 
     def deriv(p: SimParams, y: Y, ref, u_del, u_del_nom, N, N_nom, nz, tau_d):
         n_Theta, n_omega, eta = nz
@@ -186,7 +186,7 @@ def _build(static: Static, recorded: bool = False):
         # td = 0 has no past to read: the actuator sees this stage's own command.
         u_in = jnp.where(N == 0, u_a, u_del)
         dplant = PlantState(
-            Theta=euler_rates(y.plant.Theta, y.plant.omega, static.theta_limit),
+            Theta=euler_rates(y.plant.Theta, y.plant.omega, static.theta_limit, static.fast_trig),
             omega=body_rates_dot(p.plant, y.plant.omega, y.plant.tau, tau_d + eta),
             tau=torque_rate(p.act.Ta, y.plant.tau, u_in, p.act.d_a, p.act.u_limit, p.act.rate_limit),
         )

@@ -175,12 +175,16 @@ class Static(NamedTuple):
     sinusoid: bool  # tau_d has a sinusoidal part (else only its constant is evaluated)
     carry_tau_d: bool  # the disturbance torque travels in the scan carry (see rollout.SimState)
     stacked_state: bool  # the integrator's state as one stacked array (small batches; see rollout._build)
+    fast_trig: bool  # trig.sincos in the kinematics (batches of FAST_TRIG_FROM or more), else XLA's sin, cos
 
 
 # Below this batch size the rollout stacks its state into one array (rollout._build).
 # benchmarks/gradients.py, one device, stacked vs pytree: gradient 0.066-0.067 vs
 # 0.076-0.077 s at batch 4, 0.148 vs 0.131 s at 16, 0.401 vs 0.309 s at 64.
 STACKED_BELOW = 16
+# From this batch size on, the kinematics take sin and cos from trig.sincos
+# (see there for the figures), below from XLA's own functions.
+FAST_TRIG_FROM = 32
 
 
 class Prepared(NamedTuple):
@@ -374,6 +378,7 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
             and (params.plant.tau_d.freq.ndim == 2 or params.plant.tau_d.phase.ndim == 2)
         ),
         stacked_state=batch is None or batch < STACKED_BELOW,
+        fast_trig=batch is not None and batch >= FAST_TRIG_FROM,
     )
     # Concrete values stay numpy arrays: jit moves them to the device in its C++
     # dispatch. A jnp.asarray per leaf (27 of them) and the seed key from

@@ -1,12 +1,17 @@
-"""sin and cos of one argument together, in float32 about ten times as fast as XLA's CPU sin and cos.
+"""sin and cos of one argument together, in float32 about nine times as fast as XLA's CPU sin and cos.
 
 Why hand-written: the Euler kinematics (1) need sin and cos of roll and pitch
 at every Runge-Kutta stage, 16 evaluations per sample and step, and XLA's CPU
-sine and cosine took more than half of the forward pass (scratch run at batch
-1024: 2,190-2,300 evaluations/s with them, 5,000-5,100 with a cheap stand-in
-polynomial in their place; on a large array, sin + cos cost 4.3-5.6 ns per
-element against 0.4-0.6 ns for ``sincos`` here). ``tests/test_trig.py``
-holds it to the float64 values.
+sine and cosine cost about a quarter of the forward pass at a few hundred
+samples. ``python benchmarks/trig_cost.py --gradient`` (one device, the two
+alternating in one process): sin + cos of a large array 0.48 ns per element
+here against 4.19 for XLA's; the paper scenario's forward pass 0.76x the time
+with ``sincos`` at batch 128 and 256, 0.82x at 64, 0.90x at 32, and the
+gradient 0.89-0.91x from 64 on. At a few samples per call XLA's functions
+are the faster (forward 1.27x the time with ``sincos`` at batch 4, 1.11x at
+16; equal at 1), so the rollout chooses by batch size
+(``scenario.FAST_TRIG_FROM``, ``sin_cos``). ``tests/test_trig.py`` holds
+``sincos`` to the float64 values; the two agree to within an ulp.
 
 The scheme is the classic one of Cephes' ``sinf``/``cosf``: reduce x by the
 nearest multiple q of pi/2, with pi/2 split in three parts so that the first
@@ -60,6 +65,11 @@ def sincos(x: jax.Array) -> tuple[jax.Array, jax.Array]:
     sin = jnp.where(quadrant >= 2.0, -sin, sin)
     cos = jnp.where((quadrant == 1.0) | (quadrant == 2.0), -cos, cos)
     return sin, cos
+
+
+def sin_cos(x: jax.Array, fast: bool) -> tuple[jax.Array, jax.Array]:
+    """(sin x, cos x) by ``sincos`` if ``fast`` (static), else by XLA's own functions."""
+    return sincos(x) if fast else (jnp.sin(x), jnp.cos(x))
 
 
 @sincos.defjvp

@@ -46,3 +46,27 @@ def test_non_finite_and_huge_inputs_stay_as_jnp_sin_does():
     assert np.all(np.isnan(np.asarray(s[:3]))) and np.all(np.isnan(np.asarray(c[:3])))
     # no digits left in the reduction there, but bounded, so a diverged sample stays finite
     assert np.all(np.abs(np.asarray(s[3:])) <= 1.0) and np.all(np.abs(np.asarray(c[3:])) <= 1.0)
+
+
+def test_rollout_picks_by_batch_size_and_both_agree(monkeypatch):
+    import warnings
+
+    import dsude_jax as dj
+    from dsude_jax import scenario
+
+    warnings.simplefilter("ignore", dj.DtWarning)
+    sc = dj.paper_scenario(T=2.0, rms_window=(1.0, 2.0), peak_after=0.5)
+    g1 = dj.DSUDEGains.table1()
+    rng = np.random.default_rng(1)
+    gb = dj.DSUDEGains(*(v * np.exp(rng.uniform(-0.2, 0.2, (8, 3))) for v in g1))
+    small = scenario.prepare(sc, g1, "dsude").static
+    assert not small.fast_trig
+    big = scenario.prepare(sc, dj.DSUDEGains(*(np.repeat(v, 4, 0) for v in gb)), "dsude").static
+    assert big.fast_trig and scenario.FAST_TRIG_FROM == 32
+    out = {}
+    for name, threshold in (("fast", 0), ("xla", 10**9)):
+        monkeypatch.setattr(scenario, "FAST_TRIG_FROM", threshold)
+        assert scenario.prepare(sc, gb, "dsude").static.fast_trig == (name == "fast")
+        out[name] = dj.evaluate(sc, gb)
+    for f in ("rms", "peak", "iae", "effort", "u_max"):
+        np.testing.assert_allclose(getattr(out["fast"], f), getattr(out["xla"], f), rtol=2e-5, err_msg=f)
