@@ -6,7 +6,8 @@ the population without its random inputs (sensor noise and band-limited
 torque set to zero), and the random inputs alone. Best of 3 after compiling.
 Then the draws alone, per sample and step on one device, a scan of 4000
 periods x 128 keys: the simulator's stream (``noise.normals``: five Threefry
-blocks, Box-Muller) beside ``jax.random.normal(fold_in(key, m), (3, 3))``.
+blocks, Box-Muller, with XLA's sin and cos as below batch 32 and with
+``trig.sincos`` as from 32 on) beside ``jax.random.normal(fold_in(key, m), (3, 3))``.
 
     python benchmarks/noise_cost.py [--batch 4096]
 """
@@ -73,10 +74,17 @@ def main() -> None:
     def stream(kd, m):
         return noise.normals(kd, m, jnp.float32)
 
+    def stream_fast(kd, m):
+        return noise.normals(kd, m, jnp.float32, fast_trig=True)
+
     kd = jnp.tile(noise.seed_key(np.arange(128))[None], (16, 1, 1))
     steps = 4000
     per = {}
-    for name, draw in [("jax.random.normal + fold_in", jax_random), ("noise.normals (simulator)", stream)]:
+    for name, draw in [
+        ("jax.random.normal + fold_in", jax_random),
+        ("noise.normals, XLA sin/cos (batch < 32)", stream),
+        ("noise.normals, trig.sincos (batch >= 32)", stream_fast),
+    ]:
 
         def one(k, draw=draw):
             body = lambda c, m: (c + draw(k, m), None)  # noqa: E731
@@ -90,9 +98,9 @@ def main() -> None:
             f(kd).block_until_ready()
             ts.append(time.perf_counter() - t0)
         per[name] = min(ts) / (kd.shape[0] * kd.shape[1] * steps)
-        print(f"  draws alone, {name:28s} {per[name] * 1e9:6.1f} ns per sample-step (9 normals, 1 device)")
-    a, b = per.values()
-    print(f"  ratio {a / b:.2f}x")
+        print(f"  draws alone, {name:42s} {per[name] * 1e9:6.1f} ns per sample-step (9 normals, 1 device)")
+    a, b, c = per.values()
+    print(f"  jax.random / simulator's stream: {a / b:.2f}x with XLA's sin and cos, {a / c:.2f}x with trig.sincos")
 
 
 if __name__ == "__main__":

@@ -55,6 +55,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.extend.random import threefry_2x32
 
+from .trig import sin_cos
+
 
 class NoiseParams(NamedTuple):
     Theta: jax.Array  # angle measurement noise, std per sample [rad], (3,)
@@ -63,24 +65,31 @@ class NoiseParams(NamedTuple):
     tau_tc: jax.Array  # its correlation time [s], (3,)
 
 
-def normals(key_data: jax.Array, m, dtype) -> jax.Array:
-    """Period m's standard normals, (3, 3), from the sample's key data (see the stream layout above)."""
+def normals(key_data: jax.Array, m, dtype, fast_trig: bool = False) -> jax.Array:
+    """Period m's standard normals, (3, 3), from the sample's key data (see the stream layout above).
+
+    ``fast_trig`` (static): Box-Muller's sin and cos from ``trig.sincos`` (see
+    ``trig.sin_cos``); the draws then differ in the last bits only.
+    """
     m = jnp.asarray(m, jnp.uint32)
     count = jnp.concatenate([jnp.broadcast_to(m, (5,)), jnp.arange(5, dtype=jnp.uint32)])
     w = threefry_2x32(key_data, count)  # words 0..4: first word of blocks 0..4; 5..9: second word
     u = ((w >> 8).astype(dtype) + 0.5) * 2.0**-24
     r = jnp.sqrt(-2.0 * jnp.log(u[:5]))
     a = (2.0 * math.pi) * u[5:]
-    return jnp.concatenate([r * jnp.cos(a), r * jnp.sin(a)])[:9].reshape(3, 3)
+    s, c = sin_cos(a, fast_trig)
+    return jnp.concatenate([r * c, r * s])[:9].reshape(3, 3)
 
 
-def init(p: NoiseParams, key_data: jax.Array) -> jax.Array:
+def init(p: NoiseParams, key_data: jax.Array, fast_trig: bool = False) -> jax.Array:
     """The random inputs over period 0, (3, 3): rows n_Theta, n_omega, eta_0 (stationary law)."""
-    z = normals(key_data, 0, p.tau.dtype)
+    z = normals(key_data, 0, p.tau.dtype, fast_trig)
     return jnp.stack([p.Theta * z[0], p.omega * z[1], p.tau * z[2]])
 
 
-def advance(p: NoiseParams, key_data: jax.Array, n_next, nz: jax.Array, dt: float, every: int) -> jax.Array:
+def advance(
+    p: NoiseParams, key_data: jax.Array, n_next, nz: jax.Array, dt: float, every: int, fast_trig: bool = False
+) -> jax.Array:
     """The random inputs over step ``n_next``: redrawn when it starts a period, else ``nz`` held.
 
     ``n_next`` is the scan's step counter, the same for every sample of a batch,
@@ -90,7 +99,7 @@ def advance(p: NoiseParams, key_data: jax.Array, n_next, nz: jax.Array, dt: floa
 
     def redraw(nz):
         m = n_next // every
-        z = normals(key_data, m, p.tau.dtype)
+        z = normals(key_data, m, p.tau.dtype, fast_trig)
         a = jnp.exp(-(every * dt) / p.tau_tc)
         eta = a * nz[2] + p.tau * jnp.sqrt(1.0 - a * a) * z[2]
         return jnp.stack([p.Theta * z[0], p.omega * z[1], eta])

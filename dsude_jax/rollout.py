@@ -254,7 +254,9 @@ def _build(static: Static, recorded: bool = False):
         x1d_next = p.reference(t_next, t_next + 0.5 * h).x1d
         acc = acc_command(acc, us[0], live_before, h)
         acc = acc_error(acc, unpack(y_new).plant.Theta - x1d_next, n + 1, live, static)
-        nz_next = noise_mod.advance(p.noise, p.key, n + 1, st.nz, h, static.noise_every) if static.noise else st.nz
+        nz_next = st.nz
+        if static.noise:
+            nz_next = noise_mod.advance(p.noise, p.key, n + 1, st.nz, h, static.noise_every, static.fast_trig)
         # With per-sample sinusoids in a batch (static.carry_tau_d), the next step's
         # disturbance torque is made here and carried like the noise: evaluated
         # in the step that reads it, XLA's CPU fusion recomputed the per-sample
@@ -268,7 +270,7 @@ def _build(static: Static, recorded: bool = False):
         ref0 = with_derivatives(p.reference, jnp.zeros((), dtype), jnp.asarray(0.5 * h, dtype), ctrl.ref_order)
         ctrl0 = ctrl.init(p.ctrl, Measurement(p.Theta0, p.omega0, z), ref0)
         y0 = Y(PlantState(p.Theta0, p.omega0, z), ctrl0, z if model_xi else None)
-        nz0 = noise_mod.init(p.noise, p.key) if static.noise else jnp.zeros((3, 3), dtype)
+        nz0 = noise_mod.init(p.noise, p.key, static.fast_trig) if static.noise else jnp.zeros((3, 3), dtype)
         st = SimState(
             pack(y0),
             delay_init(static.slots, tab.stages, dtype),
