@@ -378,7 +378,7 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
             and (params.plant.tau_d.freq.ndim == 2 or params.plant.tau_d.phase.ndim == 2)
         ),
         stacked_state=batch is None or batch < STACKED_BELOW,
-        fast_trig=batch is not None and batch >= FAST_TRIG_FROM,
+        fast_trig=(batch or 1) >= FAST_TRIG_FROM,  # a single airframe counts as a batch of one
     )
     # Concrete values stay numpy arrays: jit moves them to the device in its C++
     # dispatch. A jnp.asarray per leaf (27 of them) and the seed key from

@@ -53,7 +53,7 @@ def _reference(gains, controller, ref_kw, method="DOP853"):
 
 @pytest.mark.parametrize("name", list(CASES))
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
-def test_against_adaptive_solver(name, dtype, ref_cache={}):  # noqa: B006 (cache across params)
+def test_against_adaptive_solver(name, dtype, monkeypatch, ref_cache={}):  # noqa: B006 (cache across params)
     gains, controller, sc_kw, ref_kw = CASES[name]
     sc = dj.paper_scenario(dtype=dtype, **sc_kw)
     if name.startswith("table3"):
@@ -66,10 +66,15 @@ def test_against_adaptive_solver(name, dtype, ref_cache={}):  # noqa: B006 (cach
         method = "Radau" if name.startswith("table3") else "DOP853"
         ref_cache[name] = _reference(gains, controller, ref_kw, method)
     rms_ref, peak_ref = ref_cache[name]
-    m = dj.evaluate(sc, gains, controller)
-    assert int(m.status) == dj.OK
-    np.testing.assert_allclose(m.rms, rms_ref, rtol=TOL, err_msg=f"{name} RMS 14-16 s")
-    np.testing.assert_allclose(m.peak, peak_ref, rtol=TOL, err_msg=f"{name} peak after 5 s")
+    # float32 runs both trigonometries: XLA's (a single airframe) and trig.sincos (what
+    # batches of scenario.FAST_TRIG_FROM or more use), forced here on the single airframe.
+    for fast_from in (None, 0) if dtype == "float32" else (None,):
+        if fast_from is not None:
+            monkeypatch.setattr(dj.scenario, "FAST_TRIG_FROM", fast_from)
+        m = dj.evaluate(sc, gains, controller)
+        assert int(m.status) == dj.OK
+        np.testing.assert_allclose(m.rms, rms_ref, rtol=TOL, err_msg=f"{name} RMS 14-16 s")
+        np.testing.assert_allclose(m.peak, peak_ref, rtol=TOL, err_msg=f"{name} peak after 5 s")
 
 
 def test_disturbance_by_angle_addition_equals_its_formula():
@@ -83,7 +88,7 @@ def test_disturbance_by_angle_addition_equals_its_formula():
         np.testing.assert_allclose(d.at_offsets(d.phasor(jnp.asarray(t)), rot), want, rtol=0, atol=1e-13)
 
 
-def test_sinusoidal_disturbance_against_adaptive_solver():
+def test_sinusoidal_disturbance_against_adaptive_solver(monkeypatch):
     """A per-channel sinusoidal torque (what the Monte Carlo population samples) at float32:
     the rollout evaluates it once per step and reaches the stage times by angle addition."""
     const, amp, freq, phase = (0.02, -0.01, 0.03), (0.04, 0.05, 0.03), (0.3, 1.7, 0.9), (0.5, 2.0, 4.0)
@@ -93,9 +98,12 @@ def test_sinusoidal_disturbance_against_adaptive_solver():
     g = {k: np.asarray(v, float) for k, v in dj.DSUDEGains.table1()._asdict().items()}
     loop = Loop(g, J=J, Ta=0.05, td=0.04, tau_d=tau_d)
     rms_ref, peak_ref = loop.solve(rtol=1e-9, atol=1e-11).metrics()
-    m = dj.evaluate(sc, dj.DSUDEGains.table1())
-    np.testing.assert_allclose(m.rms, rms_ref, rtol=TOL, err_msg="RMS 14-16 s")
-    np.testing.assert_allclose(m.peak, peak_ref, rtol=TOL, err_msg="peak after 5 s")
+    for fast_from in (None, 0):  # XLA's sin and cos, then trig.sincos (see test_against_adaptive_solver)
+        if fast_from is not None:
+            monkeypatch.setattr(dj.scenario, "FAST_TRIG_FROM", fast_from)
+        m = dj.evaluate(sc, dj.DSUDEGains.table1())
+        np.testing.assert_allclose(m.rms, rms_ref, rtol=TOL, err_msg="RMS 14-16 s")
+        np.testing.assert_allclose(m.peak, peak_ref, rtol=TOL, err_msg="peak after 5 s")
 
 
 def test_sanity_anchor():

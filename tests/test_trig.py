@@ -59,7 +59,7 @@ def test_rollout_picks_by_batch_size_and_both_agree(monkeypatch):
     g1 = dj.DSUDEGains.table1()
     rng = np.random.default_rng(1)
     gb = dj.DSUDEGains(*(v * np.exp(rng.uniform(-0.2, 0.2, (8, 3))) for v in g1))
-    small = scenario.prepare(sc, g1, "dsude").static
+    small = scenario.prepare(sc, g1, "dsude").static  # one airframe, no batch axis
     assert not small.fast_trig
     big = scenario.prepare(sc, dj.DSUDEGains(*(np.repeat(v, 4, 0) for v in gb)), "dsude").static
     assert big.fast_trig and scenario.FAST_TRIG_FROM == 32
