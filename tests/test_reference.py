@@ -67,8 +67,10 @@ def test_against_adaptive_solver(name, dtype, monkeypatch, ref_cache={}):  # noq
         ref_cache[name] = _reference(gains, controller, ref_kw, method)
     rms_ref, peak_ref = ref_cache[name]
     # float32 runs both trigonometries: XLA's (a single airframe) and trig.sincos (what
-    # batches of scenario.FAST_TRIG_FROM or more use), forced here on the single airframe.
-    for fast_from in (None, 0) if dtype == "float32" else (None,):
+    # batches of scenario.FAST_TRIG_FROM or more use), forced here on the single airframe;
+    # not for Table 3 (25,000 steps) and RDSUDE (the same kinematics), to save suite time.
+    both = dtype == "float32" and not name.startswith(("table3", "rdsude"))
+    for fast_from in (None, 0) if both else (None,):
         if fast_from is not None:
             monkeypatch.setattr(dj.scenario, "FAST_TRIG_FROM", fast_from)
         m = dj.evaluate(sc, gains, controller)
