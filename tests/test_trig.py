@@ -70,3 +70,26 @@ def test_rollout_picks_by_batch_size_and_both_agree(monkeypatch):
         out[name] = dj.evaluate(sc, gb)
     for f in ("rms", "peak", "iae", "effort", "u_max"):
         np.testing.assert_allclose(getattr(out["fast"], f), getattr(out["xla"], f), rtol=2e-5, err_msg=f)
+
+
+def test_gradient_through_sincos_equals_the_xla_one(monkeypatch):
+    """The float32 gradient of the RMS w.r.t. the gains, with trig.sincos forced and without: the
+    finite-difference checks run in float64, where sincos is jnp.sin, so this ties them to it."""
+    import warnings
+
+    import dsude_jax as dj
+    from dsude_jax import scenario
+
+    warnings.simplefilter("ignore", dj.DtWarning)
+    sc = dj.paper_scenario(T=2.0, rms_window=(1.0, 2.0), peak_after=0.5)
+    rng = np.random.default_rng(2)
+    gb = dj.DSUDEGains(*(jnp.asarray(v * np.exp(rng.uniform(-0.2, 0.2, (4, 3))), jnp.float32)
+                         for v in dj.DSUDEGains.table1()))  # fmt: skip
+    grads = {}
+    for name, threshold in (("fast", 0), ("xla", 10**9)):
+        monkeypatch.setattr(scenario, "FAST_TRIG_FROM", threshold)
+        g = jax.grad(lambda g: jnp.sum(dj.evaluate(sc, g).rms))(gb)
+        grads[name] = np.concatenate([np.ravel(x) for x in g])
+    assert np.all(np.isfinite(grads["fast"]))
+    scale = np.max(np.abs(grads["xla"]))
+    np.testing.assert_allclose(grads["fast"], grads["xla"], rtol=1e-3, atol=1e-5 * scale)
