@@ -3,8 +3,8 @@
 Why hand-written: the Euler kinematics (1) need sin and cos of roll and pitch
 at every Runge-Kutta stage, 16 evaluations per sample and step, and XLA's CPU
 sine and cosine cost about a quarter of the forward pass at a few hundred
-samples. ``python benchmarks/trig_cost.py --gradient`` (one device, the two
-alternating in one process): sin + cos of a large array 0.48 ns per element
+samples. ``python benchmarks/trig_cost.py --gradient --seconds 8 --batches 1
+4 16 32 64 128 256`` (one device, the two alternating in one process): sin + cos of a large array 0.48 ns per element
 here against 4.19 for XLA's; the paper scenario's forward pass 0.76x the time
 with ``sincos`` at batch 128 and 256, 0.82x at 64, 0.90x at 32, and the
 gradient 0.89-0.91x from 64 on. At a few samples per call XLA's functions
