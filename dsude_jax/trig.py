@@ -11,8 +11,7 @@ paper scenario's forward pass 0.76x the time with ``sincos`` at batch 128 and
 few samples per call XLA's functions are the faster (forward 1.27x the time
 with ``sincos`` at batch 4, 1.11x at 16; equal at 1), so the rollout chooses
 by batch size (``scenario.FAST_TRIG_FROM``, ``sin_cos``). ``tests/test_trig.py``
-holds
-``sincos`` to the float64 values; the two agree to within an ulp.
+holds ``sincos`` to the float64 values; the two agree to within an ulp.
 
 The scheme is the classic one of Cephes' ``sinf``/``cosf``: reduce x by the
 nearest multiple q of pi/2, with pi/2 split in three parts so that the first
