@@ -17,6 +17,8 @@ import platform
 import subprocess
 import sys
 
+from child_env import child_env
+
 CHILD = r"""
 import json, resource, statistics, sys, time, warnings
 import jax, jax.numpy as jnp, numpy as np
@@ -47,17 +49,7 @@ USER_XLA_FLAGS = os.environ.get("XLA_FLAGS")
 
 
 def run(mode, B, repeats, cpu_loops, reverse, codegen):
-    env = dict(os.environ, DSUDE_JAX_REVERSE=reverse)  # dsude_jax.rollout.reverse_mode
-    env.pop("XLA_FLAGS", None)
-    if USER_XLA_FLAGS is not None:
-        env["XLA_FLAGS"] = USER_XLA_FLAGS
-    env["DSUDE_JAX_CACHE"] = "0"  # measure compilation, not the persistent cache
-    env["DSUDE_JAX_CPU_LOOPS"] = "1" if cpu_loops == "on" else "0"  # dsude_jax.use_cpu_loop_kernels
-    # dsude_jax.devices.CPU_CODEGEN_FLAGS: "on" is import's default choice
-    if codegen == "off":
-        env["DSUDE_JAX_CPU_CODEGEN"] = "0"
-    elif env.get("DSUDE_JAX_CPU_CODEGEN") == "0":
-        del env["DSUDE_JAX_CPU_CODEGEN"]
+    env = child_env(cpu_loops, codegen, USER_XLA_FLAGS, DSUDE_JAX_REVERSE=reverse)  # rollout.reverse_mode
     res = subprocess.run(
         [sys.executable, "-c", CHILD, mode, str(B), str(repeats)], capture_output=True, text=True, env=env
     )

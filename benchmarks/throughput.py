@@ -30,6 +30,8 @@ import platform
 import subprocess
 import sys
 
+from child_env import child_env
+
 CHILD = r"""
 import json, os, statistics, sys, time, warnings
 sys.path.insert(0, sys.argv[1])
@@ -77,15 +79,8 @@ print(json.dumps(dict(check=float(np.max(np.abs(np.asarray(m.rms) / ref - 1)))))
 
 
 def run_child(n_dev, args):
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n_dev}").strip()
-    env["DSUDE_JAX_CACHE"] = "0"  # first-call times are compile times, not cache hits
-    env["DSUDE_JAX_CPU_LOOPS"] = "1" if args.cpu_loops == "on" else "0"  # dsude_jax.use_cpu_loop_kernels
-    # dsude_jax.devices.CPU_CODEGEN_FLAGS: "on" is import's default choice
-    if args.codegen == "off":
-        env["DSUDE_JAX_CPU_CODEGEN"] = "0"
-    elif env.get("DSUDE_JAX_CPU_CODEGEN") == "0":
-        del env["DSUDE_JAX_CPU_CODEGEN"]
+    flags = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n_dev}").strip()
+    env = child_env(args.cpu_loops, args.codegen, flags)
     cmd = [
         sys.executable,
         "-c",
