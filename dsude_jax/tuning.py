@@ -205,6 +205,9 @@ class TuneState(NamedTuple):
     step: int
     best_z: Any
     best_loss: np.ndarray  # (S,)
+    # (per-start loss, metrics, gradient) at z: a cache, not checkpointed (a resumed
+    # run recomputes it, the same values: one evaluation per start, deterministic).
+    at_z: Any = None
 
 
 @dataclasses.dataclass
@@ -257,9 +260,13 @@ class Tuner:
         zs = [self.constraint.params(g) for g in starts]
         cls = self.constraint.gains_cls
         z = cls(*(jnp.asarray(np.stack([getattr(zi, f) for zi in zs])) for f in cls._fields))
-        per, _ = self._loss(z)
-        per = np.asarray(per)
-        return TuneState(z, self.tx.init(z), np.ones(len(starts)), 0, z, per)
+        at_z = self._at(z)
+        return TuneState(z, self.tx.init(z), np.ones(len(starts)), 0, z, np.asarray(at_z[0]), at_z)
+
+    def _at(self, z):
+        """(per-start loss, metrics, gradient) at z, from one jitted value_and_grad (dispatched, not awaited)."""
+        (_, (per, m)), grads = self._value_and_grad(z)
+        return per, m, grads
 
     def admissible(self, g, m) -> np.ndarray:
         """(S,) True where a candidate is simulated OK, delay-aware stable and resolved at the run's dt.
@@ -267,8 +274,13 @@ class Tuner:
         The linear checks are DSUDE's linearization (stability.py), so they apply to
         dsude and rdsude; other controllers are checked by the simulation alone.
         """
+        return (np.asarray(m.status) == OK) & self.linear_admissible(g)
+
+    def linear_admissible(self, g) -> np.ndarray:
+        """(S,) The linear part of ``admissible``: delay-aware stable and resolved at the run's dt
+        (all True for controllers without DSUDE's linearization). numpy only."""
         if self.controller not in ("dsude", "rdsude"):
-            return np.asarray(m.status) == OK
+            return np.ones(np.shape(g[0])[0], bool)
         g = DSUDEGains(*(np.asarray(v, np.float64) for v in g))
         sc = self.scenario
         # The controller's Ta and the worst (largest) dead time of the scenario or population.
@@ -277,20 +289,36 @@ class Tuner:
         alpha = st.spectral_abscissa(g, Ta, td).max(-1)
         Ta_plant_min = float(np.min(np.asarray(sc.Ta)))
         rate = np.maximum(fastest_rate(g, Ta), 1 / Ta_plant_min).max(-1)
-        return (np.asarray(m.status) == OK) & (alpha < self.alpha_max) & (sc.dt * rate <= DT_RATE[sc.integrator])
+        return (alpha < self.alpha_max) & (sc.dt * rate <= DT_RATE[sc.integrator])
 
-    def step(self, s: TuneState):
-        """One optax step on every start; inadmissible candidates are undone. Returns (state, info)."""
-        (_, (per, m)), grads = self._value_and_grad(s.z)
+    def step(self, s: TuneState, cache: bool = True):
+        """One optax step on every start; inadmissible candidates are undone. Returns (state, info).
+
+        One simulation per step: the candidate's loss, which decides whether it is
+        accepted, comes from the same value_and_grad that gives the gradient for the
+        next step (``at_z``; a rejected start keeps the one at its old z). While it
+        runs, numpy does the candidate's linear checks. ``cache=False`` is the
+        two-simulation step this replaced, the same iterates: value_and_grad at z,
+        then a forward evaluation of the candidate (``benchmarks/tune_step.py``
+        times both, ``tests/test_tuning.py`` compares them).
+        """
+        if s.at_z is None or not cache:  # resumed from a checkpoint, or the old scheme
+            s = s._replace(at_z=self._at(s.z))
+        per, m, grads = s.at_z
         grads = jax.tree_util.tree_map(jnp.nan_to_num, grads)
         updates, opt_state = self.tx.update(grads, s.opt_state, s.z)
         # Backtracking acts on the step, not the gradient (Adam would undo a gradient scale).
         updates = jax.tree_util.tree_map(lambda u: u * s.lr_scale[:, None], updates)
         z_new = optax.apply_updates(s.z, updates)
-        per_new, m_new = self._loss(z_new)
-        ok = self.admissible(self.constraint.gains(z_new), m_new)
+        g_new = self.constraint.gains(z_new)
+        g_new = type(g_new)(*(np.asarray(v) for v in g_new))  # before the simulation is queued
+        at_new = self._at(z_new) if cache else self._loss(z_new) + (None,)
+        lin_ok = self.linear_admissible(g_new)  # numpy, while the simulation runs
+        per_new, m_new, _ = at_new
+        ok = (np.asarray(m_new.status) == OK) & lin_ok
         keep = lambda a, b: jnp.where(ok.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)  # noqa: E731
         z = jax.tree_util.tree_map(keep, z_new, s.z)
+        at_z = jax.tree_util.tree_map(keep, at_new, s.at_z) if cache else None
         per_new = np.where(ok, np.asarray(per_new), np.asarray(per))
         lr_scale = np.where(ok, np.minimum(s.lr_scale * 1.1, 1.0), s.lr_scale * 0.5)
         better = per_new < s.best_loss
@@ -299,7 +327,7 @@ class Tuner:
         )
         best_loss = np.where(better, per_new, s.best_loss)
         info = dict(loss=per_new, accepted=ok, metrics=m_new)
-        return TuneState(z, opt_state, lr_scale, s.step + 1, best_z, best_loss), info
+        return TuneState(z, opt_state, lr_scale, s.step + 1, best_z, best_loss, at_z), info
 
     def best(self, s: TuneState):
         i = int(np.argmin(s.best_loss))
@@ -309,7 +337,7 @@ class Tuner:
 
 def save_state(path: str, s: TuneState) -> None:
     """Checkpoint a run (numpy arrays only, no pickle)."""
-    leaves = jax.tree_util.tree_leaves(s)
+    leaves = jax.tree_util.tree_leaves(s._replace(at_z=None))
     np.savez(path, *[np.asarray(x) for x in leaves])
 
 
@@ -317,7 +345,7 @@ def load_state(path: str, like: TuneState) -> TuneState:
     """Restore a checkpoint into the structure of ``like`` (a freshly initialized state)."""
     with np.load(path) as f:
         arrays = [f[f"arr_{i}"] for i in range(len(f.files))]
-    leaves, treedef = jax.tree_util.tree_flatten(like)
+    leaves, treedef = jax.tree_util.tree_flatten(like._replace(at_z=None))
     if len(arrays) != len(leaves):
         raise DSUDEInputError(f"{path}: checkpoint does not match this configuration (different starts or optimizer)")
     out = []

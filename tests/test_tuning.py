@@ -121,6 +121,37 @@ def test_resume_continues_the_same_trajectory(tmp_path):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_one_simulation_per_step_gives_the_two_simulation_iterates():
+    """Tuner.step takes the candidate's loss from the value_and_grad it keeps for the next
+    step; the old step (cache=False) evaluated the candidate by a separate forward and the
+    gradient at z afresh. Same iterates, a rejected candidate included (its start keeps the
+    gradient at its old z)."""
+    starts = [dj.DSUDEGains.table1(), dj.DSUDEGains.table1()._replace(Tf2=0.3)]
+    runs = {}
+    for cache in (True, False):
+        tn = _tuner()
+        lin, calls = tn.linear_admissible, []
+
+        def reject_second_start_once(g, lin=lin, calls=calls):
+            calls.append(1)
+            ok = lin(g)
+            return ok & (np.arange(len(ok)) != 1) if len(calls) == 2 else ok
+
+        tn.linear_admissible = reject_second_start_once
+        s, trail = tn.init(starts), []
+        for _ in range(4):
+            s, info = tn.step(s, cache=cache)
+            trail.append((s.z, info["accepted"], info["loss"]))
+        runs[cache] = trail
+    assert not runs[True][1][1][1] and runs[True][2][1][1]  # step 2 rejected start 1, step 3 did not
+    for (z_a, ok_a, loss_a), (z_b, ok_b, loss_b) in zip(runs[True], runs[False]):
+        np.testing.assert_array_equal(ok_a, ok_b)
+        for a, b in zip(z_a, z_b):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        # the loss from the gradient's forward pass and from a forward alone: float32 regrouping
+        np.testing.assert_allclose(loss_a, loss_b, rtol=1e-5)
+
+
 def _cli(*args, cwd=None):
     return subprocess.run(
         [sys.executable, os.path.join(ROOT, "tuning", "tune.py"), *args],
