@@ -80,7 +80,9 @@ def main():
     new, old = statistics.median(times[True]), statistics.median(times[False])
     print(
         f"# {platform.node()}: {os.cpu_count()} CPUs; jax {jax.__version__}; tune.py --preset paper: "
-        f"dt = {sc.dt:g} s, T = {sc.T:g} s, {len(starts)} starts; medians of {args.rounds} blocks of {args.steps} steps"
+        f"dt = {sc.dt:g} s, T = {sc.T:g} s, {len(starts)} starts; "
+        f"medians of {args.rounds} blocks of {args.steps} steps; "
+        f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', 'unset')} (tuning/tune.py sets 1)"
     )
     print(f"Tuner.step (one simulation)          {1e3 * new:7.1f} ms/step")
     print(f"Tuner.step(cache=False) (two, before) {1e3 * old:7.1f} ms/step")

@@ -152,9 +152,14 @@ def spectral_abscissa(g: DSUDEGains, Ta=0.05, td: float = 0.0, M: int = 12) -> n
     det(s I - A0 - A1 exp(-s td)) from the collocation of ``delay_generator``
     with M nodes (a few roots are spurious far left; the rightmost converge).
     """
-    A0, A1 = loop_matrices(g, Ta)
     if td < 0:
         raise DSUDEInputError(f"td: allowed range [0, inf), got {td:g}")
+    return rightmost_root(*loop_matrices(g, Ta), td, M)
+
+
+def rightmost_root(A0, A1, td: float, M: int = 12) -> np.ndarray:
+    """``spectral_abscissa`` from the loop matrices (``loop_matrices``): numpy only, so it
+    can run while JAX computes something else (``tuning.Tuner.step``)."""
     if td == 0:
         return np.linalg.eigvals(A0 + A1).real.max(axis=-1)
     return np.linalg.eigvals(delay_generator(A0, A1, td, M)).real.max(axis=-1)

@@ -278,15 +278,27 @@ class Tuner:
 
     def linear_admissible(self, g) -> np.ndarray:
         """(S,) The linear part of ``admissible``: delay-aware stable and resolved at the run's dt
-        (all True for controllers without DSUDE's linearization). numpy only."""
+        (all True for controllers without DSUDE's linearization)."""
+        return self._linear_verdict(self._linearize(g))
+
+    def _linearize(self, g):
+        """The linear checks' JAX part: the candidates' loop matrices (``stability.loop_matrices``,
+        a jitted Jacobian), with their float64 gains and Ta; None without DSUDE's linearization."""
         if self.controller not in ("dsude", "rdsude"):
-            return np.ones(np.shape(g[0])[0], bool)
+            return np.shape(g[0])[0]
         g = DSUDEGains(*(np.asarray(v, np.float64) for v in g))
         sc = self.scenario
-        # The controller's Ta and the worst (largest) dead time of the scenario or population.
-        Ta = np.asarray(channels(sc.Ta if sc.Ta_nom is None else sc.Ta_nom, "Ta"), np.float64)
-        td = float(np.max(np.asarray(sc.td)))
-        alpha = st.spectral_abscissa(g, Ta, td).max(-1)
+        Ta = np.asarray(channels(sc.Ta if sc.Ta_nom is None else sc.Ta_nom, "Ta"), np.float64)  # the controller's
+        return g, Ta, st.loop_matrices(g, Ta)
+
+    def _linear_verdict(self, lin) -> np.ndarray:
+        """The linear checks' numpy part (eigenvalues), from ``_linearize``."""
+        if not isinstance(lin, tuple):  # a controller without the linearization: lin is the batch size
+            return np.ones(lin, bool)
+        g, Ta, (A0, A1) = lin
+        sc = self.scenario
+        td = float(np.max(np.asarray(sc.td)))  # the worst (largest) dead time of the scenario or population
+        alpha = st.rightmost_root(A0, A1, td).max(-1)
         Ta_plant_min = float(np.min(np.asarray(sc.Ta)))
         rate = np.maximum(fastest_rate(g, Ta), 1 / Ta_plant_min).max(-1)
         return (alpha < self.alpha_max) & (sc.dt * rate <= DT_RATE[sc.integrator])
@@ -299,8 +311,8 @@ class Tuner:
         next step (``at_z``; a rejected start keeps the one at its old z). While it
         runs, numpy does the candidate's linear checks. ``cache=False`` is the
         two-simulation step this replaced, the same iterates: value_and_grad at z,
-        then a forward evaluation of the candidate (``benchmarks/tune_step.py``
-        times both, ``tests/test_tuning.py`` compares them).
+        then a forward evaluation of the candidate, then the linear checks
+        (``benchmarks/tune_step.py`` times both, ``tests/test_tuning.py`` compares them).
         """
         if s.at_z is None or not cache:  # resumed from a checkpoint, or the old scheme
             s = s._replace(at_z=self._at(s.z))
@@ -310,10 +322,11 @@ class Tuner:
         # Backtracking acts on the step, not the gradient (Adam would undo a gradient scale).
         updates = jax.tree_util.tree_map(lambda u: u * s.lr_scale[:, None], updates)
         z_new = optax.apply_updates(s.z, updates)
-        g_new = self.constraint.gains(z_new)
-        g_new = type(g_new)(*(np.asarray(v) for v in g_new))  # before the simulation is queued
-        at_new = self._at(z_new) if cache else self._loss(z_new) + (None,)
-        lin_ok = self.linear_admissible(g_new)  # numpy, while the simulation runs
+        # The linear checks' JAX part goes first: queued behind the simulation on the
+        # same device it would wait for it, and the numpy part with it.
+        lin = self._linearize(self.constraint.gains(z_new))
+        at_new = self._at(z_new) if cache else jax.block_until_ready(self._loss(z_new)) + (None,)
+        lin_ok = self._linear_verdict(lin)  # numpy, while the simulation runs (cache=False: after, as before)
         per_new, m_new, _ = at_new
         ok = (np.asarray(m_new.status) == OK) & lin_ok
         keep = lambda a, b: jnp.where(ok.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)  # noqa: E731

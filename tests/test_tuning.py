@@ -130,14 +130,14 @@ def test_one_simulation_per_step_gives_the_two_simulation_iterates():
     runs = {}
     for cache in (True, False):
         tn = _tuner()
-        lin, calls = tn.linear_admissible, []
+        verdict, calls = tn._linear_verdict, []
 
-        def reject_second_start_once(g, lin=lin, calls=calls):
+        def reject_second_start_once(lin, verdict=verdict, calls=calls):
             calls.append(1)
-            ok = lin(g)
+            ok = verdict(lin)
             return ok & (np.arange(len(ok)) != 1) if len(calls) == 2 else ok
 
-        tn.linear_admissible = reject_second_start_once
+        tn._linear_verdict = reject_second_start_once
         s, trail = tn.init(starts), []
         for _ in range(4):
             s, info = tn.step(s, cache=cache)

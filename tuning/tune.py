@@ -8,6 +8,11 @@ also provides it as the console command `dsude-tune`.
 import os
 import sys
 
+# Before numpy loads OpenBLAS: the tuner's linear checks (numpy eigenvalues) run while
+# JAX simulates (dsude_jax.tuning.Tuner.step), and OpenBLAS's own threads spin against
+# XLA's; on one BLAS thread a paper-preset step took 175.1 instead of 194.0 ms
+# (benchmarks/tune_step.py, the README). A value you set wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from dsude_jax.tune_cli import main  # noqa: E402
