@@ -13,8 +13,9 @@
 - ``Tuner``: optax steps on many starting points at once (one vmapped batch),
   rejecting any candidate that the delay-aware linear check or the simulation
   finds unstable, or that is too stiff for the run's dt (the step is undone and
-  that start's learning rate halved). State is a small pytree, so a run can
-  be checkpointed and resumed exactly.
+  that start's learning rate halved); one simulation per step, whose loss
+  decides the candidate and whose gradient drives the next step. State is a
+  small pytree, so a run can be checkpointed and resumed exactly.
 - ``random_search``: the gradient-free baseline on the same loss.
 """
 
