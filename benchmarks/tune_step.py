@@ -3,12 +3,14 @@
 Tuner.step takes the candidate's loss (which decides acceptance) from the same
 value_and_grad that gives the next step's gradient, and does the candidate's
 linear checks in numpy while that runs; ``Tuner.step(s, cache=False)`` is the
-step before: value_and_grad at z, then a forward evaluation of the candidate
-(the same iterates, tests/test_tuning.py). Both timed in this process on the
-paper preset (dt = 1 ms, 20 s, 4 starts, Table 1's peaks as caps), alternating
-blocks of --steps steps from the same state; medians over --rounds blocks.
+step before: value_and_grad at z, then a forward evaluation of the candidate,
+then the checks (the same iterates, tests/test_tuning.py). Both timed in this
+process on the paper preset (dt = 1 ms, 20 s, 4 starts, Table 1's peaks as
+caps), alternating blocks of --steps steps from the same state; medians over
+--rounds blocks. tuning/tune.py runs with OPENBLAS_NUM_THREADS=1 (see there);
+set it here too for its figures.
 
-    python benchmarks/tune_step.py [--steps 10] [--rounds 5]
+    OPENBLAS_NUM_THREADS=1 python benchmarks/tune_step.py [--steps 10] [--rounds 5]
 """
 
 from __future__ import annotations

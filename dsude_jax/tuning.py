@@ -284,7 +284,8 @@ class Tuner:
 
     def _linearize(self, g):
         """The linear checks' JAX part: the candidates' loop matrices (``stability.loop_matrices``,
-        a jitted Jacobian), with their float64 gains and Ta; None without DSUDE's linearization."""
+        a jitted Jacobian), with their float64 gains and Ta; just the batch size (an int) for a
+        controller without DSUDE's linearization."""
         if self.controller not in ("dsude", "rdsude"):
             return np.shape(g[0])[0]
         g = DSUDEGains(*(np.asarray(v, np.float64) for v in g))

@@ -10,7 +10,7 @@ import sys
 
 # Before numpy loads OpenBLAS: the tuner's linear checks (numpy eigenvalues) run while
 # JAX simulates (dsude_jax.tuning.Tuner.step), and OpenBLAS's own threads spin against
-# XLA's; on one BLAS thread a paper-preset step took 175.1 instead of 194.0 ms
+# XLA's; on one BLAS thread a paper-preset step took 168-172 ms, 195-268 ms without
 # (benchmarks/tune_step.py, the README). A value you set wins.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
