@@ -147,9 +147,11 @@ def make_loss(
     a gain set counts as failed if any airframe fails, and the metrics returned
     are the worst over the K.
 
-    ``devices`` defaults to one device: differentiating through the batch sharded
-    over several host CPU devices hung in an XLA CPU all-reduce (jax 0.10.2), and
-    tuning batches (a few starts) are small anyway.
+    ``devices`` defaults to one device: differentiating the batch's summed loss with
+    the batch sharded over several host CPU devices hung in an XLA CPU all-reduce
+    (jax 0.10.2). ``Tuner`` shards over all local devices, differentiating each
+    sample's own loss instead (no collective); the robust loss, which reduces
+    across samples, stays on one.
     """
     weights = weights or LossWeights()
     w = jnp.asarray(weights.channels)[None, :]
@@ -225,6 +227,7 @@ class Tuner:
     alpha_max: float = -0.05  # reject candidates whose delay-aware rightmost root exceeds this [1/s]
     robust: bool = False  # scenario is a population (see population): aggregate over it
     risk: str = "mean"  # robust mode: "mean" or "cvar"
+    devices: Any = None  # default: every local device (robust: the first); see __post_init__
 
     def __post_init__(self):
         if self.controller not in CONTROLLERS:
@@ -248,26 +251,57 @@ class Tuner:
             else self.learning_rate
         )
         self.tx = optax.chain(optax.clip_by_global_norm(self.clip), getattr(optax, self.optimizer)(lr))
-        loss = make_loss(self.scenario, self.weights, self.controller, robust=self.robust, risk=self.risk)
+        # The starts are sharded over the local devices (one per core where tune.py
+        # runs, devices.use_host_devices): each start's gradient is a vjp of its own loss,
+        # with no sum over the batch, so the program has no collective (the summed
+        # loss's all-reduce hung XLA CPU, see make_loss). The robust loss averages over
+        # airframes spread across samples and stays on one device.
+        devices = self.devices or (jax.local_devices()[:1] if self.robust else jax.local_devices())
+        self._n_devices = len(devices)
+        loss = make_loss(self.scenario, self.weights, self.controller, devices, robust=self.robust, risk=self.risk)
 
-        def total(z):
-            per, m = loss(self.constraint.gains(z))
-            return jnp.sum(per), (per, m)
+        def at(z):
+            per, pull, m = jax.vjp(lambda z: loss(self.constraint.gains(z)), z, has_aux=True)
+            (grads,) = pull(jnp.ones_like(per))
+            return per, m, grads
 
-        self._value_and_grad = jax.jit(jax.value_and_grad(total, has_aux=True))
-        self._loss = jax.jit(lambda z: loss(self.constraint.gains(z)))
+        self._at_jit = jax.jit(at)
+        self._loss_jit = jax.jit(lambda z: loss(self.constraint.gains(z)))
 
     def init(self, starts: list[DSUDEGains]) -> TuneState:
         zs = [self.constraint.params(g) for g in starts]
         cls = self.constraint.gains_cls
         z = cls(*(jnp.asarray(np.stack([getattr(zi, f) for zi in zs])) for f in cls._fields))
-        at_z = self._at(z)
+        at_z = self._collect(self._at(z))
         return TuneState(z, self.tx.init(z), np.ones(len(starts)), 0, z, np.asarray(at_z[0]), at_z)
 
     def _at(self, z):
-        """(per-start loss, metrics, gradient) at z, from one jitted value_and_grad (dispatched, not awaited)."""
-        (_, (per, m)), grads = self._value_and_grad(z)
-        return per, m, grads
+        """(per-start loss, metrics, gradient of each start's loss) at z: one jitted simulation
+        with its reverse pass, dispatched, not awaited (``_collect`` takes the results)."""
+        return self._dispatch(self._at_jit, z)
+
+    def _loss(self, z):
+        """(per-start loss, metrics) at z, on the host: the simulation without the reverse pass."""
+        return self._collect(self._dispatch(self._loss_jit, z))
+
+    def _dispatch(self, f, z):
+        """Start f(z) with the starts padded to a multiple of the device count (repeating
+        the last). Padding and cutting inside the sharded program would take collectives,
+        and collectives have hung XLA CPU's host devices (see make_loss)."""
+        S = np.shape(z[0])[0]
+        pad = -S % self._n_devices
+        if pad:
+            z = type(z)(*(jnp.concatenate([v, jnp.repeat(v[-1:], pad, axis=0)]) for v in z))
+        return f(z), S
+
+    @staticmethod
+    def _collect(pending):
+        """Wait for ``_dispatch``'s results and bring them to the host as numpy, cut to the
+        starts. The optax update and the bookkeeping that follow are small eager ops, which
+        on arrays sharded over host devices would compile collectives (one hung in
+        benchmarks/tune_step.py's first try); on numpy inputs they run on one device."""
+        out, S = pending
+        return jax.tree_util.tree_map(lambda x: np.asarray(x)[:S], out)
 
     def admissible(self, g, m) -> np.ndarray:
         """(S,) True where a candidate is simulated OK, delay-aware stable and resolved at the run's dt.
@@ -317,7 +351,7 @@ class Tuner:
         (``benchmarks/tune_step.py`` times both, ``tests/test_tuning.py`` compares them).
         """
         if s.at_z is None or not cache:  # resumed from a checkpoint, or the old scheme
-            s = s._replace(at_z=self._at(s.z))
+            s = s._replace(at_z=self._collect(self._at(s.z)))
         per, m, grads = s.at_z
         grads = jax.tree_util.tree_map(jnp.nan_to_num, grads)
         updates, opt_state = self.tx.update(grads, s.opt_state, s.z)
@@ -327,8 +361,10 @@ class Tuner:
         # The linear checks' JAX part goes first: queued behind the simulation on the
         # same device it would wait for it, and the numpy part with it.
         lin = self._linearize(self.constraint.gains(z_new))
-        at_new = self._at(z_new) if cache else jax.block_until_ready(self._loss(z_new)) + (None,)
-        lin_ok = self._linear_verdict(lin)  # numpy, while the simulation runs (cache=False: after, as before)
+        pending = self._at(z_new) if cache else None
+        lin_ok = self._linear_verdict(lin)  # numpy, while the simulation runs
+        # cache=False, the old step: the candidate's own forward pass, not overlapped
+        at_new = self._collect(pending) if cache else self._loss(z_new) + (None,)
         per_new, m_new, _ = at_new
         ok = (np.asarray(m_new.status) == OK) & lin_ok
         keep = lambda a, b: jnp.where(ok.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)  # noqa: E731

@@ -62,3 +62,47 @@ def test_cpu_chunking_equals_one_pass():
     for i in (0, rollout.CPU_CHUNK - 1, rollout.CPU_CHUNK, B - 1):
         one = dj.evaluate(sc, dj.DSUDEGains.table1()._replace(k1=float(k1[i, 0])))
         np.testing.assert_allclose(m.rms[i], one.rms, rtol=1e-12)
+
+
+TUNER_SCRIPT = textwrap.dedent(
+    """
+    import os, sys, json, re
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np, dsude_jax as dj
+    from dsude_jax import tuning as tu
+    sc, g = dj.paper_scenario(**json.loads(sys.argv[1])), dj.DSUDEGains.table1()
+    starts = [g, g._replace(Tf2=0.3), g._replace(k1=1.5)]  # 3 starts: padded to 4 on 2 devices
+    pattern = r"(all-reduce|all-gather|collective-permute|all-to-all|reduce-scatter)(-start)?\\("
+    out = {}
+    for n in (2, 1):
+        tn = tu.Tuner(sc, steps=3, learning_rate=0.05, devices=jax.devices()[:n])
+        s = tn.init(starts)
+        if n == 2:  # the programs as Tuner runs them, on the starts padded to 4
+            padded = tn._dispatch(lambda z: z, s.z)[0]
+            hlo = [f.lower(padded).compile().as_text() for f in (tn._at_jit, tn._loss_jit)]
+            collectives = sum(len(re.findall(pattern, h)) for h in hlo)
+            sharded = len(tn._at(s.z)[0][2].k1.sharding.device_set)
+        for _ in range(3):
+            s, info = tn.step(s)
+        out[n] = [np.asarray(v).tolist() for v in s.z] + [np.asarray(s.best_loss).tolist()]
+    print(json.dumps(dict(collectives=collectives, sharded=sharded, two=out[2], one=out[1])))
+    """
+)
+
+
+def test_tuner_shards_its_starts_without_collectives():
+    """Tuner runs its starts sharded over the devices (one per core under tune.py). Its
+    programs must hold no collective (a summed loss's all-reduce hung XLA CPU, and so did
+    an eager op on sharded outputs: hence Tuner._dispatch / _collect, which pad on one
+    device and cut on the host), and the steps match one device's."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    res = subprocess.run(
+        [sys.executable, "-c", TUNER_SCRIPT, json.dumps(KW)], capture_output=True, text=True, env=env, timeout=300
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    r = json.loads(res.stdout.strip().splitlines()[-1])
+    assert r["collectives"] == 0 and r["sharded"] == 2
+    for a, b in zip(r["two"], r["one"]):
+        np.testing.assert_allclose(np.array(a), np.array(b), rtol=1e-9)
