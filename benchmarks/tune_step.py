@@ -1,14 +1,16 @@
-"""One tune.py step, as Tuner.step runs it against the two-simulation step it replaced.
+"""One tune.py step, as Tuner.step runs it against the step it replaced.
 
 Tuner.step takes the candidate's loss (which decides acceptance) from the same
-value_and_grad that gives the next step's gradient, and does the candidate's
-linear checks in numpy while that runs; ``Tuner.step(s, cache=False)`` is the
-step before: value_and_grad at z, then a forward evaluation of the candidate,
-then the checks (the same iterates, tests/test_tuning.py). Both timed in this
-process on the paper preset (dt = 1 ms, 20 s, 4 starts, Table 1's peaks as
-caps), alternating blocks of --steps steps from the same state; medians over
---rounds blocks. tuning/tune.py runs with OPENBLAS_NUM_THREADS=1 (see there);
-set it here too for its figures.
+value_and_grad that gives the next step's gradient, does the candidate's linear
+checks in numpy while that runs, and shards the starts over the local devices
+(one per core, as tune.py sets up). The step before ran on one device:
+value_and_grad at z, then a forward evaluation of the candidate, then the
+checks (``Tuner(devices=one).step(s, cache=False)``; the same iterates,
+tests/test_tuning.py). Timed in this process on the paper preset (dt = 1 ms,
+20 s, 4 starts, Table 1's peaks as caps): now, now on one device, and before,
+alternating blocks of --steps steps from the same state; medians over --rounds
+blocks. tuning/tune.py runs with OPENBLAS_NUM_THREADS=1 (see there); set it
+here too for its figures.
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/tune_step.py [--steps 10] [--rounds 5]
 """
@@ -48,8 +50,7 @@ def main():
     sc = T._scenario_from(cfg)
     peak1 = np.degrees(np.asarray(dj.evaluate(sc, dj.DSUDEGains.table1()).peak))
     cap = tuple(peak1 * t["peak_cap_factor"])
-    tuner = T.Tuner(
-        sc,
+    kw = dict(
         constraint=T.Constraint55(t["margin"]),
         weights=T.LossWeights(peak=t["peak_weight"], effort=t["effort_weight"], peak_cap=cap),
         optimizer=t["optimizer"],
@@ -57,6 +58,7 @@ def main():
         steps=t["steps"],
         clip=t["clip"],
     )
+    tuner, tuner1 = T.Tuner(sc, **kw), T.Tuner(sc, devices=jax.local_devices()[:1], **kw)
     rng = np.random.default_rng(t["seed"])
     starts = [dj.DSUDEGains.table3(), dj.DSUDEGains.table1()]
     z0 = tuner.constraint.params(starts[0])
@@ -64,31 +66,36 @@ def main():
         z = dj.DSUDEGains(*(v + 0.2 * rng.standard_normal(np.shape(v)) * np.isfinite(v) for v in z0))
         starts.append(dj.DSUDEGains(*(np.asarray(v) for v in tuner.constraint.gains(z))))
     s0 = tuner.init(starts)
-    for cache in (True, False):  # compile both
-        tuner.step(s0, cache=cache)
+    schemes = {
+        f"Tuner.step, {len(tuner.devices or jax.local_devices())} device(s) (now)": (tuner, True),
+        "Tuner.step, 1 device": (tuner1, True),
+        "Tuner.step(cache=False), 1 device (before)": (tuner1, False),
+    }
+    for tn, cache in schemes.values():  # compile
+        tn.step(s0, cache=cache)
 
-    def block(cache):
+    def block(tn, cache):
         s = s0
         t0 = time.perf_counter()
         for _ in range(args.steps):
-            s, _ = tuner.step(s, cache=cache)
+            s, _ = tn.step(s, cache=cache)
         jax.block_until_ready(s.z)
         return (time.perf_counter() - t0) / args.steps
 
-    times = {True: [], False: []}
+    times = {k: [] for k in schemes}
     for _ in range(args.rounds):
-        for cache in (True, False):
-            times[cache].append(block(cache))
-    new, old = statistics.median(times[True]), statistics.median(times[False])
+        for k, (tn, cache) in schemes.items():
+            times[k].append(block(tn, cache))
+    med = {k: statistics.median(v) for k, v in times.items()}
+    before = med[list(schemes)[-1]]
     print(
         f"# {platform.node()}: {os.cpu_count()} CPUs; jax {jax.__version__}; tune.py --preset paper: "
         f"dt = {sc.dt:g} s, T = {sc.T:g} s, {len(starts)} starts; "
         f"medians of {args.rounds} blocks of {args.steps} steps; "
         f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', 'unset')} (tuning/tune.py sets 1)"
     )
-    print(f"Tuner.step (one simulation)          {1e3 * new:7.1f} ms/step")
-    print(f"Tuner.step(cache=False) (two, before) {1e3 * old:7.1f} ms/step")
-    print(f"before / now: {old / new:.2f}x")
+    for k, v in med.items():
+        print(f"{k:45s} {1e3 * v:7.1f} ms/step   before / this {before / v:5.2f}x")
 
 
 if __name__ == "__main__":
