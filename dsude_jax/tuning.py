@@ -10,7 +10,8 @@
 - ``make_loss``: weighted 14-16 s RMS [deg] plus optional peak and effort
   terms; a sample that fails (diverges, leaves the domain) costs a finite
   penalty, so nothing infinite reaches the optimizer.
-- ``Tuner``: optax steps on many starting points at once (one vmapped batch),
+- ``Tuner``: optax steps on many starting points at once (one vmapped batch,
+  sharded over the local devices),
   rejecting any candidate that the delay-aware linear check or the simulation
   finds unstable, or that is too stiff for the run's dt (the step is undone and
   that start's learning rate halved); one simulation per step, whose loss
