@@ -18,6 +18,8 @@ import statistics
 import subprocess
 import sys
 
+from child_env import child_env
+
 CHILD = r"""
 import json, statistics, sys, time, warnings
 import dsude_jax as dj
@@ -56,9 +58,9 @@ SETTINGS = {
 def run(keys, args):
     from dsude_jax.devices import CPU_CODEGEN_FLAGS
 
-    env = dict(os.environ, DSUDE_JAX_CACHE="0", DSUDE_JAX_CPU_CODEGEN="0")  # the flags by hand, below
     flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if not any(k in f for k in CPU_CODEGEN_FLAGS)]
-    env["XLA_FLAGS"] = " ".join(flags + [f"--{k}={CPU_CODEGEN_FLAGS[k]}" for k in keys])
+    # import's choice off (codegen "off"): the flags by hand instead
+    env = child_env("on", "off", " ".join(flags + [f"--{k}={CPU_CODEGEN_FLAGS[k]}" for k in keys]))
     res = subprocess.run(
         [sys.executable, "-c", CHILD, str(args.batch), str(args.seconds)], capture_output=True, text=True, env=env
     )

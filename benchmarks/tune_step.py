@@ -67,7 +67,7 @@ def main():
         starts.append(dj.DSUDEGains(*(np.asarray(v) for v in tuner.constraint.gains(z))))
     s0 = tuner.init(starts)
     schemes = {
-        f"Tuner.step, {len(tuner.devices or jax.local_devices())} device(s) (now)": (tuner, True),
+        f"Tuner.step, {tuner._n_devices} device(s) (now)": (tuner, True),
         "Tuner.step, 1 device": (tuner1, True),
         "Tuner.step(cache=False), 1 device (before)": (tuner1, False),
     }

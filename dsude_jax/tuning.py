@@ -315,23 +315,23 @@ class Tuner:
     def linear_admissible(self, g) -> np.ndarray:
         """(S,) The linear part of ``admissible``: delay-aware stable and resolved at the run's dt
         (all True for controllers without DSUDE's linearization)."""
-        return self._linear_verdict(self._linearize(g))
+        return self._linear_verdict(self._linearize(g), np.shape(g[0])[0])
 
     def _linearize(self, g):
         """The linear checks' JAX part: the candidates' loop matrices (``stability.loop_matrices``,
-        a jitted Jacobian), with their float64 gains and Ta; just the batch size (an int) for a
-        controller without DSUDE's linearization."""
+        a jitted Jacobian), with their float64 gains and Ta; None for a controller without
+        DSUDE's linearization."""
         if self.controller not in ("dsude", "rdsude"):
-            return np.shape(g[0])[0]
+            return None
         g = DSUDEGains(*(np.asarray(v, np.float64) for v in g))
         sc = self.scenario
         Ta = np.asarray(channels(sc.Ta if sc.Ta_nom is None else sc.Ta_nom, "Ta"), np.float64)  # the controller's
         return g, Ta, st.loop_matrices(g, Ta)
 
-    def _linear_verdict(self, lin) -> np.ndarray:
-        """The linear checks' numpy part (eigenvalues), from ``_linearize``."""
-        if not isinstance(lin, tuple):  # a controller without the linearization: lin is the batch size
-            return np.ones(lin, bool)
+    def _linear_verdict(self, lin, n: int) -> np.ndarray:
+        """The linear checks' numpy part (eigenvalues) for n candidates, from ``_linearize``."""
+        if lin is None:  # a controller without the linearization: the simulation decides alone
+            return np.ones(n, bool)
         g, Ta, (A0, A1) = lin
         sc = self.scenario
         td = float(np.max(np.asarray(sc.td)))  # the worst (largest) dead time of the scenario or population
@@ -363,7 +363,7 @@ class Tuner:
         # same device it would wait for it, and the numpy part with it.
         lin = self._linearize(self.constraint.gains(z_new))
         pending = self._at(z_new) if cache else None
-        lin_ok = self._linear_verdict(lin)  # numpy, while the simulation runs
+        lin_ok = self._linear_verdict(lin, len(s.lr_scale))  # numpy, while the simulation runs
         # cache=False, the old step: the candidate's own forward pass, not overlapped
         at_new = self._collect(pending) if cache else self._loss(z_new) + (None,)
         per_new, m_new, _ = at_new

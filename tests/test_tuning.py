@@ -132,9 +132,9 @@ def test_one_simulation_per_step_gives_the_two_simulation_iterates():
         tn = _tuner()
         verdict, calls = tn._linear_verdict, []
 
-        def reject_second_start_once(lin, verdict=verdict, calls=calls):
+        def reject_second_start_once(lin, n, verdict=verdict, calls=calls):
             calls.append(1)
-            ok = verdict(lin)
+            ok = verdict(lin, n)
             return ok & (np.arange(len(ok)) != 1) if len(calls) == 2 else ok
 
         tn._linear_verdict = reject_second_start_once
