@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .references import RefSample
-from .validation import channels
+from .validation import DSUDEInputError, channels
 
 GAIN_FIELDS = ("k1", "Tf1", "Ts2", "k2", "Tf2", "Ts3", "k3", "Tfa")
 
@@ -97,19 +97,30 @@ def _save(g, path) -> None:
 
 
 def _load(cls, path):
-    with open(path) as f:
-        d = json.load(f)
     fields = cls._fields
+    try:
+        with open(path) as f:
+            d = json.load(f)
+    except OSError as e:
+        raise DSUDEInputError(f"{path}: cannot read a gains file ({e.strerror or e})") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise DSUDEInputError(
+            f"{path}: not a gains JSON ({e}); expected an object with fields {', '.join(fields)}"
+        ) from None
     if not isinstance(d, dict):
-        raise ValueError(f"{path}: expected a JSON object with fields {', '.join(fields)}")
+        raise DSUDEInputError(f"{path}: not a gains JSON; expected an object with fields {', '.join(fields)}")
     missing = [k for k in fields if k not in d]
     extra = [k for k in d if k not in fields]
     if missing or extra:
-        raise ValueError(
+        raise DSUDEInputError(
             f"{path}: missing fields {missing}, unknown fields {extra}; expected exactly {', '.join(fields)} "
             f"({cls.__name__})"
         )
-    return cls(**{k: np.asarray(d[k], np.float64) for k in fields})
+    g = cls(**{k: np.asarray(channels(d[k], f"{path}: {k}"), np.float64) for k in fields})
+    bad = [k for k in fields if np.ndim(getattr(g, k)) != 1]
+    if bad:
+        raise DSUDEInputError(f"{path}: {bad[0]} must be a number or 3 numbers (roll, pitch, yaw)")
+    return g
 
 
 class ControllerParams(NamedTuple):

@@ -79,7 +79,7 @@ def resolve_dt(sc: Scenario, cfg: Config, pop: Population) -> float:
     return dt
 
 
-def _slots(pop: Population, sc: Scenario, dt: float) -> int:
+def ring_slots(pop: Population, sc: Scenario, dt: float) -> int:
     """One ring-buffer length for every chunk (no recompiles): the population's largest td."""
     n = max(1, int(math.ceil(max(pop.max_td, float(np.max(np.asarray(sc.td)))) / dt - 1e-9)))
     return 1 << (n - 1).bit_length()
@@ -160,7 +160,7 @@ def run(
     # 13 x 8192 = 106,496 samples, the last chunk mostly padding.
     chunk = -(-n // -(-n // chunk))
     configs = [c._replace(dt=resolve_dt(sc, c, pop)) for c in configs]
-    scen = {c.name: sc.replace(dt=c.dt, max_delay_steps=_slots(pop, sc, c.dt)) for c in configs}
+    scen = {c.name: sc.replace(dt=c.dt, max_delay_steps=ring_slots(pop, sc, c.dt)) for c in configs}
     fp = _fingerprint(sc, configs, pop, n, seed, chunk)
     writer = out is not None and jax.process_index() == 0
     chunk_dir = os.path.join(out, "chunks") if out else None
@@ -239,7 +239,7 @@ def step_check(sc: Scenario, configs: list[Config], pop: Population, n: int, see
         dt = resolve_dt(sc, c, pop)
         m = [
             evaluate(
-                apply(sc.replace(dt=h, max_delay_steps=_slots(pop, sc, h)), draws, noise_key),
+                apply(sc.replace(dt=h, max_delay_steps=ring_slots(pop, sc, h)), draws, noise_key),
                 c.gains,
                 c.controller,
                 devices=devices,

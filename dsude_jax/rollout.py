@@ -252,7 +252,7 @@ def _build(static: Static, recorded: bool = False):
         hist = delay_write(st.hist, n, jnp.where(live, jnp.stack(us), 0.0), recorded=recorded)
 
         x1d_next = p.reference(t_next, t_next + 0.5 * h).x1d
-        acc = acc_command(acc, us[0], live_before, h)
+        acc = acc_command(acc, us[0], live_before, h, n == 0)
         acc = acc_error(acc, unpack(y_new).plant.Theta - x1d_next, n + 1, live, static)
         nz_next = st.nz
         if static.noise:

@@ -69,12 +69,14 @@ def conditions_55(g: DSUDEGains) -> Conditions55:
 N_STATE = 8
 
 
-def _channel_rhs(z, z_delayed, gains: DSUDEGains, Ta):
+def _channel_rhs(z, z_delayed, gains: DSUDEGains, Ta, Ta_plant=None):
     """One channel at hover, reference and disturbances zero, xi measured, J = 1.
 
     The actuator is driven by the command computed from the delayed state,
-    u(t - td); with z_delayed = z this is the delay-free loop.
+    u(t - td); with z_delayed = z this is the delay-free loop. ``Ta`` is the
+    controller's nominal actuator constant, ``Ta_plant`` the plant's (default Ta).
     """
+    Ta_plant = Ta if Ta_plant is None else Ta_plant
     x1, x2, xi, I1, x2d, I2, xid, I3 = z
     params = ControllerParams(gains=gains, J=1.0, Ta=Ta)
     st = DSUDEState(I1=I1, x2d=x2d, I2=I2, xid=xid, I3=I3)
@@ -84,7 +86,7 @@ def _channel_rhs(z, z_delayed, gains: DSUDEGains, Ta):
     u_del, _, _ = dsude.update(
         params, DSUDEState(zd[3], zd[4], zd[5], zd[6], zd[7]), Measurement(zd[0], zd[1], zd[2]), ref
     )
-    return jnp.stack([x2, xi, (-xi + u_del) / Ta, dst.I1, dst.x2d, dst.I2, dst.xid, dst.I3])
+    return jnp.stack([x2, xi, (-xi + u_del) / Ta_plant, dst.I1, dst.x2d, dst.I2, dst.xid, dst.I3])
 
 
 def _scalar_gains(g: DSUDEGains, Ta):
@@ -96,22 +98,26 @@ def _scalar_gains(g: DSUDEGains, Ta):
 
 
 @jax.jit
-def _jacobians(g: DSUDEGains, Ta):
+def _jacobians(g: DSUDEGains, Ta, Ta_plant):
     z0 = jnp.zeros(N_STATE, g.k1.dtype)
 
-    def one(g, Ta):
-        A0 = jax.jacfwd(lambda z: _channel_rhs(z, z0, g, Ta))(z0)
-        A1 = jax.jacfwd(lambda zd: _channel_rhs(z0, zd, g, Ta))(z0)
+    def one(g, Ta, Tp):
+        A0 = jax.jacfwd(lambda z: _channel_rhs(z, z0, g, Ta, Tp))(z0)
+        A1 = jax.jacfwd(lambda zd: _channel_rhs(z0, zd, g, Ta, Tp))(z0)
         return A0, A1
 
-    return jax.vmap(one)(g, Ta)
+    return jax.vmap(one)(g, Ta, Ta_plant)
 
 
-def loop_matrices(g: DSUDEGains, Ta=0.05):
-    """A0, A1 of x' = A0 x + A1 x(t - td) per channel, shapes (..., 3, 8, 8), float64."""
+def loop_matrices(g: DSUDEGains, Ta=0.05, Ta_plant=None):
+    """A0, A1 of x' = A0 x + A1 x(t - td) per channel, shapes (..., 3, 8, 8), float64.
+
+    ``Ta``: the controller's nominal actuator time constant; ``Ta_plant``: the plant's
+    (default the same), for a mismatched airframe."""
     with jax.enable_x64(True):
         flat, Ta_flat, shape = _scalar_gains(g, Ta)
-        A0, A1 = _jacobians(DSUDEGains(*(jnp.asarray(v) for v in flat)), jnp.asarray(Ta_flat))
+        Tp = Ta_flat if Ta_plant is None else _scalar_gains(g, Ta_plant)[1]
+        A0, A1 = _jacobians(DSUDEGains(*(jnp.asarray(v) for v in flat)), jnp.asarray(Ta_flat), jnp.asarray(Tp))
     return np.asarray(A0).reshape(shape + (N_STATE, N_STATE)), np.asarray(A1).reshape(shape + (N_STATE, N_STATE))
 
 
@@ -160,9 +166,85 @@ def spectral_abscissa(g: DSUDEGains, Ta=0.05, td: float = 0.0, M: int = 12) -> n
 def rightmost_root(A0, A1, td: float, M: int = 12) -> np.ndarray:
     """``spectral_abscissa`` from the loop matrices (``loop_matrices``): numpy only, so it
     can run while JAX computes something else (``tuning.Tuner.step``)."""
+    return loop_roots(A0, A1, td, M).real.max(axis=-1)
+
+
+def loop_roots(A0, A1, td: float, M: int = 12) -> np.ndarray:
+    """Characteristic roots of the linear loop (collocation for td > 0), (..., n (M+1)) complex."""
     if td == 0:
-        return np.linalg.eigvals(A0 + A1).real.max(axis=-1)
-    return np.linalg.eigvals(delay_generator(A0, A1, td, M)).real.max(axis=-1)
+        return np.linalg.eigvals(A0 + A1)
+    return np.linalg.eigvals(delay_generator(A0, A1, td, M))
+
+
+# The dominant modes are the roots with |s| <= OMEGA_DOMINANT [rad/s]. Above it lie the
+# delay's own chain of roots (at td = 40 ms from about 450 rad/s up, damping ratio about
+# 0.2 whatever the gains: Table 1's, Table 3's and any tuned loop's alike), which the
+# actuator lag filters and no gain choice moves; below it the modes that shape the
+# response (Table 1: -10.8 +- 12.0j, zeta 0.67; Table 3: -3.4 +- 28.6j, zeta 0.12).
+OMEGA_DOMINANT = 100.0
+
+
+def least_damping(roots: np.ndarray, omega: float = OMEGA_DOMINANT) -> np.ndarray:
+    """Least damping ratio zeta = -Re s / |s| of the roots with |s| <= omega, (...,); 1 where
+    only real roots (or none) lie there. Unstable roots give zeta < 0."""
+    mag = np.abs(roots)
+    zeta = np.where(mag > 0, -roots.real / np.maximum(mag, 1e-300), 1.0)
+    return np.where(mag <= omega, zeta, np.inf).min(axis=-1).clip(max=1.0)
+
+
+def damping_penalty(
+    g: DSUDEGains, Ta, td: float, floor: float, M: int = 8, omega: float = OMEGA_DOMINANT, Ta_plant=None
+):
+    """Differentiable sum over channels and dominant modes (a complex pair once) of max(0, floor - zeta), (S,) for
+    gains of (S, 3); JAX end to end (``tuning``'s damping term).
+
+    The same loop as ``loop_roots`` (the Jacobians of the controller's own update,
+    the delay by collocation), in the gains' dtype: M = 8 nodes put the dominant
+    roots within 1e-3 of M = 12 (``tests/test_tuning.py``). Roots are
+    differentiable where they are simple, which the dominant ones are away from
+    a measure-zero set; a root crossing |s| = omega changes the sum by at most
+    its hinge, and the loss never sees a jump from one elsewhere.
+    """
+    z0 = jnp.zeros(N_STATE, g.k1.dtype)
+    _, D = _cheb(M)
+    D = jnp.asarray(D * (2.0 / td), g.k1.dtype)
+    eye = jnp.eye(N_STATE, dtype=g.k1.dtype)
+    Tp = Ta if Ta_plant is None else Ta_plant
+
+    def one(gc, Ta_c, Tp_c):
+        A0 = jax.jacfwd(lambda z: _channel_rhs(z, z0, gc, Ta_c, Tp_c))(z0)
+        A1 = jax.jacfwd(lambda zd: _channel_rhs(z0, zd, gc, Ta_c, Tp_c))(z0)
+        top = jnp.concatenate([A0, jnp.zeros((N_STATE, N_STATE * (M - 1)), A0.dtype), A1], axis=1)
+        G = jnp.concatenate([top, jnp.kron(D[1:], eye)], axis=0)
+        lam = jnp.linalg.eigvals(G)
+        mag = jnp.abs(lam)
+        zeta = -lam.real / jnp.maximum(mag, 1e-12)
+        # each complex pair once (Im s >= 0)
+        dominant = (mag <= omega) & (lam.imag >= 0)
+        return jnp.sum(jnp.where(dominant, jnp.maximum(floor - zeta, 0.0), 0.0))
+
+    S = g.k1.shape[0]
+    flat = DSUDEGains(*(jnp.broadcast_to(v, (S, 3)).reshape(-1) for v in g))
+    Ta = jnp.broadcast_to(jnp.asarray(Ta, g.k1.dtype), (S, 3)).reshape(-1)
+    Tp = jnp.broadcast_to(jnp.asarray(Tp, g.k1.dtype), (S, 3)).reshape(-1)
+    return jax.vmap(one)(flat, Ta, Tp).reshape(S, 3).sum(-1)
+
+
+def delay_margin_linear(g: DSUDEGains, Ta=0.05, td_max: float = 0.5, step: float = 1e-3, M: int = 12) -> np.ndarray:
+    """The largest td on a ``step`` grid up to ``td_max`` for which the linear loop is stable at
+    every grid td up to it, per channel (..., 3) [s]; td_max where none on the grid is unstable."""
+    A0, A1 = loop_matrices(g, Ta)
+    tds = np.arange(step, td_max + step / 2, step)
+    out = np.full(A0.shape[:-2], td_max)
+    found = np.zeros(A0.shape[:-2], bool)
+    for td in tds:
+        unstable = rightmost_root(A0, A1, float(td), M) >= 0
+        new = unstable & ~found
+        out = np.where(new, td - step, out)
+        found |= unstable
+        if found.all():
+            break
+    return out
 
 
 # ---------------------------------------------------------------- simulation

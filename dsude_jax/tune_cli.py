@@ -1,33 +1,54 @@
-"""tune.py: tune DSUDE gains by gradient descent through the simulator, inside (55).
+"""tune.py: tune DSUDE gains through the simulator, for a fleet of uncertain airframes, inside (55).
 
-Minimizes the 14-16 s RMS tracking error [deg, summed over channels] of the
-simulated attitude loop by optax steps on an unconstrained parameterization of
-the gains that cannot leave the paper's stability conditions (55). Every
-accepted candidate is also stable by the delay-aware linear check and in the
-nonlinear simulation, and resolved by the run's dt; others are undone and that
-start's step halved. Several starting points are optimized at once.
+By default (preset paper) each gain set is scored on the nominal airframe and
+on 31 airframes drawn from the Monte Carlo population (dsude_jax.uncertainty:
+inertia, actuator lag and dead time, torques, sensor noise, initial state,
+limits; the controller knows only the nominal model), on a loss that sees the
+whole response: the 14-16 s RMS, the overshoot, the peak after the 8 s switch,
+the IAE, command effort and rate, and a damping floor on the delay-aware
+linear loop's dominant modes (dsude_jax.tuning.LossWeights). The gains stay
+inside (55) by construction; a candidate that the simulation, the delay-aware
+linear check (at the nominal td and at 1.5x it), the damping floor or the
+run's dt refuses is not accepted. The method (tuning.method) is CMA-ES
+followed by gradient steps from its best points ("hybrid"), or "adam",
+"cma", "random" alone. Preset nominal tunes for the nominal airframe only.
+
+The report puts Table 1, Table 3 and the tuned gains side by side: nominal RMS,
+overshoot and peak after the switch; slowest mode and least damping ratio of
+the delay-aware loop; delay margins (linear and simulated); and a Monte Carlo
+check on 10,000 fresh airframes of the population (failures with a Wilson
+interval, median and p95 RMS), then the issue's targets, met or not.
 
 Examples:
-  tune.py --preset paper                     # the paper's scenario, Table 1/3 starts
-  tune.py --preset paper --steps 50 --out runs/quick
-  tune.py --config my.toml --set tuning.learning_rate=0.02
+  tune.py --preset paper                     # the fleet, the whole response
+  tune.py --preset nominal                   # the nominal airframe only
+  tune.py --preset paper --set tuning.check_n=2000 --out runs/quick
+  tune.py --config my.toml --set tuning.population=63
   tune.py --preset paper --out runs/a --resume   # continue an interrupted run
 
-Outputs in --out: gains.json (dsude_jax.DSUDEGains.load reads it), history.csv,
-report.txt (before/after: RMS, peaks, (55) margins, delay-aware root, simulation),
-loss.png, errors.png, checkpoint.npz. Ctrl-C stops cleanly and writes them with
-the best gains so far. Exit codes: 0 done, 2 bad configuration, 130 interrupted.
+Outputs in --out: gains.json (dsude_jax.DSUDEGains.load reads it), report.txt,
+report.json, history.csv, loss.png, response.png, margins.png,
+checkpoint.pkl. Ctrl-C stops cleanly after the step in progress and writes
+them with the best gains so far (the Monte Carlo check is skipped). Exit codes:
+0 done, 2 bad configuration or input, 130 interrupted.
 
 Config file (TOML), every key optional:
-  [scenario]   Ta, td, dt, T, J, tau_d, integrator, rms_window, peak_after
-  [tuning]     steps, learning_rate, optimizer (adam|adamw|sgd|lion|rmsprop|adabelief),
-               schedule (constant|cosine), clip, margin, starts, seed,
-               controller (dsude|rdsude|bsude|pid; pid tunes PIDGains in log scale from
-               PIDGains.hand_placed(), candidates checked by simulation only),
-               peak_weight, effort_weight, peak_cap_factor, baseline_seconds (-1: same wall
-               time as the gradient run), robust (K > 0: tune for a population of K
-               uncertain airframes: inertia +-20%, Ta 30-70 ms, td 30-50 ms, disturbance
-               +-50%), risk (mean|cvar over that population)
+  [scenario]   Ta, td, dt, T, J, tau_d, integrator, rms_window, peak_after: the
+               nominal airframe and the report's nominal run (dt 1 ms)
+  [population] samplers as in montecarlo.py ("SensorNoise = false" drops one)
+  [tuning]     method (hybrid|adam|cma|random), steps (all steps; hybrid: the
+               first sample_steps are CMA-ES), popsize, sigma (CMA / random step in
+               log-gains), starts (gradient starts; hybrid: CMA's best points),
+               learning_rate, optimizer (adam|adamw|sgd|lion|rmsprop|adabelief),
+               schedule (constant|cosine), clip, margin ((55) margin), seed,
+               controller (dsude|rdsude|bsude|pid), dt (tuning dt; the population
+               runs at 5 ms), horizon (tuning runs end there, default 16 s: the end
+               of the RMS window), population (K airframes, 0: nominal only),
+               population_seed, risk (mean|cvar), nominal_weight, switch_at,
+               rms_weights, overshoot_weight, peak_weight, iae_weight,
+               effort_weight, rate_weight, damping_weight, damping_floor, corner_floor,
+               peak_cap_factor, alpha_max, damping_min, corner_damping_min, delay_factor,
+               check_n (0: no Monte Carlo check), check_seed, check_peak_limit_deg
 """
 
 from __future__ import annotations
@@ -37,27 +58,55 @@ import sys
 
 from .cli_common import ConfigError, check_keys, merge_config
 
+TUNING = {
+    "method": "hybrid",
+    "steps": 110,
+    "sample_steps": 80,
+    "popsize": 16,
+    "sigma": 0.3,
+    "starts": 4,
+    "learning_rate": 0.02,
+    "optimizer": "adam",
+    "schedule": "constant",
+    "clip": 1.0,
+    "margin": 0.05,
+    "seed": 0,
+    "controller": "dsude",
+    "dt": 5e-3,
+    "horizon": 16.0,
+    "population": 31,
+    "population_seed": 1,
+    "risk": "mean",
+    "nominal_weight": 2.0,
+    "switch_at": 8.0,
+    "rms_weights": [1.0, 1.0, 1.5],
+    "overshoot_weight": 0.05,
+    "peak_weight": 0.05,
+    "iae_weight": 0.2,
+    "effort_weight": 0.02,
+    "rate_weight": 1e-4,
+    "damping_weight": 10.0,
+    "damping_floor": 0.35,
+    "corner_floor": 0.2,
+    "peak_cap_factor": 0.0,
+    "alpha_max": -0.25,
+    "damping_min": 0.3,
+    "corner_damping_min": 0.1,
+    "delay_factor": 1.5,
+    "check_n": 10000,
+    "check_seed": 0,
+    "check_peak_limit_deg": 20.0,
+}
 PRESETS = {
-    "paper": {
+    # The fleet: nominal airframe + 31 of the default population, tuned at 5 ms (the
+    # population's sensor period), reported at the paper's 1 ms.
+    "paper": {"scenario": {"dt": 1e-3}, "population": {}, "tuning": dict(TUNING)},
+    # The nominal airframe alone, at 1 ms (the paper's single-airframe problem).
+    "nominal": {
         "scenario": {"dt": 1e-3},
-        "tuning": {
-            "steps": 150,
-            "learning_rate": 0.05,
-            "optimizer": "adam",
-            "schedule": "constant",
-            "clip": 1.0,
-            "margin": 0.05,
-            "starts": 4,
-            "seed": 0,
-            "controller": "dsude",
-            "peak_weight": 0.0,
-            "effort_weight": 0.0,
-            "peak_cap_factor": 1.0,
-            "baseline_seconds": 0.0,
-            "robust": 0,
-            "risk": "mean",
-        },
-    }
+        "population": {},
+        "tuning": dict(TUNING, population=0, dt=1e-3),
+    },
 }
 SCENARIO_KEYS = {"Ta", "td", "dt", "T", "J", "tau_d", "integrator", "rms_window", "peak_after"}
 
@@ -70,17 +119,66 @@ def load_config(args) -> dict:
         ("starts", "starts"),
         ("seed", "seed"),
         ("optimizer", "optimizer"),
+        ("method", "method"),
     ):
         if getattr(args, flag) is not None:
             cfg["tuning"][name] = getattr(args, flag)
     check_keys(cfg, "scenario", SCENARIO_KEYS)
-    check_keys(cfg, "tuning", PRESETS["paper"]["tuning"])
+    check_keys(cfg, "tuning", TUNING)
     t = cfg["tuning"]
-    for name, lo in (("steps", 1), ("starts", 1)):
-        if not isinstance(t[name], int) or t[name] < lo:
+    for name, lo in (
+        ("steps", 1),
+        ("starts", 1),
+        ("sample_steps", 0),
+        ("popsize", 2),
+        ("population", 0),
+        ("population_seed", 0),
+        ("seed", 0),
+        ("check_n", 0),
+        ("check_seed", 0),
+    ):
+        if not isinstance(t[name], int) or isinstance(t[name], bool) or t[name] < lo:
             raise ConfigError(f"tuning.{name}: must be an integer >= {lo}, got {t[name]!r}")
+    for name in (
+        "sigma",
+        "learning_rate",
+        "nominal_weight",
+        "switch_at",
+        "overshoot_weight",
+        "peak_weight",
+        "iae_weight",
+        "effort_weight",
+        "rate_weight",
+        "damping_weight",
+        "damping_floor",
+        "corner_floor",
+        "corner_damping_min",
+        "peak_cap_factor",
+        "damping_min",
+        "delay_factor",
+        "check_peak_limit_deg",
+        "clip",
+    ):
+        v = t[name]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0 or v == float("inf"):
+            raise ConfigError(f"tuning.{name}: must be a finite number >= 0, got {v!r}")
+    if not isinstance(t["alpha_max"], (int, float)) or not t["alpha_max"] < 0:
+        raise ConfigError(f"tuning.alpha_max: must be a number < 0 [1/s], got {t['alpha_max']!r}")
+    w = t["rms_weights"]
+    if not (isinstance(w, list) and len(w) == 3 and all(isinstance(x, (int, float)) and x >= 0 for x in w)):
+        raise ConfigError(f"tuning.rms_weights: must be 3 numbers >= 0 (roll, pitch, yaw), got {w!r}")
+    for name in ("dt", "horizon"):
+        v = t[name]
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0):
+            raise ConfigError(f"tuning.{name}: must be a number > 0 [s], got {v!r}")
     if not 0 <= t["margin"] < 1:
         raise ConfigError(f"tuning.margin: allowed range [0, 1), got {t['margin']!r}")
+    if t["method"] not in ("hybrid", "adam", "cma", "random"):
+        raise ConfigError(f"tuning.method: unknown {t['method']!r}; choose hybrid, adam, cma or random")
+    if t["risk"] not in ("mean", "cvar"):
+        raise ConfigError(f"tuning.risk: unknown {t['risk']!r}; choose mean or cvar")
+    if not isinstance(cfg["population"], dict):
+        raise ConfigError("[population]: expected a table of samplers")
     return cfg
 
 
@@ -96,8 +194,9 @@ def main(argv=None) -> int:
     ap.add_argument("--lr", type=float, help="learning rate (on log-gains)")
     ap.add_argument("--starts", type=int, help="starting points optimized at once")
     ap.add_argument("--optimizer", help="optax optimizer name")
+    ap.add_argument("--method", help="hybrid (default), adam, cma or random")
     ap.add_argument("--seed", type=int, help="seed of the random starts (default 0)")
-    ap.add_argument("--gains", help="gains.json to start from (default: Table 1 and Table 3)")
+    ap.add_argument("--gains", help="gains.json to start from (default: Table 3 and Table 1)")
     ap.add_argument("--resume", action="store_true", help="continue from --out/checkpoint.npz")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
@@ -111,7 +210,7 @@ def main(argv=None) -> int:
 
     dj.use_host_devices()
     dj.use_cpu_loop_kernels()
-    from dsude_jax.tuning import run_tuning
+    from dsude_jax.tune_job import run_tuning
 
     try:
         return run_tuning(cfg, args.out, gains_file=args.gains, resume=args.resume, progress=not args.no_progress)

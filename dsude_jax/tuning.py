@@ -1,29 +1,33 @@
-"""Gain tuning by gradient descent through the simulator, inside the stability constraints.
+"""Gain tuning through the simulator, inside the stability constraints.
 
 - ``Constraint55``: an unconstrained parameterization z (8 x 3 reals) onto
   exactly the gains where (55) holds with a relative margin m:
     k1, k2, k3, Tf1, Tf2, Tfa = exp(z)                       (all > 0)
     Ts2 = (1 - m) sigmoid(z) (Tf1 + 1/k1)                    (Tf1 + 1/k1 > Ts2)
     Ts3 = (1 - m) sigmoid(z) / (2 (1/Tf2 + k2))              (1/Ts3 > 2 (1/Tf2 + k2))
-  so no optax step can leave (55). Logs make steps scale-free in time constants
+  so no step can leave (55). Logs make steps scale-free in time constants
   that span decades.
-- ``make_loss``: weighted 14-16 s RMS [deg] plus optional peak and effort
-  terms; a sample that fails (diverges, leaves the domain) costs a finite
-  penalty, so nothing infinite reaches the optimizer.
-- ``Tuner``: optax steps on many starting points at once (one vmapped batch,
-  sharded over the local devices),
-  rejecting any candidate that the delay-aware linear check or the simulation
-  finds unstable, or that is too stiff for the run's dt (the step is undone and
-  that start's learning rate halved); one simulation per step, whose loss
-  decides the candidate and whose gradient drives the next step. State is a
-  small pytree, so a run can be checkpointed and resumed exactly.
-- ``random_search``: the gradient-free baseline on the same loss.
+- ``LossWeights``, ``sample_loss``: the loss of one airframe's run over the
+  whole response (RMS, overshoot, peak after the switch, IAE, effort, command
+  rate), and a damping floor on the delay-aware loop's dominant modes.
+- ``tuning_members``: the nominal airframe and K airframes of an
+  ``uncertainty.Population`` (sensor noise included), each gain set's members.
+- ``Tuner``: the problem (loss over the members, gradient, admissibility:
+  simulated OK, delay-aware stable and damped on the nominal airframe and at
+  the worst corner (slowest actuator, longest dead time, at least 1.5x td),
+  resolved at dt) and its gradient method: optax steps on many starts at once,
+  a rejected candidate undone and its step halved.
+- ``CMASearch``, ``RandomSearch``: gradient-free methods on the same problem;
+  ``HybridSearch`` (the tune job's default): CMA-ES, then gradient steps from
+  its best points. ``benchmarks/tuners.py`` compares them at equal wall time.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
-import time
+import os
+import pickle
 from typing import Any, NamedTuple
 
 import jax
@@ -32,12 +36,14 @@ import numpy as np
 import optax
 
 from . import stability as st
-from .cli_common import stop_on_sigint
 from .controllers import CONTROLLERS, DSUDEGains, PIDGains
 from .linear import fastest_rate
-from .metrics import OK
-from .rollout import evaluate
+from .metrics import OK, Metrics
+from .montecarlo import ring_slots
+from .plant import Disturbance
+from .rollout import _layout, evaluate
 from .scenario import DT_RATE, Scenario
+from .uncertainty import Population, apply, sample_batch
 from .validation import DSUDEInputError, channels
 
 POSITIVE = ("k1", "Tf1", "k2", "Tf2", "k3", "Tfa")
@@ -94,116 +100,98 @@ class LogGains:
 
 
 class LossWeights(NamedTuple):
-    channels: tuple = (1.0, 1.0, 1.0)  # weights of the channels' RMS
-    peak: float = 0.0  # weight of the peak |error| after peak_after [deg]
-    effort: float = 0.0  # weight of sqrt(integral u_a^2 / T) [N m]
-    fail: float = 100.0  # loss of a failed sample [deg]
-    peak_cap: tuple | None = None  # per-channel cap on the peak |error| after peak_after [deg]
-    rms_cap: tuple | None = None  # per-channel cap on the RMS [deg]
-    cap_weight: float = 10.0  # weight of the hinges max(0, x / cap - 1)
+    """Weights of the tuning loss. Per airframe, in degrees where the term is an angle:
 
+        sum_c channels[c] RMS_c                 14-16 s RMS (the scenario's rms_window) [deg]
+      + overshoot  sum_c overshoot_c            largest |e| after e first changes sign [deg]
+      + peak       sum_c peak_c                 largest |e| after the scenario's peak_after [deg]
+                                                (the tune job sets 8 s: the peak after the switch)
+      + iae        sum_c IAE_c / T              mean |e| over the whole run [deg]
+      + effort     sum_c sqrt(effort_c / T)     RMS command [N m]
+      + rate       sum_c TV(u_a)_c / T          mean |du_a/dt| [N m/s] (noise chatter shows here)
+      + cap_weight sum_c max(0, x_c / cap_c - 1)  for x = peak, RMS, with peak_cap / rms_cap [deg]
 
-def population(
-    sc: Scenario,
-    n: int,
-    seed: int = 0,
-    J_spread: float = 0.2,
-    Ta_range=(0.03, 0.07),
-    td_range=(0.03, 0.05),
-    tau_d_spread: float = 0.5,
-) -> Scenario:
-    """n uncertain airframes around ``sc`` (robust tuning): per-axis inertia x U(1 -+ J_spread),
-    actuator Ta ~ U(Ta_range) and td uniform on the dt grid in td_range, disturbance torque
-    x U(1 -+ tau_d_spread); the controller keeps the nominal J, Ta, td of ``sc``."""
-    rng = np.random.default_rng(seed)
-    J = np.asarray(channels(sc.J, "J"), np.float64)
-    steps = np.arange(round(td_range[0] / sc.dt), round(td_range[1] / sc.dt) + 1)
-    const = np.asarray(channels(sc.tau_d.const, "tau_d"), np.float64)
-    return sc.replace(
-        J=J * rng.uniform(1 - J_spread, 1 + J_spread, (n, 3)),
-        J_nom=J,
-        Ta=rng.uniform(*Ta_range, (n, 1)),
-        Ta_nom=sc.Ta,
-        td=rng.choice(steps, (n, 1)) * sc.dt,
-        td_nom=sc.td,
-        tau_d=sc.tau_d._replace(const=const * rng.uniform(1 - tau_d_spread, 1 + tau_d_spread, (n, 3))),
-    )
+    a failed airframe (diverged, left the domain) costs ``fail`` instead; and per gain set
 
+      + damping    sum_c sum_modes [max(0, damping_floor - zeta) + max(0, corner_floor - zeta_corner)]
 
-def make_loss(
-    sc: Scenario,
-    weights: LossWeights | None = None,
-    controller: str = "dsude",
-    devices=None,
-    robust: bool = False,
-    risk: str = "mean",
-    cvar_alpha: float = 0.8,
-):
-    """loss(gains) -> (per-sample loss (B,), metrics); gains batched (B, 3).
-
-    Without ``robust`` a batched ``sc`` pairs sample i of the scenario with gain
-    set i. With ``robust=True``, ``sc`` is a batch of K airframes (``population``):
-    each gain set is run on all K and its loss is their mean (``risk="mean"``)
-    or CVaR, the mean of the worst (1 - cvar_alpha) share (``risk="cvar"``);
-    a gain set counts as failed if any airframe fails, and the metrics returned
-    are the worst over the K.
-
-    ``devices`` defaults to one device: differentiating the batch's summed loss with
-    the batch sharded over several host CPU devices hung in an XLA CPU all-reduce
-    (jax 0.10.2). ``Tuner`` shards over all local devices, differentiating each
-    sample's own loss instead (no collective); the robust loss, which reduces
-    across samples, stays on one.
+    over the dominant modes of the delay-aware linear loop at the nominal Ta, td
+    and at the worst corner (``Tuner.corner``: the slowest plant actuator, the
+    longest dead time), ``stability.damping_penalty``. The defaults are the tune job's: on the
+    default population Table 1 scores about 1.7 RMS, 0.43 overshoot, 0.24 peak,
+    0.40 IAE, 0.03 effort and 0.03 rate, and 0 damping (zeta 0.67).
     """
-    weights = weights or LossWeights()
-    w = jnp.asarray(weights.channels)[None, :]
-    devices = devices or jax.devices()[:1]
-    if risk not in ("mean", "cvar"):
-        raise DSUDEInputError(f"risk: unknown {risk!r}; choose mean or cvar")
-    K = max((np.shape(x)[0] for x in jax.tree_util.tree_leaves(sc) if np.ndim(x) == 2), default=None)
-    if robust and K is None:
-        raise DSUDEInputError("make_loss: robust=True needs a batched scenario (see population)")
 
-    def robust_loss(g: DSUDEGains):
-        S = g.k1.shape[0]
-        rep = DSUDEGains(*(jnp.repeat(v, K, axis=0) for v in g))
-        tiled = jax.tree_util.tree_map(lambda x: np.tile(x, (S, 1)) if np.ndim(x) == 2 else x, sc)
-        per, m = single(rep, tiled)
-        per = per.reshape(S, K)
-        if risk == "mean":
-            value = jnp.mean(per, axis=1)
-        else:
-            n_tail = max(1, int(np.ceil((1 - cvar_alpha) * K)))
-            value = jnp.mean(jnp.sort(per, axis=1)[:, -n_tail:], axis=1)
-        worst = jax.tree_util.tree_map(lambda x: jnp.max(x.reshape((S, K) + x.shape[1:]), axis=1), m)
-        return value, worst
+    channels: tuple = (1.0, 1.0, 1.0)
+    overshoot: float = 0.05
+    peak: float = 0.05
+    iae: float = 0.2
+    effort: float = 0.02
+    rate: float = 1e-4
+    damping: float = 10.0
+    damping_floor: float = 0.35
+    corner_floor: float = 0.2
+    fail: float = 100.0
+    peak_cap: tuple | None = None
+    rms_cap: tuple | None = None
+    cap_weight: float = 10.0
 
-    def loss(g: DSUDEGains):
-        return robust_loss(g) if robust else single(g, sc)
 
-    def single(g: DSUDEGains, sc: Scenario):
-        m = evaluate(sc, g, controller, devices=devices)
-        ok = m.status == OK
-        safe = lambda x: jnp.where(ok[:, None], x, 0.0)  # noqa: E731  (inf never enters the graph's value)
-        value = jnp.sum(w * jnp.degrees(safe(m.rms)), -1)
-        if weights.peak:
-            value += weights.peak * jnp.sum(jnp.degrees(safe(m.peak)), -1)
-        if weights.effort:
-            # sqrt of a masked 0 would have an infinite derivative: mask with 1 instead.
-            effort = jnp.where(ok[:, None], m.effort, 1.0)
-            value += weights.effort * jnp.sum(jnp.where(ok[:, None], jnp.sqrt(effort / sc.T), 0.0), -1)
-        for cap, x in ((weights.peak_cap, m.peak), (weights.rms_cap, m.rms)):
-            if cap is not None:
-                excess = jnp.maximum(jnp.degrees(safe(x)) / jnp.asarray(cap)[None, :] - 1.0, 0.0)
-                value += weights.cap_weight * jnp.sum(excess, -1)
-        return jnp.where(ok, value, weights.fail), m
+def sample_loss(m: Metrics, w: LossWeights, T: float) -> jax.Array:
+    """Per-sample loss (B,) from batched metrics, the airframe terms of ``LossWeights``.
 
-    return loss
+    A failed sample's metrics are inf; they are masked before any arithmetic (with a
+    value whose derivative is finite) so that neither the loss nor its gradient is NaN.
+    """
+    ok = m.status == OK
+    okc = ok[:, None]
+    safe = lambda x, fill=0.0: jnp.where(okc, x, fill)  # noqa: E731
+    value = jnp.sum(jnp.asarray(w.channels)[None, :] * jnp.degrees(safe(m.rms)), -1)
+    for weight, x in (
+        (w.overshoot, jnp.degrees(safe(m.overshoot))),
+        (w.peak, jnp.degrees(safe(m.peak))),
+        (w.iae, jnp.degrees(safe(m.iae)) / T),
+        (w.rate, safe(m.rate) / T),
+    ):
+        if weight:
+            value += weight * jnp.sum(x, -1)
+    if w.effort:
+        # sqrt of a masked 0 would have an infinite derivative: mask with 1 instead.
+        value += w.effort * jnp.sum(jnp.where(okc, jnp.sqrt(safe(m.effort, 1.0) / T), 0.0), -1)
+    for cap, x in ((w.peak_cap, m.peak), (w.rms_cap, m.rms)):
+        if cap is not None:
+            excess = jnp.maximum(jnp.degrees(safe(x)) / jnp.asarray(cap)[None, :] - 1.0, 0.0)
+            value += w.cap_weight * jnp.sum(excess, -1)
+    return jnp.where(ok, value, w.fail)
+
+
+def tuning_members(sc: Scenario, pop: Population, K: int, seed: int = 0) -> Scenario:
+    """The airframes a gain set is scored on: member 0 the nominal ``sc`` (no random
+    inputs), members 1..K samples 0..K-1 of ``pop`` with ``seed`` (``uncertainty``: the
+    plant takes the draws, the controller keeps sc's nominal model). One batched Scenario."""
+    if not isinstance(K, int) or K < 1:
+        raise DSUDEInputError(f"tuning.population: must be an integer >= 1 (airframes), got {K!r}")
+    pop.check(sc)
+    draws, keys = sample_batch(pop, sc, seed, np.arange(K))
+    tau_d = sc.tau_d if isinstance(sc.tau_d, Disturbance) else Disturbance(sc.tau_d, 0.0, 0.0, 0.0)
+    nominal = {}
+    for f, v in draws.items():
+        x = getattr(tau_d, f.split(".", 1)[1]) if f.startswith("tau_d.") else getattr(sc, f)
+        nominal[f] = np.broadcast_to(np.asarray(channels(x, f), np.float64), (1, v.shape[1]))
+    merged = {f: np.concatenate([nominal[f], v]) for f, v in draws.items()}
+    keys = np.concatenate([np.zeros((1, keys.shape[1]), keys.dtype), keys])
+    return apply(sc.replace(max_delay_steps=ring_slots(pop, sc, sc.dt)), merged, keys)
+
+
+def _members(sc: Scenario) -> int:
+    """The number of airframes in a (possibly batched) scenario: 1 if unbatched."""
+    return max((np.shape(x)[0] for x in jax.tree_util.tree_leaves(sc) if np.ndim(x) == 2), default=1)
 
 
 class TuneState(NamedTuple):
-    """Everything a run needs to continue exactly: per-start parameters, optimizer state, step sizes."""
+    """Everything a gradient run needs to continue exactly: per-start parameters, optimizer state, step sizes."""
 
-    z: Any  # DSUDEGains of (S, 3) unconstrained parameters
+    z: Any  # gains class of (S, 3) unconstrained parameters
     opt_state: Any
     lr_scale: np.ndarray  # (S,) backtracking factor per start
     step: int
@@ -216,6 +204,27 @@ class TuneState(NamedTuple):
 
 @dataclasses.dataclass
 class Tuner:
+    """The tuning problem (loss, gradient, admissibility) and its gradient method (optax).
+
+    ``scenario`` is one airframe, or a batch of members from ``tuning_members``
+    (member 0 the nominal airframe). A gain set's loss is
+    ``nominal_weight * loss_0 + aggregate(loss_1..K)`` (the mean, or with
+    ``risk="cvar"`` the mean of the worst 1 - cvar_alpha share) plus the damping
+    term; on one airframe, that airframe's loss plus the damping term. A gain
+    set is admissible when every member's run is OK and, for controllers with
+    DSUDE's linearization, the delay-aware linear loop (the controller with its
+    nominal Ta, td) has its rightmost root below ``alpha_max`` and its dominant
+    modes a damping ratio of at least ``damping_min`` on the nominal airframe,
+    the rightmost root below ``alpha_max`` and a damping ratio of at least
+    ``corner_damping_min`` at the worst corner (``corner``: plant Ta and td),
+    and its fastest mode resolved at dt.
+
+    Every program runs all (gain set, member) pairs as one batch sharded over the
+    local devices, each sample's loss and gradient its own (no collective: an
+    all-reduce over XLA CPU host devices has hung); the members are combined on
+    the host.
+    """
+
     scenario: Scenario
     constraint: Any = None  # Constraint55() for DSUDE-gain controllers, LogGains otherwise
     weights: LossWeights = LossWeights()
@@ -225,10 +234,18 @@ class Tuner:
     steps: int = 200
     clip: float = 1.0
     controller: str = "dsude"
-    alpha_max: float = -0.05  # reject candidates whose delay-aware rightmost root exceeds this [1/s]
-    robust: bool = False  # scenario is a population (see population): aggregate over it
-    risk: str = "mean"  # robust mode: "mean" or "cvar"
-    devices: Any = None  # default: every local device (robust: the first); see __post_init__
+    alpha_max: float = -0.25  # reject candidates whose delay-aware rightmost root exceeds this [1/s]
+    damping_min: float = 0.3  # reject candidates whose dominant modes are less damped than this
+    delay_factor: float = 1.5  # and those unstable at this multiple of the nominal td
+    # The worst corner (plant Ta [s], td [s]) the linear loop must also be stable at, with
+    # its dominant modes damped at least corner_damping_min; None: the members' largest
+    # plant Ta and max(largest td, delay_factor x nominal td).
+    corner: tuple | None = None
+    corner_damping_min: float = 0.1
+    risk: str = "mean"  # over members 1..K: "mean" or "cvar"
+    cvar_alpha: float = 0.8
+    nominal_weight: float = 1.0  # weight of member 0 (the nominal airframe) in a batch of members
+    devices: Any = None  # default: every local device
 
     def __post_init__(self):
         if self.controller not in CONTROLLERS:
@@ -246,115 +263,207 @@ class Tuner:
             raise DSUDEInputError(f"learning_rate: allowed range (0, inf), got {self.learning_rate!r}")
         if self.schedule not in ("constant", "cosine"):
             raise DSUDEInputError(f"schedule: unknown {self.schedule!r}; choose constant or cosine")
+        if self.risk not in ("mean", "cvar"):
+            raise DSUDEInputError(f"risk: unknown {self.risk!r}; choose mean or cvar")
+        if not 0 <= self.cvar_alpha < 1:
+            raise DSUDEInputError(f"cvar_alpha: allowed range [0, 1), got {self.cvar_alpha!r}")
         lr = (
             optax.cosine_decay_schedule(self.learning_rate, max(self.steps, 1))
             if self.schedule == "cosine"
             else self.learning_rate
         )
         self.tx = optax.chain(optax.clip_by_global_norm(self.clip), getattr(optax, self.optimizer)(lr))
-        # The starts are sharded over the local devices (one per core where tune.py
-        # runs, devices.use_host_devices): each start's gradient is a vjp of its own loss,
-        # with no sum over the batch, so the program has no collective (the summed
-        # loss's all-reduce hung XLA CPU, see make_loss). The robust loss averages over
-        # airframes spread across samples and stays on one device.
-        devices = self.devices or (jax.local_devices()[:1] if self.robust else jax.local_devices())
-        self._n_devices = len(devices)
-        loss = make_loss(self.scenario, self.weights, self.controller, devices, robust=self.robust, risk=self.risk)
+        self._devices = list(self.devices or jax.local_devices())
+        self.K = _members(self.scenario)
+        self._programs = {}
+        sc = self.scenario
+        self._Ta_nom = np.asarray(channels(sc.Ta if sc.Ta_nom is None else sc.Ta_nom, "Ta"), np.float64)
+        if self._Ta_nom.ndim > 1:  # a batch of members shares the controller's nominal model
+            self._Ta_nom = self._Ta_nom[0]
+        td = np.asarray(sc.td if sc.td_nom is None else sc.td_nom, np.float64)
+        self._td_nom = float(np.ravel(td)[0])
+        td_hi = max(float(np.max(np.asarray(sc.td))), self.delay_factor * self._td_nom)
+        Ta_hi = float(np.max(np.asarray(sc.Ta)))
+        self._corner = tuple(float(x) for x in self.corner) if self.corner else (Ta_hi, td_hi)
+        self._linearized = CONTROLLERS[self.controller].rates is not None and cls is DSUDEGains
 
-        def at(z):
-            per, pull, m = jax.vjp(lambda z: loss(self.constraint.gains(z)), z, has_aux=True)
-            (grads,) = pull(jnp.ones_like(per))
-            return per, m, grads
+        w = self.weights
+        if self._linearized and w.damping:
 
-        self._at_jit = jax.jit(at)
-        self._loss_jit = jax.jit(lambda z: loss(self.constraint.gains(z)))
+            def damp(z):
+                g = self.constraint.gains(z)
+                Tp, td = self._corner
+                nominal = st.damping_penalty(g, self._Ta_nom, self._td_nom, w.damping_floor)
+                return w.damping * (nominal + st.damping_penalty(g, self._Ta_nom, td, w.corner_floor, Ta_plant=Tp))
 
-    def init(self, starts: list[DSUDEGains]) -> TuneState:
-        zs = [self.constraint.params(g) for g in starts]
-        cls = self.constraint.gains_cls
-        z = cls(*(jnp.asarray(np.stack([getattr(zi, f) for zi in zs])) for f in cls._fields))
-        at_z = self._collect(self._at(z))
-        return TuneState(z, self.tx.init(z), np.ones(len(starts)), 0, z, np.asarray(at_z[0]), at_z)
+            def damp_grad(z):
+                per, pull = jax.vjp(damp, z)
+                return per, pull(jnp.ones_like(per))[0]
 
-    def _at(self, z):
-        """(per-start loss, metrics, gradient of each start's loss) at z: one jitted simulation
-        with its reverse pass, dispatched, not awaited (``_collect`` takes the results)."""
-        return self._dispatch(self._at_jit, z)
+            self._damp = jax.jit(damp)
+            self._damp_grad = jax.jit(damp_grad)
+        else:
+            self._damp = self._damp_grad = None
 
-    def _loss(self, z):
-        """(per-start loss, metrics) at z, on the host: the simulation without the reverse pass."""
-        return self._collect(self._dispatch(self._loss_jit, z))
+    # ------------------------------------------------------------ the loss, on the host
 
-    def _dispatch(self, f, z):
-        """Start f(z) with the starts padded to a multiple of the device count (repeating
-        the last). Padding and cutting inside the sharded program would take collectives,
-        and collectives have hung XLA CPU's host devices (see make_loss)."""
+    def _program(self, S_pad: int):
+        """The jitted per-sample loss (and its vjp) for S_pad gain sets on all members."""
+        if S_pad not in self._programs:
+            K = self.K
+            sc = self.scenario
+            if K > 1:  # sample s K + k: gain set s on member k
+                sc = jax.tree_util.tree_map(
+                    lambda x: np.tile(x, (S_pad,) + (1,) * (np.ndim(x) - 1)) if np.ndim(x) == 2 else x, sc
+                )
+
+            def per_sample(zrep):
+                m = evaluate(sc, self.constraint.gains(zrep), self.controller, devices=self._devices)
+                return sample_loss(m, self.weights, sc.T), m
+
+            def at(zrep):
+                per, pull, m = jax.vjp(per_sample, zrep, has_aux=True)
+                (grads,) = pull(jnp.ones_like(per))
+                return per, m, grads
+
+            self._programs[S_pad] = (jax.jit(at), jax.jit(per_sample))
+        return self._programs[S_pad]
+
+    def _pad(self, S: int) -> int:
+        """Gain sets padded so that the batch divides the devices and fills the CPU chunks
+        (``rollout._layout``): padding inside a sharded program would take collectives."""
+        n = len(self._devices)
+        S_pad = -(-S // n) * n
+        for cand in range(S_pad, S_pad + 64 * n, n):
+            if _layout(cand * self.K, self._devices)[0] == cand * self.K:
+                return cand
+        return S_pad
+
+    def _dispatch(self, z, grad: bool):
+        """Start the per-sample program on z (S gain sets), padded by repeating the last,
+        each repeated once per member on the host; not awaited (``_collect`` takes it)."""
         S = np.shape(z[0])[0]
-        pad = -S % self._n_devices
-        if pad:
-            z = type(z)(*(jnp.concatenate([v, jnp.repeat(v[-1:], pad, axis=0)]) for v in z))
-        return f(z), S
+        S_pad = self._pad(S)
+        zp = type(z)(*(np.concatenate([np.asarray(v), np.repeat(np.asarray(v)[-1:], S_pad - S, 0)]) for v in z))
+        zrep = type(z)(*(np.repeat(v, self.K, axis=0) for v in zp)) if self.K > 1 else zp
+        damp = None
+        if self._damp is not None:
+            # Finished before the sharded program starts: with this small one-device program
+            # in flight beside it, the pair once never returned (XLA CPU, 2 host devices).
+            zj = type(z)(*(jnp.asarray(v) for v in zp))
+            damp = jax.tree_util.tree_map(np.asarray, self._damp_grad(zj) if grad else (self._damp(zj), None))
+        at, fwd = self._program(S_pad)
+        out = at(zrep) if grad else fwd(zrep)
+        return out, damp, S
 
-    @staticmethod
-    def _collect(pending):
-        """Wait for ``_dispatch``'s results and bring them to the host as numpy, cut to the
-        starts. The optax update and the bookkeeping that follow are small eager ops, which
-        on arrays sharded over host devices would compile collectives (one hung in
-        benchmarks/tune_step.py's first try); on numpy inputs they run on one device."""
-        out, S = pending
-        return jax.tree_util.tree_map(lambda x: np.asarray(x)[:S], out)
+    def _member_weights(self, per: np.ndarray) -> np.ndarray:
+        """(S, K) weights of each member's loss in its gain set's loss (see the class docstring)."""
+        S, K = per.shape
+        if K == 1:
+            return np.ones((S, 1))
+        w = np.zeros((S, K))
+        w[:, 0] = self.nominal_weight
+        rest = per[:, 1:]
+        if self.risk == "mean":
+            w[:, 1:] = 1.0 / (K - 1)
+        else:
+            n_tail = max(1, int(np.ceil((1 - self.cvar_alpha) * (K - 1))))
+            tail = np.argsort(rest, axis=1, kind="stable")[:, -n_tail:]
+            np.put_along_axis(w[:, 1:], tail, 1.0 / n_tail, axis=1)
+        return w
+
+    def _collect(self, pending):
+        """(loss (S,), metrics (S, ...) worst over the members, gradient (S, 3) or None) as numpy."""
+        out, damp, S = pending
+        K = self.K
+        per, m = np.asarray(out[0], np.float64), out[1]
+        per = per.reshape(-1, K)[:S]
+        w = self._member_weights(per)
+        loss = np.sum(w * per, axis=1)
+        worst = jax.tree_util.tree_map(lambda x: np.asarray(x).reshape((-1, K) + np.shape(x)[1:])[:S].max(axis=1), m)
+        grads = None
+        if len(out) == 3:
+            cls = type(out[2])
+            wg = w.reshape(S, K, *(1,) * (np.ndim(out[2][0]) - 1))
+            grads = cls(*(np.sum(wg * np.asarray(v).reshape((-1, K) + np.shape(v)[1:])[:S], axis=1) for v in out[2]))
+        if damp is not None:
+            loss = loss + np.asarray(damp[0], np.float64)[:S]
+            if grads is not None:
+                grads = type(grads)(*(a + np.asarray(b)[:S] for a, b in zip(grads, damp[1])))
+        return loss, worst, grads
+
+    def loss(self, z):
+        """(loss (S,), worst metrics) of S gain sets in z, on the host."""
+        return self._collect(self._dispatch(z, grad=False))[:2]
+
+    def loss_and_grad(self, z):
+        """(loss (S,), worst metrics, gradient in z) of S gain sets in z, on the host."""
+        return self._collect(self._dispatch(z, grad=True))
+
+    # ------------------------------------------------------------ admissibility
 
     def admissible(self, g, m) -> np.ndarray:
-        """(S,) True where a candidate is simulated OK, delay-aware stable and resolved at the run's dt.
-
-        The linear checks are DSUDE's linearization (stability.py), so they apply to
-        dsude and rdsude; other controllers are checked by the simulation alone.
-        """
+        """(S,) True where every member's run is OK and the linear checks pass."""
         return (np.asarray(m.status) == OK) & self.linear_admissible(g)
 
     def linear_admissible(self, g) -> np.ndarray:
-        """(S,) The linear part of ``admissible``: delay-aware stable and resolved at the run's dt
-        (all True for controllers without DSUDE's linearization)."""
+        """(S,) The linear part of ``admissible`` (all True without DSUDE's linearization)."""
         return self._linear_verdict(self._linearize(g), np.shape(g[0])[0])
 
     def _linearize(self, g):
-        """The linear checks' JAX part: the candidates' loop matrices (``stability.loop_matrices``,
-        a jitted Jacobian), with their float64 gains and Ta; None for a controller without
-        DSUDE's linearization."""
-        if self.controller not in ("dsude", "rdsude"):
+        """The linear checks' JAX part: the candidates' loop matrices at the controller's
+        nominal Ta (``stability.loop_matrices``); None without DSUDE's linearization."""
+        if not self._linearized:
             return None
         g = DSUDEGains(*(np.asarray(v, np.float64) for v in g))
-        sc = self.scenario
-        Ta = np.asarray(channels(sc.Ta if sc.Ta_nom is None else sc.Ta_nom, "Ta"), np.float64)  # the controller's
-        return g, Ta, st.loop_matrices(g, Ta)
+        return g, st.loop_matrices(g, self._Ta_nom), st.loop_matrices(g, self._Ta_nom, self._corner[0])
 
     def _linear_verdict(self, lin, n: int) -> np.ndarray:
         """The linear checks' numpy part (eigenvalues) for n candidates, from ``_linearize``."""
-        if lin is None:  # a controller without the linearization: the simulation decides alone
+        if lin is None:
             return np.ones(n, bool)
-        g, Ta, (A0, A1) = lin
+        g, (A0, A1), (C0, C1) = lin
+        roots = st.loop_roots(A0, A1, self._td_nom)
+        corner = st.loop_roots(C0, C1, self._corner[1])
         sc = self.scenario
-        td = float(np.max(np.asarray(sc.td)))  # the worst (largest) dead time of the scenario or population
-        alpha = st.rightmost_root(A0, A1, td).max(-1)
-        Ta_plant_min = float(np.min(np.asarray(sc.Ta)))
-        rate = np.maximum(fastest_rate(g, Ta), 1 / Ta_plant_min).max(-1)
-        return (alpha < self.alpha_max) & (sc.dt * rate <= DT_RATE[sc.integrator])
+        rate = np.maximum(fastest_rate(g, self._Ta_nom), 1 / float(np.min(np.asarray(sc.Ta)))).max(-1)
+        return (
+            (roots.real.max(-1).max(-1) < self.alpha_max)
+            & (st.least_damping(roots).min(-1) >= self.damping_min)
+            & (corner.real.max(-1).max(-1) < self.alpha_max)
+            & (st.least_damping(corner).min(-1) >= self.corner_damping_min)
+            & (sc.dt * rate <= DT_RATE[sc.integrator])
+        )
 
-    def step(self, s: TuneState, cache: bool = True):
+    # ------------------------------------------------------------ gradient steps (optax)
+
+    def stack(self, gains: list) -> Any:
+        """Gain sets -> z of (S, ...) numpy (through the constraint's inverse)."""
+        zs = [self.constraint.params(g) for g in gains]
+        cls = self.constraint.gains_cls
+        return cls(*(np.stack([np.asarray(getattr(zi, f), np.float32) for zi in zs]) for f in cls._fields))
+
+    def init(self, starts: list) -> TuneState:
+        return self.init_z(self.stack(starts))
+
+    def init_z(self, z) -> TuneState:
+        """A gradient run from the S points in z (unconstrained, (S, ...))."""
+        z = type(z)(*(jnp.asarray(v) for v in z))
+        at_z = self.loss_and_grad(z)
+        return TuneState(z, self.tx.init(z), np.ones(len(at_z[0])), 0, z, np.asarray(at_z[0]), at_z)
+
+    def step(self, s: TuneState):
         """One optax step on every start; inadmissible candidates are undone. Returns (state, info).
 
         One simulation per step: the candidate's loss, which decides whether it is
-        accepted, comes from the same value_and_grad that gives the gradient for the
-        next step (``at_z``; a rejected start keeps the one at its old z). While it
-        runs, numpy does the candidate's linear checks. ``cache=False`` is the
-        two-simulation step this replaced, the same iterates: value_and_grad at z,
-        then a forward evaluation of the candidate, then the linear checks
-        (``benchmarks/tune_step.py`` times both, ``tests/test_tuning.py`` compares them).
+        accepted, comes from the same pass that gives the gradient for the next step
+        (``at_z``; a rejected start keeps the one at its old z). While it runs, numpy
+        does the candidate's linear checks.
         """
-        if s.at_z is None or not cache:  # resumed from a checkpoint, or the old scheme
-            s = s._replace(at_z=self._collect(self._at(s.z)))
+        if s.at_z is None:  # resumed from a checkpoint
+            s = s._replace(at_z=self.loss_and_grad(s.z))
         per, m, grads = s.at_z
-        grads = jax.tree_util.tree_map(jnp.nan_to_num, grads)
+        grads = jax.tree_util.tree_map(lambda x: jnp.nan_to_num(jnp.asarray(x)), grads)
         updates, opt_state = self.tx.update(grads, s.opt_state, s.z)
         # Backtracking acts on the step, not the gradient (Adam would undo a gradient scale).
         updates = jax.tree_util.tree_map(lambda u: u * s.lr_scale[:, None], updates)
@@ -362,15 +471,14 @@ class Tuner:
         # The linear checks' JAX part goes first: queued behind the simulation on the
         # same device it would wait for it, and the numpy part with it.
         lin = self._linearize(self.constraint.gains(z_new))
-        pending = self._at(z_new) if cache else None
+        pending = self._dispatch(z_new, grad=True)
         lin_ok = self._linear_verdict(lin, len(s.lr_scale))  # numpy, while the simulation runs
-        # cache=False, the old step: the candidate's own forward pass, not overlapped
-        at_new = self._collect(pending) if cache else self._loss(z_new) + (None,)
+        at_new = self._collect(pending)
         per_new, m_new, _ = at_new
         ok = (np.asarray(m_new.status) == OK) & lin_ok
-        keep = lambda a, b: jnp.where(ok.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)  # noqa: E731
+        keep = lambda a, b: jnp.where(ok.reshape((-1,) + (1,) * (np.ndim(a) - 1)), a, b)  # noqa: E731
         z = jax.tree_util.tree_map(keep, z_new, s.z)
-        at_z = jax.tree_util.tree_map(keep, at_new, s.at_z) if cache else None
+        at_z = jax.tree_util.tree_map(lambda a, b: np.asarray(keep(a, b)), at_new, s.at_z)
         per_new = np.where(ok, np.asarray(per_new), np.asarray(per))
         lr_scale = np.where(ok, np.minimum(s.lr_scale * 1.1, 1.0), s.lr_scale * 0.5)
         better = per_new < s.best_loss
@@ -381,9 +489,10 @@ class Tuner:
         info = dict(loss=per_new, accepted=ok, metrics=m_new)
         return TuneState(z, opt_state, lr_scale, s.step + 1, best_z, best_loss, at_z), info
 
-    def best(self, s: TuneState):
+    def best(self, s):
+        """(gains, loss) of the best admissible point so far (a TuneState or a SearchState)."""
         i = int(np.argmin(s.best_loss))
-        g = self.constraint.gains(jax.tree_util.tree_map(lambda x: x[i : i + 1], s.best_z))
+        g = self.constraint.gains(jax.tree_util.tree_map(lambda x: jnp.asarray(x[i : i + 1]), s.best_z))
         return self.constraint.gains_cls(*(np.asarray(v[0], np.float64) for v in g)), float(s.best_loss[i])
 
 
@@ -414,234 +523,230 @@ def load_state(path: str, like: TuneState) -> TuneState:
     return jax.tree_util.tree_unflatten(treedef, out)
 
 
-def random_search(tuner: Tuner, start: DSUDEGains, seconds: float, batch: int = 64, sigma: float = 0.3, seed: int = 0):
-    """Gradient-free baseline: a (1+lambda) search in z, Gaussian steps of size sigma around the best
-    admissible point, same loss and constraints, for a fixed wall time. Returns (gains, loss, evaluations)."""
-    rng = np.random.default_rng(seed)
-    cls = tuner.constraint.gains_cls
-    z0 = tuner.constraint.params(start)
-    best = np.stack([np.asarray(v) for v in z0])  # (n_fields, 3)
-    best_z = cls(*(jnp.asarray(b[None]) for b in best))
-    best_loss = float(np.asarray(tuner._loss(best_z)[0])[0])
-    n_eval, t0 = 1, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        cand = best[None] + sigma * rng.standard_normal((batch,) + best.shape)
-        cand[:, ~np.isfinite(best)] = best[~np.isfinite(best)]  # fixed infinite fields stay put
-        z = cls(*(jnp.asarray(cand[:, i]) for i in range(len(cls._fields))))
-        per, m = tuner._loss(z)
-        per = np.where(tuner.admissible(tuner.constraint.gains(z), m), np.asarray(per), np.inf)
-        n_eval += batch
-        i = int(np.argmin(per))
-        if per[i] < best_loss:
-            best_loss, best = float(per[i]), cand[i]
-    g = tuner.constraint.gains(cls(*(jnp.asarray(b[None]) for b in best)))
-    return cls(*(np.asarray(v[0], np.float64) for v in g)), best_loss, n_eval
+# ---------------------------------------------------------------- gradient-free searches
 
 
-# ---------------------------------------------------------------- the tune.py job
+class _Randn:
+    """cma's ``randn`` option drawing from our own Generator, so that a pickled search
+    carries its random stream with it (cma's default is numpy's global one)."""
+
+    def __init__(self, seed: int):
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, *shape):
+        return self.rng.standard_normal(shape)
 
 
-def _scenario_from(cfg: dict) -> Scenario:
-    from .scenario import paper_scenario
+class SearchState(NamedTuple):
+    """A gradient-free search's state. ``sampler`` is the cma strategy or the random search's
+    (centre, Generator); ``top`` the best few admissible points (z rows, losses) so far."""
 
-    kw = dict(cfg["scenario"])
-    if "rms_window" in kw:
-        kw["rms_window"] = tuple(kw["rms_window"])
-    return paper_scenario(**kw)
-
-
-def _evaluate_report(sc: Scenario, named: dict, controller: str) -> list[dict]:
-    rows = []
-    Ta = np.asarray(channels(sc.Ta, "Ta"))
-    td = float(np.max(np.asarray(sc.td)))
-    for name, g in named.items():
-        m = evaluate(sc.replace(dt_check="off"), g, controller)
-        row = dict(
-            name=name, rms=np.degrees(np.asarray(m.rms)), peak=np.degrees(np.asarray(m.peak)), status=int(m.status)
-        )
-        if controller in ("dsude", "rdsude"):  # (55) and the linearization are DSUDE's
-            c = st.conditions_55(g)
-            row.update(
-                c4=float(np.min(c.c4)),
-                c5=float(np.min(c.c5)),
-                holds55=bool(c.holds.all()),
-                alpha0=float(np.max(st.spectral_abscissa(g, Ta))),
-                alpha_td=float(np.max(st.spectral_abscissa(g, Ta, td))),
-            )
-        rows.append(row)
-    return rows
+    sampler: Any
+    step: int
+    best_z: Any  # gains class of (1, ...) unconstrained parameters
+    best_loss: np.ndarray  # (1,)
+    top: tuple = ()  # ((loss, flat z), ...) best first
+    free: np.ndarray | None = None  # (n,) the flat z entries searched; the others (PID's u_max = inf) fixed
+    fixed: np.ndarray | None = None  # (n,) their values
 
 
-def _format_report(rows: list[dict], sc: Scenario) -> str:
-    out = [
-        f"scenario: paper, dt = {sc.dt:g} s, T = {sc.T:g} s, Ta = {sc.Ta}, td = {sc.td}; angles in degrees",
-        f"{'gains':>10s} | {'RMS 14-16 s (r, p, y)':>26s} | {'peak after 5 s (r, p, y)':>26s} | "
-        f"{'(55)':>4s} {'min c4':>7s} {'min c5':>8s} | {'alpha0':>7s} {'alpha_td':>8s} | sim",
-    ]
-    for r in rows:
-        f = lambda a: " ".join(f"{x:8.4f}" for x in a)  # noqa: E731
-        if "holds55" in r:
-            lin = (
-                f"{'yes' if r['holds55'] else 'NO':>4s} {r['c4']:7.3f} {r['c5']:8.2f} | "
-                f"{r['alpha0']:7.3f} {r['alpha_td']:8.3f}"
-            )
-        else:
-            lin = f"{'-':>4s} {'-':>7s} {'-':>8s} | {'-':>7s} {'-':>8s}"
-        out.append(
-            f"{r['name']:>10s} | {f(r['rms']):>26s} | {f(r['peak']):>26s} | {lin} | "
-            f"{'ok' if r['status'] == OK else 'FAILED'}"
-        )
-    return "\n".join(out)
+def _flat(z) -> np.ndarray:
+    """z (gains class of (S, 3)) -> (S, n_fields * 3)."""
+    return np.stack([np.asarray(v, np.float64) for v in z], axis=1).reshape(np.shape(z[0])[0], -1)
 
 
-def run_tuning(cfg: dict, out: str, gains_file: str | None = None, resume: bool = False, progress: bool = True) -> int:
-    """The tune.py job: returns the exit code (0 done, 130 interrupted)."""
-    import csv
-    import os
+def _unflat(cls, X: np.ndarray):
+    X = np.asarray(X, np.float32).reshape(len(X), len(cls._fields), -1)
+    return cls(*(X[:, i] for i in range(len(cls._fields))))
 
-    from tqdm import tqdm
 
-    t = cfg["tuning"]
-    sc = _scenario_from(cfg)
-    os.makedirs(out, exist_ok=True)
-    cls = CONTROLLERS[t["controller"]].gains_cls if t["controller"] in CONTROLLERS else DSUDEGains
-    if cls is DSUDEGains:
-        g1, g3 = DSUDEGains.table1(), DSUDEGains.table3()
-        reference_gains = {"Table 1": g1, "Table 3": g3}
-    else:
-        reference_gains = {"hand-placed": cls.hand_placed()}
-    before = _evaluate_report(sc, reference_gains, t["controller"])
-    cap = tuple(float(x) * t["peak_cap_factor"] for x in before[0]["peak"]) if t["peak_cap_factor"] > 0 else None
-    sc_tune = population(sc, int(t["robust"]), seed=t["seed"]) if t.get("robust") else sc
-    tuner = Tuner(
-        sc_tune,
-        robust=bool(t.get("robust")),
-        risk=t.get("risk", "mean"),
-        constraint=Constraint55(t["margin"]) if cls is DSUDEGains else None,
-        weights=LossWeights(peak=t["peak_weight"], effort=t["effort_weight"], peak_cap=cap),
-        optimizer=t["optimizer"],
-        learning_rate=t["learning_rate"],
-        schedule=t["schedule"],
-        steps=t["steps"],
-        clip=t["clip"],
-        controller=t["controller"],
-    )
+@dataclasses.dataclass
+class Search:
+    """Shared part of the gradient-free methods: candidates scored by ``Tuner`` on the same loss
+    and admissibility checks (an inadmissible candidate scores ``weights.fail``)."""
 
-    # Starts: the user's gains or Tables 1 and 3, then seeded perturbations of the first (in z).
-    base = [cls.load(gains_file)] if gains_file else list(reference_gains.values())[::-1]
-    rng = np.random.default_rng(t["seed"])
-    starts = list(base)
-    z0 = tuner.constraint.params(base[0])
-    while len(starts) < t["starts"]:
-        z = cls(*(v + 0.2 * rng.standard_normal(np.shape(v)) * np.isfinite(v) for v in z0))
-        starts.append(cls(*(np.asarray(v) for v in tuner.constraint.gains(z))))
-    starts = starts[: t["starts"]]
-    state = tuner.init(starts)
-    ckpt, hist_path = os.path.join(out, "checkpoint.npz"), os.path.join(out, "history.csv")
-    history = []
-    if resume:
-        if not os.path.exists(ckpt):
-            raise DSUDEInputError(f"--resume: no checkpoint at {ckpt}")
-        state = load_state(ckpt, state)
-        with open(hist_path) as f:
-            history = [dict(r) for r in csv.DictReader(f)][: state.step]
-    t_start = time.perf_counter() - (float(history[-1]["time_s"]) if history else 0.0)
-    bar = tqdm(total=t["steps"], initial=state.step, disable=not progress, desc="tuning", unit="step")
-    # The first Ctrl-C only asks the loop to stop after the step in progress, so the
-    # checkpoint and history always describe the same step; a second one aborts.
-    message = (
-        "tune.py: interrupted; finishing this step, then writing the best gains so far "
-        "(resume with --resume; Ctrl-C again to abort)"
-    )
+    tuner: Tuner
+    popsize: int = 16
+    sigma: float = 0.3  # step size in z (log-gains)
+    seed: int = 0
+    keep: int = 4  # admissible points kept in ``top``
+
+    def score(self, X: np.ndarray, s: SearchState):
+        """(loss with inadmissible = fail, accepted, worst metrics) of flat candidates X."""
+        tn = self.tuner
+        z = _unflat(tn.constraint.gains_cls, np.where(s.free, X, s.fixed))
+        lin = tn._linearize(tn.constraint.gains(z))
+        pending = tn._dispatch(z, grad=False)
+        lin_ok = tn._linear_verdict(lin, len(X))
+        per, m, _ = tn._collect(pending)
+        ok = (np.asarray(m.status) == OK) & lin_ok
+        return np.where(ok, per, tn.weights.fail), ok, m
+
+    def _first(self, starts: list, sampler) -> SearchState:
+        """The state at the best admissible start (the first start if none is)."""
+        X = _flat(self.tuner.stack(starts))
+        free = np.isfinite(X[0])
+        s = SearchState(sampler, 0, None, np.array([np.inf]), (), free, np.where(free, 0.0, X[0]))
+        L, ok, _ = self.score(np.where(free, X, 0.0), s)
+        i = int(np.argmin(np.where(ok, L, np.inf))) if ok.any() else 0
+        top, best_z, best_loss = self._record(s, X[i : i + 1], L[i : i + 1], ok[i : i + 1])
+        if best_z is None:
+            best_z = _unflat(self.tuner.constraint.gains_cls, X[i : i + 1])
+        return s._replace(best_z=best_z, best_loss=best_loss, top=top), np.where(free, X[i], 0.0)
+
+    def _record(self, s: SearchState, X, L, ok) -> tuple:
+        top = list(s.top) + [(float(L[i]), np.asarray(X[i])) for i in np.flatnonzero(ok)]
+        top.sort(key=lambda t: t[0])
+        top = tuple(top[: self.keep])
+        if top and top[0][0] < float(s.best_loss[0]):
+            best_z = _unflat(self.tuner.constraint.gains_cls, np.where(s.free, top[0][1], s.fixed)[None])
+            return top, best_z, np.array([top[0][0]])
+        return top, s.best_z, s.best_loss
+
+    def best(self, s: SearchState):
+        return self.tuner.best(s)
+
+
+@dataclasses.dataclass
+class CMASearch(Search):
+    """CMA-ES (the ``cma`` package) in z, from the first start, ``popsize`` candidates a step."""
+
+    def init(self, starts: list) -> SearchState:
+        import cma
+
+        s, x0 = self._first(starts, None)
+        opts = {"popsize": self.popsize, "randn": _Randn(self.seed), "verbose": -9, "seed": np.nan}
+        opts["fixed_variables"] = {int(i): float(s.fixed[i]) for i in np.flatnonzero(~s.free)} or None
+        return s._replace(sampler=cma.CMAEvolutionStrategy(x0, self.sigma, opts))
+
+    def step(self, s: SearchState):
+        es = copy.deepcopy(s.sampler)
+        X = np.asarray(es.ask())
+        L, ok, m = self.score(X, s)
+        es.tell(list(X), L.tolist())
+        top, best_z, best_loss = self._record(s, X, L, ok)
+        info = dict(loss=L, accepted=ok, metrics=m)
+        return s._replace(sampler=es, step=s.step + 1, best_z=best_z, best_loss=best_loss, top=top), info
+
+
+@dataclasses.dataclass
+class RandomSearch(Search):
+    """(1 + popsize) random search in z: Gaussian steps of size sigma around the best admissible point."""
+
+    def init(self, starts: list) -> SearchState:
+        s, x0 = self._first(starts, None)
+        return s._replace(sampler=(x0, np.random.default_rng(self.seed)))
+
+    def step(self, s: SearchState):
+        centre, rng = s.sampler
+        rng = copy.deepcopy(rng)
+        X = centre[None] + self.sigma * rng.standard_normal((self.popsize, centre.size)) * s.free
+        L, ok, m = self.score(X, s)
+        top, best_z, best_loss = self._record(s, X, L, ok)
+        centre = top[0][1] if top else centre
+        s = s._replace(sampler=(centre, rng), step=s.step + 1, best_z=best_z, best_loss=best_loss, top=top)
+        return s, dict(loss=L, accepted=ok, metrics=m)
+
+
+class HybridState(NamedTuple):
+    search: SearchState
+    grad: TuneState | None  # None during the sampling phase
+    step: int
+
+    @property
+    def best_loss(self):
+        if self.grad is None:
+            return self.search.best_loss
+        return np.minimum(self.grad.best_loss, self.search.best_loss[0])
+
+    @property
+    def best_z(self):
+        if self.grad is None or float(self.search.best_loss[0]) <= float(np.min(self.grad.best_loss)):
+            n = len(self.best_loss)
+            return jax.tree_util.tree_map(lambda x: np.repeat(np.asarray(x), n, 0), self.search.best_z)
+        return self.grad.best_z
+
+
+@dataclasses.dataclass
+class HybridSearch:
+    """CMA-ES for ``sample_steps`` steps, then ``Tuner``'s gradient steps from its best ``keep``
+    admissible points (one batch): the sampler finds the basin, the gradient descends in it."""
+
+    tuner: Tuner
+    sample_steps: int = 60
+    popsize: int = 16
+    sigma: float = 0.3
+    seed: int = 0
+    keep: int = 4
+
+    def __post_init__(self):
+        self.sampler = CMASearch(self.tuner, self.popsize, self.sigma, self.seed, self.keep)
+
+    def init(self, starts: list) -> HybridState:
+        return HybridState(self.sampler.init(starts), None, 0)
+
+    def step(self, s: HybridState):
+        if s.step < self.sample_steps:
+            search, info = self.sampler.step(s.search)
+            return HybridState(search, None, s.step + 1), info
+        grad = s.grad
+        if grad is None:
+            tn = self.tuner
+            X = np.stack([x for _, x in s.search.top] or [_flat(s.search.best_z)[0]])
+            z = _unflat(tn.constraint.gains_cls, np.where(s.search.free, X, s.search.fixed))
+            grad = tn.init_z(z)
+        grad, info = self.tuner.step(grad)
+        return HybridState(s.search, grad, s.step + 1), info
+
+    def best(self, s: HybridState):
+        return self.tuner.best(s)
+
+
+METHODS = {"hybrid": HybridSearch, "adam": None, "cma": CMASearch, "random": RandomSearch}
+
+
+def make_method(name: str, tuner: Tuner, **kw):
+    """The tuning method by name: "hybrid" (CMA-ES then gradient steps), "adam" (gradient steps
+    alone: the Tuner itself), "cma" or "random"; ``kw`` go to the search's constructor."""
+    if name not in METHODS:
+        raise DSUDEInputError(f"tuning.method: unknown {name!r}; choose one of {sorted(METHODS)}")
+    return tuner if METHODS[name] is None else METHODS[name](tuner, **kw)
+
+
+def save_checkpoint(path: str, state) -> None:
+    """Checkpoint any method's state (pickle; the gradient steps' cache is left out), atomically."""
+
+    def strip(s):
+        if isinstance(s, TuneState):
+            return jax.tree_util.tree_map(np.asarray, s._replace(at_z=None))
+        if isinstance(s, HybridState):
+            return s._replace(grad=None if s.grad is None else strip(s.grad))
+        return s
+
+    tmp = path + ".tmp"
+    with open(tmp, "wb") as f:
+        pickle.dump(strip(state), f)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str, like):
+    """Read ``save_checkpoint``'s file; it must be of the same method and starts as ``like``."""
     try:
-        with stop_on_sigint(message) as stop:
-            while state.step < t["steps"] and not stop:
-                state, info = tuner.step(state)
-                g_best, loss_best = tuner.best(state)
-                i = int(np.argmin(state.best_loss))
-                row = dict(
-                    step=state.step,
-                    time_s=round(time.perf_counter() - t_start, 3),
-                    best_loss=loss_best,
-                    accepted=int(np.sum(info["accepted"])),
-                    **{f"loss_{k}": float(v) for k, v in enumerate(info["loss"])},
-                )
-                rms = np.degrees(np.asarray(info["metrics"].rms[i]))
-                history.append(row)
-                bar.set_postfix(loss=f"{loss_best:.4f}", rms=" ".join(f"{x:.3f}" for x in rms))
-                bar.update(1)
-                if state.step % 10 == 0 or state.step == t["steps"]:
-                    save_state(ckpt, state)
-                    _write_history(hist_path, history)
-    finally:
-        bar.close()
-    interrupted = bool(stop)
-    save_state(ckpt, state)
-    _write_history(hist_path, history)
-    wall = time.perf_counter() - t_start
-    g_best, loss_best = tuner.best(state)
-    g_best.save(os.path.join(out, "gains.json"))
-    rows = before + _evaluate_report(sc, {"tuned": g_best}, t["controller"])
-    report = _format_report(rows, sc)
-    report += f"\n\ngradient tuning: {state.step} steps, {len(starts)} starts, {wall:.1f} s, best loss {loss_best:.4f}"
-    if t["baseline_seconds"] and not interrupted:
-        secs = wall if t["baseline_seconds"] < 0 else float(t["baseline_seconds"])
-        g_rs, loss_rs, n_rs = random_search(tuner, starts[0], secs, seed=t["seed"])
-        rows_rs = _evaluate_report(sc, {"random": g_rs}, t["controller"])
-        report += (
-            f"\ngradient-free baseline (random search, same loss and constraints): {secs:.1f} s, "
-            f"{n_rs} evaluations, best loss {loss_rs:.4f}\n" + _format_report(rows_rs, sc).split("\n", 1)[1]
-        )
-    with open(os.path.join(out, "report.txt"), "w") as f:
-        f.write(report + "\n")
-    print(report)
-    _plots(out, sc, history, {**reference_gains, "tuned": g_best}, t["controller"])
-    print(f"wrote {out}/gains.json, report.txt, history.csv, loss.png, errors.png")
-    return 130 if interrupted else 0
+        with open(path, "rb") as f:
+            s = pickle.load(f)
+    except (OSError, pickle.UnpicklingError, EOFError, AttributeError) as e:
+        raise DSUDEInputError(f"{path}: not a tune.py checkpoint ({e})") from None
+    shape = lambda x: np.shape((x.search if isinstance(x, HybridState) else x).best_loss)  # noqa: E731
+    if type(s) is not type(like) or shape(s) != shape(like):
+        raise DSUDEInputError(f"{path}: checkpoint does not match this configuration (method or starts)")
 
+    def restore(s):
+        if isinstance(s, TuneState):
+            return jax.tree_util.tree_map(jnp.asarray, s._replace(lr_scale=None, best_loss=None))._replace(
+                lr_scale=s.lr_scale, best_loss=s.best_loss, step=int(s.step)
+            )
+        if isinstance(s, HybridState):
+            return s._replace(grad=None if s.grad is None else restore(s.grad))
+        return s
 
-def _write_history(path: str, history: list[dict]) -> None:
-    import csv
-
-    if not history:
-        return
-    keys = list(history[0])
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        w.writerows(history)
-
-
-def _plots(out: str, sc: Scenario, history: list[dict], named: dict, controller: str) -> None:
-    import os
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from .rollout import simulate
-
-    if history:
-        fig, ax = plt.subplots(figsize=(6, 3.5))
-        ax.semilogy([int(r["step"]) for r in history], [float(r["best_loss"]) for r in history])
-        ax.set_xlabel("step")
-        ax.set_ylabel("best loss [deg]")
-        ax.grid(alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(os.path.join(out, "loss.png"), dpi=100)
-        plt.close(fig)
-    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
-    for name, g in named.items():
-        tr = simulate(sc.replace(dt_check="off"), g, controller)
-        err = np.degrees(np.asarray(tr.error))
-        for c, ax in enumerate(axes):
-            ax.plot(np.asarray(tr.t), err[:, c], lw=0.8, label=name)
-    for ax, name in zip(axes, ("roll", "pitch", "yaw")):
-        ax.set_ylabel(f"{name} error [deg]")
-        ax.grid(alpha=0.3)
-    axes[0].legend()
-    axes[-1].set_xlabel("t [s]")
-    fig.tight_layout()
-    fig.savefig(os.path.join(out, "errors.png"), dpi=100)
-    plt.close(fig)
+    return restore(s)

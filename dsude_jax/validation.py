@@ -31,7 +31,12 @@ def channels(value, name: str = "value"):
     if is_tracer(value):
         shape = value.shape
     else:
-        value = np.asarray(value, dtype=np.float64) if not hasattr(value, "dtype") else value
+        try:
+            value = np.asarray(value, dtype=np.float64) if not hasattr(value, "dtype") else value
+        except (TypeError, ValueError):
+            raise DSUDEInputError(f"{name}: expected a number or an array of numbers, got {value!r}") from None
+        if not np.issubdtype(np.asarray(value).dtype, np.number):
+            raise DSUDEInputError(f"{name}: expected a number or an array of numbers, got {value!r}")
         shape = np.shape(value)
     if shape == () or shape == (1,):
         target = (3,)
@@ -79,6 +84,7 @@ def check_multiple(name: str, value, dt: float):
 
 
 def _show(a) -> str:
-    a = np.ravel(a)
-    s = ", ".join(f"{x:g}" for x in a[:4])
+    """The offending values as given (each once, at full precision: 0.0437 is not "0.04")."""
+    a = np.unique(np.ravel(a))
+    s = ", ".join(repr(float(x)) for x in a[:4])
     return s + (f", ... ({a.size} values)" if a.size > 4 else "")

@@ -80,10 +80,12 @@ TUNER_SCRIPT = textwrap.dedent(
         tn = tu.Tuner(sc, steps=3, learning_rate=0.05, devices=jax.devices()[:n])
         s = tn.init(starts)
         if n == 2:  # the programs as Tuner runs them, on the starts padded to 4
-            padded = tn._dispatch(lambda z: z, s.z)[0]
-            hlo = [f.lower(padded).compile().as_text() for f in (tn._at_jit, tn._loss_jit)]
+            S_pad = tn._pad(3)
+            padded = type(s.z)(*(np.concatenate([np.asarray(v), np.asarray(v)[-1:]]) for v in s.z))
+            hlo = [f.lower(padded).compile().as_text() for f in tn._program(S_pad)]
+            hlo.append(tn._damp_grad.lower(padded).compile().as_text())
             collectives = sum(len(re.findall(pattern, h)) for h in hlo)
-            sharded = len(tn._at(s.z)[0][2].k1.sharding.device_set)
+            sharded = len(tn._dispatch(s.z, grad=True)[0][2].k1.sharding.device_set)
         for _ in range(3):
             s, info = tn.step(s)
         out[n] = [np.asarray(v).tolist() for v in s.z] + [np.asarray(s.best_loss).tolist()]

@@ -13,6 +13,7 @@ import pytest
 import dsude_jax as dj
 from dsude_jax import stability as st
 from dsude_jax import tuning as tu
+from dsude_jax import uncertainty as U
 
 SMALL = dict(T=3.0, rms_window=(2.0, 3.0), peak_after=1.0, reference=dj.PaperReference(psi_switch=1.5))
 ROOT = os.path.join(os.path.dirname(__file__), "..")
@@ -35,35 +36,121 @@ def test_parameterization_satisfies_55_and_round_trips():
         c.params(dj.DSUDEGains.table1()._replace(Ts3=0.2))
 
 
-def test_loss_gradient_matches_central_differences():
+def _members(K=2, dtype="float64", seed=3):
+    """The nominal SMALL airframe and K of the default population (sensor noise included)."""
+    sc = dj.paper_scenario(dtype=dtype, dt=5e-3, noise_period=5e-3, **SMALL)
+    return tu.tuning_members(sc, U.default_population(), K, seed=seed)
+
+
+ALL_TERMS = tu.LossWeights(overshoot=0.3, peak=0.3, iae=0.5, effort=0.2, rate=2e-3, damping=10.0, damping_floor=0.5)
+
+
+def _directional_check(tn, z, n_dir=2, h=1e-5, rtol=2e-4):
+    """Gradient of Tuner.loss_and_grad against central differences of Tuner.loss along random directions."""
+    _, _, grad = tn.loss_and_grad(z)
+    g = np.concatenate([np.ravel(x) for x in grad])
+    rng = np.random.default_rng(0)
+    for _ in range(n_dir):
+        d = rng.standard_normal(g.size)
+        parts = np.split(d, np.cumsum([np.size(x) for x in z])[:-1])
+        dz = type(z)(*(p.reshape(np.shape(x)) for p, x in zip(parts, z)))
+        up = type(z)(*(np.asarray(a) + h * b for a, b in zip(z, dz)))
+        dn = type(z)(*(np.asarray(a) - h * b for a, b in zip(z, dz)))
+        both = type(z)(*(np.concatenate([a, b]) for a, b in zip(up, dn)))
+        loss, _ = tn.loss(both)
+        fd = (loss[0] - loss[1]) / (2 * h)
+        np.testing.assert_allclose(float(g @ d), fd, rtol=rtol, atol=1e-7)
+
+
+def test_new_metrics_gradients_match_central_differences():
+    """Overshoot and the command's total variation are differentiable through the rollout."""
     sc = dj.paper_scenario(dtype="float64", **SMALL)
-    c = tu.Constraint55()
-    loss = tu.make_loss(sc, tu.LossWeights(peak=0.1, effort=0.01))
-    z0 = c.params(dj.DSUDEGains.table1())
-    z0 = dj.DSUDEGains(*(jnp.asarray(v[None]) for v in z0))
-    f = lambda z: jnp.sum(loss(c.gains(z))[0])  # noqa: E731
-    grad = np.concatenate([np.ravel(x) for x in jax.grad(f)(z0)])
-    fd = []
-    for i in range(8):
-        for ch in range(3):
-            e = np.zeros((1, 3))
-            e[0, ch] = 1e-5
-            up = z0._replace(**{z0._fields[i]: z0[i] + e})
-            dn = z0._replace(**{z0._fields[i]: z0[i] - e})
-            fd.append((float(f(up)) - float(f(dn))) / 2e-5)
-    np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-6)
+
+    def f(x, field):
+        m = dj.evaluate(sc, dj.DSUDEGains.table1()._replace(k1=x[0], Tf2=x[1]))
+        return jnp.sum(getattr(m, field))
+
+    x0 = jnp.array([2.0, 0.2])
+    for field in ("overshoot", "rate"):
+        g = np.asarray(jax.grad(f)(x0, field))
+        fd = [(float(f(x0.at[i].add(1e-6), field)) - float(f(x0.at[i].add(-1e-6), field))) / 2e-6 for i in range(2)]
+        np.testing.assert_allclose(g, fd, rtol=1e-4, err_msg=field)
+        assert np.all(np.abs(g) > 0), field
+
+
+def test_damping_penalty_matches_collocation_and_central_differences():
+    """The loss's damping term (M = 8, JAX) sees the same dominant roots as the report's (M = 12,
+    numpy), and its gradient matches central differences."""
+    g3 = dj.DSUDEGains.table3()
+    zeta12 = st.least_damping(st.loop_roots(*st.loop_matrices(g3, 0.05), 0.04))
+    assert abs(zeta12[0] - 0.118) < 5e-3  # Table 3's 4.5 Hz mode, -3.40 +- 28.56j
+    batch = dj.DSUDEGains(*(jnp.full((1, 3), v, jnp.float64) for v in g3))
+    pen = float(st.damping_penalty(batch, 0.05, 0.04, 0.3)[0])
+    np.testing.assert_allclose(pen, 3 * (0.3 - zeta12[0]), rtol=1e-3)  # one mode below 0.3, per channel
+    g1 = dj.DSUDEGains(*(jnp.full((1, 3), v, jnp.float64) for v in dj.DSUDEGains.table1()))
+    assert float(st.damping_penalty(g1, 0.05, 0.04, 0.3)[0]) == 0.0  # Table 1: zeta 0.67
+
+    def f(tf1):
+        return st.damping_penalty(batch._replace(Tf1=jnp.full((1, 3), tf1)), 0.05, 0.04, 0.3)[0]
+
+    fd = (float(f(0.08 + 1e-7)) - float(f(0.08 - 1e-7))) / 2e-7
+    np.testing.assert_allclose(float(jax.grad(f)(0.08)), fd, rtol=1e-4)
+
+
+def test_tuner_loss_gradient_matches_central_differences_mean_and_cvar():
+    """Every loss term on, the robust loss over the nominal airframe and 2 noisy members:
+    mean and CVaR, through the host-side aggregation of per-sample gradients."""
+    tn = tu.Tuner(_members(2), weights=ALL_TERMS)
+    z = tn.stack([dj.DSUDEGains.table1()._replace(Tf1=0.3)])
+    z = type(z)(*(np.asarray(v, np.float64) for v in z))
+    per, m, _ = tn.loss_and_grad(z)
+    assert m.rms.shape == (1, 3) and np.isfinite(per).all()
+    _directional_check(tn, z)
+    tn.risk, tn.cvar_alpha = "cvar", 0.5
+    _directional_check(tn, z)
+
+
+def test_robust_loss_is_weighted_nominal_plus_mean_or_cvar_over_members():
+    K = 3
+    members = _members(K)
+    tn = tu.Tuner(members, nominal_weight=2.0)
+    g = [dj.DSUDEGains.table1(), dj.DSUDEGains.table1()._replace(k1=3.0)]
+    z = tn.stack(g)
+    z = type(z)(*(np.asarray(v, np.float64) for v in z))
+    mean_loss, worst = tn.loss(z)
+    tn.risk, tn.cvar_alpha = "cvar", 0.5
+    cvar_loss, _ = tn.loss(z)
+    assert worst.rms.shape == (2, 3)
+
+    def member(k):  # member k of the batch as a scenario of its own
+        return jax.tree_util.tree_map(lambda x: x[k] if np.ndim(x) == 2 else x, members)
+
+    gz = tn.constraint.gains(type(z)(*(jnp.asarray(v) for v in z)))
+    damp = tn.weights.damping * np.asarray(st.damping_penalty(gz, 0.05, 0.04, tn.weights.damping_floor))
+    for i in range(2):
+        each = []
+        for k in range(K + 1):
+            m = dj.evaluate(member(k), g[i])
+            each.append(float(tu.sample_loss(jax.tree_util.tree_map(lambda x: x[None], m), tn.weights, members.T)[0]))
+        each = np.array(each)
+        np.testing.assert_allclose(mean_loss[i], 2.0 * each[0] + each[1:].mean() + damp[i], rtol=1e-6)
+        np.testing.assert_allclose(cvar_loss[i], 2.0 * each[0] + np.sort(each[1:])[-2:].mean() + damp[i], rtol=1e-6)
 
 
 def test_failed_sample_gives_finite_loss_and_gradient():
-    sc = dj.paper_scenario(dtype="float64", **SMALL).replace(td=np.array([[0.04], [0.3]]))
-    c = tu.Constraint55()
-    loss = tu.make_loss(sc)
-    z = c.params(dj.DSUDEGains.table1())
-    z = dj.DSUDEGains(*(jnp.asarray(np.stack([v, v])) for v in z))
-    per, m = loss(c.gains(z))
-    assert int(m.status[1]) != dj.OK and float(per[1]) == tu.LossWeights().fail
-    g = jax.grad(lambda z: jnp.sum(loss(c.gains(z))[0]))(z)
-    assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
+    """A member that tips over costs ``fail`` with a zero, finite gradient: the gain set's gradient
+    is its healthy member's."""
+    sc = dj.paper_scenario(dtype="float64", **SMALL)
+    w = ALL_TERMS._replace(damping=0.0)
+    tn = tu.Tuner(sc.replace(td=np.array([[0.04], [0.3]])), weights=w)
+    z = tn.stack([dj.DSUDEGains.table1()])
+    per, m, grad = tn.loss_and_grad(z)
+    alone, _, grad_alone = tu.Tuner(sc, weights=w).loss_and_grad(z)
+    assert int(m.status[0]) != dj.OK
+    np.testing.assert_allclose(per[0], alone[0] + w.fail, rtol=1e-12)
+    for a, b in zip(grad, grad_alone):
+        assert np.all(np.isfinite(a))
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
 
 
 def _tuner(steps=6):
@@ -80,7 +167,9 @@ def test_short_tuning_reduces_the_loss_and_stays_admissible():
     assert np.all(s.best_loss < first)
     g, _ = tn.best(s)
     assert st.conditions_55(g).holds.all()
-    assert np.all(st.spectral_abscissa(g, 0.05, 0.04) < 0)
+    assert np.all(st.spectral_abscissa(g, 0.05, 0.04) < tn.alpha_max)
+    assert st.least_damping(st.loop_roots(*st.loop_matrices(g, 0.05), 0.04)).min() >= tn.damping_min
+    assert np.all(st.spectral_abscissa(g, 0.05, 0.06) < tn.alpha_max)  # 1.5 x the nominal td
 
 
 @pytest.mark.parametrize("controller", ["pid", "bsude"])
@@ -102,54 +191,65 @@ def test_other_controllers_tune_through_the_same_machinery(controller):
         assert np.all(np.isinf(g.u_max)) and np.all(np.asarray(g.Kp_att) > 0)
 
 
-def test_resume_continues_the_same_trajectory(tmp_path):
-    tn = _tuner()
+@pytest.mark.parametrize("method", ["adam", "cma", "random", "hybrid"])
+def test_resume_continues_the_same_trajectory(method, tmp_path):
+    """Every method, checkpointed mid-run and resumed, ends bit for bit where the straight run does
+    (hybrid: checkpointed in its CMA phase and again in its gradient phase)."""
+    tn = tu.Tuner(_members(1, dtype="float32"))
+    kw = {} if method == "adam" else dict(popsize=4, seed=5)
+    if method == "hybrid":
+        kw.update(sample_steps=2, keep=2)
     starts = [dj.DSUDEGains.table1(), dj.DSUDEGains.table1()._replace(Tf2=0.3)]
-    s = tn.init(starts)
-    for _ in range(4):
-        s, _ = tn.step(s)
-    straight = s
-    s = tn.init(starts)
-    for _ in range(2):
-        s, _ = tn.step(s)
-    tu.save_state(str(tmp_path / "ck.npz"), s)
-    s = tu.load_state(str(tmp_path / "ck.npz"), tn.init(starts))
-    assert s.step == 2
-    for _ in range(2):
-        s, _ = tn.step(s)
-    for a, b in zip(jax.tree_util.tree_leaves(straight), jax.tree_util.tree_leaves(s)):
+
+    def run(n, s=None):
+        m = tu.make_method(method, tn, **kw)
+        s = s if s is not None else m.init(starts)
+        for _ in range(n):
+            s, _ = m.step(s)
+        return s
+
+    straight = run(4)
+    s = run(1)
+    for k in (1, 2):
+        path = str(tmp_path / f"ck{k}.pkl")
+        tu.save_checkpoint(path, s)
+        s = tu.load_checkpoint(path, tu.make_method(method, tn, **kw).init(starts))
+        s = run(2 if k == 1 else 1, s)
+    assert s.step == straight.step == 4
+    np.testing.assert_array_equal(np.asarray(s.best_loss), np.asarray(straight.best_loss))
+    for a, b in zip(jax.tree_util.tree_leaves(straight.best_z), jax.tree_util.tree_leaves(s.best_z)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    if method != "random":
+        inner = lambda x: x.grad if method == "hybrid" else x  # noqa: E731
+        if method == "cma":
+            np.testing.assert_array_equal(straight.sampler.mean, s.sampler.mean)
+        else:
+            for a, b in zip(jax.tree_util.tree_leaves(inner(straight).z), jax.tree_util.tree_leaves(inner(s).z)):
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-def test_one_simulation_per_step_gives_the_two_simulation_iterates():
-    """Tuner.step takes the candidate's loss from the value_and_grad it keeps for the next
-    step; the old step (cache=False) evaluated the candidate by a separate forward and the
-    gradient at z afresh. Same iterates, a rejected candidate included (its start keeps the
-    gradient at its old z)."""
-    starts = [dj.DSUDEGains.table1(), dj.DSUDEGains.table1()._replace(Tf2=0.3)]
-    runs = {}
-    for cache in (True, False):
-        tn = _tuner()
-        verdict, calls = tn._linear_verdict, []
+def test_report_monte_carlo_check_counts_what_the_runs_say():
+    """The report's check: the fresh airframes (check_seed), each gain set at its own dt, the
+    failure count and median RMS equal to evaluating those airframes directly."""
+    from dsude_jax import montecarlo as mc
+    from dsude_jax import tune_job
+    from dsude_jax.tune_cli import TUNING
 
-        def reject_second_start_once(lin, n, verdict=verdict, calls=calls):
-            calls.append(1)
-            ok = verdict(lin, n)
-            return ok & (np.arange(len(ok)) != 1) if len(calls) == 2 else ok
-
-        tn._linear_verdict = reject_second_start_once
-        s, trail = tn.init(starts), []
-        for _ in range(4):
-            s, info = tn.step(s, cache=cache)
-            trail.append((s.z, info["accepted"], info["loss"]))
-        runs[cache] = trail
-    assert not runs[True][1][1][1] and runs[True][2][1][1]  # step 2 rejected start 1, step 3 did not
-    for (z_a, ok_a, loss_a), (z_b, ok_b, loss_b) in zip(runs[True], runs[False]):
-        np.testing.assert_array_equal(ok_a, ok_b)
-        for a, b in zip(z_a, z_b):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-        # the loss from the gradient's forward pass and from a forward alone: float32 regrouping
-        np.testing.assert_allclose(loss_a, loss_b, rtol=1e-5)
+    cfg = {"tuning": dict(TUNING, check_n=24, check_seed=7)}
+    pop = U.default_population()
+    named = {"Table 1": dj.DSUDEGains.table1(), "slow": dj.DSUDEGains.table1()._replace(k1=0.5)}
+    rep = tune_job.mc_check(cfg, pop, named, "dsude", progress=False)
+    sc = dj.paper_scenario(noise_period=5e-3)
+    draws, keys = U.sample_batch(pop, sc, 7, np.arange(24))
+    for name, g in named.items():
+        dt = mc.resolve_dt(sc, mc.Config(name, g), pop)
+        m = dj.evaluate(U.apply(sc.replace(dt=dt, max_delay_steps=mc.ring_slots(pop, sc, dt)), draws, keys), g)
+        bad = (np.asarray(m.status) != dj.OK) | (np.degrees(np.asarray(m.peak)).max(1) > 20.0)
+        assert rep[name]["failures"] == int(bad.sum()) and rep[name]["n"] == 24
+        ok = np.asarray(m.status) == dj.OK
+        np.testing.assert_allclose(rep[name]["rms_p50"], np.median(np.degrees(np.asarray(m.rms))[ok], 0), rtol=1e-6)
+        lo, hi = rep[name]["wilson95"]
+        assert lo <= bad.mean() <= hi
 
 
 def _cli(*args, cwd=None):
@@ -170,51 +270,47 @@ def _cli(*args, cwd=None):
         (["--steps", "0"], r"tuning\.steps: must be an integer >= 1"),
         (["--set", "tuning.optimizer='newton'"], r"optimizer: unknown 'newton'"),
         (["--set", "nonsense"], r"expected section\.key=value"),
+        (["--gains", __file__], r"test_tuning\.py: not a gains JSON"),
+        (["--out", "/proc/no/such/dir"], r"--out /proc/no/such/dir: cannot write there"),
+        (["--set", "tuning.method='newton'"], r"tuning\.method: unknown 'newton'"),
     ],
 )
 def test_bad_config_exits_2_with_one_line(args, match, tmp_path):
-    res = _cli(*args, "--out", str(tmp_path / "run"), "--no-progress")
+    out = [] if "--out" in args else ["--out", str(tmp_path / "run")]
+    res = _cli(*args, *out, "--no-progress")
     assert res.returncode == 2, res.stderr[-2000:]
     lines = [line for line in res.stderr.strip().splitlines() if line.strip()]
     assert len(lines) == 1 and __import__("re").search(match, lines[0]), res.stderr
 
 
+SHORT_TOML = (
+    "[scenario]\nT = 3.0\nrms_window = [2.0, 3.0]\npeak_after = 1.0\ndt = 5e-3\n"
+    "[tuning]\nsteps = 3\nsample_steps = 2\npopsize = 4\nstarts = 2\npopulation = 3\nswitch_at = 1.5\n"
+    "check_n = 16\n"
+)
+
+
 def test_cli_short_run_writes_its_outputs(tmp_path):
+    """The main job end to end on a small problem: the run folder, and a report whose numbers
+    are the simulator's (nominal RMS, slowest mode) and whose check ran on 16 fresh airframes."""
     cfg = tmp_path / "c.toml"
-    cfg.write_text(
-        "[scenario]\nT = 3.0\nrms_window = [2.0, 3.0]\npeak_after = 1.0\ndt = 5e-3\n[tuning]\nsteps = 3\nstarts = 2\n"
-    )
+    cfg.write_text(SHORT_TOML)
     out = tmp_path / "run"
     res = _cli("--config", str(cfg), "--out", str(out), "--no-progress")
     assert res.returncode == 0, res.stderr[-3000:]
-    for f in ("gains.json", "history.csv", "report.txt", "loss.png", "errors.png", "checkpoint.npz"):
+    for f in ("gains.json", "history.csv", "report.txt", "report.json", "loss.png", "response.png", "margins.png"):
         assert (out / f).exists(), f
     g = dj.DSUDEGains.load(out / "gains.json")
     assert np.shape(g.k1) == (3,) and st.conditions_55(g).holds.all()
     assert len((out / "history.csv").read_text().strip().splitlines()) == 1 + 3
-    assert "tuned" in (out / "report.txt").read_text()
-    json.loads((out / "gains.json").read_text())
-
-
-def test_robust_loss_is_mean_or_cvar_over_the_population():
-    sc = dj.paper_scenario(**SMALL)
-    K = 6
-    pop = tu.population(sc, K, seed=1)
-    assert pop.J.shape == (K, 3) and np.all(np.isin(np.round(pop.td / sc.dt), np.arange(6, 11)))
-    g = dj.DSUDEGains(*(jnp.asarray(np.stack([np.broadcast_to(v, 3)] * 2)) for v in dj.DSUDEGains.table1()))
-    g = g._replace(k1=g.k1.at[1].set(3.0))
-    mean_loss, worst = tu.make_loss(pop, robust=True)(g)
-    cvar_loss, _ = tu.make_loss(pop, robust=True, risk="cvar", cvar_alpha=0.5)(g)
-    assert worst.rms.shape == (2, 3)
-
-    def airframe(k):  # the k-th member of the population as a scenario of its own
-        return pop.replace(J=pop.J[k], Ta=pop.Ta[k], td=pop.td[k], tau_d=pop.tau_d._replace(const=pop.tau_d.const[k]))
-
-    for i in range(2):
-        gi = dj.DSUDEGains(*(v[i : i + 1] for v in g))
-        each = np.array([float(tu.make_loss(airframe(k))(gi)[0][0]) for k in range(K)])
-        np.testing.assert_allclose(float(mean_loss[i]), each.mean(), rtol=1e-5)
-        np.testing.assert_allclose(float(cvar_loss[i]), np.sort(each)[-3:].mean(), rtol=1e-5)
+    rep = json.loads((out / "report.json").read_text())
+    assert set(rep["nominal"]) == {"Table 1", "Table 3", "tuned"} and rep["mc"]["tuned"]["n"] == 16
+    m = dj.evaluate(dj.paper_scenario(T=3.0, rms_window=(2.0, 3.0), peak_after=1.5, dt=5e-3, dt_check="off"), g)
+    np.testing.assert_allclose(rep["nominal"]["tuned"]["rms"], np.degrees(np.asarray(m.rms)), rtol=1e-5)
+    np.testing.assert_allclose(rep["linear"]["Table 1"]["slowest"], -0.970, atol=2e-3)
+    assert rep["delay"]["Table 1"]["delay_margin_sim"] >= 0.04
+    text = (out / "report.txt").read_text()
+    assert "Monte Carlo check: 16 fresh airframes" in text and "targets for the tuned gains" in text
 
 
 def test_ctrl_c_stops_cleanly_and_keeps_the_best(tmp_path):
@@ -222,10 +318,7 @@ def test_ctrl_c_stops_cleanly_and_keeps_the_best(tmp_path):
     import time
 
     cfg = tmp_path / "c.toml"
-    cfg.write_text(
-        "[scenario]\nT = 3.0\nrms_window = [2.0, 3.0]\npeak_after = 1.0\ndt = 5e-3\n"
-        "[tuning]\nsteps = 100000\nstarts = 2\n"
-    )
+    cfg.write_text(SHORT_TOML.replace("steps = 3\n", "steps = 100000\n").replace("check_n = 16", "check_n = 0"))
     out = tmp_path / "run"
     proc = subprocess.Popen(
         [

@@ -1,0 +1,491 @@
+"""The tune.py job: tune, then check the result the way an engineer would, and write the run folder.
+
+``run_tuning(cfg, out, ...)`` builds the members (the nominal airframe and K
+airframes of the default population), runs the configured method
+(``tuning.make_method``) with a progress bar, checkpoints and Ctrl-C, and then
+``engineer_report`` puts Table 1, Table 3 and the tuned gains side by side:
+
+- nominal run (the scenario, no random inputs): 14-16 s RMS, overshoot (the
+  largest |error| after it first changes sign; whole run where it starts at
+  zero) and the peak after the switch (``switch_at``, 8 s);
+- the delay-aware linear loop at the nominal Ta, td: slowest mode (rightmost
+  root), least damping ratio of the dominant modes (``stability.least_damping``);
+- the delay margin: the largest td that is still stable, by the linear loop
+  (``stability.delay_margin_linear``, 1 ms grid) and by simulation (the
+  nominal run on a 5 ms td grid, ``stability.simulate_verdict`` converged);
+- a Monte Carlo check on fresh airframes of the same population (a seed the
+  tuning did not use): failure rate with its Wilson interval, median and p95 RMS.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import time
+
+import numpy as np
+
+from . import montecarlo as mc
+from . import stability as st
+from . import tuning as tu
+from .cli_common import stop_on_sigint
+from .controllers import CONTROLLERS, DSUDEGains
+from .metrics import OK
+from .rollout import evaluate, simulate
+from .scenario import Scenario, paper_scenario
+from .uncertainty import Population, population_from_config
+from .validation import DSUDEInputError
+
+DELAY_GRID_STEP = 5e-3  # [s] simulated delay margin: the td grid (a multiple of every dt used here)
+DELAY_GRID_MAX = 0.3  # [s]
+
+
+def scenario_from(cfg: dict) -> Scenario:
+    kw = dict(cfg["scenario"])
+    if "rms_window" in kw:
+        kw["rms_window"] = tuple(kw["rms_window"])
+    return paper_scenario(**kw)
+
+
+def build_tuner(cfg: dict, sc: Scenario, pop: Population, cap=None) -> tuple[tu.Tuner, object]:
+    """The Tuner and the method of a configuration (shared by the job and benchmarks/tuners.py)."""
+    t = cfg["tuning"]
+    cls = CONTROLLERS[t["controller"]].gains_cls
+    # Nothing after the RMS window enters the loss but IAE, effort and rate: the tuning
+    # runs stop there (``horizon``), a fifth of the paper scenario's 20 s saved per run.
+    T = min(sc.T, float(t["horizon"])) if t.get("horizon") else sc.T
+    sc_tune = sc.replace(dt=float(t["dt"]) if t.get("dt") else sc.dt, peak_after=float(t["switch_at"]), T=T)
+    if t["population"]:
+        sc_tune = tu.tuning_members(sc_tune, pop, int(t["population"]), seed=int(t["population_seed"]))
+    w = tu.LossWeights(
+        channels=tuple(float(x) for x in t["rms_weights"]),
+        overshoot=t["overshoot_weight"],
+        peak=t["peak_weight"],
+        iae=t["iae_weight"],
+        effort=t["effort_weight"],
+        rate=t["rate_weight"],
+        damping=t["damping_weight"],
+        damping_floor=t["damping_floor"],
+        corner_floor=t["corner_floor"],
+        peak_cap=cap,
+    )
+    tuner = tu.Tuner(
+        sc_tune.replace(dt_check="off"),
+        constraint=tu.Constraint55(t["margin"]) if cls is DSUDEGains else None,
+        weights=w,
+        optimizer=t["optimizer"],
+        learning_rate=t["learning_rate"],
+        schedule=t["schedule"],
+        steps=t["steps"],
+        clip=t["clip"],
+        controller=t["controller"],
+        alpha_max=t["alpha_max"],
+        corner=corner_of(sc, pop, t) if t["population"] else None,
+        damping_min=t["damping_min"],
+        corner_damping_min=t["corner_damping_min"],
+        delay_factor=t["delay_factor"],
+        risk=t["risk"],
+        nominal_weight=t["nominal_weight"],
+    )
+    method = t["method"]
+    kw = dict(popsize=t["popsize"], sigma=t["sigma"], seed=t["seed"])
+    if method == "hybrid":
+        kw.update(sample_steps=t["sample_steps"], keep=t["starts"])
+    return tuner, tu.make_method(method, tuner, **({} if method == "adam" else kw))
+
+
+def corner_of(sc: Scenario, pop: Population, t: dict) -> tuple[float, float]:
+    """The worst corner of the population for the linear checks: the largest plant Ta and td
+    its samplers can draw (``ActuatorLag.high``, ``DeadTime.high``), td at least
+    delay_factor x the nominal td."""
+    Ta = max([c.high for c in pop.components if type(c).__name__ == "ActuatorLag"], default=float(np.max(sc.Ta)))
+    td = max(pop.max_td, t["delay_factor"] * float(np.max(np.asarray(sc.td))))
+    return float(Ta), float(td)
+
+
+def starts_for(cfg: dict, tuner: tu.Tuner, base: list) -> list:
+    """The user's gains or Tables 1 and 3, then seeded perturbations of the first (in z)."""
+    t = cfg["tuning"]
+    cls = tuner.constraint.gains_cls
+    rng = np.random.default_rng(t["seed"])
+    starts = list(base)
+    z0 = tuner.constraint.params(base[0])
+    while len(starts) < t["starts"]:
+        z = cls(*(v + 0.2 * rng.standard_normal(np.shape(v)) * np.isfinite(v) for v in z0))
+        starts.append(cls(*(np.asarray(v) for v in tuner.constraint.gains(z))))
+    return starts[: t["starts"]]
+
+
+# ---------------------------------------------------------------- the engineer's report
+
+
+def nominal_rows(sc: Scenario, named: dict, controller: str, switch_at: float) -> dict:
+    """Per gain set: nominal RMS, overshoot, peak after the switch [deg], status."""
+    out = {}
+    for name, g in named.items():
+        m = evaluate(sc.replace(dt_check="off", peak_after=switch_at), g, controller)
+        out[name] = dict(
+            rms=np.degrees(np.asarray(m.rms)).tolist(),
+            overshoot=np.degrees(np.asarray(m.overshoot)).tolist(),
+            peak_switch=np.degrees(np.asarray(m.peak)).tolist(),
+            ok=bool(int(m.status) == OK),
+        )
+    return out
+
+
+def linear_rows(sc: Scenario, named: dict) -> dict:
+    """Per DSUDE gain set: slowest mode, least damping of the dominant modes, linear delay margin."""
+    Ta = np.asarray(sc.Ta if sc.Ta_nom is None else sc.Ta_nom, np.float64)
+    td = float(np.max(np.asarray(sc.td)))
+    out = {}
+    for name, g in named.items():
+        A0, A1 = st.loop_matrices(g, Ta)
+        roots = st.loop_roots(A0, A1, td)
+        out[name] = dict(
+            slowest=float(roots.real.max()),
+            zeta=float(st.least_damping(roots).min()),
+            delay_margin_linear=float(st.delay_margin_linear(g, Ta).min()),
+            roots=roots,
+        )
+    return out
+
+
+def simulated_delay_margin(sc: Scenario, named: dict, controller: str) -> dict:
+    """Per gain set: the largest td on a 5 ms grid with every grid td up to it converged in the
+    nominal run (``stability.simulate_verdict``), and the verdicts along the grid."""
+    tds = np.round(np.arange(DELAY_GRID_STEP, DELAY_GRID_MAX + 1e-9, DELAY_GRID_STEP), 9)
+    out = {}
+    for name, g in named.items():
+        s = sc.replace(td=tds[:, None], dt_check="off")
+        verdict, _ = st.simulate_verdict(s, g, controller)
+        bad = np.flatnonzero(verdict != st.CONVERGED)
+        margin = float(tds[bad[0] - 1]) if bad.size and bad[0] > 0 else (0.0 if bad.size else float(tds[-1]))
+        out[name] = dict(delay_margin_sim=margin, td=tds.tolist(), verdict=verdict.tolist())
+    return out
+
+
+def mc_check(cfg: dict, pop: Population, named: dict, controller: str, progress: bool, out: str | None = None) -> dict:
+    """The Monte Carlo check: ``check_n`` fresh airframes (seed ``check_seed``), each gain set at
+    the dt it needs (``montecarlo.resolve_dt``); per gain set failures, Wilson 95%, median/p95 RMS."""
+    t = cfg["tuning"]
+    sc = paper_scenario(noise_period=5e-3)  # the Monte Carlo runner's paper scenario (dt 5 ms)
+    configs = [mc.Config(name.replace(" ", "_").lower(), g, controller) for name, g in named.items()]
+    n = int(t["check_n"])
+    from tqdm import tqdm
+
+    bar = tqdm(total=n, disable=not progress, desc="Monte Carlo check", unit="airframe")
+    if out is not None and os.path.exists(os.path.join(out, "manifest.json")):
+        import shutil
+
+        shutil.rmtree(out)  # a new check for new gains (montecarlo.py --resume continues runs, not this)
+    res = mc.run(
+        sc, configs, pop, n, seed=int(t["check_seed"]), chunk=4096, out=out, progress=lambda d, _: bar.update(d - bar.n)
+    )
+    bar.close()
+    summary = mc.summarize(res, peak_limit_deg=float(t["check_peak_limit_deg"]))
+    out = {}
+    for (name, _), c in zip(named.items(), configs):
+        s = summary["configs"][c.name]
+        r = s["metrics"]["rms_deg"]
+        out[name] = dict(
+            n=s["n"],
+            failures=s["failures"],
+            wilson95=s["wilson95"],
+            rms_p50=r["p50"] if r else None,
+            rms_p95=r["p95"] if r else None,
+            dt=float(mc.resolve_dt(sc, c, pop)),
+        )
+    return out
+
+
+def targets(rep: dict, tuned: str = "tuned") -> list[tuple[str, bool, str]]:
+    """The issue's targets for the tuned gains, each (name, met, numbers)."""
+    n, lin, dm, m = rep["nominal"], rep["linear"], rep["delay"], rep.get("mc") or {}
+    t1, t3, x = "Table 1", "Table 3", tuned
+    f = lambda a: "/".join(f"{v:.3g}" for v in a)  # noqa: E731
+    rows = []
+    if m:
+        rows.append(
+            ("0 failures in the Monte Carlo check", m[x]["failures"] == 0, f"{m[x]['failures']} of {m[x]['n']}")
+        )
+        if m[x]["rms_p50"] and m[t1]["rms_p50"]:
+            ok = all(a <= 0.5 * b for a, b in zip(m[x]["rms_p50"], m[t1]["rms_p50"]))
+            rows.append(("median RMS <= half of Table 1's", ok, f"{f(m[x]['rms_p50'])} vs {f(m[t1]['rms_p50'])}"))
+    ok = all(a < b for a, b in zip(n[x]["rms"], n[t3]["rms"]))
+    rows.append(("nominal RMS below Table 3's", ok, f"{f(n[x]['rms'])} vs {f(n[t3]['rms'])}"))
+    ok = all(a <= b for a, b in zip(n[x]["overshoot"], n[t1]["overshoot"]))
+    rows.append(("overshoot <= Table 1's", ok, f"{f(n[x]['overshoot'])} vs {f(n[t1]['overshoot'])}"))
+    if x in lin:
+        td = rep["td"]
+        d = min(lin[x]["delay_margin_linear"], dm[x]["delay_margin_sim"])
+        rows.append(("delay margin >= 1.5 x td", d >= 1.5 * td - 1e-9, f"{d * 1e3:.0f} ms vs {1.5 * td * 1e3:.0f} ms"))
+        rows.append(("least damping ratio >= 0.3", lin[x]["zeta"] >= 0.3, f"{lin[x]['zeta']:.3f}"))
+    return rows
+
+
+def format_report(rep: dict) -> str:
+    sc_line = rep["scenario"]
+    f3 = lambda a: " ".join(f"{v:7.4f}" for v in a)  # noqa: E731
+    names = list(rep["nominal"])
+    lines = [sc_line, "", "nominal run (no random inputs); angles in degrees"]
+    lines.append(
+        f"{'gains':>10s} | {'RMS 14-16 s (r, p, y)':>23s} | {'overshoot (r, p, y)':>23s} | "
+        f"{'peak after ' + format(rep['switch_at'], 'g') + ' s':>23s} | sim"
+    )
+    for k in names:
+        r = rep["nominal"][k]
+        lines.append(
+            f"{k:>10s} | {f3(r['rms'])} | {f3(r['overshoot'])} | {f3(r['peak_switch'])} | "
+            f"{'ok' if r['ok'] else 'FAILED'}"
+        )
+    if rep["linear"]:
+        lines += ["", f"delay-aware linear loop at td = {rep['td'] * 1e3:g} ms, and delay margins"]
+        lines.append(
+            f"{'gains':>10s} | {'slowest mode [1/s]':>18s} | {'least zeta':>10s} | "
+            f"{'margin linear':>13s} | {'margin sim':>10s}"
+        )
+        for k in names:
+            r, d = rep["linear"][k], rep["delay"][k]
+            lines.append(
+                f"{k:>10s} | {r['slowest']:18.3f} | {r['zeta']:10.3f} | "
+                f"{r['delay_margin_linear'] * 1e3:10.0f} ms | {d['delay_margin_sim'] * 1e3:7.0f} ms"
+            )
+    if rep.get("mc"):
+        m0 = next(iter(rep["mc"].values()))
+        lines += ["", f"Monte Carlo check: {m0['n']} fresh airframes of the population (seed {rep['check_seed']})"]
+        lines.append(
+            f"{'gains':>10s} | {'dt':>6s} | {'failures [Wilson 95%]':>24s} | "
+            f"{'median RMS (r, p, y)':>23s} | {'p95 RMS (r, p, y)':>23s}"
+        )
+        for k in names:
+            r = rep["mc"][k]
+            fr = f"{r['failures']} ({100 * r['failures'] / r['n']:.2f}% [{100 * r['wilson95'][0]:.2f}, "
+            fr += f"{100 * r['wilson95'][1]:.2f}])"
+            p50 = f3(r["rms_p50"]) if r["rms_p50"] else "-"
+            p95 = f3(r["rms_p95"]) if r["rms_p95"] else "-"
+            lines.append(f"{k:>10s} | {r['dt'] * 1e3:4.1f}ms | {fr:>24s} | {p50:>23s} | {p95:>23s}")
+    elif rep.get("mc_note"):
+        lines += ["", rep["mc_note"]]
+    if "targets" in rep:
+        lines += ["", "targets for the tuned gains"]
+        lines += [f"  [{'met' if ok else 'NOT MET'}] {name}: {nums}" for name, ok, nums in rep["targets"]]
+    lines += ["", rep["tuning_line"]]
+    return "\n".join(lines)
+
+
+def engineer_report(
+    cfg: dict, sc: Scenario, pop: Population, named: dict, progress: bool, check: bool, mc_out: str | None = None
+) -> dict:
+    t = cfg["tuning"]
+    controller = t["controller"]
+    switch_at = float(t["switch_at"])
+    rep = dict(
+        scenario=f"scenario: paper, dt = {sc.dt:g} s, T = {sc.T:g} s, Ta = {sc.Ta}, td = {sc.td}",
+        switch_at=switch_at,
+        td=float(np.max(np.asarray(sc.td))),
+        check_seed=int(t["check_seed"]),
+    )
+    rep["nominal"] = nominal_rows(sc, named, controller, switch_at)
+    linearized = CONTROLLERS[controller].rates is not None and all(isinstance(g, DSUDEGains) for g in named.values())
+    rep["linear"] = linear_rows(sc, named) if linearized else {}
+    rep["delay"] = simulated_delay_margin(sc, named, controller)
+    if check and int(t["check_n"]) > 0:
+        rep["mc"] = mc_check(cfg, pop, named, controller, progress, out=mc_out)
+    elif int(t["check_n"]) > 0:
+        rep["mc_note"] = "Monte Carlo check: skipped (interrupted; rerun with --resume)"
+    if "tuned" in named:
+        rep["targets"] = targets(rep)
+    return rep
+
+
+# ---------------------------------------------------------------- the job
+
+
+def run_tuning(cfg: dict, out: str, gains_file: str | None = None, resume: bool = False, progress: bool = True) -> int:
+    """The tune.py job: returns the exit code (0 done, 130 interrupted)."""
+    from tqdm import tqdm
+
+    t = cfg["tuning"]
+    sc = scenario_from(cfg)
+    pop = population_from_config(cfg.get("population", {}))
+    try:
+        os.makedirs(out, exist_ok=True)
+        probe = os.path.join(out, ".write_test")
+        with open(probe, "w") as f:
+            f.write("")
+        os.remove(probe)
+    except OSError as e:
+        raise DSUDEInputError(f"--out {out}: cannot write there ({e.strerror or e})") from None
+    cls = CONTROLLERS[t["controller"]].gains_cls
+    if cls is DSUDEGains:
+        reference_gains = {"Table 1": DSUDEGains.table1(), "Table 3": DSUDEGains.table3()}
+    else:
+        reference_gains = {"hand-placed": cls.hand_placed()}
+    user = [cls.load(gains_file)] if gains_file else None
+    cap = None
+    if t["peak_cap_factor"] > 0:
+        first = nominal_rows(sc, dict(list(reference_gains.items())[:1]), t["controller"], float(t["switch_at"]))
+        cap = tuple(float(x) * t["peak_cap_factor"] for x in next(iter(first.values()))["peak_switch"])
+    tuner, method = build_tuner(cfg, sc, pop, cap)
+    starts = starts_for(cfg, tuner, user or list(reference_gains.values()))
+    state = method.init(starts)
+    ckpt, hist_path = os.path.join(out, "checkpoint.pkl"), os.path.join(out, "history.csv")
+    history = []
+    if resume:
+        if not os.path.exists(ckpt):
+            raise DSUDEInputError(f"--resume: no checkpoint at {ckpt}")
+        state = tu.load_checkpoint(ckpt, state)
+        if os.path.exists(hist_path):
+            with open(hist_path) as f:
+                history = [dict(r) for r in csv.DictReader(f)][: state.step]
+    t_start = time.perf_counter() - (float(history[-1]["time_s"]) if history else 0.0)
+    bar = tqdm(total=t["steps"], initial=state.step, disable=not progress, desc=f"tuning ({t['method']})", unit="step")
+    # The first Ctrl-C only asks the loop to stop after the step in progress, so the
+    # checkpoint and history always describe the same step; a second one aborts.
+    message = (
+        "tune.py: interrupted; finishing this step, then writing the best gains so far "
+        "(resume with --resume; Ctrl-C again to abort)"
+    )
+    try:
+        with stop_on_sigint(message) as stop:
+            while state.step < t["steps"] and not stop:
+                state, info = method.step(state)
+                _, loss_best = method.best(state)
+                history.append(
+                    dict(
+                        step=state.step,
+                        time_s=round(time.perf_counter() - t_start, 3),
+                        best_loss=loss_best,
+                        accepted=int(np.sum(info["accepted"])),
+                        candidates=len(info["loss"]),
+                    )
+                )
+                bar.set_postfix(loss=f"{loss_best:.4f}")
+                bar.update(1)
+                if state.step % 10 == 0 or state.step == t["steps"]:
+                    tu.save_checkpoint(ckpt, state)
+                    _write_history(hist_path, history)
+    finally:
+        bar.close()
+    interrupted = bool(stop)
+    tu.save_checkpoint(ckpt, state)
+    _write_history(hist_path, history)
+    wall = time.perf_counter() - t_start
+    g_best, loss_best = method.best(state)
+    g_best.save(os.path.join(out, "gains.json"))
+    named = {**reference_gains, "tuned": g_best}
+    rep = engineer_report(cfg, sc, pop, named, progress, check=not interrupted, mc_out=os.path.join(out, "mc_check"))
+    members = tuner.K
+    rep["tuning_line"] = (
+        f"tuning: {t['method']}, {state.step} steps, {members} airframe{'s' if members > 1 else ''} "
+        f"(nominal{f' + {members - 1} of the population' if members > 1 else ''}), {wall:.1f} s, "
+        f"best loss {loss_best:.4f}"
+    )
+    text = format_report(rep)
+    with open(os.path.join(out, "report.txt"), "w") as f:
+        f.write(text + "\n")
+    with open(os.path.join(out, "report.json"), "w") as f:
+        json.dump(_jsonable(rep), f, indent=1)
+    print(text)
+    written = _plots(out, sc, history, named, rep, t["controller"])
+    print(
+        f"wrote {out}/gains.json, report.txt, report.json, history.csv, checkpoint.pkl, "
+        + ", ".join(written)
+        + (", mc_check/ (results.npz: every airframe's parameters and metrics)" if "mc" in rep else "")
+    )
+    return 130 if interrupted else 0
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items() if k != "roots"}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        return x.item()
+    return x
+
+
+def _write_history(path: str, history: list[dict]) -> None:
+    if not history:
+        return
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(history[0]))
+        w.writeheader()
+        w.writerows(history)
+
+
+def _plots(out: str, sc: Scenario, history: list[dict], named: dict, rep: dict, controller: str) -> list[str]:
+    """loss.png, response.png (nominal errors and commands), margins.png (the linear loop's
+    rightmost root against td with the simulated verdicts, and the dominant roots)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    if history:
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        ax.semilogy([int(r["step"]) for r in history], [float(r["best_loss"]) for r in history])
+        ax.set_xlabel("step")
+        ax.set_ylabel("best loss")
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(os.path.join(out, "loss.png"), dpi=100)
+        plt.close(fig)
+        written.append("loss.png")
+    fig, axes = plt.subplots(3, 2, figsize=(11, 7), sharex=True)
+    for name, g in named.items():
+        tr = simulate(sc.replace(dt_check="off"), g, controller)
+        err, u = np.degrees(np.asarray(tr.error)), np.asarray(tr.u_a)
+        for c in range(3):
+            axes[c, 0].plot(np.asarray(tr.t), err[:, c], lw=0.8, label=name)
+            axes[c, 1].plot(np.asarray(tr.t), u[:, c], lw=0.8, label=name)
+    for c, ch in enumerate(("roll", "pitch", "yaw")):
+        axes[c, 0].set_ylabel(f"{ch} error [deg]")
+        axes[c, 1].set_ylabel(f"{ch} command [N m]")
+        for ax in axes[c]:
+            ax.grid(alpha=0.3)
+    axes[0, 0].legend()
+    for ax in axes[-1]:
+        ax.set_xlabel("t [s]")
+    fig.suptitle("nominal run: tracking error and command", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, "response.png"), dpi=100)
+    plt.close(fig)
+    written.append("response.png")
+    if rep["linear"]:
+        Ta = np.asarray(sc.Ta if sc.Ta_nom is None else sc.Ta_nom, np.float64)
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
+        tds = np.arange(0.005, 0.2001, 0.005)
+        for name, g in named.items():
+            A0, A1 = st.loop_matrices(g, Ta)
+            alpha = [float(st.rightmost_root(A0, A1, float(td)).max()) for td in tds]
+            (line,) = a1.plot(tds * 1e3, alpha, label=name)
+            d = rep["delay"][name]
+            sim_bad = [td for td, v in zip(d["td"], d["verdict"]) if v != st.CONVERGED and td <= 0.2]
+            a1.plot(np.array(sim_bad) * 1e3, np.zeros(len(sim_bad)), "x", color=line.get_color(), ms=4)
+            r = rep["linear"][name]["roots"].ravel()
+            r = r[(np.abs(r) <= st.OMEGA_DOMINANT) & (r.imag >= 0)]
+            a2.plot(r.real, r.imag, "o", color=line.get_color(), ms=4, label=name)
+        a1.axhline(0, color="k", lw=0.6)
+        a1.axvline(rep["td"] * 1e3, color="k", ls=":", lw=0.8)
+        a1.axvline(1.5 * rep["td"] * 1e3, color="k", ls="--", lw=0.8)
+        a1.set_xlabel("td [ms] (dotted: nominal, dashed: 1.5x)")
+        a1.set_ylabel("rightmost root [1/s]  (x: simulation not converged)")
+        a1.set_ylim(-15, 5)
+        a1.grid(alpha=0.3)
+        a1.legend()
+        w = np.linspace(0, st.OMEGA_DOMINANT, 50)
+        a2.plot(-0.3 / np.sqrt(1 - 0.09) * w, w, "k--", lw=0.8, label="zeta = 0.3")
+        a2.set_xlabel("Re s [1/s]")
+        a2.set_ylabel("Im s [rad/s]")
+        a2.set_title(f"dominant roots (|s| <= {st.OMEGA_DOMINANT:g}) at the nominal td", fontsize=9)
+        a2.grid(alpha=0.3)
+        a2.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(os.path.join(out, "margins.png"), dpi=100)
+        plt.close(fig)
+        written.append("margins.png")
+    return written
