@@ -192,42 +192,51 @@ def least_damping(roots: np.ndarray, omega: float = OMEGA_DOMINANT) -> np.ndarra
     return np.where(mag <= omega, zeta, np.inf).min(axis=-1).clip(max=1.0)
 
 
-def damping_penalty(
-    g: DSUDEGains, Ta, td: float, floor: float, M: int = 8, omega: float = OMEGA_DOMINANT, Ta_plant=None
+def damping_hinge(
+    A0,
+    A1,
+    td: float,
+    floor: float,
+    M: int = 12,
+    omega: float = OMEGA_DOMINANT,
+    alpha_floor: float | None = None,
+    alpha_weight: float = 0.0,
+    zeta_weight: float = 1.0,
 ):
-    """Differentiable sum over channels and dominant modes (a complex pair once) of max(0, floor - zeta), (S,) for
-    gains of (S, 3); JAX end to end (``tuning``'s damping term).
+    """Sum over the dominant modes (|s| <= omega, a complex pair once) of ``zeta_weight``
+    max(0, floor - zeta) (plus ``alpha_weight`` max(0, Re s - alpha_floor), a floor on the
+    slowest modes' decay),
+    per loop (...,), and its gradient with respect to A0 and A1: (penalty, dP/dA0, dP/dA1).
 
-    The same loop as ``loop_roots`` (the Jacobians of the controller's own update,
-    the delay by collocation), in the gains' dtype: M = 8 nodes put the dominant
-    roots within 1e-3 of M = 12 (``tests/test_tuning.py``). Roots are
-    differentiable where they are simple, which the dominant ones are away from
-    a measure-zero set; a root crossing |s| = omega changes the sum by at most
-    its hinge, and the loss never sees a jump from one elsewhere.
+    numpy only, from the same collocation as ``loop_roots``. A simple root s moves by
+    ds = w^H dG v / (w^H v) (w, v its left and right eigenvectors; with V's inverse
+    the rows of V^-1 are the w^H scaled so that w^H v = 1), and only the first
+    block row of the generator G holds A0 and A1; zeta = -x / r with s = x + iy
+    has dzeta/dx = -y^2 / r^3, dzeta/dy = x y / r^3. A root crossing |s| = omega
+    changes the sum by at most its hinge. ``tuning.Tuner`` pulls dP/dA0, dP/dA1
+    back to the gains through the Jacobians that made A0, A1.
     """
-    z0 = jnp.zeros(N_STATE, g.k1.dtype)
-    _, D = _cheb(M)
-    D = jnp.asarray(D * (2.0 / td), g.k1.dtype)
-    eye = jnp.eye(N_STATE, dtype=g.k1.dtype)
-    Tp = Ta if Ta_plant is None else Ta_plant
-
-    def one(gc, Ta_c, Tp_c):
-        A0 = jax.jacfwd(lambda z: _channel_rhs(z, z0, gc, Ta_c, Tp_c))(z0)
-        A1 = jax.jacfwd(lambda zd: _channel_rhs(z0, zd, gc, Ta_c, Tp_c))(z0)
-        top = jnp.concatenate([A0, jnp.zeros((N_STATE, N_STATE * (M - 1)), A0.dtype), A1], axis=1)
-        G = jnp.concatenate([top, jnp.kron(D[1:], eye)], axis=0)
-        lam = jnp.linalg.eigvals(G)
-        mag = jnp.abs(lam)
-        zeta = -lam.real / jnp.maximum(mag, 1e-12)
-        # each complex pair once (Im s >= 0)
-        dominant = (mag <= omega) & (lam.imag >= 0)
-        return jnp.sum(jnp.where(dominant, jnp.maximum(floor - zeta, 0.0), 0.0))
-
-    S = g.k1.shape[0]
-    flat = DSUDEGains(*(jnp.broadcast_to(v, (S, 3)).reshape(-1) for v in g))
-    Ta = jnp.broadcast_to(jnp.asarray(Ta, g.k1.dtype), (S, 3)).reshape(-1)
-    Tp = jnp.broadcast_to(jnp.asarray(Tp, g.k1.dtype), (S, 3)).reshape(-1)
-    return jax.vmap(one)(flat, Ta, Tp).reshape(S, 3).sum(-1)
+    n = A0.shape[-1]
+    G = delay_generator(A0, A1, td, M)
+    lam, V = np.linalg.eig(G)
+    W = np.linalg.inv(V)  # rows: left eigenvectors with w^H v = 1
+    x, y = lam.real, lam.imag
+    r = np.maximum(np.abs(lam), 1e-300)
+    zeta = -x / r
+    dominant = (np.abs(lam) <= omega) & (y >= 0)
+    active = dominant & (zeta < floor)
+    penalty = zeta_weight * np.sum(np.where(active, floor - zeta, 0.0), axis=-1)
+    # dP/ds per root (as the real pair (dP/dx, dP/dy)); -dzeta on active roots
+    px = np.where(active, zeta_weight * y * y / r**3, 0.0)
+    py = np.where(active, -zeta_weight * x * y / r**3, 0.0)
+    if alpha_floor is not None and alpha_weight:
+        slow = dominant & (x > alpha_floor)
+        penalty = penalty + alpha_weight * np.sum(np.where(slow, x - alpha_floor, 0.0), axis=-1)
+        px = px + np.where(slow, alpha_weight, 0.0)
+    # ds_k/dG_ij = W[k, i] V[j, k]; dP/dG_ij = sum_k Re(ds_k) px_k + Im(ds_k) py_k
+    c = px - 1j * py  # Re(a) px + Im(a) py = Re(a (px - i py))
+    dG = np.real(np.einsum("...ki,...jk,...k->...ij", W[..., :, :n], V, c))
+    return penalty, dG[..., :, :n], dG[..., :, n * M :]
 
 
 def delay_margin_linear(g: DSUDEGains, Ta=0.05, td_max: float = 0.5, step: float = 1e-3, M: int = 12) -> np.ndarray:

@@ -47,7 +47,10 @@ Config file (TOML), every key optional:
                population_seed, risk (mean|cvar), nominal_weight, switch_at,
                rms_weights, overshoot_weight, peak_weight, iae_weight,
                effort_weight, rate_weight, damping_weight, damping_floor, corner_floor,
-               peak_cap_factor, alpha_max, damping_min, corner_damping_min, delay_factor,
+               slow_weight, slow_floor (dsude_jax.tuning.LossWeights), peak_cap_factor,
+               nominal_rms_cap_factor (the nominal airframe's RMS capped at this share
+               of Table 3's, hinge weight 10), alpha_max, damping_min,
+               corner_damping_min, delay_factor (admissibility: dsude_jax.tuning.Tuner),
                check_n (0: no Monte Carlo check), check_seed, check_peak_limit_deg
 """
 
@@ -60,8 +63,8 @@ from .cli_common import ConfigError, check_keys, merge_config
 
 TUNING = {
     "method": "hybrid",
-    "steps": 110,
-    "sample_steps": 80,
+    "steps": 140,
+    "sample_steps": 100,
     "popsize": 16,
     "sigma": 0.3,
     "starts": 4,
@@ -77,7 +80,7 @@ TUNING = {
     "population": 31,
     "population_seed": 1,
     "risk": "mean",
-    "nominal_weight": 2.0,
+    "nominal_weight": 1.0,
     "switch_at": 8.0,
     "rms_weights": [1.0, 1.0, 1.5],
     "overshoot_weight": 0.05,
@@ -87,11 +90,14 @@ TUNING = {
     "rate_weight": 1e-4,
     "damping_weight": 10.0,
     "damping_floor": 0.35,
-    "corner_floor": 0.2,
+    "corner_floor": 0.12,
+    "slow_weight": 10.0,
+    "slow_floor": -0.27,
     "peak_cap_factor": 0.0,
+    "nominal_rms_cap_factor": 0.9,
     "alpha_max": -0.25,
     "damping_min": 0.3,
-    "corner_damping_min": 0.1,
+    "corner_damping_min": 0.08,
     "delay_factor": 1.5,
     "check_n": 10000,
     "check_seed": 0,
@@ -153,7 +159,9 @@ def load_config(args) -> dict:
         "damping_floor",
         "corner_floor",
         "corner_damping_min",
+        "slow_weight",
         "peak_cap_factor",
+        "nominal_rms_cap_factor",
         "damping_min",
         "delay_factor",
         "check_peak_limit_deg",
@@ -162,8 +170,9 @@ def load_config(args) -> dict:
         v = t[name]
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0 or v == float("inf"):
             raise ConfigError(f"tuning.{name}: must be a finite number >= 0, got {v!r}")
-    if not isinstance(t["alpha_max"], (int, float)) or not t["alpha_max"] < 0:
-        raise ConfigError(f"tuning.alpha_max: must be a number < 0 [1/s], got {t['alpha_max']!r}")
+    for name in ("alpha_max", "slow_floor"):
+        if isinstance(t[name], bool) or not isinstance(t[name], (int, float)) or not t[name] < 0:
+            raise ConfigError(f"tuning.{name}: must be a number < 0 [1/s], got {t[name]!r}")
     w = t["rms_weights"]
     if not (isinstance(w, list) and len(w) == 3 and all(isinstance(x, (int, float)) and x >= 0 for x in w)):
         raise ConfigError(f"tuning.rms_weights: must be 3 numbers >= 0 (roll, pitch, yaw), got {w!r}")

@@ -49,9 +49,17 @@ def scenario_from(cfg: dict) -> Scenario:
 
 
 def build_tuner(cfg: dict, sc: Scenario, pop: Population, cap=None) -> tuple[tu.Tuner, object]:
-    """The Tuner and the method of a configuration (shared by the job and benchmarks/tuners.py)."""
+    """The Tuner and the method of a configuration (shared by the job and benchmarks/tuners.py).
+
+    ``cap``: per-channel caps on the peak after the switch [deg] (peak_cap_factor). With
+    nominal_rms_cap_factor > 0 (DSUDE gains), the nominal airframe's RMS is capped at that
+    share of Table 3's, measured on the nominal scenario."""
     t = cfg["tuning"]
     cls = CONTROLLERS[t["controller"]].gains_cls
+    rms_cap = None
+    if t["nominal_rms_cap_factor"] > 0 and cls is DSUDEGains:
+        t3 = nominal_rows(sc, {"Table 3": DSUDEGains.table3()}, t["controller"], float(t["switch_at"]))["Table 3"]
+        rms_cap = tuple(float(x) * t["nominal_rms_cap_factor"] for x in t3["rms"])
     # Nothing after the RMS window enters the loss but IAE, effort and rate: the tuning
     # runs stop there (``horizon``), a fifth of the paper scenario's 20 s saved per run.
     T = min(sc.T, float(t["horizon"])) if t.get("horizon") else sc.T
@@ -68,7 +76,10 @@ def build_tuner(cfg: dict, sc: Scenario, pop: Population, cap=None) -> tuple[tu.
         damping=t["damping_weight"],
         damping_floor=t["damping_floor"],
         corner_floor=t["corner_floor"],
+        slow=t["slow_weight"],
+        slow_floor=t["slow_floor"],
         peak_cap=cap,
+        nominal_rms_cap=rms_cap,
     )
     tuner = tu.Tuner(
         sc_tune.replace(dt_check="off"),

@@ -109,15 +109,19 @@ class LossWeights(NamedTuple):
       + iae        sum_c IAE_c / T              mean |e| over the whole run [deg]
       + effort     sum_c sqrt(effort_c / T)     RMS command [N m]
       + rate       sum_c TV(u_a)_c / T          mean |du_a/dt| [N m/s] (noise chatter shows here)
-      + cap_weight sum_c max(0, x_c / cap_c - 1)  for x = peak, RMS, with peak_cap / rms_cap [deg]
+      + cap_weight sum_c max(0, x_c / cap_c - 1)  for x = peak, RMS, with peak_cap / rms_cap [deg],
+                                                and on the nominal airframe alone nominal_rms_cap
 
     a failed airframe (diverged, left the domain) costs ``fail`` instead; and per gain set
 
       + damping    sum_c sum_modes [max(0, damping_floor - zeta) + max(0, corner_floor - zeta_corner)]
+      + slow       sum_c sum_modes max(0, Re s - slow_floor)   [1/s]
 
     over the dominant modes of the delay-aware linear loop at the nominal Ta, td
     and at the worst corner (``Tuner.corner``: the slowest plant actuator, the
-    longest dead time), ``stability.damping_penalty``. The defaults are the tune job's: on the
+    longest dead time), ``stability.damping_hinge``; the slow term keeps the
+    slowest modes off the admissibility bound ``Tuner.alpha_max`` smoothly, where
+    a rejection would stop a gradient step dead. The defaults are the tune job's: on the
     default population Table 1 scores about 1.7 RMS, 0.43 overshoot, 0.24 peak,
     0.40 IAE, 0.03 effort and 0.03 rate, and 0 damping (zeta 0.67).
     """
@@ -131,15 +135,20 @@ class LossWeights(NamedTuple):
     damping: float = 10.0
     damping_floor: float = 0.35
     corner_floor: float = 0.2
+    slow: float = 10.0
+    slow_floor: float = -0.35
     fail: float = 100.0
     peak_cap: tuple | None = None
     rms_cap: tuple | None = None
+    nominal_rms_cap: tuple | None = None  # on the nominal airframe only (member 0) [deg]
     cap_weight: float = 10.0
 
 
-def sample_loss(m: Metrics, w: LossWeights, T: float) -> jax.Array:
+def sample_loss(m: Metrics, w: LossWeights, T: float, nominal=None) -> jax.Array:
     """Per-sample loss (B,) from batched metrics, the airframe terms of ``LossWeights``.
 
+    ``nominal`` (B,) marks the samples that are the nominal airframe, which alone
+    carry the ``nominal_rms_cap`` hinge (default: sample 0 of an unbatched run).
     A failed sample's metrics are inf; they are masked before any arithmetic (with a
     value whose derivative is finite) so that neither the loss nor its gradient is NaN.
     """
@@ -162,6 +171,10 @@ def sample_loss(m: Metrics, w: LossWeights, T: float) -> jax.Array:
         if cap is not None:
             excess = jnp.maximum(jnp.degrees(safe(x)) / jnp.asarray(cap)[None, :] - 1.0, 0.0)
             value += w.cap_weight * jnp.sum(excess, -1)
+    if w.nominal_rms_cap is not None:
+        excess = jnp.maximum(jnp.degrees(safe(m.rms)) / jnp.asarray(w.nominal_rms_cap)[None, :] - 1.0, 0.0)
+        mark = jnp.ones(ok.shape, bool) if nominal is None else jnp.asarray(nominal)
+        value += jnp.where(mark, w.cap_weight * jnp.sum(excess, -1), 0.0)
     return jnp.where(ok, value, w.fail)
 
 
@@ -287,23 +300,27 @@ class Tuner:
         self._corner = tuple(float(x) for x in self.corner) if self.corner else (Ta_hi, td_hi)
         self._linearized = CONTROLLERS[self.controller].rates is not None and cls is DSUDEGains
 
-        w = self.weights
-        if self._linearized and w.damping:
+        if self._linearized and (self.weights.damping or self.weights.slow):
+            Ta_nom = jnp.asarray(self._Ta_nom, jnp.float32)
 
-            def damp(z):
+            def mats(z):
+                """The loop matrices (nominal airframe, worst corner) of the gain sets in z, (S, 3, 8, 8)."""
                 g = self.constraint.gains(z)
-                Tp, td = self._corner
-                nominal = st.damping_penalty(g, self._Ta_nom, self._td_nom, w.damping_floor)
-                return w.damping * (nominal + st.damping_penalty(g, self._Ta_nom, td, w.corner_floor, Ta_plant=Tp))
+                S = g.k1.shape[0]
+                flat = DSUDEGains(*(jnp.broadcast_to(v, (S, 3)).reshape(-1) for v in g))
+                Ta = jnp.broadcast_to(Ta_nom.astype(flat.k1.dtype), (S, 3)).reshape(-1)
+                Tp = jnp.full_like(Ta, self._corner[0])
+                out = st._jacobians(flat, Ta, Ta) + st._jacobians(flat, Ta, Tp)
+                return tuple(a.reshape(S, 3, st.N_STATE, st.N_STATE) for a in out)
 
-            def damp_grad(z):
-                per, pull = jax.vjp(damp, z)
-                return per, pull(jnp.ones_like(per))[0]
+            def pull(z, cot):
+                out, vjp = jax.vjp(mats, z)
+                return vjp(tuple(c.astype(o.dtype) for c, o in zip(cot, out)))[0]
 
-            self._damp = jax.jit(damp)
-            self._damp_grad = jax.jit(damp_grad)
+            self._mats = jax.jit(mats)
+            self._mats_pull = jax.jit(pull)
         else:
-            self._damp = self._damp_grad = None
+            self._mats = None
 
     # ------------------------------------------------------------ the loss, on the host
 
@@ -317,9 +334,11 @@ class Tuner:
                     lambda x: np.tile(x, (S_pad,) + (1,) * (np.ndim(x) - 1)) if np.ndim(x) == 2 else x, sc
                 )
 
+            nominal = np.tile(np.arange(K) == 0, S_pad)
+
             def per_sample(zrep):
                 m = evaluate(sc, self.constraint.gains(zrep), self.controller, devices=self._devices)
-                return sample_loss(m, self.weights, sc.T), m
+                return sample_loss(m, self.weights, sc.T, nominal), m
 
             def at(zrep):
                 per, pull, m = jax.vjp(per_sample, zrep, has_aux=True)
@@ -346,15 +365,36 @@ class Tuner:
         S_pad = self._pad(S)
         zp = type(z)(*(np.concatenate([np.asarray(v), np.repeat(np.asarray(v)[-1:], S_pad - S, 0)]) for v in z))
         zrep = type(z)(*(np.repeat(v, self.K, axis=0) for v in zp)) if self.K > 1 else zp
-        damp = None
-        if self._damp is not None:
-            # Finished before the sharded program starts: with this small one-device program
-            # in flight beside it, the pair once never returned (XLA CPU, 2 host devices).
+        # The damping term's loop matrices (a small one-device program) are finished
+        # before the sharded program starts; its eigenvalues are numpy, while it runs.
+        mats = None
+        if self._mats is not None:
             zj = type(z)(*(jnp.asarray(v) for v in zp))
-            damp = jax.tree_util.tree_map(np.asarray, self._damp_grad(zj) if grad else (self._damp(zj), None))
+            mats = (zj, [np.asarray(a, np.float64) for a in self._mats(zj)])
         at, fwd = self._program(S_pad)
         out = at(zrep) if grad else fwd(zrep)
-        return out, damp, S
+        return out, mats, S
+
+    def _damping(self, mats, grad: bool):
+        """The damping term (S_pad,) from the loop matrices, and its gradient in z (``stability.damping_hinge``)."""
+        zj, (A0, A1, C0, C1) = mats
+        w = self.weights
+        pn, dA0, dA1 = st.damping_hinge(
+            A0,
+            A1,
+            self._td_nom,
+            w.damping_floor,
+            8,
+            alpha_floor=w.slow_floor,
+            alpha_weight=w.slow,
+            zeta_weight=w.damping,
+        )
+        pc, dC0, dC1 = st.damping_hinge(C0, C1, self._corner[1], w.corner_floor, 8, zeta_weight=w.damping)
+        value = pn.sum(-1) + pc.sum(-1)
+        if not grad:
+            return value, None
+        cot = tuple(jnp.asarray(d) for d in (dA0, dA1, dC0, dC1))
+        return value, [np.asarray(v) for v in self._mats_pull(zj, cot)]
 
     def _member_weights(self, per: np.ndarray) -> np.ndarray:
         """(S, K) weights of each member's loss in its gain set's loss (see the class docstring)."""
@@ -374,8 +414,9 @@ class Tuner:
 
     def _collect(self, pending):
         """(loss (S,), metrics (S, ...) worst over the members, gradient (S, 3) or None) as numpy."""
-        out, damp, S = pending
+        out, mats, S = pending
         K = self.K
+        damp = self._damping(mats, len(out) == 3) if mats is not None else None
         per, m = np.asarray(out[0], np.float64), out[1]
         per = per.reshape(-1, K)[:S]
         w = self._member_weights(per)

@@ -42,7 +42,20 @@ def _members(K=2, dtype="float64", seed=3):
     return tu.tuning_members(sc, U.default_population(), K, seed=seed)
 
 
-ALL_TERMS = tu.LossWeights(overshoot=0.3, peak=0.3, iae=0.5, effort=0.2, rate=2e-3, damping=10.0, damping_floor=0.5)
+# damping_floor 0.75 and corner_floor 0.3: above Table 1's 0.67 and 0.25, so the terms are active,
+# and slow_floor -1.2, right of Table 1's slowest modes (-0.97, -1.72)
+ALL_TERMS = tu.LossWeights(
+    overshoot=0.3,
+    peak=0.3,
+    iae=0.5,
+    effort=0.2,
+    rate=2e-3,
+    damping=1.0,
+    damping_floor=0.75,
+    corner_floor=0.3,
+    slow=0.5,
+    slow_floor=-1.2,
+)
 
 
 def _directional_check(tn, z, n_dir=2, h=1e-5, rtol=2e-4):
@@ -78,23 +91,25 @@ def test_new_metrics_gradients_match_central_differences():
         assert np.all(np.abs(g) > 0), field
 
 
-def test_damping_penalty_matches_collocation_and_central_differences():
-    """The loss's damping term (M = 8, JAX) sees the same dominant roots as the report's (M = 12,
-    numpy), and its gradient matches central differences."""
-    g3 = dj.DSUDEGains.table3()
-    zeta12 = st.least_damping(st.loop_roots(*st.loop_matrices(g3, 0.05), 0.04))
-    assert abs(zeta12[0] - 0.118) < 5e-3  # Table 3's 4.5 Hz mode, -3.40 +- 28.56j
-    batch = dj.DSUDEGains(*(jnp.full((1, 3), v, jnp.float64) for v in g3))
-    pen = float(st.damping_penalty(batch, 0.05, 0.04, 0.3)[0])
-    np.testing.assert_allclose(pen, 3 * (0.3 - zeta12[0]), rtol=1e-3)  # one mode below 0.3, per channel
-    g1 = dj.DSUDEGains(*(jnp.full((1, 3), v, jnp.float64) for v in dj.DSUDEGains.table1()))
-    assert float(st.damping_penalty(g1, 0.05, 0.04, 0.3)[0]) == 0.0  # Table 1: zeta 0.67
-
-    def f(tf1):
-        return st.damping_penalty(batch._replace(Tf1=jnp.full((1, 3), tf1)), 0.05, 0.04, 0.3)[0]
-
-    fd = (float(f(0.08 + 1e-7)) - float(f(0.08 - 1e-7))) / 2e-7
-    np.testing.assert_allclose(float(jax.grad(f)(0.08)), fd, rtol=1e-4)
+def test_damping_hinge_value_and_gradient():
+    """The damping term: Table 3's 4.5 Hz mode (-3.40 +- 28.56j, zeta 0.118) is its one dominant
+    mode below 0.3, Table 1's (zeta 0.67) none; its matrix gradient (eigenvalue perturbation)
+    matches central differences along random directions."""
+    A0, A1 = st.loop_matrices(dj.DSUDEGains.table3(), 0.05)
+    zeta = st.least_damping(st.loop_roots(A0, A1, 0.04))
+    assert abs(zeta[0] - 0.118) < 5e-3
+    p, d0, d1 = st.damping_hinge(A0, A1, 0.04, 0.3)
+    np.testing.assert_allclose(p, 0.3 - zeta, rtol=1e-9)
+    assert np.all(st.damping_hinge(*st.loop_matrices(dj.DSUDEGains.table1(), 0.05), 0.04, 0.3)[0] == 0)
+    rng = np.random.default_rng(1)
+    for _ in range(2):
+        E0, E1 = rng.standard_normal(A0.shape), rng.standard_normal(A1.shape)
+        h = 1e-6
+        fd = (
+            st.damping_hinge(A0 + h * E0, A1 + h * E1, 0.04, 0.3)[0]
+            - st.damping_hinge(A0 - h * E0, A1 - h * E1, 0.04, 0.3)[0]
+        ) / (2 * h)
+        np.testing.assert_allclose(np.sum(d0 * E0, (-2, -1)) + np.sum(d1 * E1, (-2, -1)), fd, rtol=1e-4)
 
 
 def test_tuner_loss_gradient_matches_central_differences_mean_and_cvar():
@@ -125,8 +140,17 @@ def test_robust_loss_is_weighted_nominal_plus_mean_or_cvar_over_members():
     def member(k):  # member k of the batch as a scenario of its own
         return jax.tree_util.tree_map(lambda x: x[k] if np.ndim(x) == 2 else x, members)
 
-    gz = tn.constraint.gains(type(z)(*(jnp.asarray(v) for v in z)))
-    damp = tn.weights.damping * np.asarray(st.damping_penalty(gz, 0.05, 0.04, tn.weights.damping_floor))
+    gz = dj.DSUDEGains(*(np.asarray(v, np.float64) for v in tn.constraint.gains(type(z)(*map(jnp.asarray, z)))))
+    w = tn.weights
+    Tp, td = tn._corner
+    nominal, corner = st.loop_matrices(gz, 0.05), st.loop_matrices(gz, 0.05, Tp)
+    roots = st.loop_roots(*nominal, 0.04, 8)
+    slow = np.where((np.abs(roots) <= st.OMEGA_DOMINANT) & (roots.imag >= 0), roots.real - w.slow_floor, 0.0)
+    damp = (
+        w.damping * st.damping_hinge(*nominal, 0.04, w.damping_floor, 8)[0].sum(-1)
+        + w.slow * np.maximum(slow, 0.0).sum((-2, -1))
+        + w.damping * st.damping_hinge(*corner, td, w.corner_floor, 8)[0].sum(-1)
+    )
     for i in range(2):
         each = []
         for k in range(K + 1):
