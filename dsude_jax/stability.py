@@ -69,12 +69,14 @@ def conditions_55(g: DSUDEGains) -> Conditions55:
 N_STATE = 8
 
 
-def _channel_rhs(z, z_delayed, gains: DSUDEGains, Ta, Ta_plant=None):
+def _channel_rhs(z, z_delayed, gains: DSUDEGains, Ta, Ta_plant=None, J_ratio=1.0):
     """One channel at hover, reference and disturbances zero, xi measured, J = 1.
 
     The actuator is driven by the command computed from the delayed state,
     u(t - td); with z_delayed = z this is the delay-free loop. ``Ta`` is the
-    controller's nominal actuator constant, ``Ta_plant`` the plant's (default Ta).
+    controller's nominal actuator constant, ``Ta_plant`` the plant's (default Ta);
+    ``J_ratio`` = J_nom / J of the plant: xi = tau / J_nom is what the controller
+    measures, the body accelerates by tau / J = J_ratio xi.
     """
     Ta_plant = Ta if Ta_plant is None else Ta_plant
     x1, x2, xi, I1, x2d, I2, xid, I3 = z
@@ -86,7 +88,7 @@ def _channel_rhs(z, z_delayed, gains: DSUDEGains, Ta, Ta_plant=None):
     u_del, _, _ = dsude.update(
         params, DSUDEState(zd[3], zd[4], zd[5], zd[6], zd[7]), Measurement(zd[0], zd[1], zd[2]), ref
     )
-    return jnp.stack([x2, xi, (-xi + u_del) / Ta_plant, dst.I1, dst.x2d, dst.I2, dst.xid, dst.I3])
+    return jnp.stack([x2, J_ratio * xi, (-xi + u_del) / Ta_plant, dst.I1, dst.x2d, dst.I2, dst.xid, dst.I3])
 
 
 def _scalar_gains(g: DSUDEGains, Ta):
@@ -98,26 +100,30 @@ def _scalar_gains(g: DSUDEGains, Ta):
 
 
 @jax.jit
-def _jacobians(g: DSUDEGains, Ta, Ta_plant):
+def _jacobians(g: DSUDEGains, Ta, Ta_plant, J_ratio=None):
     z0 = jnp.zeros(N_STATE, g.k1.dtype)
+    J_ratio = jnp.ones_like(Ta) if J_ratio is None else J_ratio
 
-    def one(g, Ta, Tp):
-        A0 = jax.jacfwd(lambda z: _channel_rhs(z, z0, g, Ta, Tp))(z0)
-        A1 = jax.jacfwd(lambda zd: _channel_rhs(z0, zd, g, Ta, Tp))(z0)
+    def one(g, Ta, Tp, r):
+        A0 = jax.jacfwd(lambda z: _channel_rhs(z, z0, g, Ta, Tp, r))(z0)
+        A1 = jax.jacfwd(lambda zd: _channel_rhs(z0, zd, g, Ta, Tp, r))(z0)
         return A0, A1
 
-    return jax.vmap(one)(g, Ta, Ta_plant)
+    return jax.vmap(one)(g, Ta, Ta_plant, J_ratio)
 
 
-def loop_matrices(g: DSUDEGains, Ta=0.05, Ta_plant=None):
+def loop_matrices(g: DSUDEGains, Ta=0.05, Ta_plant=None, J_ratio=1.0):
     """A0, A1 of x' = A0 x + A1 x(t - td) per channel, shapes (..., 3, 8, 8), float64.
 
     ``Ta``: the controller's nominal actuator time constant; ``Ta_plant``: the plant's
-    (default the same), for a mismatched airframe."""
+    (default the same) and ``J_ratio`` = J_nom / J (default 1), for a mismatched airframe."""
     with jax.enable_x64(True):
         flat, Ta_flat, shape = _scalar_gains(g, Ta)
         Tp = Ta_flat if Ta_plant is None else _scalar_gains(g, Ta_plant)[1]
-        A0, A1 = _jacobians(DSUDEGains(*(jnp.asarray(v) for v in flat)), jnp.asarray(Ta_flat), jnp.asarray(Tp))
+        r = np.broadcast_to(np.asarray(J_ratio, np.float64), Ta_flat.shape)
+        A0, A1 = _jacobians(
+            DSUDEGains(*(jnp.asarray(v) for v in flat)), jnp.asarray(Ta_flat), jnp.asarray(Tp), jnp.asarray(r)
+        )
     return np.asarray(A0).reshape(shape + (N_STATE, N_STATE)), np.asarray(A1).reshape(shape + (N_STATE, N_STATE))
 
 

@@ -106,13 +106,15 @@ def build_tuner(cfg: dict, sc: Scenario, pop: Population, cap=None) -> tuple[tu.
     return tuner, tu.make_method(method, tuner, **({} if method == "adam" else kw))
 
 
-def corner_of(sc: Scenario, pop: Population, t: dict) -> tuple[float, float]:
+def corner_of(sc: Scenario, pop: Population, t: dict) -> tuple[float, float, float]:
     """The worst corner of the population for the linear checks: the largest plant Ta and td
-    its samplers can draw (``ActuatorLag.high``, ``DeadTime.high``), td at least
-    delay_factor x the nominal td."""
-    Ta = max([c.high for c in pop.components if type(c).__name__ == "ActuatorLag"], default=float(np.max(sc.Ta)))
+    its samplers draw (``ActuatorLag.high``, ``DeadTime.high``; td at least delay_factor x the
+    nominal td) and the lightest airframe (``Inertia``: J_nom / J = 1 / (1 - spread))."""
+    kinds = {type(c).__name__: c for c in pop.components}
+    Ta = kinds["ActuatorLag"].high if "ActuatorLag" in kinds else float(np.max(sc.Ta))
     td = max(pop.max_td, t["delay_factor"] * float(np.max(np.asarray(sc.td))))
-    return float(Ta), float(td)
+    r = 1.0 / (1.0 - kinds["Inertia"].spread) if "Inertia" in kinds else 1.0
+    return float(Ta), float(td), float(r)
 
 
 def starts_for(cfg: dict, tuner: tu.Tuner, base: list) -> list:
@@ -453,6 +455,10 @@ def _plots(out: str, sc: Scenario, history: list[dict], named: dict, rep: dict, 
         for c in range(3):
             axes[c, 0].plot(np.asarray(tr.t), err[:, c], lw=0.8, label=name)
             axes[c, 1].plot(np.asarray(tr.t), u[:, c], lw=0.8, label=name)
+    for c in range(3):  # a spike (Table 3's yaw command at the switch: ~1.6 kN m) would flatten the rest
+        lines = np.concatenate([ln.get_ydata() for ln in axes[c, 1].get_lines()])
+        lo, hi = np.percentile(lines, [0.5, 99.5])
+        axes[c, 1].set_ylim(lo - 0.2 * (hi - lo), hi + 0.2 * (hi - lo))
     for c, ch in enumerate(("roll", "pitch", "yaw")):
         axes[c, 0].set_ylabel(f"{ch} error [deg]")
         axes[c, 1].set_ylabel(f"{ch} command [N m]")
@@ -461,7 +467,7 @@ def _plots(out: str, sc: Scenario, history: list[dict], named: dict, rep: dict, 
     axes[0, 0].legend()
     for ax in axes[-1]:
         ax.set_xlabel("t [s]")
-    fig.suptitle("nominal run: tracking error and command", fontsize=10)
+    fig.suptitle("nominal run: tracking error and command (command axes clipped to 99% of the samples)", fontsize=10)
     fig.tight_layout()
     fig.savefig(os.path.join(out, "response.png"), dpi=100)
     plt.close(fig)
@@ -485,7 +491,7 @@ def _plots(out: str, sc: Scenario, history: list[dict], named: dict, rep: dict, 
         a1.axvline(1.5 * rep["td"] * 1e3, color="k", ls="--", lw=0.8)
         a1.set_xlabel("td [ms] (dotted: nominal, dashed: 1.5x)")
         a1.set_ylabel("rightmost root [1/s]  (x: simulation not converged)")
-        a1.set_ylim(-15, 5)
+        a1.set_ylim(-3, 5)
         a1.grid(alpha=0.3)
         a1.legend()
         w = np.linspace(0, st.OMEGA_DOMINANT, 50)

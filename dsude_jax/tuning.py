@@ -229,7 +229,7 @@ class Tuner:
     nominal Ta, td) has its rightmost root below ``alpha_max`` and its dominant
     modes a damping ratio of at least ``damping_min`` on the nominal airframe,
     the rightmost root below ``alpha_max`` and a damping ratio of at least
-    ``corner_damping_min`` at the worst corner (``corner``: plant Ta and td),
+    ``corner_damping_min`` at the worst corner (``corner``: plant Ta, td and J),
     and its fastest mode resolved at dt.
 
     Every program runs all (gain set, member) pairs as one batch sharded over the
@@ -250,9 +250,9 @@ class Tuner:
     alpha_max: float = -0.25  # reject candidates whose delay-aware rightmost root exceeds this [1/s]
     damping_min: float = 0.3  # reject candidates whose dominant modes are less damped than this
     delay_factor: float = 1.5  # and those unstable at this multiple of the nominal td
-    # The worst corner (plant Ta [s], td [s]) the linear loop must also be stable at, with
-    # its dominant modes damped at least corner_damping_min; None: the members' largest
-    # plant Ta and max(largest td, delay_factor x nominal td).
+    # The worst corner (plant Ta [s], td [s], J_nom / J) the linear loop must also be stable
+    # at, with its dominant modes damped at least corner_damping_min; None: the members'
+    # largest plant Ta, max(largest td, delay_factor x nominal td) and largest J_nom / J.
     corner: tuple | None = None
     corner_damping_min: float = 0.1
     risk: str = "mean"  # over members 1..K: "mean" or "cvar"
@@ -297,7 +297,10 @@ class Tuner:
         self._td_nom = float(np.ravel(td)[0])
         td_hi = max(float(np.max(np.asarray(sc.td))), self.delay_factor * self._td_nom)
         Ta_hi = float(np.max(np.asarray(sc.Ta)))
-        self._corner = tuple(float(x) for x in self.corner) if self.corner else (Ta_hi, td_hi)
+        J_nom = np.asarray(channels(sc.J if sc.J_nom is None else sc.J_nom, "J"), np.float64)
+        r_hi = float(np.max(J_nom / np.asarray(channels(sc.J, "J"), np.float64)))
+        corner = tuple(float(x) for x in self.corner) if self.corner else (Ta_hi, td_hi, r_hi)
+        self._corner = corner + (1.0,) * (3 - len(corner))
         self._linearized = CONTROLLERS[self.controller].rates is not None and cls is DSUDEGains
 
         if self._linearized and (self.weights.damping or self.weights.slow):
@@ -309,8 +312,8 @@ class Tuner:
                 S = g.k1.shape[0]
                 flat = DSUDEGains(*(jnp.broadcast_to(v, (S, 3)).reshape(-1) for v in g))
                 Ta = jnp.broadcast_to(Ta_nom.astype(flat.k1.dtype), (S, 3)).reshape(-1)
-                Tp = jnp.full_like(Ta, self._corner[0])
-                out = st._jacobians(flat, Ta, Ta) + st._jacobians(flat, Ta, Tp)
+                Tp, r = jnp.full_like(Ta, self._corner[0]), jnp.full_like(Ta, self._corner[2])
+                out = st._jacobians(flat, Ta, Ta) + st._jacobians(flat, Ta, Tp, r)
                 return tuple(a.reshape(S, 3, st.N_STATE, st.N_STATE) for a in out)
 
             def pull(z, cot):
@@ -457,7 +460,8 @@ class Tuner:
         if not self._linearized:
             return None
         g = DSUDEGains(*(np.asarray(v, np.float64) for v in g))
-        return g, st.loop_matrices(g, self._Ta_nom), st.loop_matrices(g, self._Ta_nom, self._corner[0])
+        Tp, _, r = self._corner
+        return g, st.loop_matrices(g, self._Ta_nom), st.loop_matrices(g, self._Ta_nom, Tp, r)
 
     def _linear_verdict(self, lin, n: int) -> np.ndarray:
         """The linear checks' numpy part (eigenvalues) for n candidates, from ``_linearize``."""

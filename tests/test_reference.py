@@ -118,3 +118,26 @@ def test_sanity_anchor():
     m = dj.evaluate(dj.paper_scenario(), dj.DSUDEGains.table1())
     np.testing.assert_allclose(np.degrees(m.rms), [0.6780, 0.4285, 0.1467], rtol=3e-4)
     np.testing.assert_allclose(np.degrees(m.peak), [1.654, 0.5007, 1.2055], atol=1e-3)
+
+
+def test_fleet_tuned_gains_against_adaptive_solver():
+    """The main job's gains (docs/tuned_gains_fleet.json): the report's nominal RMS, peak and
+    overshoot, checked by the independent solver (float64, the paper scenario at 1 ms)."""
+    import os
+
+    g = dj.DSUDEGains.load(os.path.join(os.path.dirname(__file__), "..", "docs", "tuned_gains_fleet.json"))
+    loop = Loop({k: np.asarray(v, float) for k, v in g._asdict().items()}, J=J, Ta=0.05, td=0.04, tau_d=TAU_D)
+    loop.solve(rtol=1e-9, atol=1e-11)
+    rms_ref, peak_ref = loop.metrics()
+    t = np.linspace(0.0, 20.0, 20 * 4000 + 1)
+    e = loop.error(t)
+    over = []
+    for c in range(3):  # the largest |e| after e first changes sign (whole run where e(0) = 0)
+        s0 = np.sign(e[0, c]) if abs(e[0, c]) > 1e-9 else 0.0
+        k = 0 if s0 == 0 else int(np.argmax(e[:, c] * s0 < 0))
+        over.append(np.abs(e[k:, c]).max())
+    m = dj.evaluate(dj.paper_scenario(dtype="float64", dt=1e-3), g)
+    assert int(m.status) == dj.OK
+    np.testing.assert_allclose(m.rms, rms_ref, rtol=TOL, err_msg="RMS 14-16 s")
+    np.testing.assert_allclose(m.peak, peak_ref, rtol=TOL, err_msg="peak after 5 s")
+    np.testing.assert_allclose(m.overshoot, over, rtol=TOL, err_msg="overshoot")

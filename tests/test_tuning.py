@@ -142,8 +142,8 @@ def test_robust_loss_is_weighted_nominal_plus_mean_or_cvar_over_members():
 
     gz = dj.DSUDEGains(*(np.asarray(v, np.float64) for v in tn.constraint.gains(type(z)(*map(jnp.asarray, z)))))
     w = tn.weights
-    Tp, td = tn._corner
-    nominal, corner = st.loop_matrices(gz, 0.05), st.loop_matrices(gz, 0.05, Tp)
+    Tp, td, r = tn._corner
+    nominal, corner = st.loop_matrices(gz, 0.05), st.loop_matrices(gz, 0.05, Tp, r)
     roots = st.loop_roots(*nominal, 0.04, 8)
     slow = np.where((np.abs(roots) <= st.OMEGA_DOMINANT) & (roots.imag >= 0), roots.real - w.slow_floor, 0.0)
     damp = (
