@@ -162,19 +162,20 @@ def test_robust_loss_is_weighted_nominal_plus_mean_or_cvar_over_members():
 
 
 def test_failed_sample_gives_finite_loss_and_gradient():
-    """A member that tips over costs ``fail`` with a zero, finite gradient: the gain set's gradient
-    is its healthy member's."""
+    """A member that tips over costs ``fail`` with a zero, finite gradient: the gain set's loss
+    and gradient are its healthy member's plus that."""
     sc = dj.paper_scenario(dtype="float64", **SMALL)
-    w = ALL_TERMS._replace(damping=0.0)
+    w = ALL_TERMS._replace(damping=0.0, slow=0.0)
     tn = tu.Tuner(sc.replace(td=np.array([[0.04], [0.3]])), weights=w)
     z = tn.stack([dj.DSUDEGains.table1()])
-    per, m, grad = tn.loss_and_grad(z)
-    alone, _, grad_alone = tu.Tuner(sc, weights=w).loss_and_grad(z)
-    assert int(m.status[0]) != dj.OK
-    np.testing.assert_allclose(per[0], alone[0] + w.fail, rtol=1e-12)
-    for a, b in zip(grad, grad_alone):
-        assert np.all(np.isfinite(a))
-        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
+    per_sample, m, grads = (jax.tree_util.tree_map(np.asarray, x) for x in tn._dispatch(z, grad=True)[0])
+    assert list(m.status) == [dj.OK, dj.LEFT_DOMAIN] and per_sample[1] == w.fail
+    assert all(np.all(np.isfinite(a)) and np.all(a[1] == 0) and np.any(a[0] != 0) for a in grads)
+    per, worst, grad = tn.loss_and_grad(z)
+    assert int(worst.status[0]) != dj.OK
+    np.testing.assert_allclose(per[0], per_sample[0] + w.fail, rtol=1e-12)
+    for a, b in zip(grad, grads):
+        np.testing.assert_allclose(a[0], b[0], rtol=1e-12)
 
 
 def _tuner(steps=6):
@@ -314,46 +315,20 @@ SHORT_TOML = (
 )
 
 
-def test_cli_short_run_writes_its_outputs(tmp_path):
-    """The main job end to end on a small problem: the run folder, and a report whose numbers
-    are the simulator's (nominal RMS, slowest mode) and whose check ran on 16 fresh airframes."""
-    cfg = tmp_path / "c.toml"
-    cfg.write_text(SHORT_TOML)
-    out = tmp_path / "run"
-    res = _cli("--config", str(cfg), "--out", str(out), "--no-progress")
-    assert res.returncode == 0, res.stderr[-3000:]
-    for f in ("gains.json", "history.csv", "report.txt", "report.json", "loss.png", "response.png", "margins.png"):
-        assert (out / f).exists(), f
-    g = dj.DSUDEGains.load(out / "gains.json")
-    assert np.shape(g.k1) == (3,) and st.conditions_55(g).holds.all()
-    assert len((out / "history.csv").read_text().strip().splitlines()) == 1 + 3
-    rep = json.loads((out / "report.json").read_text())
-    assert set(rep["nominal"]) == {"Table 1", "Table 3", "tuned"} and rep["mc"]["tuned"]["n"] == 16
-    m = dj.evaluate(dj.paper_scenario(T=3.0, rms_window=(2.0, 3.0), peak_after=1.5, dt=5e-3, dt_check="off"), g)
-    np.testing.assert_allclose(rep["nominal"]["tuned"]["rms"], np.degrees(np.asarray(m.rms)), rtol=1e-5)
-    np.testing.assert_allclose(rep["linear"]["Table 1"]["slowest"], -0.970, atol=2e-3)
-    assert rep["delay"]["Table 1"]["delay_margin_sim"] >= 0.04
-    text = (out / "report.txt").read_text()
-    assert "Monte Carlo check: 16 fresh airframes" in text and "targets for the tuned gains" in text
-
-
-def test_ctrl_c_stops_cleanly_and_keeps_the_best(tmp_path):
+def test_ctrl_c_stops_cleanly_then_resume_writes_the_whole_run_folder(tmp_path):
+    """The main job end to end on a small problem (one run, two processes): Ctrl-C stops it after
+    the step in progress (exit 130, gains written, no Monte Carlo check); --resume finishes it
+    and writes the run folder, with a report whose numbers are the simulator's and whose check
+    ran on 16 fresh airframes."""
+    import re
     import signal
     import time
 
     cfg = tmp_path / "c.toml"
-    cfg.write_text(SHORT_TOML.replace("steps = 3\n", "steps = 100000\n").replace("check_n = 16", "check_n = 0"))
+    cfg.write_text(SHORT_TOML.replace("steps = 3\n", "steps = 100000\n"))
     out = tmp_path / "run"
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            os.path.join(ROOT, "tuning", "tune.py"),
-            "--config",
-            str(cfg),
-            "--out",
-            str(out),
-            "--no-progress",
-        ],
+        [sys.executable, os.path.join(ROOT, "tuning", "tune.py"), "--config", str(cfg), "--out", str(out)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -363,14 +338,27 @@ def test_ctrl_c_stops_cleanly_and_keeps_the_best(tmp_path):
         time.sleep(0.5)
     assert (out / "history.csv").exists(), proc.communicate()[1][-2000:]
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=240)
+    stdout, err = proc.communicate(timeout=240)
     assert proc.returncode == 130, err[-2000:]
-    assert "interrupted" in err
-    g = dj.DSUDEGains.load(out / "gains.json")
-    assert st.conditions_55(g).holds.all()
-    # and the run resumes from its checkpoint
+    assert "interrupted" in err and "Monte Carlo check: skipped" in stdout
+    assert re.search(r"tuning \(hybrid\):.*step", err)  # the progress bar
+    assert st.conditions_55(dj.DSUDEGains.load(out / "gains.json")).holds.all()
     steps_done = len((out / "history.csv").read_text().strip().splitlines()) - 1
     cfg.write_text(cfg.read_text().replace("steps = 100000", f"steps = {steps_done + 2}"))
     res = _cli("--config", str(cfg), "--out", str(out), "--no-progress", "--resume")
-    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.returncode == 0, res.stderr[-3000:]
     assert len((out / "history.csv").read_text().strip().splitlines()) - 1 == steps_done + 2
+    for f in ("gains.json", "report.txt", "report.json", "loss.png", "response.png", "margins.png"):
+        assert (out / f).exists(), f
+    g = dj.DSUDEGains.load(out / "gains.json")
+    assert np.shape(g.k1) == (3,) and st.conditions_55(g).holds.all()
+    rep = json.loads((out / "report.json").read_text())
+    assert set(rep["nominal"]) == {"Table 1", "Table 3", "tuned"} and rep["mc"]["tuned"]["n"] == 16
+    m = dj.evaluate(dj.paper_scenario(T=3.0, rms_window=(2.0, 3.0), peak_after=1.5, dt=5e-3, dt_check="off"), g)
+    np.testing.assert_allclose(rep["nominal"]["tuned"]["rms"], np.degrees(np.asarray(m.rms)), rtol=1e-5)
+    np.testing.assert_allclose(rep["linear"]["Table 1"]["slowest"], -0.970, atol=2e-3)
+    d = rep["delay"]["Table 1"]  # the largest grid td with every grid td up to it converged
+    bad = [td for td, v in zip(d["td"], d["verdict"]) if v != st.CONVERGED]
+    assert d["delay_margin_sim"] == (round(bad[0] - 0.005, 9) if bad else d["td"][-1])
+    text = (out / "report.txt").read_text()
+    assert "Monte Carlo check: 16 fresh airframes" in text and "targets for the tuned gains" in text

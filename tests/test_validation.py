@@ -25,6 +25,8 @@ SC = dj.paper_scenario()
         (dict(J=(0.1, math.inf, 0.1)), {}, "dsude", r"Scenario\.J: must be finite"),
         (dict(td=-0.01), {}, "dsude", r"Scenario\.td: allowed range \[0, 20\]"),
         (dict(td=0.0413), {}, "dsude", r"Scenario\.td: must be an integer multiple of dt"),
+        (dict(td=0.0437, dt=1e-3), {}, "dsude", r"Scenario\.td: must be an integer .*, got 0\.0437$"),
+        ({}, dict(k1="fast"), "dsude", r"gains\.k1: expected a number or an array of numbers, got 'fast'"),
         (dict(dt=0.003), {}, "dsude", r"Scenario\.T = 20 s must be an integer multiple of dt"),
         (dict(dt=-1e-3), {}, "dsude", r"Scenario\.dt: must be a finite number > 0"),
         (dict(integrator="rk45"), {}, "dsude", r"Scenario\.integrator: unknown 'rk45'"),
@@ -51,6 +53,16 @@ def test_bad_input_raises_before_compiling(sc_kw, g_kw, controller, match):
         dj.evaluate(SC.replace(**sc_kw), G._replace(**g_kw), controller)
     assert time.perf_counter() - t0 < 1.0  # refused up front, nothing traced
     assert rollout._core._cache_size() == before
+
+
+def test_gains_file_that_is_not_a_gains_json(tmp_path):
+    bad = tmp_path / "g.json"
+    bad.write_text("k1 = 2")
+    with pytest.raises(dj.DSUDEInputError, match=r"g\.json: not a gains JSON"):
+        dj.DSUDEGains.load(bad)
+    bad.write_text('{"k1": "fast"}')
+    with pytest.raises(dj.DSUDEInputError, match=r"missing fields"):
+        dj.DSUDEGains.load(bad)
 
 
 def test_wrong_types():
