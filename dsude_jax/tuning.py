@@ -495,7 +495,10 @@ class Tuner:
         """A gradient run from the S points in z (unconstrained, (S, ...))."""
         z = type(z)(*(jnp.asarray(v) for v in z))
         at_z = self.loss_and_grad(z)
-        return TuneState(z, self.tx.init(z), np.ones(len(at_z[0])), 0, z, np.asarray(at_z[0]), at_z)
+        # An inadmissible start is not a result (best_loss inf) until a step makes it one.
+        ok = self.admissible(self.constraint.gains(z), at_z[1])
+        best = np.where(ok, np.asarray(at_z[0]), np.inf)
+        return TuneState(z, self.tx.init(z), np.ones(len(at_z[0])), 0, z, best, at_z)
 
     def step(self, s: TuneState):
         """One optax step on every start; inadmissible candidates are undone. Returns (state, info).
@@ -539,33 +542,6 @@ class Tuner:
         i = int(np.argmin(s.best_loss))
         g = self.constraint.gains(jax.tree_util.tree_map(lambda x: jnp.asarray(x[i : i + 1]), s.best_z))
         return self.constraint.gains_cls(*(np.asarray(v[0], np.float64) for v in g)), float(s.best_loss[i])
-
-
-def save_state(path: str, s: TuneState) -> None:
-    """Checkpoint a run (numpy arrays only, no pickle)."""
-    leaves = jax.tree_util.tree_leaves(s._replace(at_z=None))
-    np.savez(path, *[np.asarray(x) for x in leaves])
-
-
-def load_state(path: str, like: TuneState) -> TuneState:
-    """Restore a checkpoint into the structure of ``like`` (a freshly initialized state)."""
-    with np.load(path) as f:
-        arrays = [f[f"arr_{i}"] for i in range(len(f.files))]
-    leaves, treedef = jax.tree_util.tree_flatten(like._replace(at_z=None))
-    if len(arrays) != len(leaves):
-        raise DSUDEInputError(f"{path}: checkpoint does not match this configuration (different starts or optimizer)")
-    out = []
-    for a, ref in zip(arrays, leaves):
-        if np.shape(a) != np.shape(ref):
-            raise DSUDEInputError(
-                f"{path}: checkpoint does not match this configuration (shape {np.shape(a)} vs {np.shape(ref)})"
-            )
-        out.append(
-            jnp.asarray(a, dtype=jnp.asarray(ref).dtype)
-            if isinstance(ref, jax.Array)
-            else (type(ref)(a) if np.ndim(ref) == 0 and not isinstance(ref, np.ndarray) else a)
-        )
-    return jax.tree_util.tree_unflatten(treedef, out)
 
 
 # ---------------------------------------------------------------- gradient-free searches
