@@ -206,7 +206,7 @@ def main(argv=None) -> int:
     ap.add_argument("--method", help="hybrid (default), adam, cma or random")
     ap.add_argument("--seed", type=int, help="seed of the random starts (default 0)")
     ap.add_argument("--gains", help="gains.json to start from (default: Table 3 and Table 1)")
-    ap.add_argument("--resume", action="store_true", help="continue from --out/checkpoint.npz")
+    ap.add_argument("--resume", action="store_true", help="continue from --out/checkpoint.pkl")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
     try:
