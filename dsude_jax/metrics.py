@@ -40,8 +40,8 @@ class Metrics(NamedTuple):
     iae: jax.Array  # (..., 3) [rad s]
     effort: jax.Array  # (..., 3) [N^2 m^2 s]
     u_max: jax.Array  # (..., 3) [N m]
-    overshoot: jax.Array  # (..., 3) [rad]
-    rate: jax.Array  # (..., 3) total variation of u_a [N m]
+    overshoot: jax.Array | None  # (..., 3) [rad]; None unless Scenario.transient
+    rate: jax.Array | None  # (..., 3) total variation of u_a [N m]; None unless Scenario.transient
     status: jax.Array  # (...,) int32
     t_fail: jax.Array  # (...,) [s]
 
@@ -64,10 +64,11 @@ class Acc(NamedTuple):
     iae: jax.Array
     effort: jax.Array
     u_max: jax.Array
-    sign0: jax.Array  # sign of the initial error (0 where it starts at zero)
-    crossed: jax.Array  # 1.0 once the error has changed sign (float: the adjoint carries it)
+    # The initial error's sign until the error first changes sign, 0 from then on (and
+    # from the start where it starts at zero): the overshoot accumulates where it is 0.
+    side: jax.Array
     overshoot: jax.Array
-    u_prev: jax.Array  # last step's command
+    u_prev: jax.Array  # the last step's command
     tv: jax.Array
 
 
@@ -82,42 +83,49 @@ def trap_weight(m, a: int, b: int, dt: float):
     return dt * jnp.where(inside, 1.0, jnp.where(edge, 0.5, 0.0))
 
 
-def acc_init(like: jax.Array) -> Acc:
+TRANSIENT = ("side", "overshoot", "u_prev", "tv")
+
+
+def acc_init(like: jax.Array, transient: bool = True) -> Acc:
+    """Zero sums; without ``transient`` the overshoot's and rate's are None (not carried)."""
     z = jnp.zeros_like(like)
-    return Acc(*(z for _ in Acc._fields))
+    return Acc(*(None if f in TRANSIENT and not transient else z for f in Acc._fields))
 
 
 def acc_error(acc: Acc, e, m, live, static) -> Acc:
-    """Add grid point m's tracking error (only while the sample is live)."""
+    """Add grid point m's tracking error (only while the sample is live); m = 0 (a Python
+    int: the initial point, before the scan) also sets the initial error's sign."""
     w_rms = trap_weight(m, static.n_win[0], static.n_win[1], static.dt)
     w_iae = trap_weight(m, 0, static.n_steps, static.dt)
     a = jnp.abs(e)
     peak = jnp.where(m >= static.n_peak, jnp.maximum(acc.peak, a), acc.peak)
-    first = m == 0
-    sign0 = jnp.where(first, jnp.where(a > E0_ZERO, jnp.sign(e), 0.0), acc.sign0)
-    crossed = jnp.where((sign0 == 0) | (e * sign0 < 0), 1.0, acc.crossed)
-    overshoot = jnp.where(crossed > 0, jnp.maximum(acc.overshoot, a), acc.overshoot)
-    new = acc._replace(
-        sse=acc.sse + w_rms * e * e,
-        iae=acc.iae + w_iae * a,
-        peak=peak,
-        sign0=sign0,
-        crossed=crossed,
-        overshoot=overshoot,
+    keep = lambda n, o: jnp.where(live, n, o)  # noqa: E731
+    acc = acc._replace(
+        sse=keep(acc.sse + w_rms * e * e, acc.sse),
+        iae=keep(acc.iae + w_iae * a, acc.iae),
+        peak=keep(peak, acc.peak),
     )
-    return jax.tree_util.tree_map(lambda n, o: jnp.where(live, n, o), new, acc)
+    if not static.transient:
+        return acc
+    if isinstance(m, int) and m == 0:
+        side = jnp.where(a > E0_ZERO, jnp.sign(e), 0.0)
+    else:
+        side = jnp.where(e * acc.side < 0, 0.0, acc.side)
+    overshoot = jnp.where(side == 0, jnp.maximum(acc.overshoot, a), acc.overshoot)
+    return acc._replace(side=keep(side, acc.side), overshoot=keep(overshoot, acc.overshoot))
 
 
-def acc_command(acc: Acc, u_a, live, dt: float, first) -> Acc:
+def acc_command(acc: Acc, u_a, live, static, first) -> Acc:
     """Add step n's command (``first``: n == 0, which has no previous command)."""
-    du = jnp.where(first, 0.0, jnp.abs(u_a - acc.u_prev))
-    new = acc._replace(
-        effort=acc.effort + dt * u_a * u_a,
-        u_max=jnp.maximum(acc.u_max, jnp.abs(u_a)),
-        u_prev=u_a,
-        tv=acc.tv + du,
+    keep = lambda n, o: jnp.where(live, n, o)  # noqa: E731
+    acc = acc._replace(
+        effort=keep(acc.effort + static.dt * u_a * u_a, acc.effort),
+        u_max=keep(jnp.maximum(acc.u_max, jnp.abs(u_a)), acc.u_max),
     )
-    return jax.tree_util.tree_map(lambda n, o: jnp.where(live, n, o), new, acc)
+    if not static.transient:
+        return acc
+    du = jnp.where(first, 0.0, jnp.abs(u_a - acc.u_prev))
+    return acc._replace(u_prev=keep(u_a, acc.u_prev), tv=keep(acc.tv + du, acc.tv))
 
 
 def finalize(acc: Acc, status, t_fail, static) -> Metrics:
@@ -133,8 +141,8 @@ def finalize(acc: Acc, status, t_fail, static) -> Metrics:
         iae=fix(acc.iae),
         effort=fix(acc.effort),
         u_max=fix(acc.u_max),
-        overshoot=fix(acc.overshoot),
-        rate=fix(acc.tv),
+        overshoot=fix(acc.overshoot) if static.transient else None,
+        rate=fix(acc.tv) if static.transient else None,
         status=status,
         t_fail=t_fail,
     )

@@ -160,7 +160,8 @@ def run(
     # 13 x 8192 = 106,496 samples, the last chunk mostly padding.
     chunk = -(-n // -(-n // chunk))
     configs = [c._replace(dt=resolve_dt(sc, c, pop)) for c in configs]
-    scen = {c.name: sc.replace(dt=c.dt, max_delay_steps=ring_slots(pop, sc, c.dt)) for c in configs}
+    # The runner keeps neither overshoot nor rate (METRIC_FIELDS): the step need not accumulate them.
+    scen = {c.name: sc.replace(dt=c.dt, max_delay_steps=ring_slots(pop, sc, c.dt), transient=False) for c in configs}
     fp = _fingerprint(sc, configs, pop, n, seed, chunk)
     writer = out is not None and jax.process_index() == 0
     chunk_dir = os.path.join(out, "chunks") if out else None

@@ -252,7 +252,7 @@ def _build(static: Static, recorded: bool = False):
         hist = delay_write(st.hist, n, jnp.where(live, jnp.stack(us), 0.0), recorded=recorded)
 
         x1d_next = p.reference(t_next, t_next + 0.5 * h).x1d
-        acc = acc_command(acc, us[0], live_before, h, n == 0)
+        acc = acc_command(acc, us[0], live_before, static, n == 0)
         acc = acc_error(acc, unpack(y_new).plant.Theta - x1d_next, n + 1, live, static)
         nz_next = st.nz
         if static.noise:
@@ -279,7 +279,7 @@ def _build(static: Static, recorded: bool = False):
             nz0,
             tau_d_at(p, inv, jnp.zeros((), dtype)) if static.carry_tau_d else jnp.zeros((), dtype),
         )
-        acc = acc_error(acc_init(z), p.Theta0 - ref0.x1d, 0, True, static)
+        acc = acc_error(acc_init(z, static.transient), p.Theta0 - ref0.x1d, 0, True, static)
         return st, acc
 
     def final_log(p: SimParams, inv: Invariants, st: SimState):

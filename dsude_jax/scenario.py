@@ -78,7 +78,10 @@ class Scenario:
     or "off" when dt is coarser than ``recommended_dt``; noise_period: the
     random inputs are redrawn every noise_period [s] (a multiple of dt; None =
     every step), so with a fixed period the same seed gives the same noise
-    realization at any dt (the sensor rate, not the integrator, sets it).
+    realization at any dt (the sensor rate, not the integrator, sets it);
+    transient: accumulate the overshoot and the command's total variation
+    (``Metrics.overshoot``, ``Metrics.rate``; False: they are None and the
+    step does a tenth less work, which the Monte Carlo runner takes).
     """
 
     J: Any = (0.1025, 0.0859, 0.115)
@@ -113,6 +116,7 @@ class Scenario:
     save_every: int = _static(1)
     dt_check: str = _static("warn")
     noise_period: Any = _static(None)
+    transient: bool = _static(True)
 
     def __post_init__(self):
         # Config files and JSON give lists; static fields must be hashable.
@@ -176,6 +180,7 @@ class Static(NamedTuple):
     carry_tau_d: bool  # the disturbance torque travels in the scan carry (see rollout.SimState)
     stacked_state: bool  # the integrator's state as one stacked array (small batches; see rollout._build)
     fast_trig: bool  # trig.sincos in the kinematics (batches of FAST_TRIG_FROM or more), else XLA's sin, cos
+    transient: bool = True  # accumulate overshoot and rate (Scenario.transient)
 
 
 # Below this batch size the rollout stacks its state into one array (rollout._build).
@@ -365,6 +370,7 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
         state_bound=float(sc.state_bound),
         save_every=int(sc.save_every),
         noise_every=1 if sc.noise_period is None else _steps("Scenario.noise_period", float(sc.noise_period), dt),
+        transient=bool(sc.transient),
         noise=noise,
         sinusoid=sinusoid,
         # Per-sample sinusoids in a batch of several: carried (1363 vs 1121 eval/s for

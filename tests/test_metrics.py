@@ -94,3 +94,21 @@ def test_diverged_test_catches_nan_inf_and_large():
         y = {"a": np.zeros(3), "b": np.array([1.0, bad, 2.0])}
         assert bool(_diverged(y, 10.0)), bad
         assert bool(_diverged({"a": np.array([bad, 0.0, 0.0]), "b": np.zeros(3)}, 10.0)), bad
+
+
+def test_overshoot_and_rate_from_the_trajectory_and_optional():
+    """overshoot: the largest |e| after e first changes sign (whole run where e(0) = 0); rate: the
+    command's total variation. transient=False leaves both out (None), the rest unchanged."""
+    out = dj.simulate(SC, dj.DSUDEGains.table1())
+    e, u = np.asarray(out.error), np.asarray(out.u_a)
+    want = []
+    for c in range(3):
+        s0 = np.sign(e[0, c]) if abs(e[0, c]) > 1e-9 else 0.0
+        k = 0 if s0 == 0 else int(np.argmax(e[:, c] * s0 < 0))
+        want.append(np.abs(e[k:, c]).max())
+    assert e[0, 1] == 0 and e[0, 0] < 0  # pitch starts on its reference, roll below it
+    np.testing.assert_allclose(out.metrics.overshoot, want, rtol=1e-12)
+    np.testing.assert_allclose(out.metrics.rate, np.abs(np.diff(u[:-1], axis=0)).sum(0), rtol=1e-10)
+    m = dj.evaluate(SC.replace(transient=False), dj.DSUDEGains.table1())
+    assert m.overshoot is None and m.rate is None
+    np.testing.assert_allclose(m.rms, out.metrics.rms, rtol=1e-12)
