@@ -122,7 +122,7 @@ class LossWeights(NamedTuple):
     longest dead time), ``stability.damping_hinge``; the slow term keeps the
     slowest modes off the admissibility bound ``Tuner.alpha_max`` smoothly, where
     a rejection would stop a gradient step dead. The defaults are the tune job's: on the
-    default population Table 1 scores about 1.7 RMS, 0.43 overshoot, 0.24 peak,
+    default population (20 s runs) Table 1 scores about 1.7 RMS, 0.43 overshoot, 0.24 peak,
     0.40 IAE, 0.03 effort and 0.03 rate, and 0 damping (zeta 0.67).
     """
 
