@@ -156,7 +156,7 @@ def use_cpu_multi_output_fusion() -> bool:
 # SmallWhileLoopHoistingPass), unless it holds an op that form cannot emit,
 # such as a scatter; at XLA's default threshold none of our loops qualifies
 # (tests/test_devices.py). The forward runs about 1.5x as fast this way
-# (benchmarks/throughput.py --cpu-loops on / off; figures in the README). But the
+# (benchmarks/throughput.py --cpu-loops on / off; figures in docs/performance.md). But the
 # one-function form is slow for a loop that stacks several per-step outputs:
 # XLA fuses their writes into multi-output fusions that it does not update in
 # place there, so every step copies the whole stack (in scratch runs, simulate

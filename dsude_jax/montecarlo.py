@@ -266,7 +266,7 @@ def accuracy_note(pop: Population, step_check: int) -> str | None:
         return None
     return (
         f"note: {' and '.join(kinked)} put kinks inside steps, where Runge-Kutta loses its order, so peaks "
-        "can carry a step-size error above the 0.5% bar (README: Accuracy under the population); "
+        "can carry a step-size error above the 0.5% bar (docs/montecarlo.md: Accuracy under the population); "
         "--step-check K measures it for this run"
     )
 

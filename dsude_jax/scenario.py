@@ -35,7 +35,7 @@ from .validation import DSUDEInputError, channels, check_multiple, check_values,
 # 0.5% accuracy bar on RMS and peaks broke between 2.2 and 2.8 (Table 3, where
 # RK4's stability limit 2.78 is reached); 1.0 keeps a factor two from that
 # cliff. The other schemes' values come from the same study,
-# benchmarks/dt_study.py, whose output the README quotes.
+# benchmarks/dt_study.py, whose output docs/numerics.md quotes.
 DT_RATE = {"rk4": 1.0, "rk3": 0.8, "heun": 0.5, "euler": 0.02}
 # Slow gains alone do not justify a coarse grid: metrics are sampled on it (a
 # peak sampled every 40 ms misses ~1% of a 1 Hz error wave), so dt <= 10 ms.

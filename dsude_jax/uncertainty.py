@@ -294,7 +294,7 @@ def _stream(name: str) -> int:
 
 
 def default_population() -> Population:
-    """Every uncertainty model at its documented default (the README's robustness population)."""
+    """Every uncertainty model at its documented default (docs/montecarlo.md's robustness population)."""
     return Population(tuple(cls() for cls in SAMPLERS.values()))
 
 
