@@ -162,7 +162,11 @@ class Controller(NamedTuple):
     with the plant); ref_order: reference derivatives it reads (1: x1d_dot; 3:
     up to x1d_dddot); rates: ``rates(gains, Ta_nom) -> |eigenvalues|`` of its
     linear error dynamics (numpy, for ``recommended_dt`` and the dt check), or
-    None where there is no such analysis (then dt is the user's choice).
+    None where there is no such analysis (then dt is the user's choice);
+    loop_states: the fields of state_cls in the closed loop that
+    ``stability``'s linearization about hover keeps (None: all). A field that
+    nothing feeds back and that integrates nothing would add a root at 0 that
+    says nothing about the loop (RDSUDE carries DSUDE's I3 unused).
     """
 
     init: Callable
@@ -171,6 +175,7 @@ class Controller(NamedTuple):
     state_cls: type = DSUDEState
     ref_order: int = 1
     rates: Callable | None = None
+    loop_states: tuple[str, ...] | None = None
 
 
 def _loops12(g: DSUDEGains, st: DSUDEState, meas: Measurement, ref: RefSample):
@@ -229,7 +234,7 @@ def _rdsude_rates(g, Ta_nom):
 
 
 dsude = Controller(init=_init, update=_dsude_update, rates=_dsc_rates)
-rdsude = Controller(init=_init, update=_rdsude_update, rates=_rdsude_rates)
+rdsude = Controller(init=_init, update=_rdsude_update, rates=_rdsude_rates, loop_states=("I1", "x2d", "I2", "xid"))
 
 
 # --- Back-stepping UDE with exact virtual-control derivatives -------------------------------

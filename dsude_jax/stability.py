@@ -19,13 +19,14 @@ neither necessary nor sufficient here.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .controllers import ControllerParams, DSUDEGains, DSUDEState, Measurement, dsude
+from .controllers import CONTROLLERS, Controller, ControllerParams, DSUDEGains, Measurement
 from .metrics import OK
 from .references import RefSample
 from .validation import DSUDEInputError, channels
@@ -65,66 +66,114 @@ def conditions_55(g: DSUDEGains) -> Conditions55:
 
 # ---------------------------------------------------------------- linear loop
 
-# One channel's state: plant x1, x2, actuator xi = tau / J, controller I1, x2d, I2, xid, I3.
-N_STATE = 8
+
+def loop_state_names(controller="dsude") -> tuple[str, ...]:
+    """One channel's linear-loop state: plant x1, x2, actuator xi = tau / J_nom, then the
+    controller's ``loop_states`` (DSUDE: I1, x2d, I2, xid, I3; RDSUDE without I3)."""
+    ctrl = _controller(controller)
+    return ("x1", "x2", "xi") + tuple(ctrl.loop_states or ctrl.state_cls._fields)
 
 
-def _channel_rhs(z, z_delayed, gains: DSUDEGains, Ta, Ta_plant=None, J_ratio=1.0):
-    """One channel at hover, reference and disturbances zero, xi measured, J = 1.
+def _controller(controller) -> Controller:
+    if isinstance(controller, Controller):
+        return controller
+    if controller not in CONTROLLERS:
+        raise DSUDEInputError(f"controller: unknown {controller!r}; choose one of {sorted(CONTROLLERS)}")
+    return CONTROLLERS[controller]
 
-    The actuator is driven by the command computed from the delayed state,
-    u(t - td); with z_delayed = z this is the delay-free loop. ``Ta`` is the
-    controller's nominal actuator constant, ``Ta_plant`` the plant's (default Ta);
-    ``J_ratio`` = J_nom / J of the plant: xi = tau / J_nom is what the controller
-    measures, the body accelerates by tau / J = J_ratio xi.
+
+def _channel_rhs(ctrl: Controller, z, z_delayed, gains, Ta, Ta_plant, J_ratio):
+    """One channel about hover, reference and disturbances zero, xi measured.
+
+    z = (x1, x2, xi, controller loop states) of ``loop_state_names``. The
+    controller runs its own ``update`` on a one-channel airframe with J = 1, so
+    its command is per nominal inertia, in xi's units; ``Ta`` is its nominal
+    actuator constant. The plant's actuator (``Ta_plant``) is driven by the
+    command computed from the delayed state z_delayed = z(t - td) (z_delayed = z:
+    the delay-free loop), and the body accelerates by tau / J = J_ratio xi with
+    J_ratio = J_nom / J. At hover the Euler kinematics are the identity and the
+    gyroscopic torque is quadratic in the rates, so the channels decouple.
     """
-    Ta_plant = Ta if Ta_plant is None else Ta_plant
-    x1, x2, xi, I1, x2d, I2, xid, I3 = z
-    params = ControllerParams(gains=gains, J=1.0, Ta=Ta)
-    st = DSUDEState(I1=I1, x2d=x2d, I2=I2, xid=xid, I3=I3)
-    ref = RefSample(0.0 * x1, 0.0 * x1)
-    _, dst, _ = dsude.update(params, st, Measurement(x1, x2, xi), ref)
-    zd = z_delayed
-    u_del, _, _ = dsude.update(
-        params, DSUDEState(zd[3], zd[4], zd[5], zd[6], zd[7]), Measurement(zd[0], zd[1], zd[2]), ref
-    )
-    return jnp.stack([x2, J_ratio * xi, (-xi + u_del) / Ta_plant, dst.I1, dst.x2d, dst.I2, dst.xid, dst.I3])
+    fields = ctrl.state_cls._fields
+    loop = ctrl.loop_states or fields
+    one = lambda v: jnp.reshape(v, (1,))  # noqa: E731
+    zero = jnp.zeros((1,), z.dtype)
+    params = ControllerParams(gains=type(gains)(*(one(v) for v in gains)), J=1.0, Ta=one(Ta))
+    ref = RefSample(zero, zero, zero, zero)
+
+    def update(z):
+        held = dict(zip(loop, z[3:]))
+        st = ctrl.state_cls(**{f: one(held[f]) if f in held else zero for f in fields})
+        return ctrl.update(params, st, Measurement(one(z[0]), one(z[1]), one(z[2])), ref)
+
+    _, dst, _ = update(z)
+    u_del = update(z_delayed)[0][0]
+    x2, xi = z[1], z[2]
+    return jnp.stack([x2, J_ratio * xi, (-xi + u_del) / Ta_plant, *(getattr(dst, f)[0] for f in loop)])
 
 
-def _scalar_gains(g: DSUDEGains, Ta):
-    """(..., 3) gains and Ta -> flat batch of per-channel scalars, and the batch shape."""
-    g = DSUDEGains(*g).per_channel()
-    Ta = np.broadcast_to(np.asarray(channels(Ta, "Ta"), np.float64), g.k1.shape)
-    shape = g.k1.shape
-    return DSUDEGains(*(v.reshape(-1) for v in g)), Ta.reshape(-1), shape
+def _flat_channels(g, *per_channel):
+    """Gains (..., 3) and per-channel arrays broadcast together and flattened to one batch of
+    channels: (gains with (N,) fields, arrays (N,) each, the batch shape (..., 3))."""
+    g = type(g)(*g).per_channel()
+    xs = [np.asarray(channels(v, name), np.float64) for name, v in per_channel]
+    shape = np.broadcast_shapes(*(np.shape(v) for v in g), *(np.shape(x) for x in xs))
+    flat = lambda v: np.broadcast_to(v, shape).reshape(-1)  # noqa: E731
+    return type(g)(*(flat(v) for v in g)), [flat(x) for x in xs], shape
 
 
-@jax.jit
-def _jacobians(g: DSUDEGains, Ta, Ta_plant, J_ratio=None):
-    z0 = jnp.zeros(N_STATE, g.k1.dtype)
-    J_ratio = jnp.ones_like(Ta) if J_ratio is None else J_ratio
+@functools.partial(jax.jit, static_argnums=0)
+def _jacobians(controller: str, g, Ta, Ta_plant, J_ratio):
+    """A0, A1 (N, n, n) for N channels (fields of g and the rest (N,))."""
+    ctrl = CONTROLLERS[controller]
+    z0 = jnp.zeros(len(loop_state_names(ctrl)), Ta.dtype)
 
     def one(g, Ta, Tp, r):
-        A0 = jax.jacfwd(lambda z: _channel_rhs(z, z0, g, Ta, Tp, r))(z0)
-        A1 = jax.jacfwd(lambda zd: _channel_rhs(z0, zd, g, Ta, Tp, r))(z0)
+        A0 = jax.jacfwd(lambda z: _channel_rhs(ctrl, z, z0, g, Ta, Tp, r))(z0)
+        A1 = jax.jacfwd(lambda zd: _channel_rhs(ctrl, z0, zd, g, Ta, Tp, r))(z0)
         return A0, A1
 
     return jax.vmap(one)(g, Ta, Ta_plant, J_ratio)
 
 
-def loop_matrices(g: DSUDEGains, Ta=0.05, Ta_plant=None, J_ratio=1.0):
-    """A0, A1 of x' = A0 x + A1 x(t - td) per channel, shapes (..., 3, 8, 8), float64.
+def loop_matrices(g, Ta=0.05, Ta_plant=None, J_ratio=1.0, controller: str = "dsude"):
+    """A0, A1 of x' = A0 x + A1 x(t - td) per channel, shapes (..., 3, n, n), float64.
 
-    ``Ta``: the controller's nominal actuator time constant; ``Ta_plant``: the plant's
-    (default the same) and ``J_ratio`` = J_nom / J (default 1), for a mismatched airframe."""
+    ``Ta``: the controller's nominal actuator time constant [s]; ``Ta_plant``: the
+    plant's (default the same); ``J_ratio`` = J_nom / J (default 1), per channel or one
+    value; ``controller``: a name in ``CONTROLLERS``, whose own ``update`` is
+    differentiated (n = len(loop_state_names(controller))). ``hover_loop`` takes all
+    of these from a Scenario."""
+    Ta_plant = Ta if Ta_plant is None else Ta_plant
+    _controller(controller)
     with jax.enable_x64(True):
-        flat, Ta_flat, shape = _scalar_gains(g, Ta)
-        Tp = Ta_flat if Ta_plant is None else _scalar_gains(g, Ta_plant)[1]
-        r = np.broadcast_to(np.asarray(J_ratio, np.float64), Ta_flat.shape)
+        flat, (Ta_f, Tp_f, r_f), shape = _flat_channels(g, ("Ta", Ta), ("Ta_plant", Ta_plant), ("J_ratio", J_ratio))
         A0, A1 = _jacobians(
-            DSUDEGains(*(jnp.asarray(v) for v in flat)), jnp.asarray(Ta_flat), jnp.asarray(Tp), jnp.asarray(r)
+            controller, type(flat)(*(jnp.asarray(v) for v in flat)), *(jnp.asarray(x) for x in (Ta_f, Tp_f, r_f))
         )
-    return np.asarray(A0).reshape(shape + (N_STATE, N_STATE)), np.asarray(A1).reshape(shape + (N_STATE, N_STATE))
+    n = A0.shape[-1]
+    return np.asarray(A0).reshape(shape + (n, n)), np.asarray(A1).reshape(shape + (n, n))
+
+
+def hover_loop(sc, g, controller: str = "dsude"):
+    """(A0, A1, td) of the scenario's loop about hover: the plant with the scenario's J, Ta
+    and td, the controller with its nominal J_nom, Ta_nom (``loop_matrices``).
+
+    The controller's td_nom enters only its actuator model (xi_source = "model"),
+    whose second delay this single-delay analysis does not cover."""
+    if sc.xi_source != "measured":
+        raise DSUDEInputError(
+            'Scenario.xi_source: the linear verdicts model a measured xi; got "model" (its actuator model '
+            "adds a second delay, td_nom)"
+        )
+    td = np.unique(np.asarray(sc.td, np.float64))
+    if td.size != 1:
+        raise DSUDEInputError(f"Scenario.td: the linear verdicts need one td for all channels, got {td.tolist()}")
+    J = np.asarray(sc.J, np.float64)
+    J_nom = J if sc.J_nom is None else np.asarray(sc.J_nom, np.float64)
+    Ta_nom = sc.Ta if sc.Ta_nom is None else sc.Ta_nom
+    A0, A1 = loop_matrices(g, Ta_nom, sc.Ta, J_nom / J, controller)
+    return A0, A1, float(td[0])
 
 
 def _cheb(M: int):
@@ -157,16 +206,21 @@ def delay_generator(A0, A1, td: float, M: int = 12) -> np.ndarray:
     return G
 
 
-def spectral_abscissa(g: DSUDEGains, Ta=0.05, td: float = 0.0, M: int = 12) -> np.ndarray:
-    """Rightmost real part of the linear loop's spectrum per channel [1/s], shape (..., 3).
+def spectral_abscissa(
+    g, Ta=0.05, td: float = 0.0, M: int = 12, controller: str = "dsude", Ta_plant=None, J_ratio=1.0
+) -> np.ndarray:
+    """Rightmost real part of the linear loop's spectrum about hover per channel [1/s], (..., 3).
 
+    A local verdict: it says whether small deviations from hover decay, not
+    whether the loop stays stable along a large reference (see docs/stability.md).
     td = 0: eigenvalues of A0 + A1. td > 0: rightmost root of
     det(s I - A0 - A1 exp(-s td)) from the collocation of ``delay_generator``
     with M nodes (a few roots are spurious far left; the rightmost converge).
+    ``controller``, ``Ta_plant``, ``J_ratio``: as in ``loop_matrices``.
     """
     if td < 0:
         raise DSUDEInputError(f"td: allowed range [0, inf), got {td:g}")
-    return rightmost_root(*loop_matrices(g, Ta), td, M)
+    return rightmost_root(*loop_matrices(g, Ta, Ta_plant, J_ratio, controller), td, M)
 
 
 def rightmost_root(A0, A1, td: float, M: int = 12) -> np.ndarray:
@@ -245,10 +299,11 @@ def damping_hinge(
     return penalty, dG[..., :, :n], dG[..., :, n * M :]
 
 
-def delay_margin_linear(g: DSUDEGains, Ta=0.05, td_max: float = 0.5, step: float = 1e-3, M: int = 12) -> np.ndarray:
+def delay_margin_linear(g, Ta=0.05, td_max: float = 0.5, step: float = 1e-3, M: int = 12, loop=None) -> np.ndarray:
     """The largest td on a ``step`` grid up to ``td_max`` for which the linear loop is stable at
-    every grid td up to it, per channel (..., 3) [s]; td_max where none on the grid is unstable."""
-    A0, A1 = loop_matrices(g, Ta)
+    every grid td up to it, per channel (..., 3) [s]; td_max where none on the grid is unstable.
+    ``loop``: (A0, A1) from ``loop_matrices`` or ``hover_loop`` (default DSUDE's at Ta)."""
+    A0, A1 = loop_matrices(g, Ta) if loop is None else loop[:2]
     tds = np.arange(step, td_max + step / 2, step)
     out = np.full(A0.shape[:-2], td_max)
     found = np.zeros(A0.shape[:-2], bool)
@@ -287,16 +342,20 @@ def simulate_verdict(sc, g: DSUDEGains, controller: str = "dsude", tol: float = 
 
 # ---------------------------------------------------------------- region maps
 
-UNRESOLVED = -1  # simulated verdict not computed: the cell is too stiff for the scenario's dt
+UNRESOLVED = -1  # simulated verdict not computed: the cell needs a dt below the finest one tried
 
 
 class RegionMap(NamedTuple):
     """Four verdicts on an (ny, nx) grid of two gains (the rest from ``base``).
 
     margins: Conditions55 of (ny, nx, 3); holds55 (ny, nx); alpha0, alpha_td:
-    worst channel's rightmost real part without / with the dead time [1/s];
-    sim: CONVERGED / OSCILLATING / DIVERGED_SIM / UNRESOLVED; rms: 14-16 s RMS
-    per channel [rad] (inf where not converged); seconds: time per verdict.
+    worst channel's rightmost real part about hover without / with the dead time
+    [1/s] (local verdicts); unconverged: cells where the collocation with M and 2M
+    nodes disagree (their alpha_td is the 2M value, not trusted); sim: CONVERGED /
+    OSCILLATING / DIVERGED_SIM / UNRESOLVED; dt: the step each cell was simulated at [s]
+    (the scenario's, or halved until the cell's fastest mode is resolved); rms:
+    14-16 s RMS per channel [rad] (inf where not converged); seconds: time per
+    verdict; sim_groups: per simulated dt, the cells and seconds it took.
     """
 
     x_name: str
@@ -308,10 +367,14 @@ class RegionMap(NamedTuple):
     holds55: np.ndarray
     alpha0: np.ndarray
     alpha_td: np.ndarray
+    unconverged: np.ndarray
     sim: np.ndarray
+    dt: np.ndarray
     rms: np.ndarray
     td: float
+    scenario_dt: float
     seconds: dict
+    sim_groups: tuple = ()
 
     def summary(self) -> dict:
         """Counts of agreement between (55) and the three other notions of stability."""
@@ -319,6 +382,7 @@ class RegionMap(NamedTuple):
         resolved = self.sim != UNRESOLVED
         sim_ok = self.sim == CONVERGED
         h = self.holds55
+        local_only = dly & resolved & ~sim_ok
         return {
             "points": int(h.size),
             "55 holds": int(h.sum()),
@@ -328,8 +392,15 @@ class RegionMap(NamedTuple):
             "55 fails, linear stable": int((~h & lin).sum()),
             "55 fails, delay-aware stable": int((~h & dly).sum()),
             "55 fails, simulation converged": int((~h & resolved & sim_ok).sum()),
-            "simulation unresolved (too stiff for dt)": int((~resolved).sum()),
+            "delay-aware not converged in M (M vs 2M)": int(self.unconverged.sum()),
+            "simulation unresolved": int((~resolved).sum()),
+            "simulated at a finer dt than the scenario's": int((resolved & (self.dt < self.scenario_dt)).sum()),
             "delay-aware and simulation agree (resolved points)": int((resolved & (dly == sim_ok)).sum()),
+            "delay-aware stable, simulation not converged": int(local_only.sum()),
+            # the most stable-looking of them: how far below 0 a local verdict must reach
+            "most negative alpha_td among those [1/s]": float(self.alpha_td[local_only].min())
+            if local_only.any()
+            else None,
             "resolved points": int(resolved.sum()),
         }
 
@@ -346,8 +417,13 @@ class RegionMap(NamedTuple):
         good, bad, grey = "#8fd19e", "#f4a3a3", "#d9d9d9"
         panels = [
             ("paper (55)", np.where(self.holds55, 0, 1), [good, bad], ["holds", "fails"]),
-            ("linear, no delay", np.where(self.alpha0 < 0, 0, 1), [good, bad], ["Hurwitz", "unstable"]),
-            (f"linear, td = {self.td:g} s", np.where(self.alpha_td < 0, 0, 1), [good, bad], ["stable", "unstable"]),
+            ("linear about hover, no delay", np.where(self.alpha0 < 0, 0, 1), [good, bad], ["Hurwitz", "unstable"]),
+            (
+                f"linear about hover, td = {self.td:g} s",
+                np.where(self.unconverged, 2, np.where(self.alpha_td < 0, 0, 1)),
+                [good, bad, grey],
+                ["stable", "unstable", "not converged"],
+            ),
             (
                 "nonlinear simulation",
                 np.where(self.sim == UNRESOLVED, 3, self.sim),
@@ -401,13 +477,23 @@ def region_map(
     controller: str = "dsude",
     M: int = 8,
     simulate: bool = True,
+    max_halvings: int = 8,
+    converge_band: float = 1.0,
+    converge_tol: float = 1e-3,
+    progress=None,
 ) -> RegionMap:
     """Evaluate all four verdicts on an n x n grid over two gains (any of DSUDEGains' fields).
 
     ``base`` gives the other gains (default Table 1), ``scenario`` the plant,
     actuator (its Ta, td) and the run for the simulated verdict (default the
-    paper's). Grid cells whose fastest mode is too stiff for the scenario's dt
-    (see ``recommended_dt``) are left UNRESOLVED rather than simulated wrongly.
+    paper's); the linear verdicts take the plant from it and the controller's
+    nominal model (``hover_loop``). The delay-aware root uses M collocation nodes;
+    where |alpha| < ``converge_band`` [1/s] it is recomputed with 2M and cells whose
+    two values differ by more than ``converge_tol`` (1 + |alpha|) are flagged
+    ``unconverged``. Cells whose fastest mode is too stiff for the scenario's dt
+    (``recommended_dt``'s bound) are simulated at dt / 2^k, the first that resolves
+    them, k <= ``max_halvings``: one batch, and one compilation, per k. The rest
+    are UNRESOLVED. ``progress(dt, cells)`` is called before each batch.
     """
     import time
 
@@ -423,13 +509,14 @@ def region_map(
             raise DSUDEInputError(f"region_map: range of {name} must satisfy 0 < low < high, got {(lo, hi)}")
     if not isinstance(n, int) or n < 2:
         raise DSUDEInputError(f"region_map: n must be an integer >= 2, got {n!r}")
+    if not isinstance(max_halvings, int) or max_halvings < 0:
+        raise DSUDEInputError(f"region_map: max_halvings must be an integer >= 0, got {max_halvings!r}")
+    if CONTROLLERS[controller].gains_cls is not DSUDEGains:
+        raise DSUDEInputError(f"region_map: maps planes of DSUDEGains; controller {controller!r} takes other gains")
     base = base or DSUDEGains.table1()
     sc = scenario or paper_scenario()
-    td = np.asarray(channels(sc.td, "Scenario.td"), np.float64)
-    Ta = np.asarray(channels(sc.Ta if sc.Ta_nom is None else sc.Ta_nom, "Scenario.Ta"), np.float64)
-    if td.ndim != 1 or np.ptp(td) > 0 or np.ndim(Ta) != 1:
-        raise DSUDEInputError("region_map: needs one td for all channels and an unbatched Ta")
-    td = float(td[0])
+    if np.ndim(sc.Ta) > 1 or np.ndim(sc.J) > 1:
+        raise DSUDEInputError("region_map: needs an unbatched scenario (one airframe)")
     space = np.geomspace if log else np.linspace
     xs, ys = space(*x_range, n), space(*y_range, n)
     X, Y = np.meshgrid(xs, ys)
@@ -447,35 +534,55 @@ def region_map(
     secs["55"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    A0, A1 = loop_matrices(g, Ta)
+    A0, A1, td = hover_loop(sc, g, controller)
     alpha0 = np.linalg.eigvals(A0 + A1).real.max(axis=-1)
     secs["linear"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
+    unconverged = np.zeros((n * n, 3), bool)
     if td > 0:
-        # Channels with equal gains and Ta have equal spectra: solve each distinct one once.
-        key = np.concatenate([np.stack(g, -1), np.broadcast_to(Ta, (n * n, 3))[..., None]], -1).reshape(-1, 9)
+        # Channels with equal loop matrices have equal spectra: solve each distinct one once.
+        nz = A0.shape[-1]
+        key = np.concatenate([A0.reshape(-1, nz * nz), A1.reshape(-1, nz * nz)], axis=1)
         _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
-        A0u, A1u = A0.reshape(-1, N_STATE, N_STATE)[first], A1.reshape(-1, N_STATE, N_STATE)[first]
-        a_u = np.linalg.eigvals(delay_generator(A0u, A1u, td, M)).real.max(axis=-1)
+        A0u, A1u = A0.reshape(-1, nz, nz)[first], A1.reshape(-1, nz, nz)[first]
+        a_u = rightmost_root(A0u, A1u, td, M)
+        near = np.abs(a_u) < converge_band
+        bad_u = np.zeros(a_u.shape, bool)
+        if near.any():
+            fine = rightmost_root(A0u[near], A1u[near], td, 2 * M)
+            bad_u[near] = np.abs(fine - a_u[near]) > converge_tol * (1.0 + np.abs(fine))
+            a_u[near] = fine
         alpha_td = a_u[inv.reshape(-1)].reshape(n * n, 3)
+        unconverged = bad_u[inv.reshape(-1)].reshape(n * n, 3)
     else:
         alpha_td = alpha0
     secs["delay-aware"] = time.perf_counter() - t0
 
     sim = np.full(n * n, UNRESOLVED)
     rms = np.full((n * n, 3), np.inf)
+    dts = np.full(n * n, sc.dt)
+    groups = []
     t0 = time.perf_counter()
     if simulate:
         from .linear import fastest_rate
 
-        rate = np.maximum(fastest_rate(g, Ta), 1.0 / np.asarray(channels(sc.Ta, "Scenario.Ta"))).max(axis=-1)
-        ok = sc.dt <= DT_RATE[sc.integrator] / rate
-        if ok.any():
-            sub = DSUDEGains(*(v[ok] for v in g))
-            verdict, m = simulate_verdict(sc.replace(dt_check="off"), sub, controller)
-            sim[ok] = verdict
-            rms[ok] = np.where(verdict[:, None] == CONVERGED, np.asarray(m.rms), np.inf)
+        Ta_nom = sc.Ta if sc.Ta_nom is None else sc.Ta_nom
+        rate = np.maximum(fastest_rate(g, Ta_nom), 1.0 / np.asarray(channels(sc.Ta, "Scenario.Ta"))).max(axis=-1)
+        bound = DT_RATE[sc.integrator] / rate
+        # the first k with dt / 2^k <= bound; halving keeps td, T and the windows on the grid
+        k = np.maximum(np.ceil(np.log2(sc.dt / bound) - 1e-9), 0).astype(int)
+        for kk in np.unique(k[k <= max_halvings]):
+            sel = k == kk
+            dt = sc.dt / 2.0**kk
+            if progress is not None:
+                progress(dt, int(sel.sum()))
+            t1 = time.perf_counter()
+            sub = DSUDEGains(*(v[sel] for v in g))
+            verdict, m = simulate_verdict(sc.replace(dt=dt, dt_check="off"), sub, controller)
+            sim[sel], dts[sel] = verdict, dt
+            rms[sel] = np.where(verdict[:, None] == CONVERGED, np.asarray(m.rms), np.inf)
+            groups.append(dict(dt=dt, cells=int(sel.sum()), seconds=time.perf_counter() - t1))
     secs["simulation"] = time.perf_counter() - t0
 
     shape = (n, n)
@@ -489,8 +596,12 @@ def region_map(
         holds55=c.holds.all(axis=-1).reshape(shape),
         alpha0=alpha0.max(axis=-1).reshape(shape),
         alpha_td=alpha_td.max(axis=-1).reshape(shape),
+        unconverged=unconverged.any(axis=-1).reshape(shape),
         sim=sim.reshape(shape),
+        dt=dts.reshape(shape),
         rms=rms.reshape(shape + (3,)),
         td=td,
+        scenario_dt=sc.dt,
         seconds=secs,
+        sim_groups=tuple(groups),
     )

@@ -147,18 +147,18 @@ def nominal_rows(sc: Scenario, named: dict, controller: str, switch_at: float) -
     return out
 
 
-def linear_rows(sc: Scenario, named: dict) -> dict:
-    """Per DSUDE gain set: slowest mode, least damping of the dominant modes, linear delay margin."""
-    Ta = np.asarray(sc.Ta if sc.Ta_nom is None else sc.Ta_nom, np.float64)
-    td = float(np.max(np.asarray(sc.td)))
+def linear_rows(sc: Scenario, named: dict, controller: str = "dsude") -> dict:
+    """Per gain set, of the loop about hover (``stability.hover_loop``: the scenario's plant,
+    the controller's nominal model): slowest mode, least damping of the dominant modes,
+    linear delay margin."""
     out = {}
     for name, g in named.items():
-        A0, A1 = st.loop_matrices(g, Ta)
+        A0, A1, td = st.hover_loop(sc, g, controller)
         roots = st.loop_roots(A0, A1, td)
         out[name] = dict(
             slowest=float(roots.real.max()),
             zeta=float(st.least_damping(roots).min()),
-            delay_margin_linear=float(st.delay_margin_linear(g, Ta).min()),
+            delay_margin_linear=float(st.delay_margin_linear(g, loop=(A0, A1)).min()),
             roots=roots,
         )
     return out
@@ -301,7 +301,7 @@ def engineer_report(
     )
     rep["nominal"] = nominal_rows(sc, named, controller, switch_at)
     linearized = CONTROLLERS[controller].rates is not None and all(isinstance(g, DSUDEGains) for g in named.values())
-    rep["linear"] = linear_rows(sc, named) if linearized else {}
+    rep["linear"] = linear_rows(sc, named, controller) if linearized else {}
     rep["delay"] = simulated_delay_margin(sc, named, controller)
     if check and int(t["check_n"]) > 0:
         rep["mc"] = mc_check(cfg, pop, named, controller, progress, out=mc_out)
@@ -473,11 +473,10 @@ def _plots(out: str, sc: Scenario, history: list[dict], named: dict, rep: dict, 
     plt.close(fig)
     written.append("response.png")
     if rep["linear"]:
-        Ta = np.asarray(sc.Ta if sc.Ta_nom is None else sc.Ta_nom, np.float64)
         fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
         tds = np.arange(0.005, 0.2001, 0.005)
         for name, g in named.items():
-            A0, A1 = st.loop_matrices(g, Ta)
+            A0, A1, _ = st.hover_loop(sc, g, controller)
             alpha = [float(st.rightmost_root(A0, A1, float(td)).max()) for td in tds]
             (line,) = a1.plot(tds * 1e3, alpha, label=name)
             d = rep["delay"][name]

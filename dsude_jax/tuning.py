@@ -37,7 +37,6 @@ import optax
 
 from . import stability as st
 from .controllers import CONTROLLERS, DSUDEGains, PIDGains
-from .linear import fastest_rate
 from .metrics import OK, Metrics
 from .montecarlo import ring_slots
 from .plant import Disturbance
@@ -290,31 +289,44 @@ class Tuner:
         self.K = _members(self.scenario)
         self._programs = {}
         sc = self.scenario
-        self._Ta_nom = np.asarray(channels(sc.Ta if sc.Ta_nom is None else sc.Ta_nom, "Ta"), np.float64)
-        if self._Ta_nom.ndim > 1:  # a batch of members shares the controller's nominal model
-            self._Ta_nom = self._Ta_nom[0]
-        td = np.asarray(sc.td if sc.td_nom is None else sc.td_nom, np.float64)
-        self._td_nom = float(np.ravel(td)[0])
-        td_hi = max(float(np.max(np.asarray(sc.td))), self.delay_factor * self._td_nom)
+        first = lambda x: np.asarray(x, np.float64)[0] if np.ndim(x) == 2 else np.asarray(x, np.float64)  # noqa: E731
+        # The controller's nominal model is shared by every member; member 0 is the nominal airframe.
+        self._Ta_nom = np.asarray(channels(first(sc.Ta if sc.Ta_nom is None else sc.Ta_nom), "Ta"), np.float64)
+        J = np.asarray(channels(sc.J, "J"), np.float64)
+        J_nom = np.asarray(channels(first(sc.J if sc.J_nom is None else sc.J_nom), "J"), np.float64)
+        self._plant0 = (
+            np.asarray(channels(first(sc.Ta), "Ta"), np.float64),
+            J_nom / (J[0] if J.ndim == 2 else J),
+        )
+        self._td0 = float(np.ravel(first(sc.td))[0])
+        td_hi = max(float(np.max(np.asarray(sc.td))), self.delay_factor * self._td0)
         Ta_hi = float(np.max(np.asarray(sc.Ta)))
-        J_nom = np.asarray(channels(sc.J if sc.J_nom is None else sc.J_nom, "J"), np.float64)
-        r_hi = float(np.max(J_nom / np.asarray(channels(sc.J, "J"), np.float64)))
+        r_hi = float(np.max(J_nom / J))
         corner = tuple(float(x) for x in self.corner) if self.corner else (Ta_hi, td_hi, r_hi)
         self._corner = corner + (1.0,) * (3 - len(corner))
-        self._linearized = CONTROLLERS[self.controller].rates is not None and cls is DSUDEGains
+        ctrl = CONTROLLERS[self.controller]
+        self._linearized = ctrl.rates is not None
+        if self._linearized and sc.xi_source != "measured":
+            raise DSUDEInputError(
+                'Scenario.xi_source: tuning checks the linear loop, which models a measured xi; got "model"'
+            )
 
         if self._linearized and (self.weights.damping or self.weights.slow):
             Ta_nom = jnp.asarray(self._Ta_nom, jnp.float32)
+            Tp0, r0 = (jnp.asarray(x, jnp.float32) for x in self._plant0)
 
             def mats(z):
-                """The loop matrices (nominal airframe, worst corner) of the gain sets in z, (S, 3, 8, 8)."""
+                """The loop matrices (nominal airframe, worst corner) of the gain sets in z, (S, 3, n, n)."""
                 g = self.constraint.gains(z)
                 S = g.k1.shape[0]
                 flat = DSUDEGains(*(jnp.broadcast_to(v, (S, 3)).reshape(-1) for v in g))
-                Ta = jnp.broadcast_to(Ta_nom.astype(flat.k1.dtype), (S, 3)).reshape(-1)
+                per = lambda x: jnp.broadcast_to(x.astype(flat.k1.dtype), (S, 3)).reshape(-1)  # noqa: E731
+                Ta = per(Ta_nom)
                 Tp, r = jnp.full_like(Ta, self._corner[0]), jnp.full_like(Ta, self._corner[2])
-                out = st._jacobians(flat, Ta, Ta) + st._jacobians(flat, Ta, Tp, r)
-                return tuple(a.reshape(S, 3, st.N_STATE, st.N_STATE) for a in out)
+                out = st._jacobians(self.controller, flat, Ta, per(Tp0), per(r0)) + st._jacobians(
+                    self.controller, flat, Ta, Tp, r
+                )
+                return tuple(a.reshape((S, 3) + a.shape[-2:]) for a in out)
 
             def pull(z, cot):
                 out, vjp = jax.vjp(mats, z)
@@ -385,7 +397,7 @@ class Tuner:
         pn, dA0, dA1 = st.damping_hinge(
             A0,
             A1,
-            self._td_nom,
+            self._td0,
             w.damping_floor,
             8,
             alpha_floor=w.slow_floor,
@@ -455,23 +467,27 @@ class Tuner:
         return self._linear_verdict(self._linearize(g), np.shape(g[0])[0])
 
     def _linearize(self, g):
-        """The linear checks' JAX part: the candidates' loop matrices at the controller's
-        nominal Ta (``stability.loop_matrices``); None without DSUDE's linearization."""
+        """The linear checks' JAX part: the candidates' loop matrices, the controller with its
+        nominal model, on the nominal airframe and at the worst corner (``stability.loop_matrices``);
+        None for a controller without a rate analysis (``Controller.rates``)."""
         if not self._linearized:
             return None
         g = DSUDEGains(*(np.asarray(v, np.float64) for v in g))
         Tp, _, r = self._corner
-        return g, st.loop_matrices(g, self._Ta_nom), st.loop_matrices(g, self._Ta_nom, Tp, r)
+        Tp0, r0 = self._plant0
+        c = self.controller
+        return g, st.loop_matrices(g, self._Ta_nom, Tp0, r0, c), st.loop_matrices(g, self._Ta_nom, Tp, r, c)
 
     def _linear_verdict(self, lin, n: int) -> np.ndarray:
         """The linear checks' numpy part (eigenvalues) for n candidates, from ``_linearize``."""
         if lin is None:
             return np.ones(n, bool)
         g, (A0, A1), (C0, C1) = lin
-        roots = st.loop_roots(A0, A1, self._td_nom)
+        roots = st.loop_roots(A0, A1, self._td0)
         corner = st.loop_roots(C0, C1, self._corner[1])
         sc = self.scenario
-        rate = np.maximum(fastest_rate(g, self._Ta_nom), 1 / float(np.min(np.asarray(sc.Ta)))).max(-1)
+        rate = np.maximum(CONTROLLERS[self.controller].rates(g, self._Ta_nom), 1 / float(np.min(np.asarray(sc.Ta))))
+        rate = rate.max(-1)
         return (
             (roots.real.max(-1).max(-1) < self.alpha_max)
             & (st.least_damping(roots).min(-1) >= self.damping_min)
