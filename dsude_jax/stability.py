@@ -123,9 +123,8 @@ def _flat_channels(g, *per_channel):
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _jacobians(controller: str, g, Ta, Ta_plant, J_ratio):
+def _jacobians(ctrl: Controller, g, Ta, Ta_plant, J_ratio):
     """A0, A1 (N, n, n) for N channels (fields of g and the rest (N,))."""
-    ctrl = CONTROLLERS[controller]
     z0 = jnp.zeros(len(loop_state_names(ctrl)), Ta.dtype)
 
     def one(g, Ta, Tp, r):
@@ -141,15 +140,15 @@ def loop_matrices(g, Ta=0.05, Ta_plant=None, J_ratio=1.0, controller: str = "dsu
 
     ``Ta``: the controller's nominal actuator time constant [s]; ``Ta_plant``: the
     plant's (default the same); ``J_ratio`` = J_nom / J (default 1), per channel or one
-    value; ``controller``: a name in ``CONTROLLERS``, whose own ``update`` is
+    value; ``controller``: a name in ``CONTROLLERS`` (or a ``Controller``), whose own ``update`` is
     differentiated (n = len(loop_state_names(controller))). ``hover_loop`` takes all
     of these from a Scenario."""
     Ta_plant = Ta if Ta_plant is None else Ta_plant
-    _controller(controller)
+    ctrl = _controller(controller)
     with jax.enable_x64(True):
         flat, (Ta_f, Tp_f, r_f), shape = _flat_channels(g, ("Ta", Ta), ("Ta_plant", Ta_plant), ("J_ratio", J_ratio))
         A0, A1 = _jacobians(
-            controller, type(flat)(*(jnp.asarray(v) for v in flat)), *(jnp.asarray(x) for x in (Ta_f, Tp_f, r_f))
+            ctrl, type(flat)(*(jnp.asarray(v) for v in flat)), *(jnp.asarray(x) for x in (Ta_f, Tp_f, r_f))
         )
     n = A0.shape[-1]
     return np.asarray(A0).reshape(shape + (n, n)), np.asarray(A1).reshape(shape + (n, n))

@@ -323,9 +323,7 @@ class Tuner:
                 per = lambda x: jnp.broadcast_to(x.astype(flat.k1.dtype), (S, 3)).reshape(-1)  # noqa: E731
                 Ta = per(Ta_nom)
                 Tp, r = jnp.full_like(Ta, self._corner[0]), jnp.full_like(Ta, self._corner[2])
-                out = st._jacobians(self.controller, flat, Ta, per(Tp0), per(r0)) + st._jacobians(
-                    self.controller, flat, Ta, Tp, r
-                )
+                out = st._jacobians(ctrl, flat, Ta, per(Tp0), per(r0)) + st._jacobians(ctrl, flat, Ta, Tp, r)
                 return tuple(a.reshape((S, 3) + a.shape[-2:]) for a in out)
 
             def pull(z, cot):

@@ -34,7 +34,7 @@ def paper_reference(t: float, branch: float, switch: float = 8.0):
 
 
 class Loop:
-    """Plant + FOPTD actuator + DSUDE/RDSUDE; state layout
+    """Plant + FOPTD actuator (with its disturbance d_a) + DSUDE/RDSUDE; state layout
     [Theta, omega, tau, I1, x2d, I2, xid, I3, tau_hat] (3 each, 27)."""
 
     def __init__(
@@ -52,6 +52,7 @@ class Loop:
         breakpoints=(8.0,),
         u_limit=math.inf,
         rate_limit=math.inf,
+        d_a=0.0,
     ):
         self.g = {k: np.broadcast_to(np.asarray(v, float), (3,)) for k, v in gains.items()}
         self.J = np.asarray(J, float)
@@ -66,6 +67,9 @@ class Loop:
         self.reference = reference
         self.breakpoints = tuple(breakpoints)
         self.u_limit, self.rate_limit = u_limit, rate_limit
+        # Actuator disturbance torque [N m] (3,), eq. (5): Ta tau_dot = -tau + u_a(t - td) + d_a;
+        # the controller's actuator model (xi_source="model") does not know it.
+        self.d_a = np.broadcast_to(np.asarray(d_a, float), (3,))
 
     def _xi(self, y):
         return (y[24:27] if self.model_xi else y[6:9]) / self.J_nom
@@ -108,7 +112,9 @@ class Loop:
         tau = y[6:9]
         tau_d = self.tau_d(t) if callable(self.tau_d) else self.tau_d
         domega = (tau + np.array([(J[1] - J[2]) * q * r, (J[2] - J[0]) * p * r, (J[0] - J[1]) * p * q]) + tau_d) / J
-        dtau = np.clip((-tau + np.clip(ud, -self.u_limit, self.u_limit)) / self.Ta, -self.rate_limit, self.rate_limit)
+        dtau = np.clip(
+            (-tau + np.clip(ud, -self.u_limit, self.u_limit) + self.d_a) / self.Ta, -self.rate_limit, self.rate_limit
+        )
         dtau_hat = (-y[24:27] + ud) / self.Ta_nom if self.model_xi else np.zeros(3)
         return np.concatenate([dTheta, domega, dtau, dI1, dx2d, dI2, dxid, dI3, dtau_hat])
 

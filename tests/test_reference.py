@@ -108,6 +108,21 @@ def test_sinusoidal_disturbance_against_adaptive_solver(monkeypatch):
         np.testing.assert_allclose(m.peak, peak_ref, rtol=TOL, err_msg="peak after 5 s")
 
 
+def test_actuator_disturbance_against_adaptive_solver():
+    """A constant actuator disturbance d_a, eq. (5): the UDE rejects it, so the 14-16 s metrics
+    hardly see it; the first 5 s do. float64, the error trajectory against the solver's."""
+    d_a = (0.03, -0.02, 0.015)  # [N m]
+    kw = dict(Ta=0.08, td=0.02)
+    sc = dj.paper_scenario(d_a=d_a, dtype="float64", T=5.0, rms_window=(4.0, 5.0), peak_after=1.0, **kw)
+    out = dj.simulate(sc, GAINS_A)
+    t, e = np.asarray(out.t), np.asarray(out.error)
+    g = {k: np.asarray(v, float) for k, v in GAINS_A._asdict().items()}
+    ref = [Loop(g, J=J, tau_d=TAU_D, d_a=d, **kw).solve(T=5.0, rtol=1e-10, atol=1e-12).error(t) for d in (d_a, 0.0)]
+    effect = np.abs(ref[0] - ref[1]).max(axis=0)
+    assert np.all(effect > 3e-4), effect  # d_a moves the error by ~0.05 deg
+    np.testing.assert_allclose(e, ref[0], rtol=0, atol=1e-3 * effect.min())
+
+
 def test_sanity_anchor():
     """EQUATIONS.md section 4's published anchor (DOP853, rtol 1e-10), in degrees.
 

@@ -98,6 +98,58 @@ def test_delay_boundary_matches_nonlinear_simulation(td, grows):
     assert (late > 3 * early) if grows else (late < early / 3), (early, late)
 
 
+def _small_signal_rate(sc, controller, windows=((4.0, 7.0), (12.0, 15.0))):
+    """Growth rate [1/s] of a 0.01 rad roll step's error envelope between two windows, float64."""
+    out = dj.simulate(sc, G1, controller)
+    t, e = np.asarray(out.t), np.abs(np.asarray(out.error))[:, 0]
+    (a0, a1), (b0, _) = windows
+    peak = [e[(t > lo) & (t < hi)].max() for lo, hi in windows]
+    return np.log(peak[1] / peak[0]) / (b0 - a0)
+
+
+SMALL = dict(reference=dj.Step(value=(0.01, 0.0, 0.0)), tau_d=0.0, dtype="float64")
+
+
+def test_rdsude_loop_is_linearized_from_its_own_update():
+    """Fig. 4's case (Ta = 0.1, td = 0.04): RDSUDE's loop has a lightly damped pair near
+    -0.29 +- 7.95j (DSUDE's rightmost is -0.98); a small-signal simulation decays at that rate."""
+    jax.config.update("jax_enable_x64", True)
+    assert st.loop_state_names("rdsude") == ("x1", "x2", "xi", "I1", "x2d", "I2", "xid")
+    A0, A1 = st.loop_matrices(G1, 0.1, controller="rdsude")
+    roots = st.loop_roots(A0, A1, 0.04)[0]
+    s = roots[np.argmax(roots.real)]
+    np.testing.assert_allclose([s.real, abs(s.imag)], [-0.2911, 7.945], atol=2e-3)
+    np.testing.assert_allclose(st.spectral_abscissa(G1, 0.1, 0.04, controller="rdsude"), s.real, rtol=1e-9)
+    assert np.all(st.spectral_abscissa(G1, 0.1, 0.04) < -0.9)  # DSUDE
+    # With every state kept, I3 is a decoupled integrator: a zero row and column, a root at 0.
+    full = dj.CONTROLLERS["rdsude"]._replace(loop_states=None)
+    B0, B1 = st.loop_matrices(G1, 0.1, controller=full)
+    assert not np.any(B0[0, 7]) and not np.any(B0[0, :, 7]) and not np.any(B1[0, 7]) and not np.any(B1[0, :, 7])
+    np.testing.assert_array_equal(B0[0, :7, :7], A0[0])
+    assert np.min(np.abs(np.linalg.eigvals(B0[0] + B1[0]))) == 0.0
+    rate = _small_signal_rate(dj.paper_scenario(Ta=0.1, **SMALL), "rdsude")
+    np.testing.assert_allclose(rate, s.real, rtol=0.05)
+
+
+@pytest.mark.parametrize("Ta, td, grows", [(0.1, 0.06, False), (0.08, 0.07, True)])
+def test_mismatched_airframe_linearization_matches_simulation(Ta, td, grows):
+    """Plant Ta and J differ from the controller's nominal (Ta_nom = 0.05, J_nom = 1.5 J): the
+    loop about hover takes each from its side (hover_loop), and its rightmost root is the
+    small-signal simulation's growth rate. With the nominal model on both sides the loop would
+    look well damped (rightmost -0.96)."""
+    jax.config.update("jax_enable_x64", True)
+    sc = dj.paper_scenario(Ta=Ta, td=td, **SMALL)
+    sc = sc.replace(Ta_nom=0.05, J_nom=1.5 * np.asarray(sc.J))
+    A0, A1, td_ = st.hover_loop(sc, G1)
+    assert td_ == td
+    alpha = st.rightmost_root(A0, A1, td)[0]
+    assert (alpha > 0) == grows
+    assert np.all(st.spectral_abscissa(G1, 0.05, td) < -0.9)
+    np.testing.assert_allclose(_small_signal_rate(sc, "dsude"), alpha, rtol=0.05)
+    with pytest.raises(dj.DSUDEInputError, match="xi_source"):
+        st.hover_loop(sc.replace(xi_source="model"), G1)
+
+
 def test_region_map_small_grid():
     m = st.region_map("Ts2", (1e-3, 0.9), "Tf1", (1e-3, 1.0), n=6)
     assert m.holds55.shape == (6, 6) and m.alpha_td.shape == (6, 6)
