@@ -1,13 +1,14 @@
 """The paper's scenario end to end: Table 2 next to the paper's numbers, and a Fig. 5-style plot.
 
-    python -m dsude_jax.paper [--out DIR]
+    python -m dsude_jax.paper [--out DIR] [--claims]
 
 Runs DSUDE with Table 1 gains and Ts2 = Ts3 = Ts for Ts in Table 2, as one
 batch, at the dt recommended for the stiffest of them; prints the 14-16 s RMS
 per channel (degrees) beside the paper's Table 2 with the relative difference,
 then Table 1 vs Table 3; writes the tracking errors to DIR/ts_sweep.png (Fig. 5)
 and Figs. 3, 4, 6, 7 to DIR/fig*.png (the CMUDE curves of Figs. 6 and 7 cannot
-be reproduced: that controller's equations are not available).
+be reproduced: that controller's equations are not available). ``--claims``
+prints only Section 4's claims as the table in docs/paper_claims.md.
 """
 
 from __future__ import annotations
@@ -36,12 +37,48 @@ def table2(sc=None):
     return np.degrees(np.asarray(out.metrics.rms)), out, dt
 
 
-def claims() -> list[dict]:
-    """Section 4's claims, each checked on this simulator: what the paper says, what we get, verdict.
+# Facts, not verdicts: what cannot be checked here, and why.
+NOT_REPRODUCIBLE = [
+    dict(
+        claim="Figs. 6, 7: DSUDE vs CMUDE (similar errors with Table 1; CMUDE unstable with Table 3)",
+        here="CMUDE's control law is not in the paper's text (EQUATIONS.md): neither simulated nor approximated",
+    )
+]
 
-    Verdicts: "agrees", "differs", "partly", "not reproducible". docs/paper_claims.md
-    explains each; tests/test_paper_claims.py asserts the measured side.
-    """
+# Verdict rules (docs/paper_claims.md states them beside the table).
+REL_TOL = 0.05  # a value "agrees" with the paper's within 5%
+ENVELOPE_FLAT = 0.01  # |fitted envelope growth| below this [1/s]: a sustained oscillation
+SETTLE_BAND = 1.0  # [deg] convergence: every channel's error within this band
+
+
+def _trend(values, smaller_ts_larger: bool) -> int:
+    """How many adjacent Ts pairs (Ts ascending) follow the claimed direction."""
+    d = np.diff(np.asarray(values))
+    return int(np.sum(d < 0) if smaller_ts_larger else np.sum(d > 0))
+
+
+def _overshoot(e, t, t0: float, t1: float) -> float:
+    """Largest |e| on [t0, t1) after e first changes sign there (a step's overshoot)."""
+    sel = (t >= t0) & (t < t1)
+    x = e[sel]
+    k = int(np.argmax(np.sign(x) != np.sign(x[0])))
+    return float(np.abs(x[k:]).max()) if k > 0 else 0.0
+
+
+def envelope_growth(t, e, start: float = 2.0, window: float = 2.0) -> np.ndarray:
+    """Fitted growth rate [1/s] of |e|'s envelope per channel: a least-squares line through
+    log(max |e|) over consecutive ``window``-long pieces from ``start`` on. e: (n, 3)."""
+    edges = np.arange(start, t[-1] - window / 2, window)
+    peaks = np.array([np.abs(e[(t >= lo) & (t < lo + window)]).max(axis=0) for lo in edges])
+    mid = edges + window / 2
+    return np.polyfit(mid, np.log(peaks), 1)[0]
+
+
+def claims() -> list[dict]:
+    """Section 4's checkable claims, each measured on this simulator: what the paper says,
+    what we get, and the verdict that follows from the numbers by the rules above
+    ("agrees", "partly" or "differs"). ``NOT_REPRODUCIBLE`` lists what cannot be checked.
+    docs/paper_claims.md explains each; tests/test_paper_claims.py compares its table."""
     sc = paper_scenario()
     g1, g3 = DSUDEGains.table1(), DSUDEGains.table3()
     out = []
@@ -49,12 +86,18 @@ def claims() -> list[dict]:
     tas = np.array([[0.02], [0.05], [0.1]])
     ds, rd = evaluate(sc.replace(Ta=tas), g1, "dsude"), evaluate(sc.replace(Ta=tas), g1, "rdsude")
     r_ds, r_rd = np.degrees(np.asarray(ds.rms)), np.degrees(np.asarray(rd.rms))
+    tr = simulate(sc.replace(Ta=0.1), g1, "rdsude")
+    growth = envelope_growth(np.asarray(tr.t), np.asarray(tr.error))
+    g_max = float(growth.max())
+    kind = "growing" if g_max > ENVELOPE_FLAT else ("sustained" if g_max >= -ENVELOPE_FLAT else "decaying")
     out.append(
         dict(
             claim="Fig. 4: RDSUDE cannot make the error converge at Ta = 0.1; DSUDE does",
             here=f"RMS 14-16 s pitch at Ta = 0.02 / 0.05 / 0.1: DSUDE {r_ds[:, 1].round(3)}, "
-            f"RDSUDE {r_rd[:, 1].round(3)} deg",
+            f"RDSUDE {r_rd[:, 1].round(3)} deg; RDSUDE's oscillation at Ta = 0.1 is {kind} "
+            f"(envelope growth 2-20 s, roll / pitch / yaw: {growth.round(3)} 1/s)",
             verdict="agrees" if r_rd[2, 1] > 10 * r_ds[2, 1] and r_rd[0, 1] < 1.1 * r_ds[0, 1] else "differs",
+            oscillation=kind,
         )
     )
 
@@ -70,32 +113,49 @@ def claims() -> list[dict]:
         )
     )
     rel = rms / TABLE2_PAPER - 1
+    close = int(np.sum(np.abs(rel) <= REL_TOL))
     out.append(
         dict(
             claim="Table 2: the RMS values themselves",
-            here=f"relative difference roll {rel[:, 0].min():+.0%}..{rel[:, 0].max():+.0%}, pitch "
-            f"{rel[:, 1].min():+.0%}..{rel[:, 1].max():+.0%}, yaw {rel[:, 2].min():+.0%}..{rel[:, 2].max():+.0%}",
-            verdict="differs",
+            here=f"relative difference roll {rel[:, 0].min():+.1%}..{rel[:, 0].max():+.1%}, pitch "
+            f"{rel[:, 1].min():+.1%}..{rel[:, 1].max():+.1%}, yaw {rel[:, 2].min():+.1%}..{rel[:, 2].max():+.1%}; "
+            f"{close} of {rel.size} within {REL_TOL:.0%}",
+            verdict="agrees" if close == rel.size else ("partly" if 2 * close >= rel.size else "differs"),
         )
     )
     t = np.asarray(tr.t[0])
-    e = np.degrees(np.abs(np.asarray(tr.error)))
+    e = np.degrees(np.asarray(tr.error))
+    # The reference's true jumps: the roll and yaw steps at t = 0 (the state starts at zero,
+    # the reference at 10 deg); at 8 s only the yaw reference's slope jumps.
+    step_roll = [_overshoot(e[i, :, 0], t, 0.0, 8.0) for i in range(len(TABLE2_TS))]
+    step_yaw = [_overshoot(e[i, :, 2], t, 0.0, 8.0) for i in range(len(TABLE2_TS))]
     jump = (t > 8.0) & (t < 9.5)
-    over = e[:, jump, 2].max(axis=1)
+    slope = np.abs(e[:, jump, 2]).max(axis=1)
+    trends = [_trend(v, True) for v in (step_roll, step_yaw, slope)]
+    n_pairs = len(TABLE2_TS) - 1
     out.append(
         dict(
-            claim="Fig. 5: a smaller Ts gives a larger overshoot where the reference changes discontinuously (8 s)",
-            here=f"peak |yaw error| in 8-9.5 s for Ts = {TABLE2_TS}: {over.round(3)} deg",
-            verdict="agrees" if np.all(np.diff(over) < 0) else "differs",
+            claim="Fig. 5: a smaller Ts gives a larger overshoot where the reference changes discontinuously",
+            here=f"for Ts = {TABLE2_TS}: overshoot after the t = 0 steps roll {np.round(step_roll, 2)}, yaw "
+            f"{np.round(step_yaw, 2)} deg (larger for smaller Ts in {trends[0]} and {trends[1]} of {n_pairs} "
+            f"adjacent pairs); peak abs yaw error after the 8 s slope change (8-9.5 s) {slope.round(3)} deg "
+            f"({trends[2]} of {n_pairs})",
+            verdict="agrees" if min(trends) == n_pairs else ("differs" if max(trends) == 0 else "partly"),
         )
     )
     early = (t > 0.5) & (t < 5.0)
-    osc = e[:, early, :].max(axis=(1, 2))
+    osc = np.abs(e[:, early, :]).max(axis=(1, 2))
+    before = t < 8.0
+    worst = np.abs(e[:, before, :]).max(axis=-1)  # (Ts, time)
+    settle = [float(t[before][np.nonzero(w > SETTLE_BAND)[0][-1] + 1]) for w in worst]
+    trends = [_trend(v, False) for v in (osc, settle)]
     out.append(
         dict(
-            claim="Fig. 5: a larger Ts gives a more severe oscillation of the error",
-            here=f"peak |error| 0.5-5 s for Ts = {TABLE2_TS}: {osc.round(3)} deg",
-            verdict="agrees" if np.all(np.diff(osc) > 0) else ("partly" if osc[-1] > osc[0] else "differs"),
+            claim="Fig. 5: a larger Ts gives a more severe oscillation of the error and a slower convergence",
+            here=f"for Ts = {TABLE2_TS}: peak abs error 0.5-5 s {osc.round(3)} deg (the t = 0 steps' overshoot of "
+            f"4; larger for larger Ts in {trends[0]} of {n_pairs} pairs); time after which every channel stays "
+            f"within {SETTLE_BAND:g} deg until 8 s {np.round(settle, 3)} s ({trends[1]} of {n_pairs})",
+            verdict="agrees" if min(trends) == n_pairs else ("differs" if max(trends) == 0 else "partly"),
         )
     )
 
@@ -109,12 +169,15 @@ def claims() -> list[dict]:
             verdict="agrees" if int(m3.status) == 0 and np.all(r3 < r1) else "differs",
         )
     )
-    zc = []
+    zc, ude = [], []
     for g, s_ in ((g1, sc), (g3, sc3)):
         x = simulate(s_, g)
         tt, ee = np.asarray(x.t), np.asarray(x.error)
         sel = (tt > 0.3) & (tt < 5.0)
         zc.append([int((np.diff(np.sign(ee[sel, c])) != 0).sum()) for c in range(3)])
+        w = (tt >= sc.rms_window[0]) & (tt < sc.rms_window[1])
+        ude.append([float(np.sqrt(np.mean((np.asarray(f) - np.asarray(fh))[w, 1] ** 2))) for f, fh in
+                    ((x.f1, x.f1_hat), (x.f2, x.f2_hat), (x.fa, x.fa_hat))])  # fmt: skip
     out.append(
         dict(
             claim="Fig. 6: with the smaller parameters the transient oscillation can be significant",
@@ -122,14 +185,25 @@ def claims() -> list[dict]:
             verdict="agrees" if sum(zc[1]) > sum(zc[0]) else "differs",
         )
     )
+    smaller = int(np.sum(np.array(ude[1]) < np.array(ude[0])))
     out.append(
         dict(
-            claim="Figs. 6, 7: DSUDE vs CMUDE (similar errors with Table 1; CMUDE unstable with Table 3)",
-            here="CMUDE's equations are not in the paper's text (EQUATIONS.md): not simulated, not approximated",
-            verdict="not reproducible",
+            claim="Fig. 7 (DSUDE's curves): the UDE estimation errors, pitch channel, agree with the above: "
+            "smaller with Table 3's parameters than with Table 1's",
+            here=f"RMS 14-16 s of f1 - f1_hat, f2 - f2_hat, fa - fa_hat: Table 1 {np.round(ude[0], 4)}, "
+            f"Table 3 {np.round(ude[1], 4)} (rad/s, rad/s^2, rad/s^2); smaller with Table 3 in {smaller} of 3 loops",
+            verdict="agrees" if smaller == 3 else ("differs" if smaller == 0 else "partly"),
         )
     )
     return out
+
+
+def claims_table(rows: list[dict]) -> str:
+    """The claims as docs/paper_claims.md's markdown table (``--claims``)."""
+    lines = ["| # | The paper says | Here | Verdict |", "|---|---|---|---|"]
+    for i, c in enumerate(rows, 1):
+        lines.append(f"| {i} | {c['claim']} | {c['here']} | {c['verdict']} |")
+    return "\n".join(lines)
 
 
 def _error_figure(curves, title, path, ylabel="{} error [deg]"):
@@ -155,7 +229,11 @@ def _error_figure(curves, title, path, ylabel="{} error [deg]"):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="out/paper", help="folder for the figures (default: out/paper)")
+    ap.add_argument("--claims", action="store_true", help="print only the claims as docs/paper_claims.md's table")
     args = ap.parse_args(argv)
+    if args.claims:
+        print(claims_table(claims()))
+        return 0
     os.makedirs(args.out, exist_ok=True)
 
     t0 = time.perf_counter()
@@ -182,6 +260,9 @@ def main(argv=None) -> int:
     print("\nSection 4's claims, checked here (docs/paper_claims.md):")
     for c in claims():
         print(f"  [{c['verdict']}] {c['claim']}\n      here: {c['here']}")
+    print("Not checked, and why:")
+    for c in NOT_REPRODUCIBLE:
+        print(f"  - {c['claim']}\n      {c['here']}")
     print(f"\n(simulated in {time.perf_counter() - t0:.1f} s including compilation)")
 
     import matplotlib
