@@ -17,6 +17,7 @@ dj.use_host_devices()
 dj.use_cpu_loop_kernels()
 
 import jax  # noqa: E402
+import numpy as np  # noqa: E402
 
 from dsude_jax import stability as st  # noqa: E402
 
@@ -44,6 +45,26 @@ def main():
     )
     for k, v in m.summary().items():
         print(f"  {k}: {v}")
+    for grp in m.sim_groups:
+        print(f"  simulated at dt = {grp['dt'] * 1e3:g} ms: {grp['cells']} cells, {grp['seconds']:.1f} s")
+    # How far below 0 must the local (about hover) delay-aware root lie for the simulation
+    # along the paper's reference to converge, and does the tuner's damping floor decide it?
+    # Locally stable cells binned by alpha_td and by the least damping ratio of their dominant
+    # modes (the tuner admits alpha_td < -0.25 with zeta >= 0.3, and then simulates).
+    X, Y = (v.reshape(-1, 1) * np.ones(3) for v in np.meshgrid(m.x, m.y))
+    g = dj.DSUDEGains(*(np.broadcast_to(np.asarray(v, float), X.shape) for v in dj.DSUDEGains.table1()))
+    g = g._replace(**{args.x: X, args.y: Y})
+    A0, A1, td = st.hover_loop(dj.paper_scenario(), g)
+    zeta = st.least_damping(st.loop_roots(A0, A1, td, 8)).min(-1).reshape(m.alpha_td.shape)
+    print("  delay-aware stable cells: cells, simulated converged; by alpha_td [1/s] and least zeta")
+    edges = np.array([-np.inf, -1.0, -0.75, -0.5, -0.25, -0.1, 0.0])
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        row = []
+        for zname, zsel in (("zeta < 0.3", zeta < 0.3), ("zeta >= 0.3", zeta >= 0.3)):
+            sel = (m.alpha_td >= lo) & (m.alpha_td < hi) & (m.sim != st.UNRESOLVED) & zsel
+            conv = int((sel & (m.sim == st.CONVERGED)).sum())
+            row.append(f"{zname}: {int(sel.sum()):5d}, {conv:5d}")
+        print(f"    [{lo:5.2f}, {hi:5.2f}): " + "; ".join(row))
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     m.plot().savefig(args.out, dpi=90)
     print(f"wrote {args.out}")

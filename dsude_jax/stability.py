@@ -477,7 +477,7 @@ def region_map(
     M: int = 8,
     simulate: bool = True,
     max_halvings: int = 8,
-    converge_band: float = 1.0,
+    converge_band: float = 0.5,
     converge_tol: float = 1e-3,
     progress=None,
 ) -> RegionMap:

@@ -13,7 +13,7 @@
 - ``tuning_members``: the nominal airframe and K airframes of an
   ``uncertainty.Population`` (sensor noise included), each gain set's members.
 - ``Tuner``: the problem (loss over the members, gradient, admissibility:
-  simulated OK, delay-aware stable and damped on the nominal airframe and at
+  simulated converged (OK, no oscillation), delay-aware stable and damped on the nominal airframe and at
   the worst corner (slowest actuator, longest dead time, at least 1.5x td),
   resolved at dt) and its gradient method: optax steps on many starts at once,
   a rejected candidate undone and its step halved.
@@ -223,12 +223,14 @@ class Tuner:
     ``nominal_weight * loss_0 + aggregate(loss_1..K)`` (the mean, or with
     ``risk="cvar"`` the mean of the worst 1 - cvar_alpha share) plus the damping
     term; on one airframe, that airframe's loss plus the damping term. A gain
-    set is admissible when every member's run is OK and, for controllers with
-    DSUDE's linearization, the delay-aware linear loop (the controller with its
-    nominal Ta, td) has its rightmost root below ``alpha_max`` and its dominant
-    modes a damping ratio of at least ``damping_min`` on the nominal airframe,
-    the rightmost root below ``alpha_max`` and a damping ratio of at least
-    ``corner_damping_min`` at the worst corner (``corner``: plant Ta, td and J),
+    set is admissible when every member's run converged (``simulated_ok``: OK,
+    and no oscillation above ``oscillation_tol`` after peak_after) and, for
+    controllers with a rate analysis (DSUDE, RDSUDE), the delay-aware linear loop
+    about hover (the plant of member 0, the controller with its nominal model)
+    has its rightmost root below ``alpha_max`` and its dominant modes a damping
+    ratio of at least ``damping_min``, and at the worst corner (``corner``: plant
+    Ta, td and J) the rightmost root below ``alpha_max`` and a damping ratio of at
+    least ``corner_damping_min``,
     and its fastest mode resolved at dt.
 
     Every program runs all (gain set, member) pairs as one batch sharded over the
@@ -246,7 +248,11 @@ class Tuner:
     steps: int = 200
     clip: float = 1.0
     controller: str = "dsude"
-    alpha_max: float = -0.25  # reject candidates whose delay-aware rightmost root exceeds this [1/s]
+    # Reject candidates whose delay-aware rightmost root about hover exceeds this [1/s]: a
+    # local verdict, so with a margin (docs/stability.md: locally stable loops that fail along
+    # the paper's reference reach down to about this rate).
+    alpha_max: float = -0.25
+    oscillation_tol: float | None = float(np.radians(3.0))  # peak |error| after peak_after [rad]
     damping_min: float = 0.3  # reject candidates whose dominant modes are less damped than this
     delay_factor: float = 1.5  # and those unstable at this multiple of the nominal td
     # The worst corner (plant Ta [s], td [s], J_nom / J) the linear loop must also be stable
@@ -457,8 +463,18 @@ class Tuner:
     # ------------------------------------------------------------ admissibility
 
     def admissible(self, g, m) -> np.ndarray:
-        """(S,) True where every member's run is OK and the linear checks pass."""
-        return (np.asarray(m.status) == OK) & self.linear_admissible(g)
+        """(S,) True where every member's run converged (``simulated_ok``) and the linear checks pass."""
+        return self.simulated_ok(m) & self.linear_admissible(g)
+
+    def simulated_ok(self, m) -> np.ndarray:
+        """(S,) Every member's run is OK and none oscillates: its peak |error| after the
+        scenario's peak_after stays within ``oscillation_tol`` on every channel
+        (``stability.simulate_verdict``'s "converged"). The linear checks are local, about
+        hover; this is the verdict along the reference."""
+        ok = np.asarray(m.status) == OK
+        if self.oscillation_tol is not None:
+            ok &= np.max(np.asarray(m.peak), axis=-1) <= self.oscillation_tol
+        return ok
 
     def linear_admissible(self, g) -> np.ndarray:
         """(S,) The linear part of ``admissible`` (all True without DSUDE's linearization)."""
@@ -537,7 +553,7 @@ class Tuner:
         lin_ok = self._linear_verdict(lin, len(s.lr_scale))  # numpy, while the simulation runs
         at_new = self._collect(pending)
         per_new, m_new, _ = at_new
-        ok = (np.asarray(m_new.status) == OK) & lin_ok
+        ok = self.simulated_ok(m_new) & lin_ok
         keep = lambda a, b: jnp.where(ok.reshape((-1,) + (1,) * (np.ndim(a) - 1)), a, b)  # noqa: E731
         z = jax.tree_util.tree_map(keep, z_new, s.z)
         at_z = jax.tree_util.tree_map(lambda a, b: np.asarray(keep(a, b)), at_new, s.at_z)
@@ -614,7 +630,7 @@ class Search:
         pending = tn._dispatch(z, grad=False)
         lin_ok = tn._linear_verdict(lin, len(X))
         per, m, _ = tn._collect(pending)
-        ok = (np.asarray(m.status) == OK) & lin_ok
+        ok = tn.simulated_ok(m) & lin_ok
         return np.where(ok, per, tn.weights.fail), ok, m
 
     def _first(self, starts: list, sampler) -> SearchState:

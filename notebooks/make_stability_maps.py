@@ -16,8 +16,10 @@ CELLS = [
 The paper proves that its conditions (55) bound the tracking error. This notebook asks the
 same question four ways over a plane of two gains, the others at Table 1, on the paper's
 scenario (Ta = 0.05 s, td = 0.04 s): (55) itself, the delay-free linearization, the
-linearization with the dead time, and the full nonlinear simulation. See `dsude_jax/stability.py`
-for how each is computed.""",
+linearization with the dead time, and the full nonlinear simulation. The two linear verdicts are
+local: they say whether small deviations from hover decay, not whether the loop survives the
+paper's 30 deg manoeuvre, which only the simulation answers. See `dsude_jax/stability.py` and
+`docs/stability.md` for how each is computed.""",
     ),
     (
         "code",
@@ -58,14 +60,18 @@ print("critical td between", tds[i - 1], "and", tds[i], "s")""",
         "md",
         """## A map over Ts2 and Tf1
 
-Grey cells in the simulation panel are too stiff for the scenario's dt and are not simulated
-rather than simulated wrongly (`recommended_dt` says how fine a step they need).""",
+Cells too stiff for the scenario's 5 ms step are simulated at 2.5 ms, 1.25 ms, ... (the first
+halving that resolves their fastest mode; one batch, and one compilation, per step:
+`m.sim_groups`). Grey cells in the delay-aware panel are those whose rightmost root did not
+converge from M to 2M collocation nodes.""",
     ),
     (
         "code",
-        """m = st.region_map("Ts2", (1e-4, 1.0), "Tf1", (1e-3, 1.0), n=N)
+        """m = st.region_map("Ts2", (1e-4, 1.0), "Tf1", (1e-3, 1.0), n=N, max_halvings=MAX_HALVINGS)
 for k, v in m.summary().items():
     print(f"{k}: {v}")
+for grp in m.sim_groups:
+    print(f"dt = {grp['dt'] * 1e3:g} ms: {grp['cells']} cells, {grp['seconds']:.1f} s")
 fig = m.plot()""",
     ),
     (
@@ -80,11 +86,16 @@ delay-aware verdict except along the boundary.""",
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--small", action="store_true", help="a 16 x 16 map (for the test suite)")
+    ap.add_argument("--small", action="store_true", help="a 16 x 16 map, dt halved at most twice (for the test suite)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "stability_maps.ipynb"))
     args = ap.parse_args()
-    n = 16 if args.small else 64
-    first = ("code", f"N = {n}  # grid resolution of the map below\nprint(N, 'x', N)")
+    n, halvings = (16, 2) if args.small else (64, 8)
+    first = (
+        "code",
+        f"N = {n}  # grid resolution of the map below\n"
+        f"MAX_HALVINGS = {halvings}  # cells stiffer than 5 ms / 2**MAX_HALVINGS stay unresolved\n"
+        "print(N, 'x', N)",
+    )
     build_and_run([CELLS[0], first, *CELLS[1:]], args.out, timeout=600)
 
 

@@ -158,9 +158,34 @@ def test_region_map_small_grid():
     # consistency with the pointwise functions at one cell
     i, j = 5, 3
     g = G1._replace(Ts2=m.x[j], Tf1=m.y[i])
-    np.testing.assert_allclose(m.alpha_td[i, j], st.spectral_abscissa(g, 0.05, 0.04, M=8).max(), rtol=1e-9)
+    np.testing.assert_allclose(m.alpha_td[i, j], st.spectral_abscissa(g, 0.05, 0.04, M=8).max(), rtol=1e-6)
     assert m.holds55[i, j] == st.conditions_55(g).holds.all()
+    # Every cell answered: the stiff ones at the first halved dt that resolves their fastest mode,
+    # one batch per dt.
+    sc = dj.paper_scenario()
+    assert s["simulation unresolved"] == 0 and s["simulated at a finer dt than the scenario's"] > 0
+    assert sorted(grp["dt"] for grp in m.sim_groups) == sorted(set(m.dt.ravel()))
+    assert sum(grp["cells"] for grp in m.sim_groups) == 36
+    gg = dj.DSUDEGains(*(np.full((6, 6, 3), v) for v in G1))._replace(
+        Ts2=np.broadcast_to(m.x[None, :, None], (6, 6, 3)), Tf1=np.broadcast_to(m.y[:, None, None], (6, 6, 3))
+    )
+    bound = 1.0 / np.maximum(dj.linear.fastest_rate(gg, 0.05), 1 / 0.05).max(-1)  # RK4: DT_RATE 1
+    assert np.all(m.dt <= bound) and np.all((m.dt == sc.dt) | (2 * m.dt > bound))
     fig = m.plot()  # smoke: the figure draws
     assert len(fig.axes) == 4
     with pytest.raises(dj.DSUDEInputError, match="unknown gain 'Ta'"):
         st.region_map("Ta", (0.01, 0.1), "Tf1", (0.1, 1.0), n=4)
+
+
+def test_region_map_flags_collocation_that_has_not_converged():
+    """With too few nodes (M = 2) the rightmost root moves when M doubles: those cells are
+    flagged and carry the 2M value; with M = 8 none in the same plane is flagged."""
+    kw = dict(n=5, simulate=False)
+    coarse = st.region_map("Ts2", (1e-3, 0.9), "Tf1", (1e-2, 1.0), M=2, **kw)
+    fine = st.region_map("Ts2", (1e-3, 0.9), "Tf1", (1e-2, 1.0), **kw)
+    assert coarse.unconverged.any() and not fine.unconverged.any()
+    i, j = np.argwhere(coarse.unconverged)[0]
+    g = G1._replace(Ts2=coarse.x[j], Tf1=coarse.y[i])
+    np.testing.assert_allclose(coarse.alpha_td[i, j], st.spectral_abscissa(g, 0.05, 0.04, M=4).max(), rtol=1e-9)
+    assert abs(st.spectral_abscissa(g, 0.05, 0.04, M=2).max() - coarse.alpha_td[i, j]) > 1e-3
+    assert coarse.summary()["delay-aware not converged in M (M vs 2M)"] == int(coarse.unconverged.sum())

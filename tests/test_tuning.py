@@ -197,6 +197,21 @@ def test_short_tuning_reduces_the_loss_and_stays_admissible():
     assert np.all(st.spectral_abscissa(g, 0.05, 0.06) < tn.alpha_max)  # 1.5 x the nominal td
 
 
+def test_admissibility_uses_each_controllers_loop_and_the_simulated_verdict():
+    """Fig. 4's case (Ta = 0.1): RDSUDE's own loop about hover (rightmost -0.29 +- 7.95j), not
+    DSUDE's (-0.98), decides its linear checks; and its run, OK (finite) but oscillating with a
+    peak error of ~15 deg, is not admissible whatever the linear checks say."""
+    sc = dj.paper_scenario(Ta=0.1, T=10.0, rms_window=(8.0, 10.0), peak_after=5.0)
+    g = dj.DSUDEGains(*(np.full((1, 3), v) for v in dj.DSUDEGains.table1()))
+    loose = dict(damping_min=0.0, corner_damping_min=0.0, alpha_max=-0.5, corner=(0.1, 0.04, 1.0))
+    rd, ds = tu.Tuner(sc, controller="rdsude", **loose), tu.Tuner(sc, controller="dsude", **loose)
+    assert not rd.linear_admissible(g)[0] and ds.linear_admissible(g)[0]
+    _, m = rd.loss(rd.stack([dj.DSUDEGains.table1()]))
+    assert int(m.status[0]) == dj.OK and np.degrees(m.peak[0].max()) > 10
+    assert not rd.simulated_ok(m)[0]
+    assert tu.Tuner(sc, controller="rdsude", oscillation_tol=None, **loose).simulated_ok(m)[0]
+
+
 @pytest.mark.parametrize("controller", ["pid", "bsude"])
 def test_other_controllers_tune_through_the_same_machinery(controller):
     """PID in log-gains (u_max = inf held fixed), back-stepping UDE in the (55) map; both descend."""
