@@ -13,10 +13,11 @@
 - ``tuning_members``: the nominal airframe and K airframes of an
   ``uncertainty.Population`` (sensor noise included), each gain set's members.
 - ``Tuner``: the problem (loss over the members, gradient, admissibility:
-  simulated converged (OK, no oscillation), delay-aware stable and damped on the nominal airframe and at
-  the worst corner (slowest actuator, longest dead time, at least 1.5x td),
-  resolved at dt) and its gradient method: optax steps on many starts at once,
-  a rejected candidate undone and its step halved.
+  every run OK and the nominal one not oscillating, delay-aware stable and
+  damped on the nominal airframe and at the worst corner (slowest actuator,
+  longest dead time, at least 1.5x td), resolved at dt) and its gradient
+  method: optax steps on many starts at once, a rejected candidate undone and
+  its step halved.
 - ``CMASearch``, ``RandomSearch``: gradient-free methods on the same problem;
   ``HybridSearch`` (the tune job's default): CMA-ES, then gradient steps from
   its best points. ``benchmarks/tuners.py`` compares them at equal wall time.
@@ -223,8 +224,8 @@ class Tuner:
     ``nominal_weight * loss_0 + aggregate(loss_1..K)`` (the mean, or with
     ``risk="cvar"`` the mean of the worst 1 - cvar_alpha share) plus the damping
     term; on one airframe, that airframe's loss plus the damping term. A gain
-    set is admissible when every member's run converged (``simulated_ok``: OK,
-    and no oscillation above ``oscillation_tol`` after peak_after) and, for
+    set is admissible when every member's run is OK and the nominal one converged
+    (``simulated_ok``: no oscillation above ``oscillation_tol`` after peak_after) and, for
     controllers with a rate analysis (DSUDE, RDSUDE), the delay-aware linear loop
     about hover (the plant of member 0, the controller with its nominal model)
     has its rightmost root below ``alpha_max`` and its dominant modes a damping
@@ -252,7 +253,7 @@ class Tuner:
     # local verdict, so with a margin (docs/stability.md: locally stable loops that fail along
     # the paper's reference reach down to about this rate).
     alpha_max: float = -0.25
-    oscillation_tol: float | None = float(np.radians(3.0))  # peak |error| after peak_after [rad]
+    oscillation_tol: float | None = float(np.radians(3.0))  # nominal peak |error| after peak_after [rad]
     damping_min: float = 0.3  # reject candidates whose dominant modes are less damped than this
     delay_factor: float = 1.5  # and those unstable at this multiple of the nominal td
     # The worst corner (plant Ta [s], td [s], J_nom / J) the linear loop must also be stable
@@ -432,7 +433,10 @@ class Tuner:
         return w
 
     def _collect(self, pending):
-        """(loss (S,), metrics (S, ...) worst over the members, gradient (S, 3) or None) as numpy."""
+        """(loss (S,), metrics (S, ...), gradient (S, 3) or None) as numpy. Each metric is the worst
+        over the members but ``peak``: the nominal member's (member 0, no random inputs), whose
+        run ``simulated_ok`` judges for oscillation as ``stability.simulate_verdict`` judges a
+        scenario's."""
         out, mats, S = pending
         K = self.K
         damp = self._damping(mats, len(out) == 3) if mats is not None else None
@@ -440,7 +444,9 @@ class Tuner:
         per = per.reshape(-1, K)[:S]
         w = self._member_weights(per)
         loss = np.sum(w * per, axis=1)
-        worst = jax.tree_util.tree_map(lambda x: np.asarray(x).reshape((-1, K) + np.shape(x)[1:])[:S].max(axis=1), m)
+        by_member = lambda x: np.asarray(x).reshape((-1, K) + np.shape(x)[1:])[:S]  # noqa: E731
+        worst = jax.tree_util.tree_map(lambda x: by_member(x).max(axis=1), m)
+        worst = worst._replace(peak=by_member(m.peak)[:, 0])
         grads = None
         if len(out) == 3:
             cls = type(out[2])
@@ -467,10 +473,11 @@ class Tuner:
         return self.simulated_ok(m) & self.linear_admissible(g)
 
     def simulated_ok(self, m) -> np.ndarray:
-        """(S,) Every member's run is OK and none oscillates: its peak |error| after the
-        scenario's peak_after stays within ``oscillation_tol`` on every channel
-        (``stability.simulate_verdict``'s "converged"). The linear checks are local, about
-        hover; this is the verdict along the reference."""
+        """(S,) Every member's run is OK and the nominal airframe's does not oscillate: its peak
+        |error| after the scenario's peak_after stays within ``oscillation_tol`` on every
+        channel (``stability.simulate_verdict``'s "converged"; the other members, with sensor
+        noise and their own airframes, are held to OK, as in the Monte Carlo runs). The linear
+        checks are local, about hover; this is the verdict along the reference."""
         ok = np.asarray(m.status) == OK
         if self.oscillation_tol is not None:
             ok &= np.max(np.asarray(m.peak), axis=-1) <= self.oscillation_tol
