@@ -78,8 +78,9 @@ fig = m.plot()""",
         "md",
         """Reading the map: (55) holds almost everywhere in this plane, yet below Tf1 of about 0.06 s
 the 40 ms dead time destabilizes the loop, and for small Tf1 even the delay-free loop is unstable
-(the coupling term the paper's block (33) omits). The simulation, where it is resolved, follows the
-delay-aware verdict except along the boundary.""",
+(the coupling term the paper's block (33) omits). The simulation, answered in every cell, follows the
+delay-aware verdict except in a band along its boundary, where the loop is stable about hover and yet
+fails along the paper's reference: the linear verdicts are local.""",
     ),
 ]
 

@@ -40,7 +40,7 @@ def test_monte_carlo_notebook_runs(tmp_path):
 
 def test_reproduce_paper_notebook_runs(tmp_path):
     text, outputs = _run_builder("make_reproduce_paper.py", tmp_path)
-    assert "Table 2" in text and "[agrees]" in text and "[not reproducible]" in text
+    assert "Table 2" in text and "[agrees]" in text and "Not checked, and why:" in text
     assert sum("image/png" in o.get("data", {}) for o in outputs) == 5
 
 
