@@ -27,7 +27,7 @@ from .controllers import (
     pid,
     rdsude,
 )
-from .devices import enable_compilation_cache, use_cpu_loop_kernels, use_host_devices
+from .devices import enable_compilation_cache, init_distributed, use_cpu_loop_kernels, use_host_devices
 from .metrics import DIVERGED, LEFT_DOMAIN, OK, Metrics
 from .plant import Disturbance
 from .references import DEG, FromFunction, PaperReference, RefSample, Sinusoid, Step
@@ -72,6 +72,7 @@ __all__ = [
     "DSUDEInputError",
     "enable_compilation_cache",
     "use_host_devices",
+    "init_distributed",
     "use_cpu_loop_kernels",
     "batch_mesh",
     "stability",

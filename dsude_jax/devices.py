@@ -23,6 +23,20 @@ import re
 import jax
 
 
+def init_distributed(coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None):
+    """``jax.distributed.initialize`` for several processes, one or more per host.
+
+    Arguments left None come from the cluster's environment (Slurm, Open MPI and
+    TPU are detected by JAX). Cross-process communication on CPU goes through
+    gloo (``jax_cpu_collectives_implementation``), chosen here before the
+    backends start: the simulation itself needs none (every sample is its own),
+    only ``rollout.to_host``'s gather of the results and one barrier of the
+    Monte Carlo runner do. Call it after ``use_host_devices`` and before any
+    JAX computation."""
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes, process_id=process_id)
+
+
 def use_host_devices(n: int | None = None) -> int:
     """Expose ``n`` CPU devices (default: one per core) if JAX has not started yet.
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from .controllers import CONTROLLERS, DSUDEGains
 from .metrics import DIVERGED, LEFT_DOMAIN, OK, STATUS_NAMES
-from .rollout import evaluate
+from .rollout import evaluate, to_host
 from .scenario import _NICE, Scenario, prepare, recommended_dt
 from .uncertainty import Population, apply, sample_batch
 from .validation import DSUDEInputError
@@ -105,15 +105,6 @@ def _fingerprint(sc: Scenario, configs, pop: Population, n: int, seed: int, chun
     )
 
 
-def _host(x):
-    """Bring a (possibly multi-host) global array to this process as numpy."""
-    if jax.process_count() > 1 and isinstance(x, jax.Array) and not x.is_fully_addressable:
-        from jax.experimental import multihost_utils
-
-        x = multihost_utils.process_allgather(x, tiled=True)
-    return np.asarray(x)
-
-
 def _write_npz(path: str, arrays: dict) -> None:
     tmp = path + ".tmp.npz"
     np.savez(tmp, **arrays)
@@ -183,6 +174,11 @@ def run(
             raise DSUDEInputError(f"resume: no run to resume in {out} (no manifest.json)")
         elif os.path.exists(manifest):
             raise DSUDEInputError(f"out: {out} already holds a run; pass resume=True (--resume) or another folder")
+        if jax.process_count() > 1:
+            # every process has looked at the folder before process 0 writes to it
+            from jax.experimental import multihost_utils
+
+            multihost_utils.sync_global_devices("dsude_jax.montecarlo.run: out checked")
         if writer:
             os.makedirs(chunk_dir, exist_ok=True)
             with open(manifest, "w") as f:
@@ -207,7 +203,7 @@ def run(
         for c in configs:
             m = evaluate(apply(scen[c.name], draws, noise_key), c.gains, c.controller, devices=devices)
             for field in (*METRIC_FIELDS, "status", "t_fail"):
-                res[f"{c.name}/{field}"] = _host(getattr(m, field))[: hi - lo]
+                res[f"{c.name}/{field}"] = to_host(getattr(m, field))[: hi - lo]
         if writer:
             _write_npz(os.path.join(chunk_dir, f"{k:06d}.npz"), res)
         done_chunks[k] = res

@@ -178,15 +178,12 @@ def main(argv=None) -> int:
     import dsude_jax as dj
 
     dj.use_cpu_loop_kernels()
+    dj.use_host_devices()
     if args.distributed:
         import jax
 
-        jax.distributed.initialize(
-            coordinator_address=args.coordinator, num_processes=args.num_processes, process_id=args.process_id
-        )
+        dj.init_distributed(args.coordinator, args.num_processes, args.process_id)
         args.no_progress = args.no_progress or jax.process_index() != 0
-    else:
-        dj.use_host_devices()
     from dsude_jax.uncertainty import population_from_config
 
     try:
@@ -245,6 +242,10 @@ def run_job(sc, configs, pop, cfg: dict, out: str, resume: bool, progress: bool)
     finally:
         bar.close()
     wall = time.perf_counter() - t0
+    import jax
+
+    if jax.process_index() != 0:  # process 0 summarizes and writes; the others only computed
+        return 0 if results and bool(results["complete"]) else 130
     if not results:
         print("montecarlo.py: interrupted before the first chunk finished; nothing to summarize", file=sys.stderr)
         return 130

@@ -442,14 +442,20 @@ def _layout(batch: int, devices) -> tuple[int, int | None]:
 
 def _pad_and_place(prep, padded: int, mesh):
     """Pad the batch (repeating the last sample) and lay batched leaves out along
-    the mesh, replicated leaves on every device."""
+    the mesh, replicated leaves on every device. Concrete leaves are padded on the
+    host, so the sharded program never sees the padding."""
     pad = padded - prep.batch
     leaves, treedef = jax.tree_util.tree_flatten(prep.params)
     out = []
     for leaf, b in zip(leaves, prep.batched):
+        traced = isinstance(leaf, jax.core.Tracer)
         if b and pad:
-            leaf = jnp.concatenate([leaf, jnp.repeat(leaf[-1:], pad, axis=0)])
-        if mesh is not None and not isinstance(leaf, jax.core.Tracer):
+            if traced:
+                leaf = jnp.concatenate([leaf, jnp.repeat(leaf[-1:], pad, axis=0)])
+            else:
+                host = np.asarray(leaf)
+                leaf = np.concatenate([host, np.repeat(host[-1:], pad, axis=0)])
+        if mesh is not None and not traced:
             sharding = NamedSharding(mesh, P(BATCH_AXIS) if b else P())
             host = np.asarray(leaf)
             leaf = jax.make_array_from_callback(host.shape, sharding, lambda idx, host=host: host[idx])
@@ -457,17 +463,49 @@ def _pad_and_place(prep, padded: int, mesh):
     return jax.tree_util.tree_unflatten(treedef, out)
 
 
-def _call(sc: Scenario, gains: DSUDEGains, controller: str, with_traj: bool, devices=None):
+def to_host(x) -> np.ndarray:
+    """A (possibly sharded, possibly multi-process) array as numpy on this process.
+
+    One process: the shards are copied out, no computation. Several processes
+    (``jax.distributed``): ``multihost_utils.process_allgather``, the one cross-process
+    collective, over gloo on CPU (``devices.init_distributed``)."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(x)
+
+
+def _placed(sc: Scenario, gains, controller: str, devices):
+    """The prepared run and its batch laid out over ``devices``: (prep, mesh, padded, chunk, params)."""
     prep = prepare(sc, gains, controller)
-    reverse = reverse_mode()
     if prep.batch is None:
-        return _core(prep.static, with_traj, reverse, prep.batched, None, None, prep.params)
+        return prep, None, None, None, prep.params
     devices = jax.devices() if devices is None else list(devices)
     mesh = batch_mesh(devices)
     padded, chunk = _layout(prep.batch, devices)
-    params = _pad_and_place(prep, padded, mesh)
-    out = _core(prep.static, with_traj, reverse, prep.batched, mesh, chunk, params)
+    return prep, mesh, padded, chunk, _pad_and_place(prep, padded, mesh)
+
+
+def _call(sc: Scenario, gains: DSUDEGains, controller: str, with_traj: bool, devices=None):
+    prep, mesh, padded, chunk, params = _placed(sc, gains, controller, devices)
+    out = _core(prep.static, with_traj, reverse_mode(), prep.batched, mesh, chunk, params)
+    if prep.batch is None:
+        return out
+    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(params))
+    if mesh is not None and not traced:
+        # Sharded results come to the host and are cut there: an eager slice of a sharded
+        # array is one more program, which may move data between devices.
+        return jax.tree_util.tree_map(lambda x: to_host(x)[: prep.batch], out)
     return jax.tree_util.tree_map(lambda x: x[: prep.batch], out) if padded != prep.batch else out
+
+
+def compiled_text(sc: Scenario, gains, controller: str = "dsude", devices=None, with_traj: bool = False) -> str:
+    """The optimized HLO of the program ``evaluate`` (``simulate``: with_traj) runs for these
+    inputs, as XLA compiled it: what tests search for collectives."""
+    prep, mesh, padded, chunk, params = _placed(sc, gains, controller, devices)
+    lowered = _core.lower(prep.static, with_traj, reverse_mode(), prep.batched, mesh, chunk, params)
+    return lowered.compile().as_text()
 
 
 def simulate(sc: Scenario, gains: DSUDEGains, controller: str = "dsude", devices=None) -> Trajectory:
@@ -479,9 +517,12 @@ def simulate(sc: Scenario, gains: DSUDEGains, controller: str = "dsude", devices
       controller: a name in ``CONTROLLERS``: "dsude", "rdsude", "bsude" (gains: DSUDEGains)
         or "pid" (gains: PIDGains).
       devices: where a batch runs, sharded along its leading axis (default: all
-        devices JAX sees; a list of one device to keep it on one).
+        devices JAX sees, every process's under ``jax.distributed``; a list of one
+        device to keep it on one).
     Returns:
-      ``Trajectory`` with arrays of shape ([B,] n_saved[, 3]).
+      ``Trajectory`` with arrays of shape ([B,] n_saved[, 3]); a batch sharded over
+      several devices (and not traced) comes back as numpy arrays on the host,
+      on every process.
     """
     return _call(sc, gains, controller, with_traj=True, devices=devices)
 

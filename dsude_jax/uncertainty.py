@@ -338,7 +338,8 @@ def _draw(pop: Population, sc: Scenario, keys):
 
 def sample_batch(pop: Population, sc: Scenario, seed: int, index: np.ndarray) -> tuple[dict, np.ndarray]:
     """Draws for global sample indices ``index``: ({field: (n, 3) float64}, noise key data (n, 2))."""
-    with jax.default_device(jax.devices("cpu")[0]):
+    # this process's own CPU device: under jax.distributed, jax.devices()[0] may be another's
+    with jax.default_device(jax.local_devices(backend="cpu")[0]):
         draws, noise = _draw(pop, _hashable(sc), sample_keys(seed, index))
     out = {k: np.asarray(v, np.float64) for k, v in draws.items()}
     if "td" in out:  # float32 draws: put them back on the grid exactly

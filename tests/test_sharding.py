@@ -17,29 +17,50 @@ import dsude_jax as dj
 
 SCRIPT = textwrap.dedent(
     """
-    import os, sys, json
+    import os, sys, json, re
     os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
     import jax
     jax.config.update("jax_enable_x64", True)
     import numpy as np, dsude_jax as dj
+    from dsude_jax import rollout, uncertainty as U
     assert jax.device_count() == 2
     sc, g = dj.paper_scenario(**json.loads(sys.argv[1])), dj.DSUDEGains.table1()
     td = np.array([[0.0], [0.02], [0.04], [0.06], [0.2]])  # B = 5: padded to 6 on 2 devices
-    m = dj.evaluate(sc.replace(td=td), g._replace(k1=np.linspace(1.5, 2.5, 5)[:, None]))
-    assert len(m.rms.sharding.device_set) == 2
-    print(json.dumps({"rms": np.asarray(m.rms).tolist(), "status": np.asarray(m.status).tolist()}))
+    gb = g._replace(k1=np.linspace(1.5, 2.5, 5)[:, None])
+    m = dj.evaluate(sc.replace(td=td), gb)
+    pattern = r"(all-reduce|all-gather|collective-permute|all-to-all|reduce-scatter)(-start)?\\("
+    count = lambda h: (len(re.findall(pattern, h)), "num_partitions=2" in h)
+    # the programs evaluate runs: this batch, a Monte Carlo chunk (7 airframes), a map's cells
+    draws, key = U.sample_batch(U.default_population(), sc, 0, np.arange(7))
+    mc_sc = U.apply(sc.replace(max_delay_steps=64), draws, key)
+    cells = g._replace(Ts2=np.geomspace(1e-3, 0.9, 9)[:, None], Tf1=np.geomspace(1e-3, 1.0, 9)[:, None])
+    programs = {
+        "evaluate": count(rollout.compiled_text(sc.replace(td=td), gb)),
+        "montecarlo": count(rollout.compiled_text(mc_sc, g)),
+        "region_map": count(rollout.compiled_text(sc.replace(dt=1.25e-3, dt_check="off"), cells)),
+    }
+    # and the pattern does find one: a sum over a sharded array all-reduces
+    mesh = rollout.batch_mesh()
+    x = jax.device_put(np.arange(4.0), jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch")))
+    control = count(jax.jit(lambda v: v.sum()).lower(x).compile().as_text())[0]
+    print(json.dumps({"rms": np.asarray(m.rms).tolist(), "status": np.asarray(m.status).tolist(),
+                      "host": isinstance(m.rms, np.ndarray), "programs": programs, "control": control}))
     """
 )
 KW = dict(T=3.0, rms_window=(2.0, 3.0), peak_after=1.0, dtype="float64")
 
 
-def test_two_devices_equal_one():
+def test_two_devices_equal_one_and_no_collectives():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     res = subprocess.run(
         [sys.executable, "-c", SCRIPT, json.dumps(KW)], capture_output=True, text=True, env=env, timeout=300
     )
     assert res.returncode == 0, res.stderr[-2000:]
     two = json.loads(res.stdout.strip().splitlines()[-1])
+    # No compiled collective in any of them, each partitioned over both devices; the padded
+    # batch is cut on the host.
+    assert two["programs"] == {k: [0, True] for k in ("evaluate", "montecarlo", "region_map")}
+    assert two["host"] and two["control"] > 0
     td = np.array([[0.0], [0.02], [0.04], [0.06], [0.2]])
     one = dj.evaluate(
         dj.paper_scenario(**KW).replace(td=td), dj.DSUDEGains.table1()._replace(k1=np.linspace(1.5, 2.5, 5)[:, None])
