@@ -63,11 +63,11 @@ def main() -> None:
     gb = dj.DSUDEGains(*(v * np.exp(rng.uniform(-0.1, 0.1, (1024, 3))) for v in g))
     rates = {}
     for c in ("dsude", "bsude"):
-        dj.evaluate(sc, gb, c).rms.block_until_ready()
+        jax.block_until_ready(dj.evaluate(sc, gb, c).rms)
         ts = []
         for _ in range(3):
             t0 = time.perf_counter()
-            dj.evaluate(sc, gb, c).rms.block_until_ready()
+            jax.block_until_ready(dj.evaluate(sc, gb, c).rms)
             ts.append(time.perf_counter() - t0)
         rates[c] = 1024 / statistics.median(ts)
         print(f"  {c:7s} {rates[c]:7.0f} eval/s")

@@ -75,12 +75,12 @@ def main() -> None:
     draws, keys = U.sample_batch(pop, sc, 0, np.arange(args.baseline_n + 1))
     sc_b = sc.replace(max_delay_steps=16)
     one = lambda i: U.apply(sc_b, {k: v[i : i + 1] for k, v in draws.items()}, keys[i : i + 1])  # noqa: E731
-    dj.evaluate(one(args.baseline_n), cfg.gains, devices=jax.devices()[:1]).rms.block_until_ready()
+    jax.block_until_ready(dj.evaluate(one(args.baseline_n), cfg.gains, devices=jax.devices()[:1]).rms)
     ts = []
     for i in range(args.baseline_n):
         t0 = time.perf_counter()
         m = dj.evaluate(one(i), cfg.gains, devices=jax.devices()[:1])
-        m.rms.block_until_ready()
+        jax.block_until_ready(m.rms)
         ts.append(time.perf_counter() - t0)
         np.testing.assert_allclose(np.asarray(m.rms)[0], res["table1/rms"][i], rtol=1e-4)
     per = statistics.median(ts)

@@ -56,11 +56,11 @@ def main() -> None:
         ),
     }
     for name, s in cases.items():
-        dj.evaluate(s, g).rms.block_until_ready()
+        jax.block_until_ready(dj.evaluate(s, g).rms)
         ts = []
         for _ in range(3):
             t0 = time.perf_counter()
-            dj.evaluate(s, g).rms.block_until_ready()
+            jax.block_until_ready(dj.evaluate(s, g).rms)
             ts.append(time.perf_counter() - t0)
         print(f"  {name:36s} {B / min(ts):7.0f} eval/s")
 

@@ -54,10 +54,10 @@ for B in batches:
     g = gains_batch(B)
     if B == 1:
         g = dj.DSUDEGains(*(v[0] for v in g))
-    t0 = time.perf_counter(); dj.evaluate(sc, g).rms.block_until_ready(); first = time.perf_counter() - t0
+    t0 = time.perf_counter(); jax.block_until_ready(dj.evaluate(sc, g).rms); first = time.perf_counter() - t0
     ts = []
     for _ in range(repeats):
-        t0 = time.perf_counter(); dj.evaluate(sc, g).rms.block_until_ready(); ts.append(time.perf_counter() - t0)
+        t0 = time.perf_counter(); jax.block_until_ready(dj.evaluate(sc, g).rms); ts.append(time.perf_counter() - t0)
     t_jax = statistics.median(ts)
     gn = {k: np.asarray(v) for k, v in g._asdict().items()}
     rates = {}

@@ -105,6 +105,18 @@ def _fingerprint(sc: Scenario, configs, pop: Population, n: int, seed: int, chun
     )
 
 
+def _stop_everywhere(should_stop) -> bool:
+    """``should_stop()``, agreed by every process: a Ctrl-C that reached one process a
+    moment before the others stops them all before the same chunk (else the others would
+    wait in that chunk's gather for a process that left)."""
+    stop = bool(should_stop and should_stop())
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        stop = bool(np.any(multihost_utils.process_allgather(np.array([stop]))))
+    return stop
+
+
 def _write_npz(path: str, arrays: dict) -> None:
     tmp = path + ".tmp.npz"
     np.savez(tmp, **arrays)
@@ -191,7 +203,7 @@ def run(
     for k in range(n_chunks):
         if k in done_chunks:
             continue
-        if should_stop and should_stop():
+        if _stop_everywhere(should_stop):
             break
         lo, hi = k * chunk, min(n, (k + 1) * chunk)
         # Every chunk has the same size (the last one padded with samples past n and
