@@ -7,12 +7,12 @@ core; ``use_host_devices()`` splits the host into one device per core, which is
 how the batch reaches every core (measured: benchmarks/throughput.py). It must
 run before JAX creates its backends, so command-line tools call it first.
 
-Several hosts: start one process per host with ``jax.distributed.initialize()``
+Several hosts: start one process per host and call ``init_distributed()``
 (coordinator address, process count and id, or the cluster's environment) before
 any JAX computation; ``jax.devices()`` then lists every host's devices, the
 batch mesh spans them all, and each process passes the same full inputs (same
-seed): the shards it owns are cut from them. Outputs are global arrays; use
-``jax.experimental.multihost_utils.process_allgather`` to bring them to host 0.
+seed): the shards it owns are cut from them. ``evaluate`` gathers the results to
+every process (``rollout.to_host``); docs/cluster.md.
 """
 
 from __future__ import annotations
