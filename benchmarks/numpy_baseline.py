@@ -1,6 +1,6 @@
 """Plain numpy implementations of the same model, vectorized over the batch: the speed baselines.
 
-Same equations (EQUATIONS.md), DSUDE with measured xi, one td for the whole
+Same equations (docs/model.md), DSUDE with measured xi, one td for the whole
 batch; arrays are (B, 3). Written separately from dsude_jax so the benchmark
 also cross-checks the numbers. Two schemes:
 

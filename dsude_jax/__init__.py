@@ -4,7 +4,7 @@ for quadrotor attitude tracking under first-order-plus-dead-time actuators.
 Layout: ``plant`` (1)-(3), ``actuator`` (5)-(7) and the dead-time buffer,
 ``controllers`` (9)-(50), ``references`` (Fig. 3), ``scenario`` (Section 4 and
 input checks), ``integrators``, ``rollout`` (scan + vmap), ``metrics``,
-``linear`` (error dynamics, EQUATIONS.md section 5), ``noise`` (sensor noise,
+``linear`` (error dynamics, docs/model.md section 5), ``noise`` (sensor noise,
 band-limited torque), ``stability``, ``tuning``, ``uncertainty`` and
 ``montecarlo`` (robustness runs), ``paper`` (Section 4).
 """

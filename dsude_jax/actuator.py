@@ -12,7 +12,7 @@ ring buffer stores, for each past step, the command at every Runge-Kutta stage
 of that step; stage k of the current step reads stage k of the step N back.
 That is the method of steps with the same Runge-Kutta scheme applied to the
 past interval, so the delayed input carries no interpolation error and the
-scheme keeps its order (EQUATIONS.md section 6 shows what interpolation costs
+scheme keeps its order (docs/model.md section 6 shows what interpolation costs
 when the command jumps on the grid).
 
 Buffer layout: ``hist[slot, stage, channel]`` with ``L`` slots, the batch's

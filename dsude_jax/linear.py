@@ -1,4 +1,4 @@
-"""Linear error dynamics of one DSUDE channel (EQUATIONS.md section 5), in numpy.
+"""Linear error dynamics of one DSUDE channel (docs/model.md section 5), in numpy.
 
 Error coordinates ``e = (s1, f1~, y2, s2, f2~, y3, s3, fa~)`` with
 ``f~ = f - f_hat``, ``y2 = x2z - x2d``, ``y3 = xiz - xid``. The ``y2'/Ts2``

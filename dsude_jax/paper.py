@@ -41,7 +41,7 @@ def table2(sc=None):
 NOT_REPRODUCIBLE = [
     dict(
         claim="Figs. 6, 7: DSUDE vs CMUDE (similar errors with Table 1; CMUDE unstable with Table 3)",
-        here="CMUDE's control law is not in the paper's text (EQUATIONS.md): neither simulated nor approximated",
+        here="CMUDE's control law is not in the paper's text (docs/model.md section 3): not simulated or approximated",
     )
 ]
 

@@ -11,7 +11,7 @@ the grid (the paper's yaw reference has a derivative jump at t = 8 s) is then
 seen by a step as the right limit at its start and the left limit at its end,
 which keeps a fixed-step Runge-Kutta scheme at its design order. Picking the
 branch by stage time instead makes the end-of-step stage see the other branch
-and costs an order (EQUATIONS.md section 6).
+and costs an order (docs/model.md section 6).
 
 ``breakpoints()`` returns the times where a branch changes, from concrete
 values, so that the scenario can check they lie on the dt grid.

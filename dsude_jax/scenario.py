@@ -128,7 +128,7 @@ class Scenario:
 
 
 def paper_scenario(**overrides) -> Scenario:
-    """The paper's Section 4 scenario (EQUATIONS.md section 4); any field can be overridden.
+    """The paper's Section 4 scenario (docs/model.md section 4); any field can be overridden.
 
     ``tau_d`` may be given as a (3,) constant torque or as a ``Disturbance``.
     Assumptions (the paper is silent): Ta = 0.05 s, zero initial state,
@@ -500,7 +500,7 @@ def recommended_dt(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -
     """The largest "nice" dt (1, 2, 2.5, 4, 5, 8 x 10^k, at most DT_MAX) that keeps the run accurate.
 
     The bound is ``DT_RATE[integrator] / |fastest closed-loop mode|`` (eigenvalues
-    of the error dynamics, EQUATIONS.md section 5, and the actuator pole 1/Ta),
+    of the error dynamics, docs/model.md section 5, and the actuator pole 1/Ta),
     taken over the whole batch, then rounded down so that T, td, td_nom, the RMS
     window and the reference's switch times all lie on the grid.
     """

@@ -13,7 +13,7 @@
 4. ``simulate_verdict``: batched rollouts of the full nonlinear 3-channel
    model, classified as converged, oscillating or diverged (criterion below).
 
-Only the first is the paper's; EQUATIONS.md section 5 explains why it is
+Only the first is the paper's; docs/model.md section 5 explains why it is
 neither necessary nor sufficient here.
 """
 

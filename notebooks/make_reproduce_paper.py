@@ -17,7 +17,7 @@ Xu, Qin, Tang, Shi, Lin, *Drones* 2023, 7(5), 305 simulate one quadrotor's attit
 Simulink: Fig. 3 (references), Fig. 4 (DSUDE vs RDSUDE for several actuator lags), Fig. 5 and
 Table 2 (the dynamic-surface filter constant Ts), Fig. 6 (Table 1 vs Table 3 gains) and Fig. 7
 (UDE estimation errors). This notebook regenerates each with `dsude_jax` on the scenario of
-`../shared/spec/EQUATIONS.md` section 4 (Ta = 0.05 s assumed; the paper does not say), then
+`docs/model.md` section 4 (Ta = 0.05 s assumed; the paper does not say), then
 checks the paper's claims one by one. The same runs are `python -m dsude_jax.paper`;
 `docs/paper_claims.md` discusses each verdict.""",
     ),

@@ -1,6 +1,6 @@
 """An independent reference: the full loop integrated by scipy's adaptive DOP853 (or Radau).
 
-Written from EQUATIONS.md alone, sharing no code with dsude_jax. The dead
+Written from the equations alone (docs/model.md), sharing no code with dsude_jax. The dead
 time is handled by the method of steps: the horizon is cut at every multiple
 of td and at every reference switch time (and those plus multiples of td), so
 on each piece the delayed command u_a(t - td) is a smooth function of the
@@ -75,7 +75,7 @@ class Loop:
         return (y[24:27] if self.model_xi else y[6:9]) / self.J_nom
 
     def command(self, y, t, branch):
-        """Torque command u_a and the controller-state derivatives (EQUATIONS.md section 3)."""
+        """Torque command u_a and the controller-state derivatives (docs/model.md section 3)."""
         g = self.g
         x1d, x1d_dot = self.reference(t, branch)
         Theta, omega = y[0:3], y[3:6]

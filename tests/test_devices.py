@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.slow  # subprocesses and compilations: outside the fast subset
+
 SCRIPT = textwrap.dedent(
     """
     import jax

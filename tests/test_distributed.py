@@ -14,8 +14,11 @@ import sys
 import textwrap
 
 import numpy as np
+import pytest
 
 import dsude_jax as dj
+
+pytestmark = pytest.mark.slow  # subprocesses and compilations: outside the fast subset
 
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 ONE_DEVICE = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")

@@ -233,6 +233,7 @@ def test_cli_bad_config_exits_2(tmp_path, args, match):
     assert match.replace("\\", "") in res.stderr or __import__("re").search(match, res.stderr), res.stderr
 
 
+@pytest.mark.slow
 def test_cli_outputs_and_gains_file(tmp_path):
     gains = tmp_path / "g.json"
     dj.DSUDEGains.table1()._replace(k1=2.5).save(gains)
@@ -251,6 +252,7 @@ def test_cli_outputs_and_gains_file(tmp_path):
     assert "table1" in res.stdout and "tuned" in res.stdout
 
 
+@pytest.mark.slow
 def test_cli_ctrl_c_keeps_chunks_and_resumes(tmp_path):
     out = tmp_path / "run"
     args = ["--n", "8000", "--chunk", "64", "--configs", "table1", *SHORT_SET, "--out", str(out), "--no-progress"]

@@ -1,6 +1,7 @@
 """Actuator limits against the adaptive solver; the random inputs' statistics and reproducibility."""
 
 import numpy as np
+import pytest
 from reference_solver import Loop
 
 import dsude_jax as dj
@@ -9,6 +10,7 @@ J = (0.1025, 0.0859, 0.115)
 G = dj.DSUDEGains.table1()
 
 
+@pytest.mark.slow
 def test_saturation_and_slew_limit_against_adaptive_solver():
     """Both limits bind (Table 1 commands up to 0.62 / 0.44 / 15.7 N m). At the kinks
     RK4 drops to low order, so this is held to the core accuracy bar (0.5%) at the

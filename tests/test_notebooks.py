@@ -5,6 +5,9 @@ import subprocess
 import sys
 
 import nbformat
+import pytest
+
+pytestmark = pytest.mark.slow  # subprocesses and compilations: outside the fast subset
 
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 

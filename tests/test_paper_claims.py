@@ -1,6 +1,7 @@
 """The paper's qualitative claims (Section 4), as assertions."""
 
 import numpy as np
+import pytest
 
 import dsude_jax as dj
 
@@ -50,6 +51,7 @@ def test_table3_lower_steady_state_rms_than_table1():
     assert np.all(np.asarray(m3.rms) < np.asarray(m1.rms))
 
 
+@pytest.mark.slow
 def test_paper_command_writes_every_figure_and_the_claim_verdicts_of_the_docs(tmp_path, capsys):
     """`python -m dsude_jax.paper` runs, writes each figure, and prints the verdicts that
     docs/paper_claims.md's table reports, each computed from numbers: a change in the model

@@ -51,6 +51,7 @@ def _reference(gains, controller, ref_kw, method="DOP853"):
     return Loop(g, controller=controller, **kw).solve(rtol=1e-9, atol=1e-11, method=method).metrics()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(CASES))
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_against_adaptive_solver(name, dtype, monkeypatch, ref_cache={}):  # noqa: B006 (cache across params)
@@ -90,6 +91,7 @@ def test_disturbance_by_angle_addition_equals_its_formula():
         np.testing.assert_allclose(d.at_offsets(d.phasor(jnp.asarray(t)), rot), want, rtol=0, atol=1e-13)
 
 
+@pytest.mark.slow
 def test_sinusoidal_disturbance_against_adaptive_solver(monkeypatch):
     """A per-channel sinusoidal torque (what the Monte Carlo population samples) at float32:
     the rollout evaluates it once per step and reaches the stage times by angle addition."""
@@ -124,7 +126,7 @@ def test_actuator_disturbance_against_adaptive_solver():
 
 
 def test_sanity_anchor():
-    """EQUATIONS.md section 4's published anchor (DOP853, rtol 1e-10), in degrees.
+    """The independent solver's anchor (docs/model.md section 4) (DOP853, rtol 1e-10), in degrees.
 
     Roll comes out 0.67787 here and from tests/reference_solver.py alike; the
     anchor prints 0.6780, 2e-4 relative away (more than its rounding), so roll
@@ -135,6 +137,7 @@ def test_sanity_anchor():
     np.testing.assert_allclose(np.degrees(m.peak), [1.654, 0.5007, 1.2055], atol=1e-3)
 
 
+@pytest.mark.slow
 def test_fleet_tuned_gains_against_adaptive_solver():
     """The main job's gains (docs/tuned_gains_fleet.json): the report's nominal RMS, peak and
     overshoot, checked by the independent solver (float64, the paper scenario at 1 ms)."""

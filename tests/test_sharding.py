@@ -12,8 +12,11 @@ import sys
 import textwrap
 
 import numpy as np
+import pytest
 
 import dsude_jax as dj
+
+pytestmark = pytest.mark.slow  # subprocesses and compilations: outside the fast subset
 
 SCRIPT = textwrap.dedent(
     """

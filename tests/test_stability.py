@@ -12,7 +12,7 @@ from dsude_jax.linear import error_matrix
 from dsude_jax.references import RefSample
 
 G1 = dj.DSUDEGains.table1()
-# EQUATIONS.md section 5: (55) holds, delay-free loop unstable (rightmost +33.7)
+# docs/model.md section 5: (55) holds, delay-free loop unstable (rightmost +33.7)
 G_BAD = dj.DSUDEGains(k1=2.054, Tf1=0.00191, Ts2=0.00741, k2=0.1478, Tf2=0.0268, Ts3=0.01, k3=1.0, Tfa=0.05)
 
 

@@ -330,6 +330,7 @@ SHORT_TOML = (
 )
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_cleanly_then_resume_writes_the_whole_run_folder(tmp_path):
     """The main job end to end on a small problem (one run, two processes): Ctrl-C stops it after
     the step in progress (exit 130, gains written, no Monte Carlo check); --resume finishes it
