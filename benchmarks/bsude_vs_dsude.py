@@ -24,9 +24,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 def main() -> None:
     import dsude_jax as dj
 
-    dj.use_host_devices()
-
-    dj.use_cpu_loop_kernels()
+    dj.runtime.configure(**dj.runtime.CLI)
     import jax
     import numpy as np
 

@@ -23,7 +23,7 @@ from child_env import child_env
 CHILD = r"""
 import json, statistics, sys, time, warnings
 import dsude_jax as dj
-dj.use_cpu_loop_kernels()
+dj.runtime.configure(loop_kernels=True, cpu_flags=True, compilation_cache=True)
 import jax, jax.numpy as jnp, numpy as np
 warnings.simplefilter("ignore", dj.DtWarning)
 B, seconds = int(sys.argv[1]), float(sys.argv[2])

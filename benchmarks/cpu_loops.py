@@ -26,6 +26,8 @@ CHILD = r"""
 import dataclasses, json, statistics, sys, time, warnings
 import jax, jax.numpy as jnp, numpy as np
 import dsude_jax as dj
+loops = __import__("os").environ.get("DSUDE_JAX_CPU_LOOPS") == "1"  # child_env: "on" or "off"
+dj.runtime.configure(cpu_flags=True, compilation_cache=True, loop_kernels=loops)
 warnings.simplefilter("ignore", dj.DtWarning)
 repeats = int(sys.argv[1])
 sc = dj.paper_scenario()

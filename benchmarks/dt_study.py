@@ -19,6 +19,7 @@ import dsude_jax as dj  # noqa: E402
 from dsude_jax.scenario import _fastest, prepare  # noqa: E402
 
 warnings.simplefilter("ignore", dj.DtWarning)
+dj.runtime.configure(cpu_flags=True, compilation_cache=True)
 
 
 def main():

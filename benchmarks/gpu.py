@@ -139,9 +139,7 @@ def child(name: str, small: bool, seconds: float) -> None:
 
     import dsude_jax as dj
 
-    if jax.default_backend() == "cpu":
-        dj.use_host_devices()
-    dj.use_cpu_loop_kernels()
+    dj.runtime.configure(**dj.runtime.CLI)  # host devices matter only where the backend is the CPU
     deadline = time.time() + 0.8 * seconds  # leave room to finish the step in progress
     rows = PARTS[name](SIZES["small" if small else "full"], deadline)
     info = dict(backend=jax.default_backend(), device=str(jax.devices()[0].device_kind), devices=jax.device_count())

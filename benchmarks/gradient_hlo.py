@@ -101,6 +101,7 @@ def main():
 
     import dsude_jax as dj
 
+    dj.runtime.configure(cpu_flags=True, compilation_cache=True)
     warnings.simplefilter("ignore", dj.DtWarning)
     dj.rollout.REVERSE = args.reverse
     sc = dj.paper_scenario()

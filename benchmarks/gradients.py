@@ -23,6 +23,8 @@ CHILD = r"""
 import json, resource, statistics, sys, time, warnings
 import jax, jax.numpy as jnp, numpy as np
 import dsude_jax as dj
+loops = __import__("os").environ.get("DSUDE_JAX_CPU_LOOPS") == "1"  # child_env: "on" or "off"
+dj.runtime.configure(cpu_flags=True, compilation_cache=True, loop_kernels=loops)
 warnings.simplefilter("ignore", dj.DtWarning)
 mode, B, repeats = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 sc = dj.paper_scenario()
@@ -85,6 +87,7 @@ def main():
 
     import dsude_jax as dj
 
+    dj.runtime.configure(cpu_flags=True, compilation_cache=True)
     sc = dj.paper_scenario()
     print(
         f"# {platform.node()}: {os.cpu_count()} CPUs; jax {jax.__version__}; batch {args.batch}; "

@@ -45,9 +45,7 @@ def main() -> None:
     from dsude_jax import montecarlo as mc
     from dsude_jax import uncertainty as U
 
-    dj.use_host_devices()
-
-    dj.use_cpu_loop_kernels()
+    dj.runtime.configure(**dj.runtime.CLI)
     warnings.simplefilter("ignore", dj.DtWarning)
     dt = 5e-3
     sc = dj.paper_scenario(noise_period=5e-3, dtype="float64", max_delay_steps=16)

@@ -36,8 +36,7 @@ def main() -> None:
 
     import dsude_jax as dj
 
-    dj.use_host_devices(args.devices)
-    dj.use_cpu_loop_kernels()
+    dj.runtime.configure(host_devices=args.devices or True, loop_kernels=True, cpu_flags=True, compilation_cache=True)
     import jax
     import numpy as np
 

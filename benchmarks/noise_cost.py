@@ -30,9 +30,7 @@ def main() -> None:
 
     import dsude_jax as dj
 
-    dj.use_host_devices()
-
-    dj.use_cpu_loop_kernels()
+    dj.runtime.configure(**dj.runtime.CLI)
     import jax
     import numpy as np
 

@@ -143,6 +143,7 @@ def main():
     jax.config.update("jax_enable_x64", True)
     import dsude_jax as dj
 
+    dj.runtime.configure(cpu_flags=True, compilation_cache=True)
     warnings.simplefilter("ignore", dj.DtWarning)
     print(f"# {platform.node()}: numpy {np.__version__}, jax {jax.__version__}, float64, batch {args.batch}")
     rng = np.random.default_rng(0)

@@ -12,9 +12,8 @@ import time
 
 import dsude_jax as dj
 
-dj.use_host_devices()
+dj.runtime.configure(**dj.runtime.CLI)
 
-dj.use_cpu_loop_kernels()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

@@ -38,6 +38,8 @@ sys.path.insert(0, sys.argv[1])
 import numpy as np, jax
 import numpy_baseline
 import dsude_jax as dj
+loops = __import__("os").environ.get("DSUDE_JAX_CPU_LOOPS") == "1"  # child_env: "on" or "off"
+dj.runtime.configure(cpu_flags=True, compilation_cache=True, loop_kernels=loops)
 warnings.simplefilter("ignore", dj.DtWarning)
 batches, repeats, numpy_T, plain_dt = json.loads(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4]), float(sys.argv[5])
 sc = dj.paper_scenario()

@@ -40,7 +40,7 @@ def main():
     args = ap.parse_args()
     import dsude_jax as dj
 
-    dj.use_cpu_loop_kernels()
+    dj.runtime.configure(loop_kernels=True, cpu_flags=True, compilation_cache=True)
     import jax
     import jax.numpy as jnp
     import numpy as np

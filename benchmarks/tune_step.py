@@ -34,8 +34,7 @@ def main():
     args = ap.parse_args()
     import dsude_jax as dj
 
-    dj.use_host_devices()  # as tune.py does
-    dj.use_cpu_loop_kernels()
+    dj.runtime.configure(**dj.runtime.CLI)
     import jax
 
     from dsude_jax import tune_job

@@ -7,11 +7,12 @@ input checks), ``integrators``, ``rollout`` (scan + vmap), ``metrics``,
 ``linear`` (error dynamics, docs/model.md section 5), ``noise`` (sensor noise,
 band-limited torque), ``stability``, ``tuning``, ``uncertainty`` and
 ``montecarlo`` (robustness runs), ``paper`` (Section 4).
+
+Importing it changes nothing about the process; ``runtime.configure`` applies
+the process settings (host devices, XLA CPU options, compilation cache).
 """
 
-import os
-
-from . import devices, montecarlo, stability, uncertainty
+from . import devices, montecarlo, runtime, stability, uncertainty
 from .controllers import (
     CONTROLLERS,
     BSUDEState,
@@ -78,16 +79,8 @@ __all__ = [
     "stability",
     "montecarlo",
     "uncertainty",
+    "runtime",
+    "devices",
 ]
 
 __version__ = "0.1.0"
-
-# A second process should not pay the compile again (opt out: DSUDE_JAX_CACHE=0).
-enable_compilation_cache()
-
-# Importing the modules above does not start JAX's backends, so this still comes
-# in time (XLA reads its flags once, when the first backend starts).
-devices.use_cpu_multi_output_fusion()
-devices.use_cpu_codegen_flags()
-if os.environ.get("DSUDE_JAX_CPU_LOOPS") == "1":
-    devices.use_cpu_loop_kernels()

@@ -90,7 +90,7 @@ CPU_CODEGEN_JAXLIB = ((0, 10),)  # (major, minor) series checked: 0.10.2
 def use_cpu_codegen_flags() -> list[str]:
     """Set ``CPU_CODEGEN_FLAGS`` in XLA_FLAGS, if JAX has not started yet.
 
-    ``import dsude_jax`` calls this; ``DSUDE_JAX_CPU_CODEGEN=0`` opts out, and
+    ``runtime.configure(cpu_flags=True)`` calls this; ``DSUDE_JAX_CPU_CODEGEN=0`` opts out, and
     ``=1`` also tries them on a jaxlib outside ``CPU_CODEGEN_JAXLIB`` (at the risk
     of XLA aborting on one it no longer parses). A flag already in XLA_FLAGS
     keeps the user's value; the vector width is left alone on a host without
@@ -154,7 +154,7 @@ def _host_has_avx512() -> bool:
 def use_cpu_multi_output_fusion() -> bool:
     """Ask XLA's CPU compiler for multi-output fusion, if JAX has not started yet.
 
-    ``import dsude_jax`` calls this; ``DSUDE_JAX_CPU_FUSION=0`` opts out. It
+    ``runtime.configure(cpu_flags=True)`` calls this; ``DSUDE_JAX_CPU_FUSION=0`` opts out. It
     adds the key to ``--xla_backend_extra_options`` in XLA_FLAGS (joining a
     value the user set), which other backends ignore. Returns whether the
     option is in effect for this process: False when opted out, or when JAX's
@@ -188,12 +188,12 @@ CPU_LOOP_BYTES = 100_000_000
 def use_cpu_loop_kernels() -> bool:
     """Let XLA's CPU compiler build each small while loop into one kernel, if JAX has not started yet.
 
-    Called by ``tuning/tune.py``, ``tuning/montecarlo.py`` and the benchmarks
-    before any JAX computation; call it yourself first thing for the same speed
-    in your own scripts, when your own JAX loops in that process do not stack
-    large outputs (see above). ``DSUDE_JAX_CPU_LOOPS=0`` turns the call into a
-    no-op, ``=1`` makes ``import dsude_jax`` call it. Returns whether the option
-    is in effect.
+    ``runtime.configure(loop_kernels=True)`` calls it: ``tuning/tune.py``,
+    ``tuning/montecarlo.py`` and the benchmarks, before any JAX computation; ask
+    for it yourself for the same speed in your own scripts, when your own JAX
+    loops in that process do not stack large outputs (see above).
+    ``DSUDE_JAX_CPU_LOOPS=0`` turns the call into a no-op. Returns whether the
+    option is in effect.
     """
     return _add_backend_option(CPU_LOOP_KEY, CPU_LOOP_BYTES, opt_out="DSUDE_JAX_CPU_LOOPS")
 

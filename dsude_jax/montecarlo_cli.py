@@ -177,8 +177,7 @@ def main(argv=None) -> int:
 
     import dsude_jax as dj
 
-    dj.use_cpu_loop_kernels()
-    dj.use_host_devices()
+    dj.runtime.configure(**dj.runtime.CLI)
     if args.distributed:
         import jax
 

@@ -231,6 +231,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="out/paper", help="folder for the figures (default: out/paper)")
     ap.add_argument("--claims", action="store_true", help="print only the claims as docs/paper_claims.md's table")
     args = ap.parse_args(argv)
+    from . import runtime
+
+    runtime.configure(cpu_flags=True, compilation_cache=True)
     if args.claims:
         print(claims_table(claims()))
         return 0

@@ -217,8 +217,7 @@ def main(argv=None) -> int:
 
     import dsude_jax as dj
 
-    dj.use_host_devices()
-    dj.use_cpu_loop_kernels()
+    dj.runtime.configure(**dj.runtime.CLI)
     from dsude_jax.tune_job import run_tuning
 
     try:

@@ -31,6 +31,7 @@ from dsude_jax import montecarlo as mc
 from dsude_jax import uncertainty as U
 from dsude_jax.controllers import PIDGains
 
+dj.runtime.configure(cpu_flags=True, compilation_cache=True)  # XLA CPU options, compilation cache
 sc = dj.paper_scenario(noise_period=5e-3, **SC_KW)
 pop = U.default_population()
 for d in pop.describe():

@@ -28,6 +28,8 @@ paper's 30 deg manoeuvre, which only the simulation answers. See `dsude_jax/stab
 import dsude_jax as dj
 from dsude_jax import stability as st
 
+dj.runtime.configure(cpu_flags=True, compilation_cache=True)  # XLA CPU options, compilation cache
+
 g1, g3 = dj.DSUDEGains.table1(), dj.DSUDEGains.table3()
 for name, g in (("Table 1", g1), ("Table 3", g3)):
     c = st.conditions_55(g)

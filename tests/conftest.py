@@ -11,6 +11,10 @@ import pytest  # noqa: E402
 
 import dsude_jax as dj  # noqa: E402
 
+# The suite runs with the XLA CPU options and the compilation cache the tools use
+# (importing dsude_jax sets nothing); the subprocess tests configure their own.
+dj.runtime.configure(cpu_flags=True, compilation_cache=True)
+
 
 @pytest.fixture(autouse=True)
 def _quiet_dt_warning():

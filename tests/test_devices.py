@@ -22,6 +22,7 @@ SCRIPT = textwrap.dedent(
     hits = []
     jax.monitoring.register_event_listener(lambda name, **kw: hits.append(name))
     import dsude_jax as dj
+    dj.runtime.configure(compilation_cache=True)
     sc = dj.paper_scenario(T=1.0, rms_window=(0.5, 1.0), peak_after=0.5)
     dj.evaluate(sc, dj.DSUDEGains.table1()).rms.block_until_ready()
     print("HITS", hits.count("/jax/compilation_cache/cache_hits"))
@@ -51,6 +52,7 @@ SCRIPT_HEAD = textwrap.dedent(
     import json, os, re, sys, warnings
     import jax, jax.numpy as jnp, numpy as np
     import dsude_jax as dj
+    dj.runtime.configure(cpu_flags=True, compilation_cache=True)
     sys.path.insert(0, sys.argv[1])
     from gradient_hlo import _computations, loops
     warnings.simplefilter("ignore", dj.DtWarning)
@@ -118,6 +120,7 @@ LOOPS_SCRIPT = textwrap.dedent(
     import json, os, re, sys, warnings
     import jax, jax.numpy as jnp, numpy as np
     import dsude_jax as dj
+    dj.runtime.configure(cpu_flags=True, compilation_cache=True)
     sys.path.insert(0, sys.argv[1])
     from gradient_hlo import _computations
     warnings.simplefilter("ignore", dj.DtWarning)
@@ -238,7 +241,7 @@ def test_cpu_codegen_flags_same_numbers_fewer_copies():
 
 
 def test_cpu_codegen_flags_keep_the_users_value():
-    script = "import os, dsude_jax as dj; print('FLAGS', os.environ['XLA_FLAGS'])"
+    script = "import os, dsude_jax as dj; dj.runtime.configure(cpu_flags=True); print('FLAGS', os.environ['XLA_FLAGS'])"
     env = dict(os.environ, XLA_FLAGS="--xla_cpu_prefer_vector_width=128")
     env.pop("DSUDE_JAX_CPU_CODEGEN", None)
     res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=120)
@@ -251,7 +254,7 @@ def test_cpu_codegen_flags_only_on_the_checked_jaxlib_series_unless_forced():
     script = textwrap.dedent(
         """
         import os
-        import dsude_jax.devices as d  # DSUDE_JAX_CPU_CODEGEN=0: the import sets none
+        import dsude_jax.devices as d  # the import sets nothing
         d.CPU_CODEGEN_JAXLIB = ()  # as if this jaxlib were another series
         del os.environ["DSUDE_JAX_CPU_CODEGEN"]
         print("DEFAULT", d.use_cpu_codegen_flags())
@@ -269,3 +272,29 @@ def test_cpu_codegen_flags_only_on_the_checked_jaxlib_series_unless_forced():
 
     if _xla_knows("xla_cpu_copy_insertion_use_region_analysis"):
         assert "xla_cpu_copy_insertion_use_region_analysis" in out["FORCED"]
+
+
+def test_import_changes_nothing_about_the_process(tmp_path):
+    """``import dsude_jax`` leaves XLA_FLAGS, the compilation cache and JAX's backends alone;
+    ``runtime.configure`` is what sets them."""
+    script = textwrap.dedent(
+        """
+        import json, os
+        import jax, jax.extend.backend as jb
+        before = (os.environ.get("XLA_FLAGS"), jax.config.jax_compilation_cache_dir)
+        import dsude_jax as dj
+        after = (os.environ.get("XLA_FLAGS"), jax.config.jax_compilation_cache_dir)
+        started = jb.get_backend.cache_info().currsize
+        done = dj.runtime.configure(**dj.runtime.CLI)
+        print("OUT", json.dumps(dict(before=before, after=after, started=started, done=done,
+                                     flags=os.environ.get("XLA_FLAGS", ""), devices=jax.device_count())))
+        """
+    )
+    env = dict(os.environ, DSUDE_JAX_CACHE=str(tmp_path))
+    env.pop("XLA_FLAGS", None)
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    out = json.loads(res.stdout.split("OUT", 1)[1])
+    assert out["before"] == out["after"] == [None, None] and out["started"] == 0
+    assert out["done"]["cpu_fusion"] and out["done"]["loop_kernels"] and out["done"]["compilation_cache"]
+    assert "xla_force_host_platform_device_count" in out["flags"] and out["devices"] == os.cpu_count()
