@@ -249,9 +249,9 @@ class Tuner:
     steps: int = 200
     clip: float = 1.0
     controller: str = "dsude"
-    # Reject candidates whose delay-aware rightmost root about hover exceeds this [1/s]: a
-    # local verdict, so with a margin (docs/stability.md: locally stable loops that fail along
-    # the paper's reference reach down to about this rate).
+    # Reject candidates whose delay-aware rightmost root about hover exceeds this [1/s] (a 4 s
+    # time constant). A local verdict: with damping_min it rejects the lightly damped loops that
+    # fail along the reference, and the simulated verdict the rest (docs/stability.md).
     alpha_max: float = -0.25
     oscillation_tol: float | None = float(np.radians(3.0))  # nominal peak |error| after peak_after [rad]
     damping_min: float = 0.3  # reject candidates whose dominant modes are less damped than this
