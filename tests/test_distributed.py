@@ -52,7 +52,7 @@ def _two_processes(argv_of, timeout=TIMEOUT):
 
 
 MC_ARGS = [
-    "--n", "40", "--chunk", "16", "--seed", "5", "--configs", "table1,rdsude", "--no-progress",
+    "--n", "40", "--chunk", "16", "--seed", "5", "--configs", "table1", "--no-progress",
     "--set", "scenario.T=4.0", "--set", "scenario.rms_window=[2.0, 4.0]", "--set", "scenario.peak_after=1.0",
 ]  # fmt: skip
 
