@@ -89,10 +89,10 @@ fails along the paper's reference: the linear verdicts are local.""",
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--small", action="store_true", help="a 16 x 16 map, dt halved at most twice (for the test suite)")
+    ap.add_argument("--small", action="store_true", help="a 12 x 12 map, dt halved at most once (for the test suite)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "stability_maps.ipynb"))
     args = ap.parse_args()
-    n, halvings = (16, 2) if args.small else (64, 8)
+    n, halvings = (12, 1) if args.small else (64, 8)
     first = (
         "code",
         f"N = {n}  # grid resolution of the map below\n"

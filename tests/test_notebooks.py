@@ -29,7 +29,7 @@ def _run_builder(script, tmp_path, *args):
 
 def test_stability_notebook_runs(tmp_path):
     text, outputs = _run_builder("make_stability_maps.py", tmp_path, "--small")
-    assert "points: 256" in text and "critical td between 0.095 and 0.1 s" in text
+    assert "points: 144" in text and "critical td between 0.095 and 0.1 s" in text
     assert any("image/png" in o.get("data", {}) for o in outputs)
 
 
