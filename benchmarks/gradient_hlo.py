@@ -92,7 +92,7 @@ def main():
         "--reverse",
         choices=("adjoint", "checkpoint"),
         default="adjoint",
-        help="reverse-mode scheme (dsude_jax.rollout.reverse_mode; adjoint: what tune.py runs)",
+        help="reverse-mode scheme (dsude_jax.Options.reverse; adjoint: what tune.py runs)",
     )
     args = ap.parse_args()
     import jax
@@ -103,13 +103,13 @@ def main():
 
     dj.runtime.configure(cpu_flags=True, compilation_cache=True)
     warnings.simplefilter("ignore", dj.DtWarning)
-    dj.rollout.REVERSE = args.reverse
+    opts = dj.Options(reverse=args.reverse)
     sc = dj.paper_scenario()
     rng = np.random.default_rng(0)
     g = dj.DSUDEGains(
         *(jnp.asarray(v * np.exp(rng.uniform(-0.2, 0.2, (args.batch, 3))), jnp.float32) for v in dj.DSUDEGains.table1())
     )
-    loss = lambda g: jnp.sum(dj.evaluate(sc, g).rms)  # noqa: E731
+    loss = lambda g: jnp.sum(dj.evaluate(sc, g, options=opts).rms)  # noqa: E731
     print(
         f"# {platform.node()}: jax {jax.__version__} ({jax.devices()[0].platform}); batch {args.batch}; "
         f"paper scenario at dt = {sc.dt:g} s, {sc.integrator}, {sc.dtype}; reverse mode {args.reverse}; "

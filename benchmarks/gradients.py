@@ -27,14 +27,15 @@ loops = __import__("os").environ.get("DSUDE_JAX_CPU_LOOPS") == "1"  # child_env:
 dj.runtime.configure(cpu_flags=True, compilation_cache=True, loop_kernels=loops)
 warnings.simplefilter("ignore", dj.DtWarning)
 mode, B, repeats = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+opts = dj.Options(reverse=sys.argv[4])
 sc = dj.paper_scenario()
 rng = np.random.default_rng(0)
 scale = lambda v: jnp.asarray(v * np.exp(rng.uniform(-0.2, 0.2, (B, 3))), jnp.float32)
 g = dj.DSUDEGains(*(scale(v) for v in dj.DSUDEGains.table1()))
 if mode == "forward":
-    fn = jax.jit(lambda g: jnp.sum(dj.evaluate(sc, g).rms))
+    fn = jax.jit(lambda g: jnp.sum(dj.evaluate(sc, g, options=opts).rms))
 else:
-    fn = jax.jit(jax.grad(lambda g: jnp.sum(dj.evaluate(sc, g).rms)))
+    fn = jax.jit(jax.grad(lambda g: jnp.sum(dj.evaluate(sc, g, options=opts).rms)))
 t0 = time.perf_counter(); jax.block_until_ready(fn(g)); first = time.perf_counter() - t0
 ts = []
 for _ in range(repeats):
@@ -51,9 +52,9 @@ USER_XLA_FLAGS = os.environ.get("XLA_FLAGS")
 
 
 def run(mode, B, repeats, cpu_loops, reverse, codegen):
-    env = child_env(cpu_loops, codegen, USER_XLA_FLAGS, DSUDE_JAX_REVERSE=reverse)  # rollout.reverse_mode
+    env = child_env(cpu_loops, codegen, USER_XLA_FLAGS)
     res = subprocess.run(
-        [sys.executable, "-c", CHILD, mode, str(B), str(repeats)], capture_output=True, text=True, env=env
+        [sys.executable, "-c", CHILD, mode, str(B), str(repeats), reverse], capture_output=True, text=True, env=env
     )
     if res.returncode:
         raise SystemExit(res.stderr[-3000:])
@@ -74,7 +75,7 @@ def main():
         "--reverse",
         choices=("auto", "adjoint", "checkpoint"),
         default="auto",
-        help="reverse-mode scheme (dsude_jax.rollout.reverse_mode; auto: adjoint with the loop kernels on)",
+        help="reverse-mode scheme (dsude_jax.Options.reverse; auto: adjoint with the loop kernels on)",
     )
     ap.add_argument(
         "--codegen",

@@ -19,6 +19,7 @@ and scaled to the full horizon:
 Also checks that the stage-exact numpy and dsude_jax give the same RMS.
 
     python benchmarks/throughput.py [--batches 1 16 256 1024 4096] [--repeats 5] [--plain-dt 5e-4] [--codegen on|off]
+                                    [--cpu-chunk 128]
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ loops = __import__("os").environ.get("DSUDE_JAX_CPU_LOOPS") == "1"  # child_env:
 dj.runtime.configure(cpu_flags=True, compilation_cache=True, loop_kernels=loops)
 warnings.simplefilter("ignore", dj.DtWarning)
 batches, repeats, numpy_T, plain_dt = json.loads(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4]), float(sys.argv[5])
+opts = dj.Options(cpu_chunk=int(sys.argv[6]))
 sc = dj.paper_scenario()
 n_steps = int(round(sc.T / sc.dt))
 
@@ -56,10 +58,11 @@ for B in batches:
     g = gains_batch(B)
     if B == 1:
         g = dj.DSUDEGains(*(v[0] for v in g))
-    t0 = time.perf_counter(); jax.block_until_ready(dj.evaluate(sc, g).rms); first = time.perf_counter() - t0
+    run = lambda g=g: jax.block_until_ready(dj.evaluate(sc, g, options=opts).rms)
+    t0 = time.perf_counter(); run(); first = time.perf_counter() - t0
     ts = []
     for _ in range(repeats):
-        t0 = time.perf_counter(); jax.block_until_ready(dj.evaluate(sc, g).rms); ts.append(time.perf_counter() - t0)
+        t0 = time.perf_counter(); run(); ts.append(time.perf_counter() - t0)
     t_jax = statistics.median(ts)
     gn = {k: np.asarray(v) for k, v in g._asdict().items()}
     rates = {}
@@ -92,6 +95,7 @@ def run_child(n_dev, args):
         str(args.repeats),
         str(args.numpy_T),
         str(args.plain_dt),
+        str(args.cpu_chunk),
     ]
     res = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if res.returncode:
@@ -103,6 +107,9 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 16, 256, 1024, 4096])
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument(
+        "--cpu-chunk", type=int, default=128, help="dsude_jax.Options.cpu_chunk (0: the whole batch in one pass)"
+    )
     ap.add_argument("--numpy-T", type=float, default=1.0, help="horizon of the numpy timing runs at the default dt [s]")
     ap.add_argument("--plain-dt", type=float, default=5e-4, help="dt of the plain numpy RK4 [s]")
     ap.add_argument(

@@ -32,7 +32,7 @@ from .devices import enable_compilation_cache, init_distributed, use_cpu_loop_ke
 from .metrics import DIVERGED, LEFT_DOMAIN, OK, Metrics
 from .plant import Disturbance
 from .references import DEG, FromFunction, PaperReference, RefSample, Sinusoid, Step
-from .rollout import Trajectory, batch_mesh, evaluate, rms, simulate
+from .rollout import Options, Trajectory, batch_mesh, evaluate, rms, simulate
 from .scenario import DtWarning, Scenario, paper_scenario, prepare, recommended_dt
 from .validation import DSUDEInputError
 
@@ -62,6 +62,7 @@ __all__ = [
     "Sinusoid",
     "Step",
     "Trajectory",
+    "Options",
     "evaluate",
     "rms",
     "simulate",

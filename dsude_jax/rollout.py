@@ -16,7 +16,6 @@ Two ways out, from the same step function:
 from __future__ import annotations
 
 import functools
-import os
 from typing import Any, NamedTuple
 
 import jax
@@ -396,31 +395,42 @@ def _chunked(fn, batched, chunk):
 
 BATCH_AXIS = "batch"
 
-# How reverse mode runs through evaluate's time scan. "adjoint" (adjoint.scan)
-# where XLA's CPU loop kernels are on: there every one of its loops is one
-# kernel, and the gradient of benchmarks/gradients.py at batch 256 took 0.68 s
-# against 1.03 s with "checkpoint" (jax.checkpoint on each chunk, whose
-# residual recording must stay kernel by kernel: actuator.delay_write). With
-# the kernels off, "checkpoint" is the faster (1.04 s against 1.44 s), and it
-# is the choice on other backends too, where the adjoint was not measured.
-# DSUDE_JAX_REVERSE=adjoint or =checkpoint overrides the choice.
-REVERSE = os.environ.get("DSUDE_JAX_REVERSE", "auto")
 REVERSE_MODES = ("auto", "adjoint", "checkpoint")
 
 
-def reverse_mode() -> str:
-    """The reverse-mode scheme ``evaluate`` uses in this process: "adjoint" or "checkpoint" (see REVERSE)."""
-    if REVERSE not in REVERSE_MODES:
-        raise DSUDEInputError(f"DSUDE_JAX_REVERSE: {REVERSE!r}; allowed: {', '.join(REVERSE_MODES)}")
-    if REVERSE != "auto":
-        return REVERSE
+class Options(NamedTuple):
+    """How ``evaluate`` and ``simulate`` run (static: changing one recompiles), per call.
+
+    reverse: how reverse mode goes through the time scan: "adjoint" (``adjoint.scan``),
+      "checkpoint" (``jax.checkpoint`` on each chunk) or "auto": "adjoint" where XLA's
+      CPU loop kernels are on, where every one of its loops is one kernel (the gradient
+      of benchmarks/gradients.py at batch 256: 0.68 s against 1.03 s with "checkpoint",
+      whose residual recording must stay kernel by kernel: ``actuator.delay_write``);
+      "checkpoint" otherwise (1.04 s against 1.44 s with the kernels off), and on other
+      backends, where the adjoint was not measured.
+    cpu_chunk: samples per sequential chunk on a CPU device (0: none); accelerators
+      take the whole batch. On a CPU the scan's working set for a few hundred samples
+      stays in cache (benchmarks/throughput.py).
+    """
+
+    reverse: str = "auto"
+    cpu_chunk: int = 128
+
+    def check(self) -> Options:
+        if self.reverse not in REVERSE_MODES:
+            raise DSUDEInputError(f"options.reverse: {self.reverse!r}; allowed: {', '.join(REVERSE_MODES)}")
+        if not isinstance(self.cpu_chunk, int) or isinstance(self.cpu_chunk, bool) or self.cpu_chunk < 0:
+            raise DSUDEInputError(f"options.cpu_chunk: an integer >= 0, got {self.cpu_chunk!r}")
+        return self
+
+
+def reverse_mode(options: Options | None = None) -> str:
+    """The reverse-mode scheme ``evaluate`` uses with ``options``: "adjoint" or "checkpoint"."""
+    options = (options or Options()).check()
+    if options.reverse != "auto":
+        return options.reverse
     on_cpu = jax.default_backend() == "cpu"
     return "adjoint" if on_cpu and cpu_loop_kernels_active() else "checkpoint"
-
-
-# Samples per sequential chunk on a CPU device; accelerators take the whole batch.
-# DSUDE_JAX_CPU_CHUNK=0 turns chunking off (to measure what it buys).
-CPU_CHUNK = int(os.environ.get("DSUDE_JAX_CPU_CHUNK", "128"))
 
 
 def batch_mesh(devices=None) -> Mesh | None:
@@ -430,13 +440,13 @@ def batch_mesh(devices=None) -> Mesh | None:
     return Mesh(np.array(devices), (BATCH_AXIS,)) if len(devices) > 1 else None
 
 
-def _layout(batch: int, devices) -> tuple[int, int | None]:
+def _layout(batch: int, devices, cpu_chunk: int = Options().cpu_chunk) -> tuple[int, int | None]:
     """Padded batch size and CPU chunk length for ``batch`` samples over ``devices``."""
     n_dev = len(devices)
     per_dev = -(-batch // n_dev)
-    if devices[0].platform == "cpu" and 0 < CPU_CHUNK < per_dev:
-        per_dev = -(-per_dev // CPU_CHUNK) * CPU_CHUNK
-        return per_dev * n_dev, CPU_CHUNK
+    if devices[0].platform == "cpu" and 0 < cpu_chunk < per_dev:
+        per_dev = -(-per_dev // cpu_chunk) * cpu_chunk
+        return per_dev * n_dev, cpu_chunk
     return per_dev * n_dev, None
 
 
@@ -476,20 +486,21 @@ def to_host(x) -> np.ndarray:
     return np.asarray(x)
 
 
-def _placed(sc: Scenario, gains, controller: str, devices):
+def _placed(sc: Scenario, gains, controller: str, devices, options: Options):
     """The prepared run and its batch laid out over ``devices``: (prep, mesh, padded, chunk, params)."""
     prep = prepare(sc, gains, controller)
     if prep.batch is None:
         return prep, None, None, None, prep.params
     devices = jax.devices() if devices is None else list(devices)
     mesh = batch_mesh(devices)
-    padded, chunk = _layout(prep.batch, devices)
+    padded, chunk = _layout(prep.batch, devices, options.cpu_chunk)
     return prep, mesh, padded, chunk, _pad_and_place(prep, padded, mesh)
 
 
-def _call(sc: Scenario, gains: DSUDEGains, controller: str, with_traj: bool, devices=None):
-    prep, mesh, padded, chunk, params = _placed(sc, gains, controller, devices)
-    out = _core(prep.static, with_traj, reverse_mode(), prep.batched, mesh, chunk, params)
+def _call(sc: Scenario, gains: DSUDEGains, controller: str, with_traj: bool, devices=None, options=None):
+    options = (options or Options()).check()
+    prep, mesh, padded, chunk, params = _placed(sc, gains, controller, devices, options)
+    out = _core(prep.static, with_traj, reverse_mode(options), prep.batched, mesh, chunk, params)
     if prep.batch is None:
         return out
     traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(params))
@@ -500,15 +511,18 @@ def _call(sc: Scenario, gains: DSUDEGains, controller: str, with_traj: bool, dev
     return jax.tree_util.tree_map(lambda x: x[: prep.batch], out) if padded != prep.batch else out
 
 
-def compiled_text(sc: Scenario, gains, controller: str = "dsude", devices=None, with_traj: bool = False) -> str:
+def compiled_text(
+    sc: Scenario, gains, controller: str = "dsude", devices=None, with_traj: bool = False, options=None
+) -> str:
     """The optimized HLO of the program ``evaluate`` (``simulate``: with_traj) runs for these
     inputs, as XLA compiled it: what tests search for collectives."""
-    prep, mesh, padded, chunk, params = _placed(sc, gains, controller, devices)
-    lowered = _core.lower(prep.static, with_traj, reverse_mode(), prep.batched, mesh, chunk, params)
+    options = (options or Options()).check()
+    prep, mesh, padded, chunk, params = _placed(sc, gains, controller, devices, options)
+    lowered = _core.lower(prep.static, with_traj, reverse_mode(options), prep.batched, mesh, chunk, params)
     return lowered.compile().as_text()
 
 
-def simulate(sc: Scenario, gains: DSUDEGains, controller: str = "dsude", devices=None) -> Trajectory:
+def simulate(sc: Scenario, gains: DSUDEGains, controller: str = "dsude", devices=None, options=None) -> Trajectory:
     """Full trajectory (and metrics) for one airframe, or a batch along a leading axis.
 
     Args:
@@ -519,23 +533,25 @@ def simulate(sc: Scenario, gains: DSUDEGains, controller: str = "dsude", devices
       devices: where a batch runs, sharded along its leading axis (default: all
         devices JAX sees, every process's under ``jax.distributed``; a list of one
         device to keep it on one).
+      options: ``Options`` (reverse-mode scheme, CPU chunk length); default ``Options()``.
     Returns:
       ``Trajectory`` with arrays of shape ([B,] n_saved[, 3]); a batch sharded over
       several devices (and not traced) comes back as numpy arrays on the host,
       on every process.
     """
-    return _call(sc, gains, controller, with_traj=True, devices=devices)
+    return _call(sc, gains, controller, with_traj=True, devices=devices, options=options)
 
 
-def evaluate(sc: Scenario, gains: DSUDEGains, controller: str = "dsude", devices=None) -> Metrics:
+def evaluate(sc: Scenario, gains: DSUDEGains, controller: str = "dsude", devices=None, options=None) -> Metrics:
     """Metrics only, accumulated in the scan (memory independent of the horizon).
 
     Any gain or scenario field may carry a leading batch axis (B, 3) or (B, 1);
     all batched fields share B. Returns ``Metrics`` with shapes ([B,] 3) and ([B,]).
     Differentiable in the gains and the scenario's traced fields. A batch is
-    sharded over ``devices`` (default: all devices JAX sees), see ``simulate``.
+    sharded over ``devices`` (default: all devices JAX sees), see ``simulate``, which
+    also says what ``options`` holds.
     """
-    return _call(sc, gains, controller, with_traj=False, devices=devices)
+    return _call(sc, gains, controller, with_traj=False, devices=devices, options=options)
 
 
 def rms(out: Trajectory, t0: float = 14.0, t1: float = 16.0) -> jax.Array:

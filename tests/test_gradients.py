@@ -6,15 +6,13 @@ import numpy as np
 import pytest
 
 import dsude_jax as dj
-from dsude_jax import rollout
 
 
 # Both reverse-mode schemes (rollout.reverse_mode): the suite runs without CPU
 # loop kernels, where "auto" would pick the checkpoint one only.
 @pytest.fixture
-def reverse(request, monkeypatch):
-    monkeypatch.setattr(rollout, "REVERSE", request.param)
-    return request.param
+def reverse(request):
+    return dj.Options(reverse=request.param)
 
 
 SC = dj.paper_scenario(
@@ -37,14 +35,14 @@ G0 = dj.DSUDEGains(
 )
 
 
-def loss(g):
-    m = dj.evaluate(SC, g)
+def loss(g, options=None):
+    m = dj.evaluate(SC, g, options=options)
     return jnp.sum(m.rms * np.array([1.0, 2.0, 3.0]))  # weights make channels distinguishable
 
 
 @pytest.mark.parametrize("reverse", ["adjoint", "checkpoint"], indirect=True)
 def test_gradient_matches_central_differences(reverse):
-    grad = jax.grad(loss)(G0)
+    grad = jax.grad(lambda g: loss(g, reverse))(G0)
     flat = np.concatenate([np.asarray(x) for x in grad])
     fd = []
     for f, name in enumerate(dj.DSUDEGains._fields):
@@ -69,7 +67,7 @@ def test_gradient_finite_for_diverging_sample(reverse):
     g = dj.DSUDEGains.table1()
 
     def batch_loss(g):
-        m = dj.evaluate(sc, g)
+        m = dj.evaluate(sc, g, options=reverse)
         return jnp.sum(jnp.where(m.ok[:, None], m.rms, 0.0))
 
     m = dj.evaluate(sc, g)
@@ -97,7 +95,7 @@ def test_gradient_in_scenario_fields_with_noise_matches_central_differences(reve
 
     def f(x):
         sc = sc0.replace(J=x["J"], Ta=x["Ta"], tau_d=sc0.tau_d._replace(amp=x["amp"]))
-        return jnp.sum(dj.evaluate(sc, g).rms * np.array([[1.0, 2.0, 3.0]]))
+        return jnp.sum(dj.evaluate(sc, g, options=reverse).rms * np.array([[1.0, 2.0, 3.0]]))
 
     grad = jax.grad(f)(x0)
     for name, base in x0.items():
@@ -115,7 +113,7 @@ def test_gradient_in_scenario_fields_with_noise_matches_central_differences(reve
 
 
 @pytest.mark.parametrize("controller", ["dsude", "rdsude", "bsude", "pid"])
-def test_both_reverse_schemes_agree_for_every_controller(controller, monkeypatch):
+def test_both_reverse_schemes_agree_for_every_controller(controller):
     """adjoint.scan and the jax.checkpoint scan give the same gradient (float64), whatever the
     controller's state; a batch of two with the gains scaled apart."""
     sc = SC.replace(T=1.0, rms_window=(0.5, 1.0), peak_after=0.5)
@@ -123,8 +121,12 @@ def test_both_reverse_schemes_agree_for_every_controller(controller, monkeypatch
     g = type(g)(*(np.broadcast_to(np.asarray(v, float), (2, 3)) * np.array([[1.0], [1.1]]) for v in g))
     grads = {}
     for mode in ("adjoint", "checkpoint"):
-        monkeypatch.setattr(rollout, "REVERSE", mode)
-        gr = jax.grad(lambda g: jnp.sum(dj.evaluate(sc, g, controller).rms))(g)
+        opts = dj.Options(reverse=mode)
+
+        def total(g, opts=opts):
+            return jnp.sum(dj.evaluate(sc, g, controller, options=opts).rms)
+
+        gr = jax.grad(total)(g)
         grads[mode] = np.concatenate([np.ravel(x) for x in gr])
     assert np.max(np.abs(grads["checkpoint"])) > 0
     np.testing.assert_allclose(

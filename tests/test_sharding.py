@@ -75,15 +75,14 @@ def test_two_devices_equal_one_and_no_collectives():
 
 
 def test_cpu_chunking_equals_one_pass():
-    """Batches above CPU_CHUNK run in sequential chunks (padded); results equal chunk-free runs."""
-    from dsude_jax import rollout
-
-    B = rollout.CPU_CHUNK + 5
+    """Batches above Options.cpu_chunk run in sequential chunks (padded); results equal chunk-free runs."""
+    chunk = dj.Options().cpu_chunk
+    B = chunk + 5
     k1 = np.linspace(1.5, 2.5, B)[:, None]
     sc = dj.paper_scenario(**KW)
     m = dj.evaluate(sc, dj.DSUDEGains.table1()._replace(k1=k1))
     assert m.rms.shape == (B, 3)
-    for i in (0, rollout.CPU_CHUNK - 1, rollout.CPU_CHUNK, B - 1):
+    for i in (0, chunk - 1, chunk, B - 1):
         one = dj.evaluate(sc, dj.DSUDEGains.table1()._replace(k1=float(k1[i, 0])))
         np.testing.assert_allclose(m.rms[i], one.rms, rtol=1e-12)
 

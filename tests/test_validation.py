@@ -94,9 +94,10 @@ def test_float64_needs_x64():
         jax.config.update("jax_enable_x64", True)
 
 
-def test_bad_reverse_mode_setting_raises_before_compiling(monkeypatch):
-    monkeypatch.setattr(rollout, "REVERSE", "fast")
+def test_bad_options_raise_before_compiling():
     before = rollout._core._cache_size()
-    with pytest.raises(dj.DSUDEInputError, match="DSUDE_JAX_REVERSE: 'fast'; allowed: auto, adjoint, checkpoint"):
-        dj.evaluate(SC, G)
+    with pytest.raises(dj.DSUDEInputError, match="options.reverse: 'fast'; allowed: auto, adjoint, checkpoint"):
+        dj.evaluate(SC, G, options=dj.Options(reverse="fast"))
+    with pytest.raises(dj.DSUDEInputError, match="options.cpu_chunk: an integer >= 0, got -1"):
+        dj.evaluate(SC, G, options=dj.Options(cpu_chunk=-1))
     assert rollout._core._cache_size() == before
