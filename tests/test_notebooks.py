@@ -41,10 +41,19 @@ def test_monte_carlo_notebook_runs(tmp_path):
     assert any("image/png" in o.get("data", {}) for o in outputs)
 
 
-def test_reproduce_paper_notebook_runs(tmp_path):
+def test_reproduce_paper_notebook_runs_and_prints_the_verdicts_of_the_docs(tmp_path):
+    """The notebook runs `python -m dsude_jax.paper` (Table 2, the claims, the five figures).
+    Its verdicts, each computed from numbers, must be docs/paper_claims.md's: a change in the
+    model that flips one fails here (and the page must be updated). CMUDE's comparison is
+    printed as not checked, not as a verdict."""
     text, outputs = _run_builder("make_reproduce_paper.py", tmp_path)
-    assert "Table 2" in text and "[agrees]" in text and "Not checked, and why:" in text
-    assert sum("image/png" in o.get("data", {}) for o in outputs) == 5
+    assert "Table 2" in text and sum("image/png" in o.get("data", {}) for o in outputs) == 5
+    verdicts = [line.split("]")[0].strip(" [") for line in text.splitlines() if line.startswith("  [")]
+    page = open(os.path.join(ROOT, "docs", "paper_claims.md")).read()
+    rows = [line.split("|") for line in page.splitlines() if line.startswith("| ") and line[2].isdigit()]
+    assert [r[-2].strip() for r in rows] == verdicts
+    assert set(verdicts) <= {"agrees", "partly", "differs"}
+    assert "Not checked, and why:" in text and "CMUDE" in text.split("Not checked, and why:")[1]
 
 
 def test_committed_notebooks_have_outputs():

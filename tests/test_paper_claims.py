@@ -1,7 +1,6 @@
 """The paper's qualitative claims (Section 4), as assertions."""
 
 import numpy as np
-import pytest
 
 import dsude_jax as dj
 
@@ -51,27 +50,11 @@ def test_table3_lower_steady_state_rms_than_table1():
     assert np.all(np.asarray(m3.rms) < np.asarray(m1.rms))
 
 
-@pytest.mark.slow
-def test_paper_command_writes_every_figure_and_the_claim_verdicts_of_the_docs(tmp_path, capsys):
-    """`python -m dsude_jax.paper` runs, writes each figure, and prints the verdicts that
-    docs/paper_claims.md's table reports, each computed from numbers: a change in the model
-    that flips one fails here (and the page must be updated). CMUDE's comparison is printed
-    as not checked, not as a verdict."""
-    import os
-
+def test_verdict_rules_on_the_numbers_they_read():
+    """The rules docs/paper_claims.md states (the verdicts themselves are compared with the page
+    in tests/test_notebooks.py, which runs `python -m dsude_jax.paper` in the notebook)."""
     from dsude_jax import paper
 
-    assert paper.main(["--out", str(tmp_path)]) == 0
-    for name in ("ts_sweep", "fig3_references", "fig4_ta_sweep", "fig6_tables", "fig7_ude_errors"):
-        assert (tmp_path / f"{name}.png").stat().st_size > 10_000, name
-    text = capsys.readouterr().out
-    verdicts = [line.split("]")[0].strip(" [") for line in text.splitlines() if line.startswith("  [")]
-    page = open(os.path.join(os.path.dirname(__file__), "..", "docs", "paper_claims.md")).read()
-    rows = [line.split("|") for line in page.splitlines() if line.startswith("| ") and line[2].isdigit()]
-    assert [r[-2].strip() for r in rows] == verdicts
-    assert set(verdicts) <= {"agrees", "partly", "differs"}
-    assert "Not checked, and why:" in text and "CMUDE" in text.split("Not checked, and why:")[1]
-    # the rules, on the numbers they read
     assert paper._trend([3.75, 3.65, 3.2, 5.17], smaller_ts_larger=True) == 2
     assert paper._overshoot(np.array([-1.0, -0.5, 0.2, 0.4, 0.1]), np.arange(5.0), 0.0, 5.0) == 0.4
     t = np.linspace(0, 20, 2001)

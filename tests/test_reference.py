@@ -69,8 +69,9 @@ def test_against_adaptive_solver(name, dtype, monkeypatch, ref_cache={}):  # noq
     rms_ref, peak_ref = ref_cache[name]
     # float32 runs both trigonometries: XLA's (a single airframe) and trig.sincos (what
     # batches of scenario.FAST_TRIG_FROM or more use), forced here on the single airframe;
-    # not for Table 3 (25,000 steps) and RDSUDE (the same kinematics), to save suite time.
-    both = dtype == "float32" and not name.startswith(("table3", "rdsude"))
+    # on the mismatched-model case only (every channel moving, the largest angles), to save
+    # suite time: the sinusoidal-disturbance test below runs both too.
+    both = dtype == "float32" and name.startswith("B_")
     for fast_from in (None, 0) if both else (None,):
         if fast_from is not None:
             monkeypatch.setattr(dj.scenario, "FAST_TRIG_FROM", fast_from)
