@@ -53,26 +53,36 @@ def _median_time(f, repeats=3):
     return first, statistics.median(ts)
 
 
+def _sweep(batches, deadline, measure):
+    """measure(B) -> row for each batch size until the deadline passes or one fails (out of
+    memory: recorded, and the sweep stops growing)."""
+    rows = []
+    for B in batches:
+        if time.time() > deadline:
+            rows.append(dict(batch=B, skipped="time"))
+            break
+        try:
+            rows.append(dict(batch=B, **measure(B)))
+        except Exception as e:
+            rows.append(dict(batch=B, error=f"{type(e).__name__}: {str(e)[:200]}"))
+            break
+    return rows
+
+
 def part_forward(sz, deadline):
     import numpy as np
 
     import dsude_jax as dj
 
     sc = dj.paper_scenario()
-    rows = []
-    for B in sz["forward"]:
-        if time.time() > deadline:
-            rows.append(dict(batch=B, skipped="time"))
-            break
+
+    def measure(B):
         rng = np.random.default_rng(0)
         g = dj.DSUDEGains(*(v * np.exp(rng.uniform(-0.2, 0.2, (B, 3))) for v in dj.DSUDEGains.table1()))
-        try:
-            first, t = _median_time(lambda g=g: dj.evaluate(sc, g).rms)
-        except Exception as e:  # out of memory: record it, stop growing
-            rows.append(dict(batch=B, error=f"{type(e).__name__}: {str(e)[:200]}"))
-            break
-        rows.append(dict(batch=B, first_s=round(first, 3), median_s=round(t, 4), evals_per_s=round(B / t, 1)))
-    return rows
+        first, t = _median_time(lambda: dj.evaluate(sc, g).rms)
+        return dict(first_s=round(first, 3), median_s=round(t, 4), evals_per_s=round(B / t, 1))
+
+    return _sweep(sz["forward"], deadline, measure)
 
 
 def part_gradient(sz, deadline):
@@ -82,17 +92,15 @@ def part_gradient(sz, deadline):
     import dsude_jax as dj
 
     sc = dj.paper_scenario()
-    rows = []
-    for B in sz["grad"]:
-        if time.time() > deadline:
-            rows.append(dict(batch=B, skipped="time"))
-            break
+
+    def measure(B):
         g = dj.DSUDEGains(*(jnp.full((B, 3), v, jnp.float32) for v in dj.DSUDEGains.table1()))
         fn = jax.jit(jax.grad(lambda g: jnp.sum(dj.evaluate(sc, g).rms)))
-        first, t = _median_time(lambda fn=fn, g=g: fn(g))
-        _, fwd = _median_time(lambda g=g: dj.evaluate(sc, g).rms)
-        rows.append(dict(batch=B, grad_s=round(t, 4), forward_s=round(fwd, 4), ratio=round(t / fwd, 2)))
-    return rows
+        _, t = _median_time(lambda: fn(g))
+        _, fwd = _median_time(lambda: dj.evaluate(sc, g).rms)
+        return dict(grad_s=round(t, 4), forward_s=round(fwd, 4), ratio=round(t / fwd, 2))
+
+    return _sweep(sz["grad"], deadline, measure)
 
 
 def part_montecarlo(sz, deadline):

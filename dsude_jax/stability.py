@@ -298,11 +298,10 @@ def damping_hinge(
     return penalty, dG[..., :, :n], dG[..., :, n * M :]
 
 
-def delay_margin_linear(g, Ta=0.05, td_max: float = 0.5, step: float = 1e-3, M: int = 12, loop=None) -> np.ndarray:
-    """The largest td on a ``step`` grid up to ``td_max`` for which the linear loop is stable at
-    every grid td up to it, per channel (..., 3) [s]; td_max where none on the grid is unstable.
-    ``loop``: (A0, A1) from ``loop_matrices`` or ``hover_loop`` (default DSUDE's at Ta)."""
-    A0, A1 = loop_matrices(g, Ta) if loop is None else loop[:2]
+def delay_margin_linear(A0, A1, td_max: float = 0.5, step: float = 1e-3, M: int = 12) -> np.ndarray:
+    """The largest td on a ``step`` grid up to ``td_max`` for which the loop (A0, A1 from
+    ``loop_matrices`` or ``hover_loop``) is stable at every grid td up to it, per loop (...,) [s];
+    td_max where none on the grid is unstable."""
     tds = np.arange(step, td_max + step / 2, step)
     out = np.full(A0.shape[:-2], td_max)
     found = np.zeros(A0.shape[:-2], bool)
@@ -510,7 +509,7 @@ def region_map(
         raise DSUDEInputError(f"region_map: n must be an integer >= 2, got {n!r}")
     if not isinstance(max_halvings, int) or max_halvings < 0:
         raise DSUDEInputError(f"region_map: max_halvings must be an integer >= 0, got {max_halvings!r}")
-    if CONTROLLERS[controller].gains_cls is not DSUDEGains:
+    if _controller(controller).gains_cls is not DSUDEGains:
         raise DSUDEInputError(f"region_map: maps planes of DSUDEGains; controller {controller!r} takes other gains")
     base = base or DSUDEGains.table1()
     sc = scenario or paper_scenario()

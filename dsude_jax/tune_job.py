@@ -158,7 +158,7 @@ def linear_rows(sc: Scenario, named: dict, controller: str = "dsude") -> dict:
         out[name] = dict(
             slowest=float(roots.real.max()),
             zeta=float(st.least_damping(roots).min()),
-            delay_margin_linear=float(st.delay_margin_linear(g, loop=(A0, A1)).min()),
+            delay_margin_linear=float(st.delay_margin_linear(A0, A1).min()),
             roots=roots,
         )
     return out

@@ -87,7 +87,7 @@ def test_two_process_montecarlo_equals_one_process(tmp_path):
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
     load = lambda d: {k: v for k, v in json.load(open(os.path.join(d, "summary.json"))).items() if "wall" not in k}  # noqa: E731
     assert load(dist) == load(single)
-    assert not os.path.exists(os.path.join(dist, "chunks", ".tmp.npz"))
+    assert not [f for f in os.listdir(os.path.join(dist, "chunks")) if f.endswith(".tmp.npz")]
     assert "wrote" in runs[0][1] and "wrote" not in runs[1][1]  # only process 0 writes
 
 
