@@ -23,6 +23,16 @@ import re
 import jax
 
 
+def backends_started() -> bool:
+    """Whether JAX has created its backends (XLA has then read XLA_FLAGS, and the device count is fixed).
+
+    Every device query goes through ``jax.extend.backend.get_backend``, which
+    caches the backend it creates: an empty cache means none exists yet."""
+    from jax.extend import backend
+
+    return backend.get_backend.cache_info().currsize > 0
+
+
 def init_distributed(coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None):
     """``jax.distributed.initialize`` for several processes, one or more per host.
 
@@ -43,9 +53,7 @@ def use_host_devices(n: int | None = None) -> int:
     Returns the device count that will be used. Has no effect (and returns the
     current count) once JAX's backends exist, or when XLA_FLAGS already sets it.
     """
-    from jax._src import xla_bridge
-
-    if xla_bridge.backends_are_initialized():
+    if backends_started():
         return jax.device_count()
     flags = os.environ.get("XLA_FLAGS", "")
     m = re.search(r"--xla_force_host_platform_device_count=(\d+)", flags)
@@ -97,12 +105,10 @@ def use_cpu_codegen_flags() -> list[str]:
     AVX-512, and a flag the installed jaxlib's binary does not name is skipped.
     Returns the flags in effect from this list.
     """
-    from jax._src import xla_bridge
-
     flags = os.environ.get("XLA_FLAGS", "")
     have = [k for k in CPU_CODEGEN_FLAGS if f"--{k}=" in flags]
     choice = os.environ.get("DSUDE_JAX_CPU_CODEGEN")
-    if choice == "0" or xla_bridge.backends_are_initialized():
+    if choice == "0" or backends_started():
         return have
     if jaxlib_series() not in CPU_CODEGEN_JAXLIB and choice != "1":
         return have
@@ -195,12 +201,17 @@ def use_cpu_loop_kernels() -> bool:
     ``DSUDE_JAX_CPU_LOOPS=0`` turns the call into a no-op. Returns whether the
     option is in effect.
     """
-    return _add_backend_option(CPU_LOOP_KEY, CPU_LOOP_BYTES, opt_out="DSUDE_JAX_CPU_LOOPS")
+    global _loop_kernels
+    _loop_kernels = _add_backend_option(CPU_LOOP_KEY, CPU_LOOP_BYTES, opt_out="DSUDE_JAX_CPU_LOOPS")
+    return _loop_kernels
 
 
-def cpu_loop_kernels_active() -> bool:
-    """Whether ``use_cpu_loop_kernels`` (or the user, by hand) put the option in XLA_FLAGS."""
-    return CPU_LOOP_KEY in os.environ.get("XLA_FLAGS", "")
+_loop_kernels = False  # what the last use_cpu_loop_kernels call put in effect
+
+
+def loop_kernels_configured() -> bool:
+    """Whether this process asked for the CPU loop kernels (``use_cpu_loop_kernels``) and got them."""
+    return _loop_kernels
 
 
 def _add_backend_option(key: str, value=None, opt_out: str = "") -> bool:
@@ -209,12 +220,10 @@ def _add_backend_option(key: str, value=None, opt_out: str = "") -> bool:
     True if it is there already or was added; False if the environment
     variable ``opt_out`` is "0" or JAX's backends already exist.
     """
-    from jax._src import xla_bridge
-
     flags = os.environ.get("XLA_FLAGS", "")
     if key in flags:
         return True
-    if os.environ.get(opt_out) == "0" or xla_bridge.backends_are_initialized():
+    if os.environ.get(opt_out) == "0" or backends_started():
         return False
     option = key if value is None else f"{key}={value}"
     m = re.search(r"--xla_backend_extra_options=(\S*)", flags)

@@ -29,7 +29,7 @@ from . import noise as noise_mod
 from .actuator import delay_init, delay_read, delay_slot, delay_steps, delay_write, torque_rate
 from .arrays import Packer, unstack
 from .controllers import CONTROLLERS, DSUDEGains, Measurement
-from .devices import cpu_loop_kernels_active
+from .devices import loop_kernels_configured
 from .integrators import TABLEAUS
 from .metrics import DIVERGED, LEFT_DOMAIN, OK, Metrics, acc_command, acc_error, acc_init, finalize
 from .plant import PlantState, body_rates_dot, euler_rates
@@ -402,8 +402,9 @@ class Options(NamedTuple):
     """How ``evaluate`` and ``simulate`` run (static: changing one recompiles), per call.
 
     reverse: how reverse mode goes through the time scan: "adjoint" (``adjoint.scan``),
-      "checkpoint" (``jax.checkpoint`` on each chunk) or "auto": "adjoint" where XLA's
-      CPU loop kernels are on, where every one of its loops is one kernel (the gradient
+      "checkpoint" (``jax.checkpoint`` on each chunk) or "auto": "adjoint" where the process
+      asked for XLA's CPU loop kernels (``runtime.configure(loop_kernels=True)``; set
+      "adjoint" yourself if you put them in XLA_FLAGS by hand), where every loop is one kernel (the gradient
       of benchmarks/gradients.py at batch 256: 0.68 s against 1.03 s with "checkpoint",
       whose residual recording must stay kernel by kernel: ``actuator.delay_write``);
       "checkpoint" otherwise (1.04 s against 1.44 s with the kernels off), and on other
@@ -430,7 +431,7 @@ def reverse_mode(options: Options | None = None) -> str:
     if options.reverse != "auto":
         return options.reverse
     on_cpu = jax.default_backend() == "cpu"
-    return "adjoint" if on_cpu and cpu_loop_kernels_active() else "checkpoint"
+    return "adjoint" if on_cpu and loop_kernels_configured() else "checkpoint"
 
 
 def batch_mesh(devices=None) -> Mesh | None:

@@ -41,7 +41,7 @@ from .controllers import CONTROLLERS, DSUDEGains, PIDGains
 from .metrics import OK, Metrics
 from .montecarlo import ring_slots
 from .plant import Disturbance
-from .rollout import _layout, evaluate
+from .rollout import Options, _layout, evaluate
 from .scenario import DT_RATE, Scenario
 from .uncertainty import Population, apply, sample_batch
 from .validation import DSUDEInputError, channels
@@ -265,6 +265,7 @@ class Tuner:
     cvar_alpha: float = 0.8
     nominal_weight: float = 1.0  # weight of member 0 (the nominal airframe) in a batch of members
     devices: Any = None  # default: every local device
+    options: Any = None  # rollout.Options of every simulation (default Options())
 
     def __post_init__(self):
         if self.controller not in CONTROLLERS:
@@ -357,7 +358,7 @@ class Tuner:
             nominal = np.tile(np.arange(K) == 0, S_pad)
 
             def per_sample(zrep):
-                m = evaluate(sc, self.constraint.gains(zrep), self.controller, devices=self._devices)
+                m = evaluate(sc, self.constraint.gains(zrep), self.controller, self._devices, self.options)
                 return sample_loss(m, self.weights, sc.T, nominal), m
 
             def at(zrep):
@@ -374,7 +375,7 @@ class Tuner:
         n = len(self._devices)
         S_pad = -(-S // n) * n
         for cand in range(S_pad, S_pad + 64 * n, n):
-            if _layout(cand * self.K, self._devices)[0] == cand * self.K:
+            if _layout(cand * self.K, self._devices, (self.options or Options()).cpu_chunk)[0] == cand * self.K:
                 return cand
         return S_pad
 

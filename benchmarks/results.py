@@ -1,0 +1,38 @@
+"""Where benchmark results go: one JSON file per benchmark under benchmarks/results/, with the
+command, date, machine and versions beside the figures (``benchmarks/report.py`` renders them)."""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import sys
+
+DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+
+
+def provenance() -> dict:
+    """The command that ran, when, where and on what."""
+    import jax
+    import jaxlib
+    import numpy
+
+    return dict(
+        command="python " + " ".join([os.path.relpath(sys.argv[0])] + sys.argv[1:]),
+        date=datetime.date.today().isoformat(),
+        machine=f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.system()}",
+        versions=f"python {platform.python_version()}, jax {jax.__version__}, jaxlib {jaxlib.__version__}, "
+        f"numpy {numpy.__version__}",
+    )
+
+
+def save(name: str, data: dict) -> str:
+    """Write ``data`` with its provenance to benchmarks/results/<name>.json; returns the path."""
+    os.makedirs(DIR, exist_ok=True)
+    path = os.path.join(DIR, f"{name}.json")
+    with open(path, "w") as f:
+        json.dump({**provenance(), **data}, f, indent=1)
+        f.write("\n")
+    print(f"wrote {os.path.relpath(path)}")
+    return path
