@@ -13,7 +13,7 @@ def child_env(cpu_loops: str = "on", codegen: str = "on", xla_flags: str | None 
     - ``cpu_loops`` "on" / "off": XLA CPU's one-kernel loops (``dsude_jax.use_cpu_loop_kernels``),
       on as the command-line tools use them;
     - ``codegen`` "on" / "off": the code-generation flags ``import dsude_jax`` chooses
-      (``dsude_jax.devices.CPU_CODEGEN_FLAGS``), or none;
+      (``dsude_jax.sim.devices.CPU_CODEGEN_FLAGS``), or none;
     - ``XLA_FLAGS`` = ``xla_flags``: the user's flags as they were before ``import dsude_jax``
       added its own (a parent that imported it would otherwise pass its choices on);
     - ``extra`` variables on top.

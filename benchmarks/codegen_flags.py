@@ -1,4 +1,4 @@
-"""What each of XLA's CPU code-generation flags (dsude_jax.devices.CPU_CODEGEN_FLAGS) buys.
+"""What each of XLA's CPU code-generation flags (dsude_jax.sim.devices.CPU_CODEGEN_FLAGS) buys.
 
 For each setting (neither flag, each alone, both) a fresh process, since XLA
 reads its flags once: it compiles the forward and the reverse-mode gradient of
@@ -56,7 +56,7 @@ SETTINGS = {
 
 
 def run(keys, args):
-    from dsude_jax.devices import CPU_CODEGEN_FLAGS
+    from dsude_jax.sim.devices import CPU_CODEGEN_FLAGS
 
     flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if not any(k in f for k in CPU_CODEGEN_FLAGS)]
     # import's choice off (codegen "off"): the flags by hand instead

@@ -16,7 +16,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import dsude_jax as dj  # noqa: E402
-from dsude_jax.scenario import _fastest, prepare  # noqa: E402
+from dsude_jax.sim.scenario import _fastest, prepare  # noqa: E402
 
 warnings.simplefilter("ignore", dj.DtWarning)
 dj.runtime.configure(cpu_flags=True, compilation_cache=True)

@@ -81,7 +81,7 @@ def main():
         "--codegen",
         choices=("on", "off"),
         default="on",
-        help="XLA CPU code-generation flags (dsude_jax.devices.CPU_CODEGEN_FLAGS) as import sets them, or off",
+        help="XLA CPU code-generation flags (dsude_jax.sim.devices.CPU_CODEGEN_FLAGS) as import sets them, or off",
     )
     args = ap.parse_args()
     import jax

@@ -1,6 +1,6 @@
 """Monte Carlo throughput: N full 20 s paper-scenario runs under the default population.
 
-Runs ``dsude_jax.montecarlo.run`` (Table 1, DSUDE, every uncertainty model at
+Runs ``dsude_jax.studies.montecarlo.run`` (Table 1, DSUDE, every uncertainty model at
 its default, sensor noise redrawn every 5 ms) over all host devices, chunked,
 and reports wall time, runs/s and peak memory from the OS. Baseline, in the
 same process: the same runs one airframe at a time (the jitted single-sample

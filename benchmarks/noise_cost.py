@@ -64,7 +64,7 @@ def main() -> None:
 
     import jax.numpy as jnp
 
-    from dsude_jax import noise
+    from dsude_jax.model import noise
 
     def jax_random(kd, m):
         return jax.random.normal(jax.random.fold_in(jax.random.wrap_key_data(kd), m), (3, 3), jnp.float32)

@@ -43,8 +43,10 @@ if setting == "loop_kernels":
     cfg_rt["loop_kernels"] = False
 dj.runtime.configure(**cfg_rt)
 import jax, numpy as np
-from dsude_jax import scenario as scenario_mod, tune_job, uncertainty as U
-from dsude_jax.tune_cli import PRESETS
+from dsude_jax import uncertainty as U
+from dsude_jax.sim import scenario as scenario_mod
+from dsude_jax.cli import tune_job
+from dsude_jax.cli.tune import PRESETS
 warnings.simplefilter("ignore", dj.DtWarning)
 if setting == "fast_trig":
     scenario_mod.FAST_TRIG_FROM = 10**9

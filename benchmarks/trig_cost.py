@@ -45,8 +45,8 @@ def main():
     import jax.numpy as jnp
     import numpy as np
 
-    from dsude_jax import scenario
-    from dsude_jax.trig import sincos
+    from dsude_jax.model.trig import sincos
+    from dsude_jax.sim import scenario
 
     warnings.simplefilter("ignore", dj.DtWarning)
     sc = dj.paper_scenario()

@@ -48,10 +48,10 @@ def main(argv=None) -> int:
     import jax
     import numpy as np
 
-    from dsude_jax import tune_job
-    from dsude_jax import tuning as tu
-    from dsude_jax.tune_cli import PRESETS
-    from dsude_jax.uncertainty import population_from_config
+    from dsude_jax.cli import tune_job
+    from dsude_jax.cli.tune import PRESETS
+    from dsude_jax.studies import tuning as tu
+    from dsude_jax.studies.uncertainty import population_from_config
 
     names = {"nominal": "nominal", "robust": "paper"}
     results = {}

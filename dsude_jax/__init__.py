@@ -1,19 +1,25 @@
 """dsude_jax: a differentiable JAX simulator of UDE-based dynamic surface control (DSUDE)
 for quadrotor attitude tracking under first-order-plus-dead-time actuators.
 
-Layout: ``plant`` (1)-(3), ``actuator`` (5)-(7) and the dead-time buffer,
-``controllers`` (9)-(50), ``references`` (Fig. 3), ``scenario`` (Section 4 and
-input checks), ``integrators``, ``rollout`` (scan + vmap), ``metrics``,
-``linear`` (error dynamics, docs/model.md section 5), ``noise`` (sensor noise,
-band-limited torque), ``stability``, ``tuning``, ``uncertainty`` and
-``montecarlo`` (robustness runs), ``paper`` (Section 4).
+Layout (docs/model.md for the equations):
+
+- ``model``: the paper, written for one airframe: ``plant`` (1)-(3), ``actuator``
+  (5)-(7) and the dead-time buffer, ``controllers`` (9)-(50), ``references``
+  (Fig. 3), ``noise`` (sensor noise, band-limited torque), ``linear`` (error
+  dynamics), ``trig``;
+- ``sim``: the engine: ``scenario`` (Section 4, input checks, ``prepare``), ``rollout``
+  (the step, scanned over time, vmapped once), ``adjoint``, ``metrics``,
+  ``integrators``, ``arrays``, ``devices``;
+- ``studies``: ``stability``, ``tuning``, ``uncertainty``, ``montecarlo``, ``paper``;
+- ``cli``: the jobs behind ``tuning/tune.py``, ``tuning/montecarlo.py`` and
+  ``python -m dsude_jax.cli.paper`` (configuration, reports, CSV, plots).
 
 Importing it changes nothing about the process; ``runtime.configure`` applies
 the process settings (host devices, XLA CPU options, compilation cache).
 """
 
-from . import devices, montecarlo, runtime, stability, uncertainty
-from .controllers import (
+from . import runtime
+from .model.controllers import (
     CONTROLLERS,
     BSUDEState,
     Controller,
@@ -28,12 +34,14 @@ from .controllers import (
     pid,
     rdsude,
 )
-from .devices import enable_compilation_cache, init_distributed, use_cpu_loop_kernels, use_host_devices
-from .metrics import DIVERGED, LEFT_DOMAIN, OK, Metrics
-from .plant import Disturbance
-from .references import DEG, FromFunction, PaperReference, RefSample, Sinusoid, Step
-from .rollout import Options, Trajectory, batch_mesh, evaluate, rms, simulate
-from .scenario import DtWarning, Scenario, paper_scenario, prepare, recommended_dt
+from .model.plant import Disturbance
+from .model.references import DEG, FromFunction, PaperReference, RefSample, Sinusoid, Step
+from .sim import devices
+from .sim.devices import enable_compilation_cache, init_distributed, use_cpu_loop_kernels, use_host_devices
+from .sim.metrics import DIVERGED, LEFT_DOMAIN, OK, Metrics
+from .sim.rollout import Options, Trajectory, batch_mesh, evaluate, rms, simulate
+from .sim.scenario import DtWarning, Scenario, paper_scenario, prepare, recommended_dt
+from .studies import montecarlo, stability, uncertainty
 from .validation import DSUDEInputError
 
 __all__ = [

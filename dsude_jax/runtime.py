@@ -26,7 +26,7 @@ a library user picks what they want. Each setting is one function in
 
 from __future__ import annotations
 
-from . import devices
+from .sim import devices
 
 # What the command-line tools, notebooks and benchmarks ask for.
 CLI = dict(host_devices=True, loop_kernels=True, cpu_flags=True, compilation_cache=True)

@@ -18,7 +18,7 @@ uncertain airframes: DSUDE with the paper's Table 1 gains, DSUDE with its "small
 (Table 3), the reduced RDSUDE (Table 1, no actuator loop), and DSUDE with the gains `tune.py`
 found on the nominal airframe (`docs/tuned_gains.json`). Every airframe draws its inertia,
 actuator lag and dead time, constant, sinusoidal and band-limited disturbance torques, actuator
-bias, sensor noise, initial state and torque / slew limits from `dsude_jax.uncertainty`'s
+bias, sensor noise, initial state and torque / slew limits from `dsude_jax.studies.uncertainty`'s
 documented defaults; the controllers keep the nominal model and see noisy measurements.
 Sensor noise is redrawn every 5 ms whatever dt a controller runs at, so all four see the same
 noise realization. A run *fails* when it diverges, leaves the Euler-angle domain, or its error
@@ -28,8 +28,9 @@ still exceeds 20 deg after 5 s.""",
         "code",
         """import dsude_jax as dj
 from dsude_jax import montecarlo as mc
+from dsude_jax.cli import montecarlo_report as mc_report
 from dsude_jax import uncertainty as U
-from dsude_jax.controllers import PIDGains
+from dsude_jax.model.controllers import PIDGains
 
 dj.runtime.configure(cpu_flags=True, compilation_cache=True)  # XLA CPU options, compilation cache
 sc = dj.paper_scenario(noise_period=5e-3, **SC_KW)
@@ -52,7 +53,7 @@ for c in configs:
         "code",
         """res = mc.run(sc, configs, pop, N, seed=0)
 summary = mc.summarize(res, peak_limit_deg=20.0)
-print(mc.format_table(summary))""",
+print(mc_report.format_table(summary))""",
     ),
     (
         "md",
@@ -70,7 +71,7 @@ binned along the parameters that matter most.""",
 from IPython.display import Image, display
 
 tmp = tempfile.mkdtemp()
-for path in mc.plots(res, summary, tmp):
+for path in mc_report.plots(res, summary, tmp):
     display(Image(filename=path))""",
     ),
     (
@@ -85,7 +86,7 @@ isolates the effect of sensor noise on the same airframes.""",
         """quiet = U.Population(tuple(c for c in pop.components if not isinstance(c, U.SensorNoise)))
 res_q = mc.run(sc, configs, quiet, N, seed=0)
 summary_q = mc.summarize(res_q, peak_limit_deg=20.0)
-print(mc.format_table(summary_q))
+print(mc_report.format_table(summary_q))
 for name in summary["configs"]:
     a, b = summary["configs"][name], summary_q["configs"][name]
     print(f"{name}: failure rate {a['failure_rate']:.1%} with sensor noise, {b['failure_rate']:.1%} without")""",

@@ -18,7 +18,7 @@ Simulink: Fig. 3 (references), Fig. 4 (DSUDE vs RDSUDE for several actuator lags
 Table 2 (the dynamic-surface filter constant Ts), Fig. 6 (Table 1 vs Table 3 gains) and Fig. 7
 (UDE estimation errors). This notebook regenerates each with `dsude_jax` on the scenario of
 `docs/model.md` section 4 (Ta = 0.05 s assumed; the paper does not say), then
-checks the paper's claims one by one. The same runs are `python -m dsude_jax.paper`;
+checks the paper's claims one by one. The same runs are `python -m dsude_jax.cli.paper`;
 `docs/paper_claims.md` discusses each verdict.""",
     ),
     (
@@ -28,7 +28,7 @@ import tempfile
 
 from IPython.display import Image, display
 
-from dsude_jax import paper
+from dsude_jax.studies import paper
 
 out = tempfile.mkdtemp()
 paper.main(["--out", out])""",

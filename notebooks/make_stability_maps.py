@@ -18,7 +18,7 @@ same question four ways over a plane of two gains, the others at Table 1, on the
 scenario (Ta = 0.05 s, td = 0.04 s): (55) itself, the delay-free linearization, the
 linearization with the dead time, and the full nonlinear simulation. The two linear verdicts are
 local: they say whether small deviations from hover decay, not whether the loop survives the
-paper's 30 deg manoeuvre, which only the simulation answers. See `dsude_jax/stability.py` and
+paper's 30 deg manoeuvre, which only the simulation answers. See `dsude_jax/studies/stability.py` and
 `docs/stability.md` for how each is computed.""",
     ),
     (

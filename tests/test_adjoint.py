@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dsude_jax import adjoint
-from dsude_jax.arrays import Packer
+from dsude_jax.sim import adjoint
+from dsude_jax.sim.arrays import Packer
 
 L = 5  # ring slots
 

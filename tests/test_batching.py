@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import dsude_jax as dj
-from dsude_jax import rollout
-from dsude_jax.scenario import prepare
+from dsude_jax.sim import rollout
+from dsude_jax.sim.scenario import prepare
 
 SHORT = dict(T=2.0, rms_window=(1.0, 2.0), peak_after=0.5, reference=dj.PaperReference(psi_switch=1.0))
 

@@ -10,8 +10,8 @@ from scipy.integrate import solve_ivp
 import dsude_jax as dj
 from dsude_jax import montecarlo as mc
 from dsude_jax import uncertainty as U
-from dsude_jax.controllers import BSUDEState, ControllerParams, PIDGains, bsude_virtual
-from dsude_jax.references import with_derivatives
+from dsude_jax.model.controllers import BSUDEState, ControllerParams, PIDGains, bsude_virtual
+from dsude_jax.model.references import with_derivatives
 
 G = dj.DSUDEGains.table1()
 J = np.array([0.1025, 0.0859, 0.115])

@@ -15,7 +15,7 @@ import pytest
 from reference_solver import Loop, paper_reference
 
 import dsude_jax as dj
-from dsude_jax.integrators import TABLEAUS
+from dsude_jax.sim.integrators import TABLEAUS
 
 T, SWITCH = 1.0, 0.5
 

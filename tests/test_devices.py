@@ -161,7 +161,7 @@ LOOPS_SCRIPT = textwrap.dedent(
 
     m, tr = dj.evaluate(sc, g), dj.simulate(sc, g)
     print("OUT", json.dumps(dict(
-        on=on, flags=os.environ.get("XLA_FLAGS", ""), reverse=dj.rollout.reverse_mode(),
+        on=on, flags=os.environ.get("XLA_FLAGS", ""), reverse=dj.sim.rollout.reverse_mode(),
         forward=kernels(loss), gradient=kernels(grad), simulate=kernels(sim), sim_grad=kernels(sim_grad),
         rms=np.asarray(m.rms).tolist(), peak=np.asarray(m.peak).tolist(),
         theta=np.asarray(tr.Theta[:, ::10]).tolist(),
@@ -222,7 +222,7 @@ def _codegen_run(opt_out: bool):
 
 
 def test_cpu_codegen_flags_same_numbers_fewer_copies():
-    from dsude_jax.devices import CPU_CODEGEN_FLAGS, CPU_CODEGEN_JAXLIB, jaxlib_series
+    from dsude_jax.sim.devices import CPU_CODEGEN_FLAGS, CPU_CODEGEN_JAXLIB, jaxlib_series
 
     if jaxlib_series() not in CPU_CODEGEN_JAXLIB:
         pytest.skip(f"jaxlib {jaxlib_series()}: the flags are off outside CPU_CODEGEN_JAXLIB")
@@ -254,7 +254,7 @@ def test_cpu_codegen_flags_only_on_the_checked_jaxlib_series_unless_forced():
     script = textwrap.dedent(
         """
         import os
-        import dsude_jax.devices as d  # the import sets nothing
+        import dsude_jax.sim.devices as d  # the import sets nothing
         d.CPU_CODEGEN_JAXLIB = ()  # as if this jaxlib were another series
         del os.environ["DSUDE_JAX_CPU_CODEGEN"]
         print("DEFAULT", d.use_cpu_codegen_flags())
@@ -268,7 +268,7 @@ def test_cpu_codegen_flags_only_on_the_checked_jaxlib_series_unless_forced():
     assert res.returncode == 0, res.stderr[-2000:]
     out = dict(line.split(" ", 1) for line in res.stdout.splitlines() if line.startswith(("DEFAULT", "FORCED")))
     assert out["DEFAULT"] == "[]"
-    from dsude_jax.devices import _xla_knows
+    from dsude_jax.sim.devices import _xla_knows
 
     if _xla_knows("xla_cpu_copy_insertion_use_region_analysis"):
         assert "xla_cpu_copy_insertion_use_region_analysis" in out["FORCED"]

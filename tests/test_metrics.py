@@ -86,7 +86,7 @@ def test_custom_and_builtin_references():
 
 def test_diverged_test_catches_nan_inf_and_large():
     """The rollout's one-reduction divergence test: NaN, +-inf and |x| > bound in any leaf."""
-    from dsude_jax.rollout import _diverged
+    from dsude_jax.sim.rollout import _diverged
 
     ok = {"a": np.zeros(3), "b": np.full(3, 9.0)}
     assert not bool(_diverged(ok, 10.0))

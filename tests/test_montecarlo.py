@@ -15,6 +15,7 @@ import pytest
 import dsude_jax as dj
 from dsude_jax import montecarlo as mc
 from dsude_jax import uncertainty as U
+from dsude_jax.cli import montecarlo_report as mc_report
 
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 SHORT = dict(T=2.0, rms_window=(1.0, 2.0), peak_after=1.0, noise_period=5e-3)
@@ -112,7 +113,7 @@ def test_step_check_compares_dt_with_half_dt():
         # Without kinks RK4 at 5 ms is well inside the 0.5% bar (benchmarks/mc_accuracy.py: 1.4e-3 on peaks).
         assert 0 <= e["rms"]["max"] < 5e-3 and 0 <= e["peak"]["max"] < 5e-3, (name, e)
         assert e["peak"]["share_over_0.5%"] == 0.0
-    assert "rdsude" in mc.format_step_check(check)
+    assert "rdsude" in mc_report.format_step_check(check)
     with pytest.raises(dj.DSUDEInputError, match="step_check: n must be"):
         mc.step_check(sc, CONFIGS, smooth, 0)
 

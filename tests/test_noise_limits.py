@@ -115,7 +115,7 @@ def test_threefry_reference_matches_random123_known_answers():
 
 def test_noise_stream_is_threefry_blocks_through_box_muller():
     """noise.normals against the same stream built here independently (float64)."""
-    from dsude_jax import noise
+    from dsude_jax.model import noise
 
     key = np.asarray(noise.seed_key(12345))
     for m in (0, 1, 4999, 2**31 + 7):
@@ -132,7 +132,7 @@ def test_noise_stream_is_threefry_blocks_through_box_muller():
 
 def test_host_seed_key_equals_jax_key_data():
     """prepare builds keys of concrete seeds in numpy (noise.seed_key_host): the same data as jax.random.key."""
-    from dsude_jax import noise
+    from dsude_jax.model import noise
 
     seeds = np.array([0, 1, 12345, 2**31 - 1, 2**31, 2**32 - 1], np.uint32)
     for s in seeds:
@@ -147,7 +147,7 @@ def test_noise_stream_moments_tails_and_correlations():
     import jax
     from scipy import stats
 
-    from dsude_jax import noise
+    from dsude_jax.model import noise
 
     keys = noise.seed_key(np.arange(400))
     z = jax.jit(jax.vmap(jax.vmap(lambda k, m: noise.normals(k, m, np.float32), (None, 0)), (0, None)))(

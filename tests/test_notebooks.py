@@ -42,7 +42,7 @@ def test_monte_carlo_notebook_runs(tmp_path):
 
 
 def test_reproduce_paper_notebook_runs_and_prints_the_verdicts_of_the_docs(tmp_path):
-    """The notebook runs `python -m dsude_jax.paper` (Table 2, the claims, the five figures).
+    """The notebook runs `python -m dsude_jax.cli.paper` (Table 2, the claims, the five figures).
     Its verdicts, each computed from numbers, must be docs/paper_claims.md's: a change in the
     model that flips one fails here (and the page must be updated). CMUDE's comparison is
     printed as not checked, not as a verdict."""

@@ -52,8 +52,8 @@ def test_table3_lower_steady_state_rms_than_table1():
 
 def test_verdict_rules_on_the_numbers_they_read():
     """The rules docs/paper_claims.md states (the verdicts themselves are compared with the page
-    in tests/test_notebooks.py, which runs `python -m dsude_jax.paper` in the notebook)."""
-    from dsude_jax import paper
+    in tests/test_notebooks.py, which runs `python -m dsude_jax.cli.paper` in the notebook)."""
+    from dsude_jax.studies import paper
 
     assert paper._trend([3.75, 3.65, 3.2, 5.17], smaller_ts_larger=True) == 2
     assert paper._overshoot(np.array([-1.0, -0.5, 0.2, 0.4, 0.1]), np.arange(5.0), 0.0, 5.0) == 0.4

@@ -25,7 +25,8 @@ SCRIPT = textwrap.dedent(
     import jax
     jax.config.update("jax_enable_x64", True)
     import numpy as np, dsude_jax as dj
-    from dsude_jax import rollout, uncertainty as U
+    from dsude_jax import uncertainty as U
+    from dsude_jax.sim import rollout
     assert jax.device_count() == 2
     sc, g = dj.paper_scenario(**json.loads(sys.argv[1])), dj.DSUDEGains.table1()
     td = np.array([[0.0], [0.02], [0.04], [0.06], [0.2]])  # B = 5: padded to 6 on 2 devices
@@ -94,7 +95,7 @@ TUNER_SCRIPT = textwrap.dedent(
     import jax
     jax.config.update("jax_enable_x64", True)
     import numpy as np, dsude_jax as dj
-    from dsude_jax import tuning as tu
+    from dsude_jax.studies import tuning as tu
     sc, g = dj.paper_scenario(**json.loads(sys.argv[1])), dj.DSUDEGains.table1()
     starts = [g, g._replace(Tf2=0.3), g._replace(k1=1.5)]  # 3 starts: padded to 4 on 2 devices
     pattern = r"(all-reduce|all-gather|collective-permute|all-to-all|reduce-scatter)(-start)?\\("

@@ -7,9 +7,10 @@ import pytest
 
 import dsude_jax as dj
 from dsude_jax import stability as st
-from dsude_jax.controllers import DSUDEState, Measurement, _loops12
-from dsude_jax.linear import error_matrix
-from dsude_jax.references import RefSample
+from dsude_jax.model import linear
+from dsude_jax.model.controllers import DSUDEState, Measurement, _loops12
+from dsude_jax.model.linear import error_matrix
+from dsude_jax.model.references import RefSample
 
 G1 = dj.DSUDEGains.table1()
 # docs/model.md section 5: (55) holds, delay-free loop unstable (rightmost +33.7)
@@ -169,7 +170,7 @@ def test_region_map_small_grid():
     gg = dj.DSUDEGains(*(np.full((6, 6, 3), v) for v in G1))._replace(
         Ts2=np.broadcast_to(m.x[None, :, None], (6, 6, 3)), Tf1=np.broadcast_to(m.y[:, None, None], (6, 6, 3))
     )
-    bound = 1.0 / np.maximum(dj.linear.fastest_rate(gg, 0.05), 1 / 0.05).max(-1)  # RK4: DT_RATE 1
+    bound = 1.0 / np.maximum(linear.fastest_rate(gg, 0.05), 1 / 0.05).max(-1)  # RK4: DT_RATE 1
     assert np.all(m.dt <= bound) and np.all((m.dt == sc.dt) | (2 * m.dt > bound))
     fig = m.plot()  # smoke: the figure draws
     assert len(fig.axes) == 4

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dsude_jax.trig import sincos
+from dsude_jax.model.trig import sincos
 
 ULP1 = float(np.spacing(np.float32(1.0)))  # 1.19e-7
 
@@ -52,7 +52,7 @@ def test_rollout_picks_by_batch_size_and_both_agree(monkeypatch):
     import warnings
 
     import dsude_jax as dj
-    from dsude_jax import scenario
+    from dsude_jax.sim import scenario
 
     warnings.simplefilter("ignore", dj.DtWarning)
     sc = dj.paper_scenario(T=2.0, rms_window=(1.0, 2.0), peak_after=0.5)
@@ -78,7 +78,7 @@ def test_gradient_through_sincos_equals_the_xla_one(monkeypatch):
     import warnings
 
     import dsude_jax as dj
-    from dsude_jax import scenario
+    from dsude_jax.sim import scenario
 
     warnings.simplefilter("ignore", dj.DtWarning)
     sc = dj.paper_scenario(T=2.0, rms_window=(1.0, 2.0), peak_after=0.5)

@@ -12,8 +12,8 @@ import pytest
 
 import dsude_jax as dj
 from dsude_jax import stability as st
-from dsude_jax import tuning as tu
 from dsude_jax import uncertainty as U
+from dsude_jax.studies import tuning as tu
 
 SMALL = dict(T=3.0, rms_window=(2.0, 3.0), peak_after=1.0, reference=dj.PaperReference(psi_switch=1.5))
 ROOT = os.path.join(os.path.dirname(__file__), "..")
@@ -215,7 +215,7 @@ def test_admissibility_uses_each_controllers_loop_and_the_simulated_verdict():
 @pytest.mark.parametrize("controller", ["pid", "bsude"])
 def test_other_controllers_tune_through_the_same_machinery(controller):
     """PID in log-gains (u_max = inf held fixed), back-stepping UDE in the (55) map; both descend."""
-    from dsude_jax.controllers import PIDGains
+    from dsude_jax.model.controllers import PIDGains
 
     sc = dj.paper_scenario(**SMALL)
     tn = tu.Tuner(sc, controller=controller, steps=6, learning_rate=0.05)
@@ -272,8 +272,8 @@ def test_report_monte_carlo_check_counts_what_the_runs_say():
     """The report's check: the fresh airframes (check_seed), each gain set at its own dt, the
     failure count and median RMS equal to evaluating those airframes directly."""
     from dsude_jax import montecarlo as mc
-    from dsude_jax import tune_job
-    from dsude_jax.tune_cli import TUNING
+    from dsude_jax.cli import tune_job
+    from dsude_jax.cli.tune import TUNING
 
     cfg = {"tuning": dict(TUNING, check_n=24, check_seed=7)}
     pop = U.default_population()

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import dsude_jax as dj
-from dsude_jax import rollout
+from dsude_jax.sim import rollout
 
 G = dj.DSUDEGains.table1()
 SC = dj.paper_scenario()

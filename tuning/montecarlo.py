@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """montecarlo.py: Monte Carlo robustness runs of given gains (see --help).
 
-The command-line logic lives in dsude_jax/montecarlo_cli.py so that `pip install`
+The command-line logic lives in dsude_jax/cli/montecarlo.py so that `pip install`
 also provides it as the console command `dsude-montecarlo`.
 """
 
@@ -10,7 +10,7 @@ import sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from dsude_jax.montecarlo_cli import main  # noqa: E402
+from dsude_jax.cli.montecarlo import main  # noqa: E402
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """tune.py: tune DSUDE gains by gradient descent through the simulator (see --help).
 
-The command-line logic lives in dsude_jax/tune_cli.py so that `pip install`
+The command-line logic lives in dsude_jax/cli/tune.py so that `pip install`
 also provides it as the console command `dsude-tune`.
 """
 
@@ -9,13 +9,13 @@ import os
 import sys
 
 # Before numpy loads OpenBLAS: the tuner's linear checks (numpy eigenvalues) run while
-# JAX simulates (dsude_jax.tuning.Tuner.step), and OpenBLAS's own threads spin against
+# JAX simulates (dsude_jax.studies.tuning.Tuner.step), and OpenBLAS's own threads spin against
 # XLA's; on one BLAS thread a paper-preset step took 168-172 ms, 195-268 ms without
 # (benchmarks/tune_step.py, the README). A value you set wins.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from dsude_jax.tune_cli import main  # noqa: E402
+from dsude_jax.cli.tune import main  # noqa: E402
 
 if __name__ == "__main__":
     raise SystemExit(main())

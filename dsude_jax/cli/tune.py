@@ -1,12 +1,12 @@
 """tune.py: tune DSUDE gains through the simulator, for a fleet of uncertain airframes, inside (55).
 
 By default (preset paper) each gain set is scored on the nominal airframe and
-on 31 airframes drawn from the Monte Carlo population (dsude_jax.uncertainty:
+on 31 airframes drawn from the Monte Carlo population (dsude_jax.studies.uncertainty:
 inertia, actuator lag and dead time, torques, sensor noise, initial state,
 limits; the controller knows only the nominal model), on a loss that sees the
 whole response: the 14-16 s RMS, the overshoot, the peak after the 8 s switch,
 the IAE, command effort and rate, and a damping floor on the delay-aware
-linear loop's dominant modes (dsude_jax.tuning.LossWeights). The gains stay
+linear loop's dominant modes (dsude_jax.studies.tuning.LossWeights). The gains stay
 inside (55) by construction; a candidate that the simulation, the delay-aware
 linear check (at the nominal td and at 1.5x it), the damping floor or the
 run's dt refuses is not accepted. The method (tuning.method) is CMA-ES
@@ -47,10 +47,10 @@ Config file (TOML), every key optional:
                population_seed, risk (mean|cvar), nominal_weight, switch_at,
                rms_weights, overshoot_weight, peak_weight, iae_weight,
                effort_weight, rate_weight, damping_weight, damping_floor, corner_floor,
-               slow_weight, slow_floor (dsude_jax.tuning.LossWeights), peak_cap_factor,
+               slow_weight, slow_floor (dsude_jax.studies.tuning.LossWeights), peak_cap_factor,
                nominal_rms_cap_factor (the nominal airframe's RMS capped at this share
                of Table 3's, hinge weight 10), alpha_max, damping_min,
-               corner_damping_min, delay_factor (admissibility: dsude_jax.tuning.Tuner),
+               corner_damping_min, delay_factor (admissibility: dsude_jax.studies.tuning.Tuner),
                check_n (0: no Monte Carlo check), check_seed, check_peak_limit_deg
 """
 
@@ -59,7 +59,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .cli_common import ConfigError, check_keys, merge_config
+from .common import ConfigError, check_keys, merge_config
 
 TUNING = {
     "method": "hybrid",
@@ -218,7 +218,7 @@ def main(argv=None) -> int:
     import dsude_jax as dj
 
     dj.runtime.configure(**dj.runtime.CLI)
-    from dsude_jax.tune_job import run_tuning
+    from dsude_jax.cli.tune_job import run_tuning
 
     try:
         return run_tuning(cfg, args.out, gains_file=args.gains, resume=args.resume, progress=not args.no_progress)

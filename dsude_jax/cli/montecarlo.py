@@ -2,7 +2,7 @@
 
 Draws N airframes (inertia, actuator lag and dead time, constant, sinusoidal and
 band-limited disturbance torques, actuator bias, sensor noise, initial state,
-torque and slew limits: dsude_jax.uncertainty, documented defaults) and runs
+torque and slew limits: dsude_jax.studies.uncertainty, documented defaults) and runs
 every configuration on the same samples, in chunks sharded over all devices.
 The controller keeps the nominal model and sees noisy measurements.
 
@@ -45,7 +45,7 @@ import argparse
 import os
 import sys
 
-from .cli_common import ConfigError, check_keys, merge_config, stop_on_sigint
+from .common import ConfigError, check_keys, merge_config, stop_on_sigint
 
 PRESETS = {
     "paper": {
@@ -99,8 +99,8 @@ def load_config(args) -> dict:
 def make_configs(names: list[str], gains_file: str | None):
     """Config names -> montecarlo.Config list (see the module docstring)."""
     import dsude_jax as dj
-    from dsude_jax.controllers import CONTROLLERS, PIDGains
-    from dsude_jax.montecarlo import Config
+    from dsude_jax.model.controllers import CONTROLLERS, PIDGains
+    from dsude_jax.studies.montecarlo import Config
 
     named = {"rdsude": ("rdsude", "table1"), "bsude": ("bsude", "table1"), "pid": ("pid", "default")}
     out = []
@@ -183,7 +183,7 @@ def main(argv=None) -> int:
 
         dj.init_distributed(args.coordinator, args.num_processes, args.process_id)
         args.no_progress = args.no_progress or jax.process_index() != 0
-    from dsude_jax.uncertainty import population_from_config
+    from dsude_jax.studies.uncertainty import population_from_config
 
     try:
         configs = make_configs(cfg["run"]["configs"], args.gains)
@@ -205,6 +205,7 @@ def run_job(sc, configs, pop, cfg: dict, out: str, resume: bool, progress: bool)
     from tqdm import tqdm
 
     from dsude_jax import montecarlo as mc
+    from dsude_jax.cli import montecarlo_report as report
 
     r = cfg["run"]
     os.makedirs(out, exist_ok=True)
@@ -253,19 +254,19 @@ def run_job(sc, configs, pop, cfg: dict, out: str, resume: bool, progress: bool)
     summary["rms_window"], summary["peak_after"] = list(sc.rms_window), sc.peak_after
     summary["dt"] = {c.name: mc.resolve_dt(sc, c, pop) for c in configs}
     summary["wall_s_this_process"] = round(wall, 2)
-    table = mc.format_table(summary)
+    table = report.format_table(summary)
     if r["step_check"] and summary["complete"]:
         summary["step_check"] = mc.step_check(sc, configs, pop, r["step_check"], seed=r["seed"])
-        table += "\n" + mc.format_step_check(summary["step_check"])
+        table += "\n" + report.format_step_check(summary["step_check"])
     note = mc.accuracy_note(pop, r["step_check"])
     if note:
         summary["notes"] = [note]
         table += "\n" + note
-    mc.write_summary(summary, out)
+    report.write_summary(summary, out)
     with open(os.path.join(out, "summary.txt"), "w") as f:
         f.write(table + "\n")
     print(table)
-    files = mc.plots(results, summary, out)
+    files = report.plots(results, summary, out)
     print(f"wrote {out}/results.npz, summary.json, summary.txt, " + ", ".join(os.path.basename(p) for p in files))
     return 0 if summary["complete"] else 130
 

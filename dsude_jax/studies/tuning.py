@@ -36,15 +36,15 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ..model.controllers import CONTROLLERS, DSUDEGains, PIDGains
+from ..model.plant import Disturbance
+from ..sim.metrics import OK, Metrics
+from ..sim.rollout import Options, _layout, evaluate
+from ..sim.scenario import DT_RATE, Scenario
+from ..validation import DSUDEInputError, channels
 from . import stability as st
-from .controllers import CONTROLLERS, DSUDEGains, PIDGains
-from .metrics import OK, Metrics
 from .montecarlo import ring_slots
-from .plant import Disturbance
-from .rollout import Options, _layout, evaluate
-from .scenario import DT_RATE, Scenario
 from .uncertainty import Population, apply, sample_batch
-from .validation import DSUDEInputError, channels
 
 POSITIVE = ("k1", "Tf1", "k2", "Tf2", "k3", "Tfa")
 

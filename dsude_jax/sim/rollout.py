@@ -24,18 +24,18 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from ..model import noise as noise_mod
+from ..model.actuator import delay_init, delay_read, delay_slot, delay_steps, delay_write, torque_rate
+from ..model.controllers import CONTROLLERS, DSUDEGains, Measurement
+from ..model.plant import PlantState, body_rates_dot, euler_rates
+from ..model.references import with_derivatives
+from ..validation import DSUDEInputError
 from . import adjoint
-from . import noise as noise_mod
-from .actuator import delay_init, delay_read, delay_slot, delay_steps, delay_write, torque_rate
 from .arrays import Packer, unstack
-from .controllers import CONTROLLERS, DSUDEGains, Measurement
 from .devices import loop_kernels_configured
 from .integrators import TABLEAUS
 from .metrics import DIVERGED, LEFT_DOMAIN, OK, Metrics, acc_command, acc_error, acc_init, finalize
-from .plant import PlantState, body_rates_dot, euler_rates
-from .references import with_derivatives
 from .scenario import Scenario, SimParams, Static, prepare
-from .validation import DSUDEInputError
 
 
 class Y(NamedTuple):

@@ -26,10 +26,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .controllers import CONTROLLERS, Controller, ControllerParams, DSUDEGains, Measurement
-from .metrics import OK
-from .references import RefSample
-from .validation import DSUDEInputError, channels
+from ..model.controllers import CONTROLLERS, Controller, ControllerParams, DSUDEGains, Measurement
+from ..model.references import RefSample
+from ..sim.metrics import OK
+from ..validation import DSUDEInputError, channels
 
 # ---------------------------------------------------------------- (55)
 
@@ -330,7 +330,7 @@ def simulate_verdict(sc, g: DSUDEGains, controller: str = "dsude", tol: float = 
     did not settle onto the reference; converged: otherwise. The paper's Table 1
     run peaks at 1.65 deg after 5 s; RDSUDE at Ta = 0.1 at 20 deg.
     """
-    from .rollout import evaluate
+    from ..sim.rollout import evaluate
 
     m = evaluate(sc, g, controller)
     status, peak = np.asarray(m.status), np.asarray(m.peak)
@@ -495,7 +495,7 @@ def region_map(
     """
     import time
 
-    from .scenario import DT_RATE, paper_scenario
+    from ..sim.scenario import DT_RATE, paper_scenario
 
     for name in (x_name, y_name):
         if name not in DSUDEGains._fields:
@@ -563,7 +563,7 @@ def region_map(
     groups = []
     t0 = time.perf_counter()
     if simulate:
-        from .linear import fastest_rate
+        from ..model.linear import fastest_rate
 
         Ta_nom = sc.Ta if sc.Ta_nom is None else sc.Ta_nom
         rate = np.maximum(fastest_rate(g, Ta_nom), 1.0 / np.asarray(channels(sc.Ta, "Scenario.Ta"))).max(axis=-1)

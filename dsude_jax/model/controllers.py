@@ -37,8 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..validation import DSUDEInputError, channels
 from .references import RefSample
-from .validation import DSUDEInputError, channels
 
 GAIN_FIELDS = ("k1", "Tf1", "Ts2", "k2", "Tf2", "Ts3", "k3", "Tfa")
 

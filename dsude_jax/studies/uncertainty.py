@@ -30,10 +30,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .plant import Disturbance
-from .references import DEG
-from .scenario import Scenario
-from .validation import DSUDEInputError, channels
+from ..model.plant import Disturbance
+from ..model.references import DEG
+from ..sim.scenario import Scenario
+from ..validation import DSUDEInputError, channels
 
 _TAU_D_PARTS = ("const", "amp", "freq", "phase")
 

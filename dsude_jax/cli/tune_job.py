@@ -26,16 +26,16 @@ import time
 
 import numpy as np
 
-from . import montecarlo as mc
-from . import stability as st
-from . import tuning as tu
-from .cli_common import stop_on_sigint
-from .controllers import CONTROLLERS, DSUDEGains
-from .metrics import OK
-from .rollout import evaluate, simulate
-from .scenario import Scenario, paper_scenario
-from .uncertainty import Population, population_from_config
-from .validation import DSUDEInputError
+from ..model.controllers import CONTROLLERS, DSUDEGains
+from ..sim.metrics import OK
+from ..sim.rollout import evaluate, simulate
+from ..sim.scenario import Scenario, paper_scenario
+from ..studies import montecarlo as mc
+from ..studies import stability as st
+from ..studies import tuning as tu
+from ..studies.uncertainty import Population, population_from_config
+from ..validation import DSUDEInputError
+from .common import stop_on_sigint
 
 DELAY_GRID_STEP = 5e-3  # [s] simulated delay margin: the td grid (a multiple of every dt used here)
 DELAY_GRID_MAX = 0.3  # [s]

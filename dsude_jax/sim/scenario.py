@@ -23,13 +23,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .actuator import ActuatorParams
-from .controllers import CONTROLLERS, ControllerParams, DSUDEGains
+from ..model.actuator import ActuatorParams
+from ..model.controllers import CONTROLLERS, ControllerParams, DSUDEGains
+from ..model.noise import NoiseParams, seed_key, seed_key_host
+from ..model.plant import Disturbance, PlantParams
+from ..model.references import DEG, PaperReference, _static
+from ..validation import DSUDEInputError, channels, check_multiple, check_values, is_tracer
 from .integrators import TABLEAUS
-from .noise import NoiseParams, seed_key, seed_key_host
-from .plant import Disturbance, PlantParams
-from .references import DEG, PaperReference, _static
-from .validation import DSUDEInputError, channels, check_multiple, check_values, is_tracer
 
 # Largest dt * |fastest closed-loop mode| allowed per integrator. For RK4 the
 # 0.5% accuracy bar on RMS and peaks broke between 2.2 and 2.8 (Table 3, where

@@ -1,0 +1,155 @@
+"""The paper's scenario end to end: Table 2 next to the paper's numbers, and a Fig. 5-style plot.
+
+    python -m dsude_jax.cli.paper [--out DIR] [--claims]
+
+Runs DSUDE with Table 1 gains and Ts2 = Ts3 = Ts for Ts in Table 2, as one
+batch, at the dt recommended for the stiffest of them; prints the 14-16 s RMS
+per channel (degrees) beside the paper's Table 2 with the relative difference,
+then Table 1 vs Table 3; writes the tracking errors to DIR/ts_sweep.png (Fig. 5)
+and Figs. 3, 4, 6, 7 to DIR/fig*.png (the CMUDE curves of Figs. 6 and 7 cannot
+be reproduced: that controller's equations are not available). ``--claims``
+prints only Section 4's claims as the table in docs/paper_claims.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+
+from .. import DSUDEGains, evaluate, paper_scenario, recommended_dt, runtime, simulate
+from ..studies.paper import NOT_REPRODUCIBLE, TABLE2_PAPER, TABLE2_TS, claims, claims_table, table2
+
+
+def _error_figure(curves, title, path, ylabel="{} error [deg]"):
+    """Three stacked panels (roll, pitch, yaw), one line per (label, t, values (n, 3)) curve."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    for label, t, y in curves:
+        for c, ax in enumerate(axes):
+            ax.plot(t, y[:, c], lw=0.8, label=label)
+    for ax, name in zip(axes, ("roll", "pitch", "yaw")):
+        ax.set_ylabel(ylabel.format(name))
+        ax.grid(alpha=0.3)
+    if len(curves) > 1:
+        axes[0].legend(ncol=3, fontsize=7)
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="out/paper", help="folder for the figures (default: out/paper)")
+    ap.add_argument("--claims", action="store_true", help="print only the claims as docs/paper_claims.md's table")
+    args = ap.parse_args(argv)
+    runtime.configure(cpu_flags=True, compilation_cache=True)
+    if args.claims:
+        print(claims_table(claims()))
+        return 0
+    os.makedirs(args.out, exist_ok=True)
+
+    t0 = time.perf_counter()
+    rms, out, dt = table2()
+    print(
+        f"Table 2: RMS of the attitude tracking error over 14-16 s [deg], DSUDE, Table 1 gains, "
+        f"Ta = 0.05 s (assumed), td = 0.04 s, dt = {dt:g} s"
+    )
+    print(f"{'Ts':>7s} | {'roll':>18s} {'pitch':>18s} {'yaw':>18s}   (ours / paper / rel. diff)")
+    for i, ts in enumerate(TABLE2_TS):
+        cells = [
+            f"{rms[i, c]:.4f}/{TABLE2_PAPER[i, c]:.4f}/{rms[i, c] / TABLE2_PAPER[i, c] - 1:+5.0%}" for c in range(3)
+        ]
+        print(f"{ts:7.3f} | " + " ".join(f"{c:>18s}" for c in cells))
+
+    sc = paper_scenario()
+    g1, g3 = DSUDEGains.table1(), DSUDEGains.table3()
+    m1 = evaluate(sc, g1)
+    m3 = evaluate(sc.replace(dt=recommended_dt(sc, g3)), g3)
+    print("\nTable 1 vs Table 3 gains: RMS 14-16 s [deg] and peak |error| after 5 s [deg]")
+    for name, m in (("Table 1", m1), ("Table 3", m3)):
+        r, p = np.degrees(np.asarray(m.rms)), np.degrees(np.asarray(m.peak))
+        print(f"  {name}: RMS {r.round(4)}  peak {p.round(3)}  ({m.summary()})")
+    print("\nSection 4's claims, checked here (docs/paper_claims.md):")
+    for c in claims():
+        print(f"  [{c['verdict']}] {c['claim']}\n      here: {c['here']}")
+    print("Not checked, and why:")
+    for c in NOT_REPRODUCIBLE:
+        print(f"  - {c['claim']}\n      {c['here']}")
+    print(f"\n(simulated in {time.perf_counter() - t0:.1f} s including compilation)")
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+
+    t = np.asarray(out.t[0])
+    err = np.degrees(np.asarray(out.error))
+    curves = [(f"Ts = {ts:g}", t, err[i]) for i, ts in enumerate(TABLE2_TS)]
+    _error_figure(
+        curves,
+        "DSUDE tracking errors for Table 2's Ts (cf. the paper's Fig. 5)",
+        os.path.join(args.out, "ts_sweep.png"),
+    )
+
+    # Fig. 3: the desired trajectories.
+    tr1 = simulate(sc, g1)
+    _error_figure(
+        [("desired", np.asarray(tr1.t), np.degrees(np.asarray(tr1.Theta_d)))],
+        "Desired trajectories (cf. Fig. 3)",
+        os.path.join(args.out, "fig3_references.png"),
+        ylabel="{} [deg]",
+    )
+
+    # Fig. 4: DSUDE vs RDSUDE for several Ta (one batch per controller).
+    tas = np.array([[0.02], [0.05], [0.1]])
+    curves = []
+    for ctrl in ("dsude", "rdsude"):
+        tr = simulate(sc.replace(Ta=tas), g1, ctrl)
+        for k, ta in enumerate(tas[:, 0]):
+            curves.append((f"{ctrl.upper()} Ta = {ta:g}", np.asarray(tr.t[k]), np.degrees(np.asarray(tr.error[k]))))
+    _error_figure(curves, "Tracking errors with different Ta (cf. Fig. 4)", os.path.join(args.out, "fig4_ta_sweep.png"))
+
+    # Fig. 6: Table 1 vs Table 3 gains, each at its recommended dt.
+    tr3 = simulate(sc.replace(dt=recommended_dt(sc, g3)), g3)
+    _error_figure(
+        [
+            ("Table 1", np.asarray(tr1.t), np.degrees(np.asarray(tr1.error))),
+            ("Table 3", np.asarray(tr3.t), np.degrees(np.asarray(tr3.error))),
+        ],
+        "DSUDE with Table 1 and Table 3 gains (cf. Fig. 6)",
+        os.path.join(args.out, "fig6_tables.png"),
+    )
+
+    # Fig. 7: UDE estimation errors, pitch channel, from the true lumped disturbances.
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    for name, tr in (("Table 1", tr1), ("Table 3", tr3)):
+        for ax, f, fh, label in zip(
+            axes,
+            (tr.f1, tr.f2, tr.fa),
+            (tr.f1_hat, tr.f2_hat, tr.fa_hat),
+            ("f1 - f1_hat [rad/s]", "f2 - f2_hat [rad/s^2]", "fa - fa_hat [rad/s^2]"),
+        ):
+            ax.plot(np.asarray(tr.t), np.asarray(f[:, 1] - fh[:, 1]), lw=0.8, label=name)
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
+    axes[0].legend()
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle("UDE estimation errors, pitch channel (cf. Fig. 7)")
+    fig.tight_layout()
+    fig.savefig(os.path.join(args.out, "fig7_ude_errors.png"), dpi=110)
+    plt.close(fig)
+    print(
+        f"wrote {args.out}/ts_sweep.png, fig3_references.png, fig4_ta_sweep.png, fig6_tables.png, fig7_ude_errors.png"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
