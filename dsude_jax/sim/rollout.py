@@ -118,178 +118,249 @@ def _diverged(y, bound: float) -> jax.Array:
     return ~(worst <= bound)
 
 
-def _build(static: Static, recorded: bool = False):
-    """Construct the step function for one static configuration (branching on it only here).
+class _Kit(NamedTuple):
+    """What a step needs from the static configuration, derived once per compilation."""
+
+    static: Static
+    tab: Any  # integrators.Tableau
+    ctrl: Any  # controllers.Controller
+    h: float  # dt [s]
+    model_xi: bool  # xi from the nominal actuator model (Remark 2) instead of measured
+    offsets: list  # the tableau's distinct stage offsets c (RK4: 0, 1/2, 1)
+    slot: list  # stage i's index into offsets
+    recorded: bool  # reverse mode records this step's residuals JAX's way (actuator.delay_write)
+    pack: Any  # Y -> the integrated state's layout (see _state_layout)
+    unpack: Any  # and back
+
+
+class StepFns(NamedTuple):
+    """The functions of one static configuration, as the scans use them."""
+
+    init: Any  # (p, inv) -> (SimState, accumulators)
+    invariants: Any  # p -> Invariants
+    step: Any  # (p, inv, (SimState, acc), n) -> ((SimState, acc), log of step n)
+    final_log: Any  # (p, inv, SimState) -> log at the horizon
+    unpack: Any  # integrated state -> Y
+
+
+def _state_layout(static: Static, ctrl):
+    """pack, unpack between the named state Y and the layout the integrator combines.
+
+    The integrator combines stages leaf by leaf (_axpy), on the Y pytree or, for
+    small batches (static.stacked_state, see scenario.prepare), on its leaves
+    stacked as one (n_leaves, 3) array. With CPU multi-output fusion (devices)
+    the pytree is faster at batch >= 16, where the stacking's concatenations
+    cost more than they save; at a few samples per call, where each fused
+    kernel's fixed cost dominates, the stacked array's fewer kernels win. Plant
+    and controller always see the named pytree."""
+    if not static.stacked_state:
+        return (lambda y: y), (lambda y: y)
+    ctrl_zero = ctrl.state_cls(*(0 for _ in ctrl.state_cls._fields))
+    y_def = jax.tree_util.tree_structure(Y(PlantState(0, 0, 0), ctrl_zero, 0 if static.xi_source == "model" else None))
+
+    def pack(y: Y) -> jax.Array:
+        return jnp.stack(jax.tree_util.tree_leaves(y))
+
+    def unpack(a: jax.Array) -> Y:
+        # unstack, not list(a): reverse mode then gathers the leaves' cotangents with
+        # one concatenate instead of adding up one zero-padded (n_leaves, 3) copy per
+        # leaf and stage (the gradient 2.1 s instead of 3.2 s at batch 256 when this
+        # layout was used for every batch size).
+        return jax.tree_util.tree_unflatten(y_def, list(unstack(a)))
+
+    return pack, unpack
+
+
+def _ref_at(k: _Kit, p: SimParams, t):
+    """The reference at the distinct stage offsets of the step from t, one RefSample each."""
+    return [with_derivatives(p.reference, t + c * k.h, t + 0.5 * k.h, k.ctrl.ref_order) for c in k.offsets]
+
+
+def _invariants(k: _Kit, p: SimParams) -> Invariants:
+    N = delay_steps(p.act.td, k.h)
+    N_nom = delay_steps(p.td_nom, k.h)
+    rot = p.plant.tau_d.rotations([c * k.h for c in k.offsets]) if k.static.sinusoid else None
+    return Invariants(N, N_nom, rot)
+
+
+def _tau_d_at(k: _Kit, p: SimParams, inv: Invariants, t):
+    """The disturbance torque at the step's stage offsets, (offsets, 3)."""
+    if not k.static.sinusoid:  # the paper's constant torque: no trigonometry at all
+        return jnp.broadcast_to(p.plant.tau_d.const, (len(k.offsets), 3))
+    return p.plant.tau_d.at_offsets(p.plant.tau_d.phasor(t, k.static.fast_trig), inv.rot)
+
+
+def _deriv(k: _Kit, p: SimParams, y: Y, ref, u_del, u_del_nom, N, N_nom, nz, tau_d):
+    """dy/dt of plant (1)-(2), actuator (5), controller and nominal model at one stage."""
+    static = k.static
+    n_Theta, n_omega, eta = nz
+    tau_seen = y.tau_hat if k.model_xi else y.plant.tau
+    meas = Measurement(y.plant.Theta + n_Theta, y.plant.omega + n_omega, tau_seen / p.ctrl.J)
+    u_a, dctrl, info = k.ctrl.update(p.ctrl, y.ctrl, meas, ref)
+    # td = 0 has no past to read: the actuator sees this stage's own command.
+    u_in = jnp.where(N == 0, u_a, u_del)
+    dplant = PlantState(
+        Theta=euler_rates(y.plant.Theta, y.plant.omega, static.theta_limit, static.fast_trig),
+        omega=body_rates_dot(p.plant, y.plant.omega, y.plant.tau, tau_d + eta),
+        tau=torque_rate(p.act.Ta, y.plant.tau, u_in, p.act.d_a, p.act.u_limit, p.act.rate_limit),
+    )
+    dtau_hat = None
+    if k.model_xi:
+        # The nominal model of Remark 2 knows neither the saturation nor the slew limit.
+        dtau_hat = torque_rate(p.ctrl.Ta, y.tau_hat, jnp.where(N_nom == 0, u_a, u_del_nom), 0.0)
+    return Y(dplant, dctrl, dtau_hat), u_a, (ref, meas, info)
+
+
+def _observe(k: _Kit, p: SimParams, t, y: Y, dy: Y, u_a, aux, eta) -> dict:
+    """A Trajectory row at the start of a step, from its first stage."""
+    ref, meas, info = aux
+    xi_dot = (dy.tau_hat if k.model_xi else dy.plant.tau) / p.ctrl.J
+    return dict(
+        t=t,
+        Theta=y.plant.Theta,
+        Theta_meas=meas.Theta,
+        Theta_d=ref.x1d,
+        omega=y.plant.omega,
+        tau=y.plant.tau,
+        u_a=u_a,
+        f1=dy.plant.Theta - y.plant.omega,
+        f2=dy.plant.omega - meas.xi,
+        fa=p.ctrl.Ta * xi_dot + meas.xi - u_a / p.ctrl.J,
+        f1_hat=info.f1_hat,
+        f2_hat=info.f2_hat,
+        fa_hat=info.fa_hat,
+        tau_noise=eta,
+    )
+
+
+def _stage_inputs(k: _Kit, p: SimParams, inv: Invariants, st: SimState, n):
+    """What every stage of step n reads: t, delayed commands, noise, disturbance, references."""
+    t = n * jnp.asarray(k.h, p.Theta0.dtype)
+    u_del = delay_read(st.hist, n, inv.N)
+    u_nom = delay_read(st.hist, n, inv.N_nom) if k.model_xi else None
+    tau_d = st.tau_d if k.static.carry_tau_d else _tau_d_at(k, p, inv, t)
+    return t, u_del, u_nom, (st.nz[0], st.nz[1], st.nz[2]), tau_d, _ref_at(k, p, t)
+
+
+def _rk_stages(k: _Kit, p: SimParams, inv: Invariants, st: SimState, n):
+    """The explicit Runge-Kutta step: the new state, each stage's command, and step n's log."""
+    h, tab = k.h, k.tab
+    t, u_del, u_nom, nz, tau_d, ref = _stage_inputs(k, p, inv, st, n)
+    ks, us = [], []
+    for i in range(tab.stages):
+        yi = _axpy(st.y, [(h * a, ki) for a, ki in zip(tab.a[i], ks)])
+        u_nom_i = None if u_nom is None else u_nom[i]
+        ki, u, aux = _deriv(
+            k, p, k.unpack(yi), ref[k.slot[i]], u_del[i], u_nom_i, inv.N, inv.N_nom, nz, tau_d[k.slot[i]]
+        )
+        if i == 0:
+            log = _observe(k, p, t, k.unpack(st.y), ki, u, aux, nz[2])
+        ks.append(k.pack(ki))
+        us.append(u)
+    return _axpy(st.y, [(h * b, ki) for b, ki in zip(tab.b, ks)]), us, log
+
+
+def _classify(k: _Kit, st: SimState, y_new, t_next):
+    """The sample's status after the step (a failure is kept, with its time t_fail).
+
+    Returns status, t_fail, live_before (OK when the step began), live (OK after it)."""
+    diverged = _diverged(y_new, k.static.state_bound)
+    left = jnp.abs(k.unpack(y_new).plant.Theta[1]) > k.static.theta_limit
+    event = jnp.where(diverged, DIVERGED, jnp.where(left, LEFT_DOMAIN, OK))
+    live_before = st.status == OK
+    status = jnp.where(live_before, event, st.status)
+    live = status == OK
+    t_fail = jnp.where(live_before & ~live, t_next, st.t_fail)
+    return status, t_fail, live_before, live
+
+
+def _freeze(live, y_new, y_old):
+    """A failed sample stays at its last good state: its values stay finite, so neither
+    its metrics nor any gradient through the batch turn NaN."""
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), y_new, y_old)
+
+
+def _accumulate(k: _Kit, p: SimParams, acc, u0, y_new, n, t_next, live_before, live):
+    """The metrics' running sums: step n's command, the error at t_next = t_(n+1)."""
+    x1d_next = p.reference(t_next, t_next + 0.5 * k.h).x1d
+    acc = acc_command(acc, u0, live_before, k.static, n == 0)
+    return acc_error(acc, k.unpack(y_new).plant.Theta - x1d_next, n + 1, live, k.static)
+
+
+def _advance_inputs(k: _Kit, p: SimParams, inv: Invariants, st: SimState, n, t_next):
+    """The random inputs and (carry_tau_d) the disturbance torque of step n + 1."""
+    nz_next = st.nz
+    if k.static.noise:
+        nz_next = noise_mod.advance(p.noise, p.key, n + 1, st.nz, k.h, k.static.noise_every, k.static.fast_trig)
+    # With per-sample sinusoids in a batch (static.carry_tau_d), the next step's
+    # disturbance torque is made here and carried like the noise: evaluated in the
+    # step that reads it, XLA's CPU fusion recomputed the per-sample sine in every
+    # consumer (see Static.carry_tau_d for the figures).
+    tau_d_next = _tau_d_at(k, p, inv, t_next) if k.static.carry_tau_d else st.tau_d
+    return nz_next, tau_d_next
+
+
+def _step(k: _Kit, p: SimParams, inv: Invariants, carry, n):
+    """Step n -> n + 1 of one airframe: the scan body."""
+    st, acc = carry
+    y_new, us, log = _rk_stages(k, p, inv, st, n)
+    t_next = (n + 1) * jnp.asarray(k.h, p.Theta0.dtype)
+    status, t_fail, live_before, live = _classify(k, st, y_new, t_next)
+    y_new = _freeze(live, y_new, st.y)
+    hist = delay_write(st.hist, n, jnp.where(live, jnp.stack(us), 0.0), recorded=k.recorded)
+    acc = _accumulate(k, p, acc, us[0], y_new, n, t_next, live_before, live)
+    nz_next, tau_d_next = _advance_inputs(k, p, inv, st, n, t_next)
+    return (SimState(y_new, hist, status, t_fail, nz_next, tau_d_next), acc), log
+
+
+def _init(k: _Kit, p: SimParams, inv: Invariants):
+    """The state at t = 0 and the accumulators holding the t = 0 error."""
+    static, dtype = k.static, p.Theta0.dtype
+    z = jnp.zeros_like(p.Theta0)
+    ref0 = with_derivatives(p.reference, jnp.zeros((), dtype), jnp.asarray(0.5 * k.h, dtype), k.ctrl.ref_order)
+    ctrl0 = k.ctrl.init(p.ctrl, Measurement(p.Theta0, p.omega0, z), ref0)
+    y0 = Y(PlantState(p.Theta0, p.omega0, z), ctrl0, z if k.model_xi else None)
+    nz0 = noise_mod.init(p.noise, p.key, static.fast_trig) if static.noise else jnp.zeros((3, 3), dtype)
+    st = SimState(
+        k.pack(y0),
+        delay_init(static.slots, k.tab.stages, dtype),
+        jnp.array(OK, jnp.int32),
+        jnp.array(jnp.inf, dtype),
+        nz0,
+        _tau_d_at(k, p, inv, jnp.zeros((), dtype)) if static.carry_tau_d else jnp.zeros((), dtype),
+    )
+    acc = acc_error(acc_init(z, static.transient), p.Theta0 - ref0.x1d, 0, True, static)
+    return st, acc
+
+
+def _final_log(k: _Kit, p: SimParams, inv: Invariants, st: SimState) -> dict:
+    """The Trajectory row at the horizon."""
+    n = jnp.array(k.static.n_steps, jnp.int32)
+    t, u_del, u_nom, nz, tau_d, ref = _stage_inputs(k, p, inv, st, n)
+    y = k.unpack(st.y)
+    u_nom_0 = None if u_nom is None else u_nom[0]
+    dy, u, aux = _deriv(k, p, y, ref[k.slot[0]], u_del[0], u_nom_0, inv.N, inv.N_nom, nz, tau_d[k.slot[0]])
+    return _observe(k, p, t, y, dy, u, aux, nz[2])
+
+
+def _build(static: Static, recorded: bool = False) -> StepFns:
+    """The step functions of one static configuration (Python branches on it only below here).
 
     ``recorded``: reverse mode through the loop that scans this step would
     record its residuals JAX's way, one array at a time (``simulate``, or
     ``evaluate`` under ``jax.checkpoint``; see ``actuator.delay_write``).
     """
-    tab = TABLEAUS[static.integrator]
-    ctrl = CONTROLLERS[static.controller]
-    h = static.dt
-    model_xi = static.xi_source == "model"
-    # The integrator combines stages leaf by leaf (_axpy), on the Y pytree or,
-    # for small batches (static.stacked_state, see scenario.prepare), on its
-    # leaves stacked as one (n_leaves, 3) array. With CPU multi-output fusion
-    # (devices) the pytree is faster at batch >= 16, where the stacking's
-    # concatenations cost more than they save; at a few samples per call,
-    # where each fused kernel's fixed cost dominates, the stacked array's
-    # fewer kernels win. Plant and controller always see the named pytree.
-    if static.stacked_state:
-        ctrl_zero = ctrl.state_cls(*(0 for _ in ctrl.state_cls._fields))
-        y_def = jax.tree_util.tree_structure(Y(PlantState(0, 0, 0), ctrl_zero, 0 if model_xi else None))
-
-        def pack(y: Y) -> jax.Array:
-            return jnp.stack(jax.tree_util.tree_leaves(y))
-
-        def unpack(a: jax.Array) -> Y:
-            # unstack, not list(a): reverse mode then gathers the leaves' cotangents
-            # with one concatenate instead of adding up one zero-padded (n_leaves, 3)
-            # copy per leaf and stage (the gradient took 2.1 s instead of 3.2 s at
-            # batch 256 when this layout was used for every batch size).
-            return jax.tree_util.tree_unflatten(y_def, list(unstack(a)))
-    else:
-
-        def pack(y: Y) -> Y:
-            return y
-
-        unpack = pack
-
+    tab, ctrl = TABLEAUS[static.integrator], CONTROLLERS[static.controller]
     # Stage times t + c h take few distinct values (RK4: 0, h/2, h); the
     # disturbance torque is evaluated once per step at each (see at_offsets).
     offsets = sorted(set(tab.c))
-    slot = [offsets.index(c) for c in tab.c]
-
-    def ref_at(p: SimParams, t):
-        """The reference at the distinct stage offsets of the step from t, one RefSample each."""
-        return [with_derivatives(p.reference, t + c * h, t + 0.5 * h, ctrl.ref_order) for c in offsets]
-
-    def invariants(p: SimParams) -> Invariants:
-        N = delay_steps(p.act.td, h)
-        N_nom = delay_steps(p.td_nom, h)
-        rot = p.plant.tau_d.rotations([c * h for c in offsets]) if static.sinusoid else None
-        return Invariants(N, N_nom, rot)
-
-    def tau_d_at(p: SimParams, inv: Invariants, t):
-        """The disturbance torque at the step's stage offsets, (offsets, 3)."""
-        if not static.sinusoid:  # the paper's constant torque: no trigonometry at all
-            return jnp.broadcast_to(p.plant.tau_d.const, (len(offsets), 3))
-        return p.plant.tau_d.at_offsets(p.plant.tau_d.phasor(t, static.fast_trig), inv.rot)
-
-    def deriv(p: SimParams, y: Y, ref, u_del, u_del_nom, N, N_nom, nz, tau_d):
-        n_Theta, n_omega, eta = nz
-        tau_seen = y.tau_hat if model_xi else y.plant.tau
-        meas = Measurement(y.plant.Theta + n_Theta, y.plant.omega + n_omega, tau_seen / p.ctrl.J)
-        u_a, dctrl, info = ctrl.update(p.ctrl, y.ctrl, meas, ref)
-        # td = 0 has no past to read: the actuator sees this stage's own command.
-        u_in = jnp.where(N == 0, u_a, u_del)
-        dplant = PlantState(
-            Theta=euler_rates(y.plant.Theta, y.plant.omega, static.theta_limit, static.fast_trig),
-            omega=body_rates_dot(p.plant, y.plant.omega, y.plant.tau, tau_d + eta),
-            tau=torque_rate(p.act.Ta, y.plant.tau, u_in, p.act.d_a, p.act.u_limit, p.act.rate_limit),
-        )
-        dtau_hat = None
-        if model_xi:
-            # The nominal model of Remark 2 knows neither the saturation nor the slew limit.
-            dtau_hat = torque_rate(p.ctrl.Ta, y.tau_hat, jnp.where(N_nom == 0, u_a, u_del_nom), 0.0)
-        return Y(dplant, dctrl, dtau_hat), u_a, (ref, meas, info)
-
-    def observe(p: SimParams, t, y: Y, dy: Y, u_a, aux, eta):
-        ref, meas, info = aux
-        xi_dot = (dy.tau_hat if model_xi else dy.plant.tau) / p.ctrl.J
-        return dict(
-            t=t,
-            Theta=y.plant.Theta,
-            Theta_meas=meas.Theta,
-            Theta_d=ref.x1d,
-            omega=y.plant.omega,
-            tau=y.plant.tau,
-            u_a=u_a,
-            f1=dy.plant.Theta - y.plant.omega,
-            f2=dy.plant.omega - meas.xi,
-            fa=p.ctrl.Ta * xi_dot + meas.xi - u_a / p.ctrl.J,
-            f1_hat=info.f1_hat,
-            f2_hat=info.f2_hat,
-            fa_hat=info.fa_hat,
-            tau_noise=eta,
-        )
-
-    def stage0(p, inv: Invariants, st: SimState, n):
-        t = n * jnp.asarray(h, p.Theta0.dtype)
-        u_del = delay_read(st.hist, n, inv.N)
-        u_nom = delay_read(st.hist, n, inv.N_nom) if model_xi else None
-        tau_d = st.tau_d if static.carry_tau_d else tau_d_at(p, inv, t)
-        return t, u_del, u_nom, (st.nz[0], st.nz[1], st.nz[2]), tau_d, ref_at(p, t)
-
-    def step(p: SimParams, inv: Invariants, carry, n):
-        st, acc = carry
-        N, N_nom = inv.N, inv.N_nom
-        t, u_del, u_nom, nz, tau_d, ref = stage0(p, inv, st, n)
-        ks, us = [], []
-        for i in range(tab.stages):
-            yi = _axpy(st.y, [(h * a, k) for a, k in zip(tab.a[i], ks)])
-            u_nom_i = None if u_nom is None else u_nom[i]
-            k, u, aux = deriv(p, unpack(yi), ref[slot[i]], u_del[i], u_nom_i, N, N_nom, nz, tau_d[slot[i]])
-            if i == 0:
-                log = observe(p, t, unpack(st.y), k, u, aux, nz[2])
-            ks.append(pack(k))
-            us.append(u)
-        y_new = _axpy(st.y, [(h * b, k) for b, k in zip(tab.b, ks)])
-
-        diverged = _diverged(y_new, static.state_bound)
-        left = jnp.abs(unpack(y_new).plant.Theta[1]) > static.theta_limit
-        event = jnp.where(diverged, DIVERGED, jnp.where(left, LEFT_DOMAIN, OK))
-        live_before = st.status == OK
-        status = jnp.where(live_before, event, st.status)
-        live = status == OK
-        t_next = (n + 1) * jnp.asarray(h, p.Theta0.dtype)
-        t_fail = jnp.where(live_before & ~live, t_next, st.t_fail)
-        # Freeze a failed sample at its last good state: its values stay finite,
-        # so neither its metrics nor any gradient through the batch turn NaN.
-        y_new = jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), y_new, st.y)
-        hist = delay_write(st.hist, n, jnp.where(live, jnp.stack(us), 0.0), recorded=recorded)
-
-        x1d_next = p.reference(t_next, t_next + 0.5 * h).x1d
-        acc = acc_command(acc, us[0], live_before, static, n == 0)
-        acc = acc_error(acc, unpack(y_new).plant.Theta - x1d_next, n + 1, live, static)
-        nz_next = st.nz
-        if static.noise:
-            nz_next = noise_mod.advance(p.noise, p.key, n + 1, st.nz, h, static.noise_every, static.fast_trig)
-        # With per-sample sinusoids in a batch (static.carry_tau_d), the next step's
-        # disturbance torque is made here and carried like the noise: evaluated
-        # in the step that reads it, XLA's CPU fusion recomputed the per-sample
-        # sine in every consumer (see Static.carry_tau_d for the figures).
-        tau_d_next = tau_d_at(p, inv, t_next) if static.carry_tau_d else st.tau_d
-        return (SimState(y_new, hist, status, t_fail, nz_next, tau_d_next), acc), log
-
-    def init(p: SimParams, inv: Invariants):
-        dtype = p.Theta0.dtype
-        z = jnp.zeros_like(p.Theta0)
-        ref0 = with_derivatives(p.reference, jnp.zeros((), dtype), jnp.asarray(0.5 * h, dtype), ctrl.ref_order)
-        ctrl0 = ctrl.init(p.ctrl, Measurement(p.Theta0, p.omega0, z), ref0)
-        y0 = Y(PlantState(p.Theta0, p.omega0, z), ctrl0, z if model_xi else None)
-        nz0 = noise_mod.init(p.noise, p.key, static.fast_trig) if static.noise else jnp.zeros((3, 3), dtype)
-        st = SimState(
-            pack(y0),
-            delay_init(static.slots, tab.stages, dtype),
-            jnp.array(OK, jnp.int32),
-            jnp.array(jnp.inf, dtype),
-            nz0,
-            tau_d_at(p, inv, jnp.zeros((), dtype)) if static.carry_tau_d else jnp.zeros((), dtype),
-        )
-        acc = acc_error(acc_init(z, static.transient), p.Theta0 - ref0.x1d, 0, True, static)
-        return st, acc
-
-    def final_log(p: SimParams, inv: Invariants, st: SimState):
-        n = jnp.array(static.n_steps, jnp.int32)
-        t, u_del, u_nom, nz, tau_d, ref = stage0(p, inv, st, n)
-        y = unpack(st.y)
-        u_nom_0 = None if u_nom is None else u_nom[0]
-        k, u, aux = deriv(p, y, ref[slot[0]], u_del[0], u_nom_0, inv.N, inv.N_nom, nz, tau_d[slot[0]])
-        return observe(p, t, y, k, u, aux, nz[2])
-
-    return init, invariants, step, final_log, unpack
+    pack, unpack = _state_layout(static, ctrl)
+    k = _Kit(
+        static, tab, ctrl, static.dt, static.xi_source == "model", offsets,
+        [offsets.index(c) for c in tab.c], recorded, pack, unpack,
+    )  # fmt: skip
+    part = functools.partial
+    return StepFns(part(_init, k), part(_invariants, k), part(_step, k), part(_final_log, k), unpack)
 
 
 def _chunk_length(n: int) -> int:
