@@ -74,7 +74,7 @@ def test_against_adaptive_solver(name, dtype, monkeypatch, ref_cache={}):  # noq
     both = dtype == "float32" and name.startswith("B_")
     for fast_from in (None, 0) if both else (None,):
         if fast_from is not None:
-            monkeypatch.setattr(dj.scenario, "FAST_TRIG_FROM", fast_from)
+            monkeypatch.setattr(dj.sim.scenario, "FAST_TRIG_FROM", fast_from)
         m = dj.evaluate(sc, gains, controller)
         assert int(m.status) == dj.OK
         np.testing.assert_allclose(m.rms, rms_ref, rtol=TOL, err_msg=f"{name} RMS 14-16 s")
@@ -105,7 +105,7 @@ def test_sinusoidal_disturbance_against_adaptive_solver(monkeypatch):
     rms_ref, peak_ref = loop.solve(rtol=1e-9, atol=1e-11).metrics()
     for fast_from in (None, 0):  # XLA's sin and cos, then trig.sincos (see test_against_adaptive_solver)
         if fast_from is not None:
-            monkeypatch.setattr(dj.scenario, "FAST_TRIG_FROM", fast_from)
+            monkeypatch.setattr(dj.sim.scenario, "FAST_TRIG_FROM", fast_from)
         m = dj.evaluate(sc, dj.DSUDEGains.table1())
         np.testing.assert_allclose(m.rms, rms_ref, rtol=TOL, err_msg="RMS 14-16 s")
         np.testing.assert_allclose(m.peak, peak_ref, rtol=TOL, err_msg="peak after 5 s")
