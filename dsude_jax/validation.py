@@ -70,16 +70,22 @@ def check_values(
         raise DSUDEInputError(f"{name}: allowed range {rng}{what}, got {_show(a[bad])}")
 
 
+def on_grid(value, dt: float) -> np.ndarray:
+    """Whether ``value`` is an integer multiple of dt, elementwise: within 1e-6 of the
+    step count (relative, for counts above one). The one rule for "on the dt grid"."""
+    a = np.asarray(value, dtype=np.float64) / dt
+    return np.abs(a - np.round(a)) <= 1e-6 * np.maximum(1.0, np.abs(a))
+
+
 def check_multiple(name: str, value, dt: float):
     """``value`` must be an integer multiple of dt (dead times, switch times)."""
     if is_tracer(value):
         return
-    a = np.asarray(value, dtype=np.float64) / dt
-    off = np.abs(a - np.round(a))
-    if np.any(off > 1e-6 * np.maximum(1.0, np.abs(a))):
+    off = ~on_grid(value, dt)
+    if np.any(off):
         raise DSUDEInputError(
             f"{name}: must be an integer multiple of dt = {dt:g} s (fractional delays are not "
-            f"interpolated: that would cost accuracy at command jumps), got {_show(np.asarray(value)[off > 1e-6])}"
+            f"interpolated: that would cost accuracy at command jumps), got {_show(np.asarray(value)[off])}"
         )
 
 

@@ -50,6 +50,13 @@ def delay_steps(td: jax.Array, dt: float) -> jax.Array:
     return jnp.round(td / dt).astype(jnp.int32)
 
 
+def ring_slots(n_max: int) -> int:
+    """Ring-buffer length for dead times of up to ``n_max`` steps: the next power of two
+    (at least 1), so that buffers sized from different batches mostly coincide and
+    share one compilation."""
+    return 1 << (max(int(n_max), 1) - 1).bit_length()
+
+
 def delay_init(slots: int, stages: int, dtype) -> jax.Array:
     """An all-zero history: the command before t = 0 is zero."""
     return jnp.zeros((slots, stages, 3), dtype)

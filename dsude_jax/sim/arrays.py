@@ -78,3 +78,15 @@ class Packer(NamedTuple):
             self._from(row[o : o + n], d).reshape(s)
             for o, n, s, d in zip(offsets[:-1], sizes, self.shapes, self.dtypes)
         ]
+
+
+def pad_rows(x, n: int):
+    """``x`` with its last row repeated ``n`` more times along axis 0: padding a batch
+    with a real sample, whose results are finite and cut off afterwards. numpy in,
+    numpy out (on the host); a JAX array (a tracer, say) stays in JAX."""
+    if n == 0:
+        return x
+    if isinstance(x, jax.Array):
+        return jnp.concatenate([x, jnp.repeat(x[-1:], n, axis=0)])
+    x = np.asarray(x)
+    return np.concatenate([x, np.repeat(x[-1:], n, axis=0)])

@@ -31,7 +31,7 @@ from ..model.plant import PlantState, body_rates_dot, euler_rates
 from ..model.references import with_derivatives
 from ..validation import DSUDEInputError
 from . import adjoint
-from .arrays import Packer, unstack
+from .arrays import Packer, pad_rows, unstack
 from .devices import loop_kernels_configured
 from .integrators import TABLEAUS
 from .metrics import DIVERGED, LEFT_DOMAIN, OK, Metrics, acc_command, acc_error, acc_init, finalize
@@ -532,11 +532,7 @@ def _pad_and_place(prep, padded: int, mesh):
     for leaf, b in zip(leaves, prep.batched):
         traced = isinstance(leaf, jax.core.Tracer)
         if b and pad:
-            if traced:
-                leaf = jnp.concatenate([leaf, jnp.repeat(leaf[-1:], pad, axis=0)])
-            else:
-                host = np.asarray(leaf)
-                leaf = np.concatenate([host, np.repeat(host[-1:], pad, axis=0)])
+            leaf = pad_rows(leaf if traced else np.asarray(leaf), pad)
         if mesh is not None and not traced:
             sharding = NamedSharding(mesh, P(BATCH_AXIS) if b else P())
             host = np.asarray(leaf)

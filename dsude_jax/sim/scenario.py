@@ -23,12 +23,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..model.actuator import ActuatorParams
+from ..model.actuator import ActuatorParams, ring_slots
 from ..model.controllers import CONTROLLERS, ControllerParams, DSUDEGains
 from ..model.noise import NoiseParams, seed_key, seed_key_host
 from ..model.plant import Disturbance, PlantParams
 from ..model.references import DEG, PaperReference, _static
-from ..validation import DSUDEInputError, channels, check_multiple, check_values, is_tracer
+from ..validation import DSUDEInputError, channels, check_multiple, check_values, is_tracer, on_grid
 from .integrators import TABLEAUS
 
 # Largest dt * |fastest closed-loop mode| allowed per integrator. For RK4 the
@@ -208,10 +208,9 @@ _CHOICES = {
 
 
 def _steps(name: str, t: float, dt: float) -> int:
-    n = t / dt
-    if abs(n - round(n)) > 1e-6 * max(1.0, n):
+    if not on_grid(t, dt):
         raise DSUDEInputError(f"{name} = {t:g} s must be an integer multiple of dt = {dt:g} s")
-    return int(round(n))
+    return int(round(t / dt))
 
 
 def _check_static(sc: Scenario, controller: str) -> None:
@@ -256,6 +255,31 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
 
     ``gains`` is the controller's gains type (``CONTROLLERS[controller].gains_cls``).
     """
+    want = _check_call(sc, gains, controller)
+    dt, T = float(sc.dt), float(sc.T)
+    n_steps = _steps("Scenario.T", T, dt)
+    if n_steps % sc.save_every:
+        raise DSUDEInputError(f"Scenario.save_every: must divide the {n_steps} steps of T / dt")
+    params, batch, batch_from = _checked_params(sc, _raw_params(sc, gains), want)
+    key, batch = _key(sc.noise_seed, batch, batch_from)
+    slots = _slots(sc, params)
+    _warn_off_grid_switches(sc)
+    if sc.dt_check != "off":
+        _check_dt(sc, params, controller)
+    static = _static(sc, controller, params, batch, n_steps, slots)
+    # Concrete values stay numpy arrays: jit moves them to the device in its C++
+    # dispatch. A jnp.asarray per leaf (27 of them) and the seed key from
+    # jax.random cost 1-2 ms of a single evaluation: latency 8.7-10.1 ms before,
+    # 7.5-7.8 ms after (benchmarks/throughput.py --batches 1 16, alternating runs).
+    dtype = np.dtype(sc.dtype)
+    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype) if is_tracer(x) else np.asarray(x, dtype), params)
+    params = params._replace(key=key)
+    batched = tuple(x.ndim == 2 for x in jax.tree_util.tree_leaves(params))
+    return Prepared(static, params, batched, batch)
+
+
+def _check_call(sc: Scenario, gains, controller: str) -> type:
+    """The scenario's static fields and the gains' type; returns the controller's gains class."""
     if not isinstance(sc, Scenario):
         raise DSUDEInputError(f"scenario: expected a dsude_jax.Scenario, got {type(sc).__name__}")
     _check_static(sc, controller)
@@ -264,11 +288,12 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
         raise DSUDEInputError(
             f"gains: controller {controller!r} takes dsude_jax.{want.__name__}, got {type(gains).__name__}"
         )
-    dt, T = float(sc.dt), float(sc.T)
-    n_steps = _steps("Scenario.T", T, dt)
-    if n_steps % sc.save_every:
-        raise DSUDEInputError(f"Scenario.save_every: must divide the {n_steps} steps of T / dt")
+    return want
 
+
+def _raw_params(sc: Scenario, gains) -> SimParams:
+    """The traced parameters as the user gave them (the controller's nominal model
+    defaulting to the plant), plain tuples and lists of numbers made arrays."""
     nom = lambda v, plant: plant if v is None else v  # noqa: E731
     tau_d = sc.tau_d if isinstance(sc.tau_d, Disturbance) else Disturbance(sc.tau_d, 0.0, 0.0, 0.0)
     raw = SimParams(
@@ -283,46 +308,51 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
         key=None,
     )
     # Plain tuples/lists of numbers are values, not pytree nodes (NamedTuples are nodes).
-    raw = jax.tree_util.tree_map(
+    return jax.tree_util.tree_map(
         lambda v: np.asarray(v, np.float64) if type(v) in (tuple, list) else v,
         raw,
         is_leaf=lambda v: type(v) in (tuple, list),
     )
+
+
+# SimParams paths as the user knows them (error messages name these).
+_USER_NAMES = {
+    ".plant.J": "Scenario.J",
+    ".act.Ta": "Scenario.Ta",
+    ".act.td": "Scenario.td",
+    ".act.d_a": "Scenario.d_a",
+    ".act.u_limit": "Scenario.u_limit",
+    ".act.rate_limit": "Scenario.rate_limit",
+    ".noise.Theta": "Scenario.Theta_noise",
+    ".noise.omega": "Scenario.omega_noise",
+    ".noise.tau": "Scenario.tau_noise",
+    ".noise.tau_tc": "Scenario.tau_noise_tc",
+    ".ctrl.J": "Scenario.J_nom",
+    ".ctrl.Ta": "Scenario.Ta_nom",
+    ".td_nom": "Scenario.td_nom",
+    ".Theta0": "Scenario.Theta0",
+    ".omega0": "Scenario.omega0",
+}
+
+
+def _user_name(path: str) -> str:
+    if path.startswith(".ctrl.gains."):
+        return "gains." + path.split(".")[-1]
+    if path.startswith(".plant.tau_d."):
+        return "Scenario.tau_d." + path.split(".")[-1]
+    if path.startswith(".reference"):
+        return "Scenario.reference" + path[len(".reference") :]
+    return _USER_NAMES.get(path, path)
+
+
+def _checked_params(sc: Scenario, raw: SimParams, gains_cls: type):
+    """Every leaf as (3,) or (B, 3), range-checked under its user name; returns
+    (params, batch size or None, the name of the field that set it)."""
     named, treedef = _leaves_with_names("", raw)
-    rename = {
-        ".plant.J": "Scenario.J",
-        ".act.Ta": "Scenario.Ta",
-        ".act.td": "Scenario.td",
-        ".act.d_a": "Scenario.d_a",
-        ".act.u_limit": "Scenario.u_limit",
-        ".act.rate_limit": "Scenario.rate_limit",
-        ".noise.Theta": "Scenario.Theta_noise",
-        ".noise.omega": "Scenario.omega_noise",
-        ".noise.tau": "Scenario.tau_noise",
-        ".noise.tau_tc": "Scenario.tau_noise_tc",
-        ".ctrl.J": "Scenario.J_nom",
-        ".ctrl.Ta": "Scenario.Ta_nom",
-        ".td_nom": "Scenario.td_nom",
-        ".Theta0": "Scenario.Theta0",
-        ".omega0": "Scenario.omega0",
-    }
-
-    def pretty(path: str) -> str:
-        if path.startswith(".ctrl.gains."):
-            return "gains." + path.split(".")[-1]
-        if path.startswith(".plant.tau_d."):
-            return "Scenario.tau_d." + path.split(".")[-1]
-        if path.startswith(".reference"):
-            return "Scenario.reference" + path[len(".reference") :]
-        return rename.get(path, path)
-
     leaves, batch, batch_from = [], None, None
     for path, leaf in named:
-        name = pretty(path)
-        try:
-            leaf = channels(leaf, name)
-        except DSUDEInputError:
-            raise
+        name = _user_name(path)
+        leaf = channels(leaf, name)
         if leaf.ndim == 2:
             if batch is not None and leaf.shape[0] != batch:
                 raise DSUDEInputError(
@@ -330,33 +360,35 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
                     "all batched fields must share the leading axis"
                 )
             batch, batch_from = leaf.shape[0], name
-        _check_leaf(name, leaf, sc, want)
+        _check_leaf(name, leaf, sc, gains_cls)
         leaves.append(leaf)
+    return jax.tree_util.tree_unflatten(treedef, leaves), batch, batch_from
 
-    params = jax.tree_util.tree_unflatten(treedef, leaves)
-    key, batch = _key(sc.noise_seed, batch, batch_from)
-    slots = _slots(sc, params)
+
+def _warn_off_grid_switches(sc: Scenario) -> None:
     for t_b in sc.reference.breakpoints():
-        if 0.0 < t_b < T and abs(t_b / dt - round(t_b / dt)) > 1e-6 * max(1.0, t_b / dt):
+        if 0.0 < t_b < sc.T and not on_grid(t_b, sc.dt):
             warnings.warn(
-                f"Scenario.reference: switch time {t_b:g} s is not a multiple of dt = {dt:g} s; "
+                f"Scenario.reference: switch time {t_b:g} s is not a multiple of dt = {sc.dt:g} s; "
                 "the step that straddles it is only first-order accurate",
                 DtWarning,
-                stacklevel=3,
+                stacklevel=4,
             )
-    if sc.dt_check != "off":
-        _check_dt(sc, params, controller)
 
+
+def _static(sc: Scenario, controller: str, params: SimParams, batch, n_steps: int, slots: int) -> Static:
+    """The static configuration of a run: what the step branches on."""
+    dt = float(sc.dt)
     # The static flags below read the values as given (numbers, or tracers from the
     # caller's transformation), before the conversion to the scenario's dtype: under
     # an outer jit that conversion is itself traced, and every flag would read
     # "traced" (the tuner's jitted loss then ran the noise draws and the sinusoid at
-    # zero amplitude: 0.41-0.49 s instead of 0.29 s per forward at batch 256, README).
+    # zero amplitude: 0.41-0.49 s instead of 0.29 s per forward at batch 256).
     noisy = [params.noise.Theta, params.noise.omega, params.noise.tau]
     noise = any(is_tracer(x) or bool(np.any(np.asarray(x) != 0)) for x in noisy)
     amp = params.plant.tau_d.amp
     sinusoid = is_tracer(amp) or bool(np.any(np.asarray(amp) != 0))
-    static = Static(
+    return Static(
         controller=controller,
         dt=dt,
         n_steps=n_steps,
@@ -376,7 +408,7 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
         # Per-sample sinusoids in a batch of several: carried (1363 vs 1121 eval/s for
         # the population without random inputs, batch 4096). Shared by the batch, or a
         # batch of one: evaluated in the step (one population sample per call took
-        # 18 ms that way, 42 ms carried). Measured during development.
+        # 18 ms that way, 42 ms carried).
         carry_tau_d=bool(
             sinusoid
             and batch is not None
@@ -386,15 +418,6 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
         stacked_state=batch is None or batch < STACKED_BELOW,
         fast_trig=(batch or 1) >= FAST_TRIG_FROM,  # a single airframe counts as a batch of one
     )
-    # Concrete values stay numpy arrays: jit moves them to the device in its C++
-    # dispatch. A jnp.asarray per leaf (27 of them) and the seed key from
-    # jax.random cost 1-2 ms of a single evaluation: latency 8.7-10.1 ms before,
-    # 7.5-7.8 ms after (benchmarks/throughput.py --batches 1 16, alternating runs).
-    dtype = np.dtype(sc.dtype)
-    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype) if is_tracer(x) else np.asarray(x, dtype), params)
-    params = params._replace(key=key)
-    batched = tuple(x.ndim == 2 for x in jax.tree_util.tree_leaves(params))
-    return Prepared(static, params, batched, batch)
 
 
 def _key(seed, batch: int | None, batch_from: str | None):
@@ -473,27 +496,49 @@ def _slots(sc: Scenario, params: SimParams) -> int:
                 f"(largest td / dt in the batch), got {sc.max_delay_steps!r}"
             )
         return sc.max_delay_steps
-    return 1 << max(n_max, 1).bit_length() if n_max & (n_max - 1) else max(n_max, 1)
+    return ring_slots(n_max)
+
+
+def fastest_rate(controller, gains, Ta_nom, Ta) -> np.ndarray | None:
+    """The fastest closed-loop rate per sample [1/s], shape (...,) (max over channels): the
+    controller's linear error dynamics (``Controller.rates``, docs/model.md section 5)
+    with its nominal Ta_nom, and the plant actuator's pole 1 / Ta. ``controller``: a name
+    in CONTROLLERS or a Controller. None for a controller without a linear rate analysis."""
+    rates = (CONTROLLERS[controller] if isinstance(controller, str) else controller).rates
+    if rates is None:
+        return None
+    rate = rates(type(gains)(*(np.asarray(x) for x in gains)), np.asarray(Ta_nom))
+    return np.maximum(rate, 1.0 / np.asarray(Ta)).max(axis=-1)
+
+
+def stiff_limit(integrator: str, rate) -> np.ndarray:
+    """The largest dt that resolves a mode of ``rate`` [1/s] with ``integrator``: the one
+    "too stiff for dt" rule (``DT_RATE``); elementwise."""
+    return DT_RATE[integrator] / np.asarray(rate)
 
 
 def _fastest(params: SimParams, controller: str) -> float | None:
-    """Fastest closed-loop rate over the batch and channels [1/s]; None for traced values
-    and for controllers without a linear rate analysis (``Controller.rates``)."""
+    """``fastest_rate`` over the whole batch; None for traced values as well."""
     g, Ta_nom, Ta = params.ctrl.gains, params.ctrl.Ta, params.act.Ta
-    rates = CONTROLLERS[controller].rates
-    if rates is None or any(is_tracer(x) for x in (*g, Ta_nom, Ta)):
+    if any(is_tracer(x) for x in (*g, Ta_nom, Ta)):
         return None
-    rate = rates(type(g)(*(np.asarray(x) for x in g)), np.asarray(Ta_nom))
-    return float(np.max(np.maximum(rate, 1.0 / np.asarray(Ta))))
+    rate = fastest_rate(controller, g, Ta_nom, Ta)
+    return None if rate is None else float(np.max(rate))
 
 
 def _dt_bound(sc: Scenario, rate: float) -> float:
-    return min(DT_RATE[sc.integrator] / rate, DT_MAX)
+    return min(float(stiff_limit(sc.integrator, rate)), DT_MAX)
 
 
 # dt candidates: 1, 2, 2.5, 4, 5, 8 times a power of ten, largest first, up to DT_MAX.
 _NICE = sorted((m * 10.0**e for e in range(-6, -2) for m in (1, 2, 2.5, 4, 5, 8)), reverse=True)
 _NICE.insert(0, DT_MAX)
+
+
+def nice_dt(limit: float, must_divide=()) -> float | None:
+    """The largest "nice" dt (1, 2, 2.5, 4, 5, 8 x 10^k, at most DT_MAX) at or below ``limit``
+    on whose grid every value of ``must_divide`` lies; None if there is none."""
+    return next((dt for dt in _NICE if dt <= limit and all(on_grid(x, dt) for x in must_divide)), None)
 
 
 def recommended_dt(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> float:
@@ -517,9 +562,9 @@ def recommended_dt(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -
     must_divide = [sc.T, *sc.rms_window, *sc.reference.breakpoints()]
     for x in (prep.params.act.td, prep.params.td_nom):
         must_divide += [float(v) for v in np.unique(np.asarray(x)) if v > 0]
-    for dt in _NICE:
-        if dt <= bound and all(abs(x / dt - round(x / dt)) <= 1e-6 * max(1.0, x / dt) for x in must_divide):
-            return dt
+    dt = nice_dt(bound, must_divide)
+    if dt is not None:
+        return dt
     raise DSUDEInputError(
         f"recommended_dt: no dt >= {_NICE[-1]:g} s puts td, T and the switch times on one grid "
         f"below the bound {bound:.3g} s"

@@ -30,11 +30,12 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
+from ..model.actuator import ring_slots as _ring_length
 from ..model.controllers import CONTROLLERS, DSUDEGains
 from ..sim.metrics import DIVERGED, LEFT_DOMAIN, OK, STATUS_NAMES
 from ..sim.rollout import evaluate, to_host
-from ..sim.scenario import _NICE, Scenario, prepare, recommended_dt
-from ..validation import DSUDEInputError
+from ..sim.scenario import Scenario, nice_dt, prepare, recommended_dt
+from ..validation import DSUDEInputError, on_grid
 from .uncertainty import Population, apply, sample_batch
 
 METRIC_FIELDS = ("rms", "peak", "iae", "effort", "u_max")
@@ -59,7 +60,7 @@ def resolve_dt(sc: Scenario, cfg: Config, pop: Population) -> float:
     steps = [(type(c).__name__, c.step) for c in pop.components if getattr(c, "step", None) is not None]
     if sc.noise_period is not None:
         steps.append(("noise_period", float(sc.noise_period)))
-    on_grid = lambda dt: all(abs(st / dt - round(st / dt)) <= 1e-6 for _, st in steps)  # noqa: E731
+    fits = lambda dt: all(on_grid(st, dt) for _, st in steps)  # noqa: E731
     if cfg.dt is not None:
         dt = float(cfg.dt)
     elif CONTROLLERS[cfg.controller].rates is None:  # no linear analysis: the scenario's dt
@@ -68,9 +69,10 @@ def resolve_dt(sc: Scenario, cfg: Config, pop: Population) -> float:
         rec = recommended_dt(sc.replace(dt_check="off"), cfg.gains, cfg.controller)
         dt = min(float(sc.dt), rec)
         # The largest "nice" dt at or below that which also puts every sampled td on the grid.
-        dt = next((d for d in [dt] + [d for d in _NICE if d < dt] if on_grid(d)), dt)
+        if not fits(dt):
+            dt = nice_dt(dt, [st for _, st in steps]) or dt
     for sampler, step in steps:
-        if not on_grid(dt):
+        if not fits(dt):
             raise DSUDEInputError(
                 f"{'Scenario' if sampler == 'noise_period' else 'population.' + sampler}."
                 f"{'noise_period' if sampler == 'noise_period' else 'step'} = {step:g} s must be a multiple of "
@@ -81,8 +83,7 @@ def resolve_dt(sc: Scenario, cfg: Config, pop: Population) -> float:
 
 def ring_slots(pop: Population, sc: Scenario, dt: float) -> int:
     """One ring-buffer length for every chunk (no recompiles): the population's largest td."""
-    n = max(1, int(math.ceil(max(pop.max_td, float(np.max(np.asarray(sc.td)))) / dt - 1e-9)))
-    return 1 << (n - 1).bit_length()
+    return _ring_length(math.ceil(max(pop.max_td, float(np.max(np.asarray(sc.td)))) / dt - 1e-9))
 
 
 def _fingerprint(sc: Scenario, configs, pop: Population, n: int, seed: int, chunk: int) -> dict:

@@ -495,7 +495,7 @@ def region_map(
     """
     import time
 
-    from ..sim.scenario import DT_RATE, paper_scenario
+    from ..sim.scenario import fastest_rate, paper_scenario, stiff_limit
 
     for name in (x_name, y_name):
         if name not in DSUDEGains._fields:
@@ -563,11 +563,12 @@ def region_map(
     groups = []
     t0 = time.perf_counter()
     if simulate:
-        from ..model.linear import fastest_rate
-
         Ta_nom = sc.Ta if sc.Ta_nom is None else sc.Ta_nom
-        rate = np.maximum(fastest_rate(g, Ta_nom), 1.0 / np.asarray(channels(sc.Ta, "Scenario.Ta"))).max(axis=-1)
-        bound = DT_RATE[sc.integrator] / rate
+        # A controller without its own rate analysis (BSUDE) shares DSUDE's gains and loops.
+        ctrl = _controller(controller)
+        ctrl = ctrl if ctrl.rates is not None else CONTROLLERS["dsude"]
+        rate = fastest_rate(ctrl, g, channels(Ta_nom, "Scenario.Ta"), channels(sc.Ta, "Scenario.Ta"))
+        bound = stiff_limit(sc.integrator, rate)
         # the first k with dt / 2^k <= bound; halving keeps td, T and the windows on the grid
         k = np.maximum(np.ceil(np.log2(sc.dt / bound) - 1e-9), 0).astype(int)
         for kk in np.unique(k[k <= max_halvings]):

@@ -38,9 +38,10 @@ import optax
 
 from ..model.controllers import CONTROLLERS, DSUDEGains, PIDGains
 from ..model.plant import Disturbance
+from ..sim.arrays import pad_rows
 from ..sim.metrics import OK, Metrics
 from ..sim.rollout import Options, _layout, evaluate
-from ..sim.scenario import DT_RATE, Scenario
+from ..sim.scenario import Scenario, fastest_rate, stiff_limit
 from ..validation import DSUDEInputError, channels
 from . import stability as st
 from .montecarlo import ring_slots
@@ -384,7 +385,7 @@ class Tuner:
         each repeated once per member on the host; not awaited (``_collect`` takes it)."""
         S = np.shape(z[0])[0]
         S_pad = self._pad(S)
-        zp = type(z)(*(np.concatenate([np.asarray(v), np.repeat(np.asarray(v)[-1:], S_pad - S, 0)]) for v in z))
+        zp = type(z)(*(pad_rows(np.asarray(v), S_pad - S) for v in z))
         zrep = type(z)(*(np.repeat(v, self.K, axis=0) for v in zp)) if self.K > 1 else zp
         # The damping term's loop matrices (a small one-device program) are finished
         # before the sharded program starts; its eigenvalues are numpy, while it runs.
@@ -508,14 +509,13 @@ class Tuner:
         roots = st.loop_roots(A0, A1, self._td0)
         corner = st.loop_roots(C0, C1, self._corner[1])
         sc = self.scenario
-        rate = np.maximum(CONTROLLERS[self.controller].rates(g, self._Ta_nom), 1 / float(np.min(np.asarray(sc.Ta))))
-        rate = rate.max(-1)
+        rate = fastest_rate(self.controller, g, self._Ta_nom, float(np.min(np.asarray(sc.Ta))))
         return (
             (roots.real.max(-1).max(-1) < self.alpha_max)
             & (st.least_damping(roots).min(-1) >= self.damping_min)
             & (corner.real.max(-1).max(-1) < self.alpha_max)
             & (st.least_damping(corner).min(-1) >= self.corner_damping_min)
-            & (sc.dt * rate <= DT_RATE[sc.integrator])
+            & (sc.dt <= stiff_limit(sc.integrator, rate))
         )
 
     # ------------------------------------------------------------ gradient steps (optax)
