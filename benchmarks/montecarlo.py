@@ -23,6 +23,7 @@ import time
 import warnings
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from provenance import save  # noqa: E402
 
 
 def main() -> None:
@@ -87,6 +88,22 @@ def main() -> None:
         f"baseline (one airframe per call, median of {args.baseline_n}): "
         f"{per * 1e3:.1f} ms/run = {1 / per:.0f} runs/s; "
         f"ratio {args.n / wall * per:.0f}x; same RMS as the batched run (rtol 1e-4)"
+    )
+    save(
+        "montecarlo",
+        dict(
+            n=args.n,
+            chunk=args.chunk,
+            devices=jax.device_count(),
+            wall_s=wall,
+            runs_per_s=args.n / wall,
+            first_chunk_s=first,
+            peak_rss_mb=rss_mb,
+            failures=int(s["failures"]),
+            baseline_n=args.baseline_n,
+            baseline_ms_per_run=per * 1e3,
+            ratio=args.n / wall * per,
+        ),
     )
 
 

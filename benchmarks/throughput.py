@@ -19,7 +19,7 @@ and scaled to the full horizon:
 Also checks that the stage-exact numpy and dsude_jax give the same RMS.
 
     python benchmarks/throughput.py [--batches 1 16 256 1024 4096] [--repeats 5] [--plain-dt 5e-4] [--codegen on|off]
-                                    [--cpu-chunk 128]
+                                    [--cpu-chunk 128] [--save]
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ import subprocess
 import sys
 
 from child_env import child_env
+from provenance import save
 
 CHILD = r"""
 import json, os, statistics, sys, time, warnings
@@ -131,6 +132,7 @@ def main():
         default="on",
         help="XLA CPU code-generation flags (dsude_jax.sim.devices.CPU_CODEGEN_FLAGS) as import sets them, or off",
     )
+    ap.add_argument("--save", action="store_true", help="write benchmarks/results/throughput.json")
     args = ap.parse_args()
     results = {n: run_child(n, args) for n in dict.fromkeys(args.devices)}
     info = next(iter(results.values()))[0]
@@ -163,6 +165,15 @@ def main():
     for n, r in results.items():
         print(f"# {n} device(s): max relative RMS difference jax vs numpy, 4 samples, 20 s: {r[-1]['check']:.1e}")
     print("# speedup = best device count / first; latency = one call's wall time on the first device count")
+    if args.save:
+        save(
+            "throughput",
+            dict(
+                setup=dict(info, repeats=args.repeats, plain_dt=args.plain_dt, cpu_loops=args.cpu_loops),
+                rows={str(n): r[1:-1] for n, r in results.items()},
+                check={str(n): r[-1]["check"] for n, r in results.items()},
+            ),
+        )
 
 
 if __name__ == "__main__":

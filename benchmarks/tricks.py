@@ -1,23 +1,28 @@
-"""What each CPU-specific trick buys on the main paths: a Monte Carlo chunk and a tune.py step.
+"""What each CPU-specific trick buys on the main paths: a Monte Carlo chunk and tune.py steps.
 
-Each setting runs in a fresh process (XLA reads its flags once, JAX fixes its
-devices once): every trick on, as the command-line tools run (``runtime.CLI``),
-then each trick off alone. In each process, after a compiling call:
+Paths, each timed after a compiling call:
 
 - **Monte Carlo**: ``evaluate`` on --mc-n airframes drawn from the default
-  population (paper scenario, Table 1, noise every 5 ms), what one chunk of
-  ``tuning/montecarlo.py`` runs; median of --repeats calls [runs/s];
-- **tune**: one step of the gradient method of ``tuning/tune.py --preset paper``
-  (4 gain sets on the nominal airframe and 31 members, loss, gradient and the
-  linear checks); median of --repeats steps [s/step].
+  population (paper scenario, Table 1, noise every 5 ms), one chunk of
+  ``tuning/montecarlo.py`` [s per call];
+- **tune (paper)**: one step of the gradient method of ``tuning/tune.py --preset
+  paper`` (4 gain sets on the nominal airframe and 31 members: loss, gradient,
+  linear checks) [s per step];
+- **tune (nominal)**: the same on ``--preset nominal`` (4 gain sets, one airframe,
+  dt 1 ms) [s per step].
 
-The settings cycle --rounds times, so that a drift of the machine shows up as a
-spread rather than as a difference; the gain of a trick is the median over
-rounds of (time with it off) / (time with all on) in the same round.
-Results go to benchmarks/results/tricks.json (``python benchmarks/report.py``
-renders them into docs/performance.md).
+Tricks set per process (XLA reads its flags once, JAX fixes its devices once)
+run in a process of their own beside one with every trick on, as the
+command-line tools run (``runtime.CLI``); the settings cycle --rounds times,
+in alternating order, and the gain is the median over rounds of (time off) /
+(time on) against the all-on process of the same round. Tricks chosen per call
+(options and the static configuration) are timed in the all-on process itself,
+on and off alternately, --repeats times each; the gain is the median ratio.
 
-    python benchmarks/tricks.py [--mc-n 4096] [--repeats 3] [--rounds 2] [--only NAME ...]
+Results go to benchmarks/results/tricks.json; ``python benchmarks/report.py``
+renders them into docs/performance.md.
+
+    python benchmarks/tricks.py [--mc-n 4096] [--repeats 5] [--rounds 2]
 """
 
 from __future__ import annotations
@@ -30,10 +35,10 @@ import subprocess
 import sys
 
 from child_env import child_env
-from results import save
+from provenance import save
 
 CHILD = r"""
-import copy, json, os, statistics, sys, time, warnings
+import contextlib, copy, json, statistics, sys, time, warnings
 setting, mc_n, repeats = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 import dsude_jax as dj
 cfg_rt = dict(dj.runtime.CLI)
@@ -44,60 +49,100 @@ if setting == "loop_kernels":
 dj.runtime.configure(**cfg_rt)
 import jax, numpy as np
 from dsude_jax import uncertainty as U
-from dsude_jax.sim import scenario as scenario_mod
 from dsude_jax.cli import tune_job
 from dsude_jax.cli.tune import PRESETS
+from dsude_jax.sim import scenario as scenario_mod
 warnings.simplefilter("ignore", dj.DtWarning)
-if setting == "fast_trig":
-    scenario_mod.FAST_TRIG_FROM = 10**9
-opts = dj.Options(
-    reverse="checkpoint" if setting == "adjoint" else "auto", cpu_chunk=0 if setting == "cpu_chunk" else 128
-)
+ON = dj.Options()
+_static = scenario_mod._static
 
-def med(f):
-    f()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter(); f(); ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
+@contextlib.contextmanager
+def variant(name):
+    # A per-call trick switched off: an option, or a rule of the static configuration.
+    saved = scenario_mod.FAST_TRIG_FROM, scenario_mod.STACKED_BELOW
+    if name == "fast_trig":
+        scenario_mod.FAST_TRIG_FROM = 10**9
+    if name == "stacked_state":
+        scenario_mod.STACKED_BELOW = 0
+    if name == "carry_tau_d":
+        scenario_mod._static = lambda *a: _static(*a)._replace(carry_tau_d=False)
+    try:
+        reverse = "checkpoint" if name == "adjoint" else "auto"
+        yield dj.Options(reverse=reverse, cpu_chunk=0 if name == "cpu_chunk" else 128)
+    finally:
+        scenario_mod.FAST_TRIG_FROM, scenario_mod.STACKED_BELOW = saved
+        scenario_mod._static = _static
+
+def timed(f):
+    t0 = time.perf_counter(); f(); return time.perf_counter() - t0
 
 sc = dj.paper_scenario(noise_period=5e-3)
 draws, keys = U.sample_batch(U.default_population(), sc, 0, np.arange(mc_n))
 batch = U.apply(sc, draws, keys)
 g = dj.DSUDEGains.table1()
-mc = med(lambda: jax.block_until_ready(dj.evaluate(batch, g, options=opts).rms))
 
-cfg = copy.deepcopy(PRESETS["paper"])
-sc_t = tune_job.scenario_from(cfg)
-tuner, _ = tune_job.build_tuner(cfg, sc_t, U.population_from_config(cfg["population"]))
-tuner.options = opts
-tuner.__post_init__()
-state = [tuner.init(tune_job.starts_for(cfg, tuner, [dj.DSUDEGains.table1(), dj.DSUDEGains.table3()]))]
+def mc_call(name):
+    def run():
+        with variant(name) as opts:  # prepare, which reads the static rules, runs on every call
+            jax.block_until_ready(dj.evaluate(batch, g, options=opts).rms)
+    return run
 
-def step():
-    state[0] = tuner.step(state[0])[0]
+def tune_call(preset, name):
+    cfg = copy.deepcopy(PRESETS[preset])
+    with variant(name) as opts:
+        sc_t = tune_job.scenario_from(cfg)
+        tuner, _ = tune_job.build_tuner(cfg, sc_t, U.population_from_config(cfg["population"]))
+        tuner.options = opts
+        tuner.__post_init__()
+        state = [tuner.init(tune_job.starts_for(cfg, tuner, [dj.DSUDEGains.table1(), dj.DSUDEGains.table3()]))]
+        def step():
+            state[0] = tuner.step(state[0])[0]
+        step()  # compile under the variant: the static configuration is fixed when traced
+    def run():
+        with variant(name):
+            step()
+    return run
 
-tune = med(step)
-print("OUT", json.dumps({"montecarlo_s": mc, "tune_s": tune, "devices": jax.device_count()}))
+PATHS = {
+    "montecarlo": (mc_call, ("cpu_chunk", "fast_trig", "carry_tau_d")),
+    "tune_paper": (lambda n: tune_call("paper", n), ("adjoint", "fast_trig")),
+    "tune_nominal": (lambda n: tune_call("nominal", n), ("adjoint", "stacked_state")),
+}
+out = {"devices": jax.device_count()}
+for path, (make, tricks) in PATHS.items():
+    base = make(None)
+    base()
+    out[path] = statistics.median(timed(base) for _ in range(repeats))
+    if setting != "all":
+        continue
+    for trick in tricks:
+        off = make(trick)
+        off()
+        ratios = [timed(off) / timed(base) for _ in range(repeats)]
+        out[f"{trick}/{path}"] = statistics.median(ratios)
+print("OUT", json.dumps(out))
 """
 
-# name: (what it is, where it lives, the environment of the process with it off)
+# name: (what it is, where it lives, how it is switched off)
 TRICKS = {
-    "host_devices": ("one JAX CPU device per core", "devices.use_host_devices", {}),
-    "loop_kernels": ("XLA CPU one-kernel while loops", "devices.use_cpu_loop_kernels", {}),
-    "cpu_fusion": ("XLA CPU multi-output fusion", "devices.use_cpu_multi_output_fusion", {"DSUDE_JAX_CPU_FUSION": "0"}),
-    "codegen": ("XLA CPU 512-bit vectors, region-analysis copy insertion", "devices.use_cpu_codegen_flags", {}),
-    "adjoint": ("our reverse-mode scan instead of jax.checkpoint", "Options.reverse, adjoint.scan", {}),
-    "cpu_chunk": ("sequential chunks of 128 samples per CPU device", "Options.cpu_chunk", {}),
-    "fast_trig": ("our sin and cos from batch 32 on", "trig.sincos, scenario.FAST_TRIG_FROM", {}),
+    "host_devices": ("one JAX CPU device per core", "runtime.configure(host_devices=)", "process"),
+    "loop_kernels": ("XLA CPU one-kernel while loops", "runtime.configure(loop_kernels=)", "process"),
+    "cpu_fusion": ("XLA CPU multi-output fusion", "devices.use_cpu_multi_output_fusion", "process"),
+    "codegen": ("XLA CPU 512-bit vectors, region-analysis copy insertion", "devices.CPU_CODEGEN_FLAGS", "process"),
+    "adjoint": ("our reverse-mode scan instead of jax.checkpoint", "Options.reverse, adjoint.scan", "call"),
+    "cpu_chunk": ("sequential chunks of 128 samples per CPU device", "Options.cpu_chunk", "call"),
+    "fast_trig": ("our sin and cos from batch 32 on", "trig.sincos, scenario.FAST_TRIG_FROM", "call"),
+    "stacked_state": ("the state as one stacked array below batch 16", "scenario.STACKED_BELOW", "call"),
+    "carry_tau_d": ("per-sample sinusoidal torque carried in the scan", "Static.carry_tau_d", "call"),
 }
+PATHS = ("montecarlo", "tune_paper", "tune_nominal")
 
 
 def run_child(setting: str, args) -> dict:
-    extra = TRICKS[setting][2] if setting in TRICKS else {}
+    extra = {"DSUDE_JAX_CPU_FUSION": "0"} if setting == "cpu_fusion" else {}
     env = child_env(codegen="off" if setting == "codegen" else "on", **extra)
     env.pop("DSUDE_JAX_CACHE")  # compile times are not measured here; reuse the cache
-    env["OPENBLAS_NUM_THREADS"] = "1"
+    env["OPENBLAS_NUM_THREADS"] = "1"  # as tuning/tune.py runs
     r = subprocess.run(
         [sys.executable, "-c", CHILD, setting, str(args.mc_n), str(args.repeats)],
         env=env,
@@ -114,34 +159,35 @@ def run_child(setting: str, args) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--mc-n", type=int, default=4096, help="airframes per Monte Carlo call")
-    ap.add_argument("--repeats", type=int, default=3, help="timed calls per path and process")
+    ap.add_argument("--repeats", type=int, default=5, help="timed calls per path (and per variant)")
     ap.add_argument("--rounds", type=int, default=2)
-    ap.add_argument("--only", action="append", choices=sorted(TRICKS), help="measure only these tricks")
     args = ap.parse_args()
-    names = args.only or list(TRICKS)
-    raw = {k: [] for k in ["all"] + names}
+    per_process = [k for k, v in TRICKS.items() if v[2] == "process"]
+    raw = {k: [] for k in ["all"] + per_process}
     for r in range(args.rounds):
-        for k in raw:
+        order = list(raw) if r % 2 == 0 else list(raw)[::-1]
+        for k in order:
             raw[k].append(run_child(k, args))
             print(f"round {r + 1}: {k:12s} {json.dumps(raw[k][-1])}", flush=True)
     rows = []
-    for k in names:
-        gain = {
-            path: statistics.median(off[f"{path}_s"] / on[f"{path}_s"] for off, on in zip(raw[k], raw["all"]))
-            for path in ("montecarlo", "tune")
-        }
-        rows.append(dict(trick=k, what=TRICKS[k][0], where=TRICKS[k][1], **{f"{p}_gain": v for p, v in gain.items()}))
-        print(f"{k:12s} Monte Carlo {gain['montecarlo']:.2f}x   tune step {gain['tune']:.2f}x")
+    for k, (what, where, how) in TRICKS.items():
+        gain = {}
+        for path in PATHS:
+            if how == "process":
+                gain[path] = statistics.median(off[path] / on[path] for off, on in zip(raw[k], raw["all"]))
+            elif f"{k}/{path}" in raw["all"][0]:
+                gain[path] = statistics.median(x[f"{k}/{path}"] for x in raw["all"])
+        rows.append(dict(trick=k, what=what, where=where, switched=how, gain=gain))
+        print(f"{k:14s} " + "   ".join(f"{p} {v:.2f}x" for p, v in gain.items()))
     base = raw["all"]
     save(
         "tricks",
         dict(
             mc_n=args.mc_n,
-            all_on=dict(
-                montecarlo_runs_per_s=statistics.median(args.mc_n / x["montecarlo_s"] for x in base),
-                tune_s_per_step=statistics.median(x["tune_s"] for x in base),
-                devices=base[0]["devices"],
-            ),
+            repeats=args.repeats,
+            rounds=args.rounds,
+            all_on={p: statistics.median(x[p] for x in base) for p in PATHS},
+            devices=base[0]["devices"],
             rows=rows,
             raw=raw,
         ),

@@ -28,10 +28,11 @@ import tempfile
 
 from IPython.display import Image, display
 
+from dsude_jax.cli import paper as paper_cli
 from dsude_jax.studies import paper
 
 out = tempfile.mkdtemp()
-paper.main(["--out", out])""",
+paper_cli.main(["--out", out])""",
     ),
     (
         "md",

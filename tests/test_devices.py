@@ -46,7 +46,8 @@ def test_second_process_hits_the_cache(tmp_path):
 
 # A script's start: imports, benchmarks/ (argv[1]) on the path; then, after
 # whatever must come before JAX starts, a short scenario, 8 gain sets, the
-# jitted loss and its gradient.
+# jitted metrics and the gradient of the summed RMS. Each program compiles once
+# (the cache is off): the numbers come from the compiled objects whose HLO is read.
 SCRIPT_HEAD = textwrap.dedent(
     """
     import json, os, re, sys, warnings
@@ -64,8 +65,8 @@ SCRIPT_SETUP = textwrap.dedent(
     rng = np.random.default_rng(0)
     g = dj.DSUDEGains(*(jnp.asarray(v * np.exp(rng.uniform(-0.2, 0.2, (8, 3))), jnp.float32)
                         for v in dj.DSUDEGains.table1()))
-    loss = jax.jit(lambda g: jnp.sum(dj.evaluate(sc, g).rms))
-    grad = jax.jit(jax.grad(loss))
+    fwd = jax.jit(lambda g: dj.evaluate(sc, g)).lower(g).compile()
+    grad = jax.jit(jax.grad(lambda g: jnp.sum(dj.evaluate(sc, g).rms))).lower(g).compile()
     """
 )
 
@@ -75,8 +76,8 @@ FUSION_SCRIPT = (
     + textwrap.dedent(
         """
     ops = sum(sum(v for k, v in c.items() if not k.startswith("#"))
-              for _, c in loops(grad.lower(g).compile().as_text(), 1000))
-    m = dj.evaluate(sc, g)
+              for _, c in loops(grad.as_text(), 1000))
+    m = fwd(g)
     print("OUT", json.dumps(dict(
         on=dj.devices.use_cpu_multi_output_fusion(), flags=os.environ.get("XLA_FLAGS", ""), ops=ops,
         rms=np.asarray(m.rms).tolist(), peak=np.asarray(m.peak).tolist(),
@@ -129,10 +130,12 @@ LOOPS_SCRIPT = textwrap.dedent(
     rng = np.random.default_rng(0)
     g = dj.DSUDEGains(*(jnp.asarray(v * np.exp(rng.uniform(-0.2, 0.2, (B, 3))), jnp.float32)
                         for B in [int(sys.argv[2])] for v in dj.DSUDEGains.table1()))
-    loss = jax.jit(lambda g: jnp.sum(dj.evaluate(sc, g).rms))
-    grad = jax.jit(jax.grad(loss))
-    sim = jax.jit(lambda g: dj.simulate(sc, g).Theta)
-    sim_grad = jax.jit(jax.grad(lambda g: jnp.sum(dj.rms(dj.simulate(sc, g), 0.5, 1.0))))
+    # each program compiled once (the cache is off); its numbers come from the same compiled object
+    compiled = lambda f: jax.jit(f).lower(g).compile()  # noqa: E731
+    fwd = compiled(lambda g: dj.evaluate(sc, g))
+    grad = compiled(jax.grad(lambda g: jnp.sum(dj.evaluate(sc, g).rms)))
+    sim = compiled(lambda g: dj.simulate(sc, g).Theta)
+    sim_grad = compiled(jax.grad(lambda g: jnp.sum(dj.rms(dj.simulate(sc, g), 0.5, 1.0))))
 
     def reach(comps, name, follow):
         seen, todo = set(), [name]
@@ -146,7 +149,7 @@ LOOPS_SCRIPT = textwrap.dedent(
     def kernels(f):
         # (one-kernel loops, whether the loop stacking the most values per step is one of them,
         #  loop bodies left kernel by kernel, loop bodies)
-        comps = _computations(f.lower(g).compile().as_text())
+        comps = _computations(f.as_text())
         hoisted = set()
         for lines in comps.values():
             for line in lines:
@@ -159,12 +162,12 @@ LOOPS_SCRIPT = textwrap.dedent(
         n = sum(" call(" in line and 'xla_cpu_small_call="true"' in line for lines in comps.values() for line in lines)
         return n, stacker in hoisted, len(set(bodies) - hoisted), len(set(bodies))
 
-    m, tr = dj.evaluate(sc, g), dj.simulate(sc, g)
+    m, theta = fwd(g), sim(g)
     print("OUT", json.dumps(dict(
         on=on, flags=os.environ.get("XLA_FLAGS", ""), reverse=dj.sim.rollout.reverse_mode(),
-        forward=kernels(loss), gradient=kernels(grad), simulate=kernels(sim), sim_grad=kernels(sim_grad),
+        forward=kernels(fwd), gradient=kernels(grad), simulate=kernels(sim), sim_grad=kernels(sim_grad),
         rms=np.asarray(m.rms).tolist(), peak=np.asarray(m.peak).tolist(),
-        theta=np.asarray(tr.Theta[:, ::10]).tolist(),
+        theta=np.asarray(theta[:, ::10]).tolist(),
         grad=np.concatenate([np.ravel(x) for x in grad(g)]).tolist())))
     """
 )
@@ -202,12 +205,12 @@ CODEGEN_SCRIPT = (
     + SCRIPT_SETUP
     + textwrap.dedent(
         """
-    comps = _computations(grad.lower(g).compile().as_text())
+    comps = _computations(grad.as_text())
     bodies = {m for lines in comps.values() for line in lines for m in re.findall(r"body=%([\\w.\\-]+)", line)}
     # copies of arrays (not of loop counters) made inside a loop body, once per iteration
     copies = sum(" copy(" in line and not re.search(r"= [a-z0-9]+\\[\\] copy", line)
                  for b in bodies for line in comps[b])
-    m = dj.evaluate(sc, g)
+    m = fwd(g)
     print("OUT", json.dumps(dict(
         codegen=dj.devices.use_cpu_codegen_flags(), flags=os.environ.get("XLA_FLAGS", ""), copies=copies,
         rms=np.asarray(m.rms).tolist(), peak=np.asarray(m.peak).tolist(),

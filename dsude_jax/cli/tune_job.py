@@ -55,9 +55,9 @@ def build_tuner(cfg: dict, sc: Scenario, pop: Population, cap=None) -> tuple[tu.
     nominal_rms_cap_factor > 0 (DSUDE gains), the nominal airframe's RMS is capped at that
     share of Table 3's, measured on the nominal scenario."""
     t = cfg["tuning"]
-    cls = CONTROLLERS[t["controller"]].gains_cls
+    has_55 = CONTROLLERS[t["controller"]].has_55
     rms_cap = None
-    if t["nominal_rms_cap_factor"] > 0 and cls is DSUDEGains:
+    if t["nominal_rms_cap_factor"] > 0 and has_55:
         t3 = nominal_rows(sc, {"Table 3": DSUDEGains.table3()}, t["controller"], float(t["switch_at"]))["Table 3"]
         rms_cap = tuple(float(x) * t["nominal_rms_cap_factor"] for x in t3["rms"])
     # Nothing after the RMS window enters the loss but IAE, effort and rate: the tuning
@@ -83,7 +83,7 @@ def build_tuner(cfg: dict, sc: Scenario, pop: Population, cap=None) -> tuple[tu.
     )
     tuner = tu.Tuner(
         sc_tune.replace(dt_check="off"),
-        constraint=tu.Constraint55(t["margin"]) if cls is DSUDEGains else None,
+        constraint=tu.Constraint55(t["margin"]) if has_55 else None,
         weights=w,
         optimizer=t["optimizer"],
         learning_rate=t["learning_rate"],
@@ -300,7 +300,7 @@ def engineer_report(
         check_seed=int(t["check_seed"]),
     )
     rep["nominal"] = nominal_rows(sc, named, controller, switch_at)
-    linearized = CONTROLLERS[controller].rates is not None and all(isinstance(g, DSUDEGains) for g in named.values())
+    linearized = CONTROLLERS[controller].has_rates and all(isinstance(g, DSUDEGains) for g in named.values())
     rep["linear"] = linear_rows(sc, named, controller) if linearized else {}
     rep["delay"] = simulated_delay_margin(sc, named, controller)
     if check and int(t["check_n"]) > 0:

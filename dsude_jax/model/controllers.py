@@ -177,6 +177,17 @@ class Controller(NamedTuple):
     rates: Callable | None = None
     loop_states: tuple[str, ...] | None = None
 
+    @property
+    def has_55(self) -> bool:
+        """Whether the paper's sufficient condition (55) applies: it is stated for DSUDE's gains."""
+        return self.gains_cls is DSUDEGains
+
+    @property
+    def has_rates(self) -> bool:
+        """Whether its linear error dynamics give closed-loop rates (``rates``): what sizes dt
+        and what the tuner's linear checks about hover (``stability.hover_loop``) rest on."""
+        return self.rates is not None
+
 
 def _loops12(g: DSUDEGains, st: DSUDEState, meas: Measurement, ref: RefSample):
     """Loops 1 and 2, eqs. (11), (15), (16), (25), (29), (30)."""

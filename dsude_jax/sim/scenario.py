@@ -551,7 +551,7 @@ def recommended_dt(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -
     """
     prep = prepare(sc.replace(dt_check="off", dt=_NICE[-1]), gains, controller)
     rate = _fastest(prep.params, controller)
-    if rate is None and CONTROLLERS[controller].rates is None:
+    if rate is None and not CONTROLLERS[controller].has_rates:
         raise DSUDEInputError(
             f"recommended_dt: controller {controller!r} has no linear rate analysis; choose dt yourself "
             "(halve it until the metrics stop changing)"

@@ -63,7 +63,7 @@ def resolve_dt(sc: Scenario, cfg: Config, pop: Population) -> float:
     fits = lambda dt: all(on_grid(st, dt) for _, st in steps)  # noqa: E731
     if cfg.dt is not None:
         dt = float(cfg.dt)
-    elif CONTROLLERS[cfg.controller].rates is None:  # no linear analysis: the scenario's dt
+    elif not CONTROLLERS[cfg.controller].has_rates:  # no linear analysis: the scenario's dt
         dt = float(sc.dt)
     else:
         rec = recommended_dt(sc.replace(dt_check="off"), cfg.gains, cfg.controller)

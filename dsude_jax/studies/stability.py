@@ -566,7 +566,7 @@ def region_map(
         Ta_nom = sc.Ta if sc.Ta_nom is None else sc.Ta_nom
         # A controller without its own rate analysis (BSUDE) shares DSUDE's gains and loops.
         ctrl = _controller(controller)
-        ctrl = ctrl if ctrl.rates is not None else CONTROLLERS["dsude"]
+        ctrl = ctrl if ctrl.has_rates else CONTROLLERS["dsude"]
         rate = fastest_rate(ctrl, g, channels(Ta_nom, "Scenario.Ta"), channels(sc.Ta, "Scenario.Ta"))
         bound = stiff_limit(sc.integrator, rate)
         # the first k with dt / 2^k <= bound; halving keeps td, T and the windows on the grid

@@ -273,7 +273,7 @@ class Tuner:
             raise DSUDEInputError(f"controller: unknown {self.controller!r}; choose one of {sorted(CONTROLLERS)}")
         cls = CONTROLLERS[self.controller].gains_cls
         if self.constraint is None:
-            self.constraint = Constraint55() if cls is DSUDEGains else LogGains(cls)
+            self.constraint = Constraint55() if CONTROLLERS[self.controller].has_55 else LogGains(cls)
         if self.constraint.gains_cls is not cls:
             raise DSUDEInputError(f"constraint: {type(self.constraint).__name__} does not map to {cls.__name__}")
         if self.optimizer not in ("adam", "adamw", "sgd", "lion", "rmsprop", "adabelief"):
@@ -314,7 +314,7 @@ class Tuner:
         corner = tuple(float(x) for x in self.corner) if self.corner else (Ta_hi, td_hi, r_hi)
         self._corner = corner + (1.0,) * (3 - len(corner))
         ctrl = CONTROLLERS[self.controller]
-        self._linearized = ctrl.rates is not None
+        self._linearized = ctrl.has_rates
         if self._linearized and sc.xi_source != "measured":
             raise DSUDEInputError(
                 'Scenario.xi_source: tuning checks the linear loop, which models a measured xi; got "model"'

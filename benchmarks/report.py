@@ -1,0 +1,169 @@
+"""Render the tables of docs/performance.md from the benchmark results in benchmarks/results/.
+
+Each table sits between ``<!-- report:NAME -->`` and ``<!-- /report:NAME -->`` in the
+page and is replaced with one rendered from ``benchmarks/results/NAME.json``, under a
+line giving the command, date, machine and versions that produced it. A result
+that is missing leaves its table saying so. The prose around the tables is not
+touched.
+
+    python benchmarks/report.py [--check]
+
+``--check`` writes nothing and exits 1 if the page is not what the results render.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+RESULTS = os.path.join(HERE, "results")
+PAGE = os.path.join(HERE, "..", "docs", "performance.md")
+
+
+def _table(head: list[str], rows: list[list]) -> str:
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _origin(d: dict) -> str:
+    versions = d.get("versions") or f"jax {d.get('jax', '?')}"
+    return f"`{d['command']}`, {d['date']}, {d['machine']}; {versions}."
+
+
+def throughput(d: dict) -> str:
+    rows = d["rows"]
+    counts = list(rows)
+    head = ["batch"] + [f"{n} device{'s' * (n != '1')} [eval/s]" for n in counts]
+    head += ["numpy [eval/s]", "best / numpy", "plain numpy [eval/s]", "best / plain", "latency, 1 device [ms]"]
+    out = []
+    for i, first in enumerate(rows[counts[0]]):
+        cells = [rows[n][i] for n in counts]
+        best = max(cells, key=lambda r: r["jax"])
+        out.append(
+            [first["B"]]
+            + [f"{c['jax']:.0f}" for c in cells]
+            + [
+                f"{best['numpy']:.1f}",
+                f"{best['jax'] / best['numpy']:.1f}x",
+                f"{best['plain']:.2f}",
+                f"{best['jax'] / best['plain']:.0f}x",
+                f"{first['latency_ms']:.2f}",
+            ]
+        )
+    s = d["setup"]
+    note = (
+        f"Paper scenario, T = {s['T']:g} s, dt = {s['dt']:g} s, {s['integrator']}, {s['dtype']}, metrics only; "
+        f"medians of {s['repeats']}; numpy in the same process as each JAX figure; plain numpy at dt = "
+        f"{s['plain_dt']:g} s; JAX and the stage-exact numpy agree to "
+        f"{max(d['check'].values()):.0e} in the RMS."
+    )
+    return f"{_origin(d)} {note}\n\n{_table(head, out)}"
+
+
+def tricks(d: dict) -> str:
+    paths = {"montecarlo": "Monte Carlo", "tune_paper": "tune (paper)", "tune_nominal": "tune (nominal)"}
+    head = ["trick", "where", "switched off"] + [f"{v}: off / on" for v in paths.values()] + ["kept"]
+    out = []
+    for r in d["rows"]:
+        g = r["gain"]
+        best = max(g.values()) if g else 0.0
+        out.append(
+            [r["what"], f"`{r['where']}`", "per process" if r["switched"] == "process" else "per call"]
+            + [f"{g[p]:.2f}" if p in g else "-" for p in paths]
+            + ["yes" if best >= 1.10 else "**no** (< 1.10 on every path)"]
+        )
+    on = d["all_on"]
+    note = (
+        f"All tricks on: Monte Carlo {d['mc_n'] / on['montecarlo']:.0f} runs/s ({d['mc_n']} airframes per call, "
+        f"{d['devices']} devices), tune step {on['tune_paper']:.2f} s (paper preset) and "
+        f"{on['tune_nominal']:.2f} s (nominal preset). A ratio is the time with the trick off over the time "
+        f"with every trick on: medians over {d['rounds']} rounds (per process) or {d['repeats']} alternating "
+        'calls (per call); "-": the trick does not act on that path.'
+    )
+    return f"{_origin(d)} {note}\n\n{_table(head, out)}"
+
+
+def montecarlo(d: dict) -> str:
+    head = ["runs", "devices", "wall [s]", "runs/s", "one airframe per call [ms/run]", "ratio", "peak RSS [MB]"]
+    row = [
+        f"{d['n']:,}",
+        d["devices"],
+        f"{d['wall_s']:.1f}",
+        f"{d['runs_per_s']:.0f}",
+        f"{d['baseline_ms_per_run']:.1f}",
+        f"{d['ratio']:.0f}x",
+        f"{d['peak_rss_mb']:.0f}",
+    ]
+    note = (
+        f"Default population, Table 1, chunks of {d['chunk']}; baseline: the same jitted rollout one airframe "
+        f"per call, median of {d['baseline_n']}, in the same process, same RMS to 1e-4."
+    )
+    return f"{_origin(d)} {note}\n\n{_table(head, [row])}"
+
+
+def tuners(d: dict) -> str:
+    head = ["preset", "method", "median best loss", "min", "max", "median wall [s]"]
+    out = []
+    for preset, rows in d["results"].items():
+        for name, r in rows.items():
+            losses = sorted(x["best_loss"] for x in r)
+            walls = sorted(x["wall_s"] for x in r)
+            out.append(
+                [
+                    preset,
+                    name,
+                    f"{losses[len(losses) // 2]:.4f}",
+                    f"{losses[0]:.4f}",
+                    f"{losses[-1]:.4f}",
+                    f"{walls[len(walls) // 2]:.0f}",
+                ]
+            )
+    ratios = ", ".join(f"default / {k} {v:.3f}" for k, v in d["ratios"].items())
+    note = f"Best loss per seed at one wall-clock budget (lower is better); worst preset's ratio: {ratios}."
+    return f"{_origin(d)} {note}\n\n{_table(head, out)}"
+
+
+RENDER = {"throughput": throughput, "tricks": tricks, "montecarlo": montecarlo, "tuners": tuners}
+
+
+def render(page: str) -> str:
+    def one(m):
+        name = m.group(1)
+        path = os.path.join(RESULTS, f"{name}.json")
+        if name not in RENDER:
+            raise SystemExit(f"report.py: docs/performance.md names an unknown table {name!r}")
+        if os.path.exists(path):
+            with open(path) as f:
+                body = RENDER[name](json.load(f))
+        else:
+            body = f"(No result yet: benchmarks/results/{name}.json is missing.)"
+        return f"<!-- report:{name} -->\n{body}\n<!-- /report:{name} -->"
+
+    return re.sub(r"<!-- report:(\w+) -->.*?<!-- /report:\1 -->", one, page, flags=re.S)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--check", action="store_true", help="exit 1 if docs/performance.md is out of date")
+    args = ap.parse_args(argv)
+    with open(PAGE) as f:
+        page = f.read()
+    new = render(page)
+    if args.check:
+        if new != page:
+            print("report.py: docs/performance.md differs from what benchmarks/results/ renders", file=sys.stderr)
+            return 1
+        return 0
+    with open(PAGE, "w") as f:
+        f.write(new)
+    print(f"wrote {os.path.relpath(PAGE)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
