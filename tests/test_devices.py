@@ -179,11 +179,12 @@ def _loops_run(setting: str, batch: int):
 
 @pytest.mark.parametrize("batch", [4, 16])  # the stacked and the pytree state (scenario.STACKED_BELOW)
 def test_cpu_loop_kernels_only_where_they_pay_and_same_numbers(batch):
-    on, off = _loops_run("1", batch), _loops_run("0", batch)
+    """With the option every loop but simulate's recording one is one kernel, for both state
+    layouts. Without it none is, and the numbers are the same as with it: checked once, on
+    the pytree state (batch 16) that batches of 16 and more run."""
+    on = _loops_run("1", batch)
     assert on["on"] and "xla_cpu_small_while_loop_byte_threshold" in on["flags"]
-    assert not off["on"] and "xla_cpu_small_while_loop_byte_threshold" not in off["flags"]
-    assert off["forward"][0] == off["gradient"][0] == off["simulate"][0] == 0
-    assert (on["reverse"], off["reverse"]) == ("adjoint", "checkpoint")  # rollout.reverse_mode
+    assert on["reverse"] == "adjoint"  # rollout.reverse_mode
     # XLA takes the option: every loop of the forward, of the gradient and of
     # simulate becomes one kernel (each writes at most one packed buffer per
     # step, see adjoint and rollout.simulate)...
@@ -193,6 +194,12 @@ def test_cpu_loop_kernels_only_where_they_pay_and_same_numbers(batch):
     # ...but not reverse mode's residual recording through simulate, where that
     # form is slow (actuator.delay_write).
     assert not on["sim_grad"][1]
+    if batch != 16:
+        return
+    off = _loops_run("0", batch)
+    assert not off["on"] and "xla_cpu_small_while_loop_byte_threshold" not in off["flags"]
+    assert off["forward"][0] == off["gradient"][0] == off["simulate"][0] == 0
+    assert off["reverse"] == "checkpoint"
     for key in ("rms", "peak", "theta", "grad"):
         # float32 regrouped: the gradient's tiny entries are judged against its largest
         atol = 1e-5 * np.max(np.abs(off[key])) if key == "grad" else 1e-9

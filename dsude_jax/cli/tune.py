@@ -182,7 +182,12 @@ def load_config(args) -> dict:
             raise ConfigError(f"tuning.{name}: must be a number > 0 [s], got {v!r}")
     if not 0 <= t["margin"] < 1:
         raise ConfigError(f"tuning.margin: allowed range [0, 1), got {t['margin']!r}")
-    if t["method"] not in ("hybrid", "adam", "cma", "random"):
+    # Checked here, not when the Tuner is built: that comes after the reference runs compile.
+    from ..studies.tuning import METHODS, OPTIMIZERS
+
+    if t["optimizer"] not in OPTIMIZERS:
+        raise ConfigError(f"tuning.optimizer: unknown {t['optimizer']!r}; choose one of {', '.join(OPTIMIZERS)}")
+    if t["method"] not in METHODS:
         raise ConfigError(f"tuning.method: unknown {t['method']!r}; choose hybrid, adam, cma or random")
     if t["risk"] not in ("mean", "cvar"):
         raise ConfigError(f"tuning.risk: unknown {t['risk']!r}; choose mean or cvar")

@@ -315,13 +315,7 @@ def engineer_report(
 # ---------------------------------------------------------------- the job
 
 
-def run_tuning(cfg: dict, out: str, gains_file: str | None = None, resume: bool = False, progress: bool = True) -> int:
-    """The tune.py job: returns the exit code (0 done, 130 interrupted)."""
-    from tqdm import tqdm
-
-    t = cfg["tuning"]
-    sc = scenario_from(cfg)
-    pop = population_from_config(cfg.get("population", {}))
+def _check_writable(out: str) -> None:
     try:
         os.makedirs(out, exist_ok=True)
         probe = os.path.join(out, ".write_test")
@@ -330,6 +324,12 @@ def run_tuning(cfg: dict, out: str, gains_file: str | None = None, resume: bool 
         os.remove(probe)
     except OSError as e:
         raise DSUDEInputError(f"--out {out}: cannot write there ({e.strerror or e})") from None
+
+
+def _reference_gains(cfg: dict, sc: Scenario, gains_file: str | None):
+    """The gains the tuned ones are set against (Table 1 and 3, or the controller's hand-placed
+    ones), the user's start from --gains, and the caps on the peak after the switch."""
+    t = cfg["tuning"]
     cls = CONTROLLERS[t["controller"]].gains_cls
     if cls is DSUDEGains:
         reference_gains = {"Table 1": DSUDEGains.table1(), "Table 3": DSUDEGains.table3()}
@@ -340,19 +340,14 @@ def run_tuning(cfg: dict, out: str, gains_file: str | None = None, resume: bool 
     if t["peak_cap_factor"] > 0:
         first = nominal_rows(sc, dict(list(reference_gains.items())[:1]), t["controller"], float(t["switch_at"]))
         cap = tuple(float(x) * t["peak_cap_factor"] for x in next(iter(first.values()))["peak_switch"])
-    tuner, method = build_tuner(cfg, sc, pop, cap)
-    starts = starts_for(cfg, tuner, user or list(reference_gains.values()))
-    state = method.init(starts)
-    ckpt, hist_path = os.path.join(out, "checkpoint.pkl"), os.path.join(out, "history.csv")
-    history = []
-    if resume:
-        if not os.path.exists(ckpt):
-            raise DSUDEInputError(f"--resume: no checkpoint at {ckpt}")
-        state = tu.load_checkpoint(ckpt, state)
-        if os.path.exists(hist_path):
-            with open(hist_path) as f:
-                history = [dict(r) for r in csv.DictReader(f)][: state.step]
-    t_start = time.perf_counter() - (float(history[-1]["time_s"]) if history else 0.0)
+    return reference_gains, user, cap
+
+
+def _tune_loop(method, state, t: dict, history: list, t_start: float, ckpt: str, hist_path: str, progress: bool):
+    """Steps until t["steps"] or Ctrl-C, with a progress bar, the history and a checkpoint every
+    10 steps; returns the state and the stop flag."""
+    from tqdm import tqdm
+
     bar = tqdm(total=t["steps"], initial=state.step, disable=not progress, desc=f"tuning ({t['method']})", unit="step")
     # The first Ctrl-C only asks the loop to stop after the step in progress, so the
     # checkpoint and history always describe the same step; a second one aborts.
@@ -381,6 +376,30 @@ def run_tuning(cfg: dict, out: str, gains_file: str | None = None, resume: bool 
                     _write_history(hist_path, history)
     finally:
         bar.close()
+    return state, stop
+
+
+def run_tuning(cfg: dict, out: str, gains_file: str | None = None, resume: bool = False, progress: bool = True) -> int:
+    """The tune.py job: returns the exit code (0 done, 130 interrupted)."""
+    t = cfg["tuning"]
+    sc = scenario_from(cfg)
+    pop = population_from_config(cfg.get("population", {}))
+    _check_writable(out)
+    reference_gains, user, cap = _reference_gains(cfg, sc, gains_file)
+    tuner, method = build_tuner(cfg, sc, pop, cap)
+    starts = starts_for(cfg, tuner, user or list(reference_gains.values()))
+    state = method.init(starts)
+    ckpt, hist_path = os.path.join(out, "checkpoint.pkl"), os.path.join(out, "history.csv")
+    history = []
+    if resume:
+        if not os.path.exists(ckpt):
+            raise DSUDEInputError(f"--resume: no checkpoint at {ckpt}")
+        state = tu.load_checkpoint(ckpt, state)
+        if os.path.exists(hist_path):
+            with open(hist_path) as f:
+                history = [dict(r) for r in csv.DictReader(f)][: state.step]
+    t_start = time.perf_counter() - (float(history[-1]["time_s"]) if history else 0.0)
+    state, stop = _tune_loop(method, state, t, history, t_start, ckpt, hist_path, progress)
     interrupted = bool(stop)
     tu.save_checkpoint(ckpt, state)
     _write_history(hist_path, history)

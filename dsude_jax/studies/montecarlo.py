@@ -147,6 +147,44 @@ def run(
     ``chunk`` is the most samples per chunk; the run uses ceil(n / chunk) chunks
     of equal size (the last one padded up to it).
     """
+    _check_run(sc, configs, pop, n, chunk)
+    # As many chunks as ``chunk`` asks for, all of one size (one compile), that
+    # size as small as covers n: 100,000 in chunks of 8192 would otherwise run
+    # 13 x 8192 = 106,496 samples, the last chunk mostly padding.
+    chunk = -(-n // -(-n // chunk))
+    configs = [c._replace(dt=resolve_dt(sc, c, pop)) for c in configs]
+    # The runner keeps neither overshoot nor rate (METRIC_FIELDS): the step need not accumulate them.
+    scen = {c.name: sc.replace(dt=c.dt, max_delay_steps=ring_slots(pop, sc, c.dt), transient=False) for c in configs}
+    n_chunks = -(-n // chunk)
+    writer = out is not None and jax.process_index() == 0
+    chunk_dir = os.path.join(out, "chunks") if out else None
+    done_chunks = {}
+    if out is not None:
+        done_chunks = _open_run_folder(out, _fingerprint(sc, configs, pop, n, seed, chunk), resume, n_chunks, writer)
+
+    done = sum(len(v["index"]) for v in done_chunks.values())
+    if progress and done:
+        progress(done, {})
+    for k in range(n_chunks):
+        if k in done_chunks:
+            continue
+        if _stop_everywhere(should_stop):
+            break
+        res = _run_chunk(sc, configs, scen, pop, seed, k * chunk, min(n, (k + 1) * chunk), chunk, devices)
+        if writer:
+            _write_npz(os.path.join(chunk_dir, f"{k:06d}.npz"), res)
+        done_chunks[k] = res
+        done += len(res["index"])
+        if progress:
+            progress(done, res)
+    merged = _merge([done_chunks[k] for k in sorted(done_chunks)])
+    merged["complete"] = np.array(len(done_chunks) == n_chunks)
+    if writer:
+        _write_npz(os.path.join(out, "results.npz"), merged)
+    return merged
+
+
+def _check_run(sc: Scenario, configs: list[Config], pop: Population, n: int, chunk: int) -> None:
     if not isinstance(n, int) or n < 1:
         raise DSUDEInputError(f"n: must be an integer >= 1, got {n!r}")
     if not isinstance(chunk, int) or chunk < 1:
@@ -159,75 +197,52 @@ def run(
     if prepare(sc.replace(dt_check="off"), configs[0].gains, configs[0].controller).batch is not None:
         raise DSUDEInputError("scenario: a Monte Carlo run's nominal scenario must be one airframe (no batch axis)")
     pop.check(sc)
-    # As many chunks as ``chunk`` asks for, all of one size (one compile), that
-    # size as small as covers n: 100,000 in chunks of 8192 would otherwise run
-    # 13 x 8192 = 106,496 samples, the last chunk mostly padding.
-    chunk = -(-n // -(-n // chunk))
-    configs = [c._replace(dt=resolve_dt(sc, c, pop)) for c in configs]
-    # The runner keeps neither overshoot nor rate (METRIC_FIELDS): the step need not accumulate them.
-    scen = {c.name: sc.replace(dt=c.dt, max_delay_steps=ring_slots(pop, sc, c.dt), transient=False) for c in configs}
-    fp = _fingerprint(sc, configs, pop, n, seed, chunk)
-    writer = out is not None and jax.process_index() == 0
-    chunk_dir = os.path.join(out, "chunks") if out else None
+
+
+def _open_run_folder(out: str, fp: dict, resume: bool, n_chunks: int, writer: bool) -> dict[int, dict]:
+    """Check ``out`` against the run (a resumed one must share its fingerprint), write the
+    manifest, and return the chunks already done (index -> results)."""
+    manifest, chunk_dir = os.path.join(out, "manifest.json"), os.path.join(out, "chunks")
     done_chunks: dict[int, dict] = {}
-    if out is not None:
-        manifest = os.path.join(out, "manifest.json")
-        if resume and os.path.exists(manifest):
-            with open(manifest) as f:
-                old = json.load(f)
-            diff = [k for k in fp if json.dumps(old.get(k), sort_keys=True) != json.dumps(fp[k], sort_keys=True)]
-            if diff:
-                raise DSUDEInputError(f"resume: {manifest} was written with different {', '.join(diff)}")
-            for k in range(-(-n // chunk)):
-                path = os.path.join(chunk_dir, f"{k:06d}.npz")
-                if os.path.exists(path):
-                    with np.load(path) as z:
-                        done_chunks[k] = dict(z)
-        elif resume:
-            raise DSUDEInputError(f"resume: no run to resume in {out} (no manifest.json)")
-        elif os.path.exists(manifest):
-            raise DSUDEInputError(f"out: {out} already holds a run; pass resume=True (--resume) or another folder")
-        if jax.process_count() > 1:
-            # every process has looked at the folder before process 0 writes to it
-            from jax.experimental import multihost_utils
+    if resume and os.path.exists(manifest):
+        with open(manifest) as f:
+            old = json.load(f)
+        diff = [k for k in fp if json.dumps(old.get(k), sort_keys=True) != json.dumps(fp[k], sort_keys=True)]
+        if diff:
+            raise DSUDEInputError(f"resume: {manifest} was written with different {', '.join(diff)}")
+        for k in range(n_chunks):
+            path = os.path.join(chunk_dir, f"{k:06d}.npz")
+            if os.path.exists(path):
+                with np.load(path) as z:
+                    done_chunks[k] = dict(z)
+    elif resume:
+        raise DSUDEInputError(f"resume: no run to resume in {out} (no manifest.json)")
+    elif os.path.exists(manifest):
+        raise DSUDEInputError(f"out: {out} already holds a run; pass resume=True (--resume) or another folder")
+    if jax.process_count() > 1:
+        # every process has looked at the folder before process 0 writes to it
+        from jax.experimental import multihost_utils
 
-            multihost_utils.sync_global_devices("dsude_jax.studies.montecarlo.run: out checked")
-        if writer:
-            os.makedirs(chunk_dir, exist_ok=True)
-            with open(manifest, "w") as f:
-                json.dump(fp, f, indent=1)
-
-    n_chunks = -(-n // chunk)
-    done = sum(len(v["index"]) for v in done_chunks.values())
-    if progress and done:
-        progress(done, {})
-    for k in range(n_chunks):
-        if k in done_chunks:
-            continue
-        if _stop_everywhere(should_stop):
-            break
-        lo, hi = k * chunk, min(n, (k + 1) * chunk)
-        # Every chunk has the same size (the last one padded with samples past n and
-        # cut afterwards): one compile per configuration for the whole run.
-        index = np.arange(lo, lo + chunk)
-        draws, noise_key = sample_batch(pop, sc, seed, index)
-        res = {"index": index[: hi - lo]}
-        res.update({f"param/{f}": v[: hi - lo] for f, v in draws.items()})
-        for c in configs:
-            m = evaluate(apply(scen[c.name], draws, noise_key), c.gains, c.controller, devices=devices)
-            for field in (*METRIC_FIELDS, "status", "t_fail"):
-                res[f"{c.name}/{field}"] = to_host(getattr(m, field))[: hi - lo]
-        if writer:
-            _write_npz(os.path.join(chunk_dir, f"{k:06d}.npz"), res)
-        done_chunks[k] = res
-        done += hi - lo
-        if progress:
-            progress(done, res)
-    merged = _merge([done_chunks[k] for k in sorted(done_chunks)])
-    merged["complete"] = np.array(len(done_chunks) == n_chunks)
+        multihost_utils.sync_global_devices("dsude_jax.studies.montecarlo.run: out checked")
     if writer:
-        _write_npz(os.path.join(out, "results.npz"), merged)
-    return merged
+        os.makedirs(chunk_dir, exist_ok=True)
+        with open(manifest, "w") as f:
+            json.dump(fp, f, indent=1)
+    return done_chunks
+
+
+def _run_chunk(sc, configs, scen, pop, seed: int, lo: int, hi: int, chunk: int, devices) -> dict:
+    """Samples lo..hi-1 under every config. Every chunk has the same size (the last one
+    padded with samples past n and cut afterwards): one compile per configuration."""
+    index = np.arange(lo, lo + chunk)
+    draws, noise_key = sample_batch(pop, sc, seed, index)
+    res = {"index": index[: hi - lo]}
+    res.update({f"param/{f}": v[: hi - lo] for f, v in draws.items()})
+    for c in configs:
+        m = evaluate(apply(scen[c.name], draws, noise_key), c.gains, c.controller, devices=devices)
+        for field in (*METRIC_FIELDS, "status", "t_fail"):
+            res[f"{c.name}/{field}"] = to_host(getattr(m, field))[: hi - lo]
+    return res
 
 
 def step_check(sc: Scenario, configs: list[Config], pop: Population, n: int, seed: int = 0, devices=None) -> dict:

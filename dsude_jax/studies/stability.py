@@ -20,6 +20,7 @@ neither necessary nor sufficient here.
 from __future__ import annotations
 
 import functools
+import time
 from typing import NamedTuple
 
 import jax
@@ -463,6 +464,82 @@ class RegionMap(NamedTuple):
         return fig
 
 
+def _check_map_args(x_name, y_name, x_range, y_range, n, max_halvings, controller) -> None:
+    for name in (x_name, y_name):
+        if name not in DSUDEGains._fields:
+            raise DSUDEInputError(f"region_map: unknown gain {name!r}; choose from {DSUDEGains._fields}")
+    if x_name == y_name:
+        raise DSUDEInputError("region_map: x_name and y_name must differ")
+    for name, (lo, hi) in ((x_name, x_range), (y_name, y_range)):
+        if not (0 < lo < hi and np.isfinite(hi)):
+            raise DSUDEInputError(f"region_map: range of {name} must satisfy 0 < low < high, got {(lo, hi)}")
+    if not isinstance(n, int) or n < 2:
+        raise DSUDEInputError(f"region_map: n must be an integer >= 2, got {n!r}")
+    if not isinstance(max_halvings, int) or max_halvings < 0:
+        raise DSUDEInputError(f"region_map: max_halvings must be an integer >= 0, got {max_halvings!r}")
+    if _controller(controller).gains_cls is not DSUDEGains:
+        raise DSUDEInputError(f"region_map: maps planes of DSUDEGains; controller {controller!r} takes other gains")
+
+
+def _map_grid(x_name, y_name, x_range, y_range, n, log, base: DSUDEGains):
+    """The grid's axes and its n * n gain sets, row-major (y, x), each field (n * n, 3)."""
+    space = np.geomspace if log else np.linspace
+    xs, ys = space(*x_range, n), space(*y_range, n)
+    X, Y = np.meshgrid(xs, ys)
+    fields = {
+        f: np.broadcast_to(np.asarray(channels(v, f"base.{f}"), np.float64), (n * n, 3))
+        for f, v in base._asdict().items()
+    }
+    fields[x_name] = np.repeat(X.reshape(-1, 1), 3, axis=1)
+    fields[y_name] = np.repeat(Y.reshape(-1, 1), 3, axis=1)
+    return xs, ys, DSUDEGains(**fields)
+
+
+def _delay_aware_roots(A0, A1, td, M, converge_band, converge_tol):
+    """Rightmost delay-aware root per cell and channel, and whether it failed the M vs 2M check."""
+    # Channels with equal loop matrices have equal spectra: solve each distinct one once.
+    nz = A0.shape[-1]
+    key = np.concatenate([A0.reshape(-1, nz * nz), A1.reshape(-1, nz * nz)], axis=1)
+    _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    A0u, A1u = A0.reshape(-1, nz, nz)[first], A1.reshape(-1, nz, nz)[first]
+    a_u = rightmost_root(A0u, A1u, td, M)
+    near = np.abs(a_u) < converge_band
+    bad_u = np.zeros(a_u.shape, bool)
+    if near.any():
+        fine = rightmost_root(A0u[near], A1u[near], td, 2 * M)
+        bad_u[near] = np.abs(fine - a_u[near]) > converge_tol * (1.0 + np.abs(fine))
+        a_u[near] = fine
+    return a_u[inv.reshape(-1)].reshape(A0.shape[:2]), bad_u[inv.reshape(-1)].reshape(A0.shape[:2])
+
+
+def _simulated_cells(sc, g: DSUDEGains, controller, max_halvings: int, progress):
+    """The simulated verdict of every cell, stiff cells at dt / 2^k (one batch per k):
+    (verdicts, dt per cell, RMS where converged, one record per batch)."""
+    from ..sim.scenario import fastest_rate, stiff_limit
+
+    cells = g.k1.shape[0]
+    sim, rms, dts, groups = np.full(cells, UNRESOLVED), np.full((cells, 3), np.inf), np.full(cells, sc.dt), []
+    Ta_nom = sc.Ta if sc.Ta_nom is None else sc.Ta_nom
+    # A controller without its own rate analysis (BSUDE) shares DSUDE's gains and loops.
+    ctrl = _controller(controller)
+    ctrl = ctrl if ctrl.has_rates else CONTROLLERS["dsude"]
+    rate = fastest_rate(ctrl, g, channels(Ta_nom, "Scenario.Ta"), channels(sc.Ta, "Scenario.Ta"))
+    # the first k with dt / 2^k <= the stiffness limit; halving keeps td, T and the windows on the grid
+    k = np.maximum(np.ceil(np.log2(sc.dt / stiff_limit(sc.integrator, rate)) - 1e-9), 0).astype(int)
+    for kk in np.unique(k[k <= max_halvings]):
+        sel = k == kk
+        dt = sc.dt / 2.0**kk
+        if progress is not None:
+            progress(dt, int(sel.sum()))
+        t1 = time.perf_counter()
+        sub = DSUDEGains(*(v[sel] for v in g))
+        verdict, m = simulate_verdict(sc.replace(dt=dt, dt_check="off"), sub, controller)
+        sim[sel], dts[sel] = verdict, dt
+        rms[sel] = np.where(verdict[:, None] == CONVERGED, np.asarray(m.rms), np.inf)
+        groups.append(dict(dt=dt, cells=int(sel.sum()), seconds=time.perf_counter() - t1))
+    return sim, dts, rms, groups
+
+
 def region_map(
     x_name: str,
     x_range,
@@ -493,38 +570,13 @@ def region_map(
     them, k <= ``max_halvings``: one batch, and one compilation, per k. The rest
     are UNRESOLVED. ``progress(dt, cells)`` is called before each batch.
     """
-    import time
+    from ..sim.scenario import paper_scenario
 
-    from ..sim.scenario import fastest_rate, paper_scenario, stiff_limit
-
-    for name in (x_name, y_name):
-        if name not in DSUDEGains._fields:
-            raise DSUDEInputError(f"region_map: unknown gain {name!r}; choose from {DSUDEGains._fields}")
-    if x_name == y_name:
-        raise DSUDEInputError("region_map: x_name and y_name must differ")
-    for name, (lo, hi) in ((x_name, x_range), (y_name, y_range)):
-        if not (0 < lo < hi and np.isfinite(hi)):
-            raise DSUDEInputError(f"region_map: range of {name} must satisfy 0 < low < high, got {(lo, hi)}")
-    if not isinstance(n, int) or n < 2:
-        raise DSUDEInputError(f"region_map: n must be an integer >= 2, got {n!r}")
-    if not isinstance(max_halvings, int) or max_halvings < 0:
-        raise DSUDEInputError(f"region_map: max_halvings must be an integer >= 0, got {max_halvings!r}")
-    if _controller(controller).gains_cls is not DSUDEGains:
-        raise DSUDEInputError(f"region_map: maps planes of DSUDEGains; controller {controller!r} takes other gains")
-    base = base or DSUDEGains.table1()
+    _check_map_args(x_name, y_name, x_range, y_range, n, max_halvings, controller)
     sc = scenario or paper_scenario()
     if np.ndim(sc.Ta) > 1 or np.ndim(sc.J) > 1:
         raise DSUDEInputError("region_map: needs an unbatched scenario (one airframe)")
-    space = np.geomspace if log else np.linspace
-    xs, ys = space(*x_range, n), space(*y_range, n)
-    X, Y = np.meshgrid(xs, ys)
-    fields = {
-        f: np.broadcast_to(np.asarray(channels(v, f"base.{f}"), np.float64), (n * n, 3))
-        for f, v in base._asdict().items()
-    }
-    fields[x_name] = np.repeat(X.reshape(-1, 1), 3, axis=1)
-    fields[y_name] = np.repeat(Y.reshape(-1, 1), 3, axis=1)
-    g = DSUDEGains(**fields)
+    xs, ys, g = _map_grid(x_name, y_name, x_range, y_range, n, log, base or DSUDEGains.table1())
     secs = {}
 
     t0 = time.perf_counter()
@@ -537,51 +589,17 @@ def region_map(
     secs["linear"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    unconverged = np.zeros((n * n, 3), bool)
     if td > 0:
-        # Channels with equal loop matrices have equal spectra: solve each distinct one once.
-        nz = A0.shape[-1]
-        key = np.concatenate([A0.reshape(-1, nz * nz), A1.reshape(-1, nz * nz)], axis=1)
-        _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
-        A0u, A1u = A0.reshape(-1, nz, nz)[first], A1.reshape(-1, nz, nz)[first]
-        a_u = rightmost_root(A0u, A1u, td, M)
-        near = np.abs(a_u) < converge_band
-        bad_u = np.zeros(a_u.shape, bool)
-        if near.any():
-            fine = rightmost_root(A0u[near], A1u[near], td, 2 * M)
-            bad_u[near] = np.abs(fine - a_u[near]) > converge_tol * (1.0 + np.abs(fine))
-            a_u[near] = fine
-        alpha_td = a_u[inv.reshape(-1)].reshape(n * n, 3)
-        unconverged = bad_u[inv.reshape(-1)].reshape(n * n, 3)
+        alpha_td, unconverged = _delay_aware_roots(A0, A1, td, M, converge_band, converge_tol)
     else:
-        alpha_td = alpha0
+        alpha_td, unconverged = alpha0, np.zeros(alpha0.shape, bool)
     secs["delay-aware"] = time.perf_counter() - t0
 
-    sim = np.full(n * n, UNRESOLVED)
-    rms = np.full((n * n, 3), np.inf)
-    dts = np.full(n * n, sc.dt)
-    groups = []
     t0 = time.perf_counter()
     if simulate:
-        Ta_nom = sc.Ta if sc.Ta_nom is None else sc.Ta_nom
-        # A controller without its own rate analysis (BSUDE) shares DSUDE's gains and loops.
-        ctrl = _controller(controller)
-        ctrl = ctrl if ctrl.has_rates else CONTROLLERS["dsude"]
-        rate = fastest_rate(ctrl, g, channels(Ta_nom, "Scenario.Ta"), channels(sc.Ta, "Scenario.Ta"))
-        bound = stiff_limit(sc.integrator, rate)
-        # the first k with dt / 2^k <= bound; halving keeps td, T and the windows on the grid
-        k = np.maximum(np.ceil(np.log2(sc.dt / bound) - 1e-9), 0).astype(int)
-        for kk in np.unique(k[k <= max_halvings]):
-            sel = k == kk
-            dt = sc.dt / 2.0**kk
-            if progress is not None:
-                progress(dt, int(sel.sum()))
-            t1 = time.perf_counter()
-            sub = DSUDEGains(*(v[sel] for v in g))
-            verdict, m = simulate_verdict(sc.replace(dt=dt, dt_check="off"), sub, controller)
-            sim[sel], dts[sel] = verdict, dt
-            rms[sel] = np.where(verdict[:, None] == CONVERGED, np.asarray(m.rms), np.inf)
-            groups.append(dict(dt=dt, cells=int(sel.sum()), seconds=time.perf_counter() - t1))
+        sim, dts, rms, groups = _simulated_cells(sc, g, controller, max_halvings, progress)
+    else:
+        sim, dts, rms, groups = np.full(n * n, UNRESOLVED), np.full(n * n, sc.dt), np.full((n * n, 3), np.inf), []
     secs["simulation"] = time.perf_counter() - t0
 
     shape = (n, n)

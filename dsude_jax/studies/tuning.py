@@ -202,6 +202,9 @@ def _members(sc: Scenario) -> int:
     return max((np.shape(x)[0] for x in jax.tree_util.tree_leaves(sc) if np.ndim(x) == 2), default=1)
 
 
+OPTIMIZERS = ("adam", "adamw", "sgd", "lion", "rmsprop", "adabelief")  # optax's, by name
+
+
 class TuneState(NamedTuple):
     """Everything a gradient run needs to continue exactly: per-start parameters, optimizer state, step sizes."""
 
@@ -276,10 +279,8 @@ class Tuner:
             self.constraint = Constraint55() if CONTROLLERS[self.controller].has_55 else LogGains(cls)
         if self.constraint.gains_cls is not cls:
             raise DSUDEInputError(f"constraint: {type(self.constraint).__name__} does not map to {cls.__name__}")
-        if self.optimizer not in ("adam", "adamw", "sgd", "lion", "rmsprop", "adabelief"):
-            raise DSUDEInputError(
-                f"optimizer: unknown {self.optimizer!r}; choose adam, adamw, sgd, lion, rmsprop or adabelief"
-            )
+        if self.optimizer not in OPTIMIZERS:
+            raise DSUDEInputError(f"optimizer: unknown {self.optimizer!r}; choose one of {', '.join(OPTIMIZERS)}")
         if not self.learning_rate > 0:
             raise DSUDEInputError(f"learning_rate: allowed range (0, inf), got {self.learning_rate!r}")
         if self.schedule not in ("constant", "cosine"):
