@@ -124,7 +124,10 @@ def tuners(d: dict) -> str:
                 ]
             )
     ratios = ", ".join(f"default / {k} {v:.3f}" for k, v in d["ratios"].items())
-    note = f"Best loss per seed at one wall-clock budget (lower is better); worst preset's ratio: {ratios}."
+    note = (
+        "Best loss per seed at one wall-clock budget (lower is better); median best loss of the default "
+        f"method over another's, the largest over the presets (below 1: the default wins on both): {ratios}."
+    )
     return f"{_origin(d)} {note}\n\n{_table(head, out)}"
 
 

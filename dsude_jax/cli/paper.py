@@ -43,6 +43,73 @@ def _error_figure(curves, title, path, ylabel="{} error [deg]"):
     plt.close(fig)
 
 
+def _figures(folder: str, sc, out) -> None:
+    """Figs. 3-7 (Fig. 5 from Table 2's runs ``out``) into ``folder``."""
+    g1, g3 = DSUDEGains.table1(), DSUDEGains.table3()
+    import matplotlib
+
+    matplotlib.use("Agg")
+
+    t = np.asarray(out.t[0])
+    err = np.degrees(np.asarray(out.error))
+    curves = [(f"Ts = {ts:g}", t, err[i]) for i, ts in enumerate(TABLE2_TS)]
+    _error_figure(
+        curves,
+        "DSUDE tracking errors for Table 2's Ts (cf. the paper's Fig. 5)",
+        os.path.join(folder, "ts_sweep.png"),
+    )
+
+    # Fig. 3: the desired trajectories.
+    tr1 = simulate(sc, g1)
+    _error_figure(
+        [("desired", np.asarray(tr1.t), np.degrees(np.asarray(tr1.Theta_d)))],
+        "Desired trajectories (cf. Fig. 3)",
+        os.path.join(folder, "fig3_references.png"),
+        ylabel="{} [deg]",
+    )
+
+    # Fig. 4: DSUDE vs RDSUDE for several Ta (one batch per controller).
+    tas = np.array([[0.02], [0.05], [0.1]])
+    curves = []
+    for ctrl in ("dsude", "rdsude"):
+        tr = simulate(sc.replace(Ta=tas), g1, ctrl)
+        for k, ta in enumerate(tas[:, 0]):
+            curves.append((f"{ctrl.upper()} Ta = {ta:g}", np.asarray(tr.t[k]), np.degrees(np.asarray(tr.error[k]))))
+    _error_figure(curves, "Tracking errors with different Ta (cf. Fig. 4)", os.path.join(folder, "fig4_ta_sweep.png"))
+
+    # Fig. 6: Table 1 vs Table 3 gains, each at its recommended dt.
+    tr3 = simulate(sc.replace(dt=recommended_dt(sc, g3)), g3)
+    _error_figure(
+        [
+            ("Table 1", np.asarray(tr1.t), np.degrees(np.asarray(tr1.error))),
+            ("Table 3", np.asarray(tr3.t), np.degrees(np.asarray(tr3.error))),
+        ],
+        "DSUDE with Table 1 and Table 3 gains (cf. Fig. 6)",
+        os.path.join(folder, "fig6_tables.png"),
+    )
+
+    # Fig. 7: UDE estimation errors, pitch channel, from the true lumped disturbances.
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    for name, tr in (("Table 1", tr1), ("Table 3", tr3)):
+        for ax, f, fh, label in zip(
+            axes,
+            (tr.f1, tr.f2, tr.fa),
+            (tr.f1_hat, tr.f2_hat, tr.fa_hat),
+            ("f1 - f1_hat [rad/s]", "f2 - f2_hat [rad/s^2]", "fa - fa_hat [rad/s^2]"),
+        ):
+            ax.plot(np.asarray(tr.t), np.asarray(f[:, 1] - fh[:, 1]), lw=0.8, label=name)
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
+    axes[0].legend()
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle("UDE estimation errors, pitch channel (cf. Fig. 7)")
+    fig.tight_layout()
+    fig.savefig(os.path.join(folder, "fig7_ude_errors.png"), dpi=110)
+    plt.close(fig)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="out/paper", help="folder for the figures (default: out/paper)")
@@ -83,68 +150,7 @@ def main(argv=None) -> int:
         print(f"  - {c['claim']}\n      {c['here']}")
     print(f"\n(simulated in {time.perf_counter() - t0:.1f} s including compilation)")
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-
-    t = np.asarray(out.t[0])
-    err = np.degrees(np.asarray(out.error))
-    curves = [(f"Ts = {ts:g}", t, err[i]) for i, ts in enumerate(TABLE2_TS)]
-    _error_figure(
-        curves,
-        "DSUDE tracking errors for Table 2's Ts (cf. the paper's Fig. 5)",
-        os.path.join(args.out, "ts_sweep.png"),
-    )
-
-    # Fig. 3: the desired trajectories.
-    tr1 = simulate(sc, g1)
-    _error_figure(
-        [("desired", np.asarray(tr1.t), np.degrees(np.asarray(tr1.Theta_d)))],
-        "Desired trajectories (cf. Fig. 3)",
-        os.path.join(args.out, "fig3_references.png"),
-        ylabel="{} [deg]",
-    )
-
-    # Fig. 4: DSUDE vs RDSUDE for several Ta (one batch per controller).
-    tas = np.array([[0.02], [0.05], [0.1]])
-    curves = []
-    for ctrl in ("dsude", "rdsude"):
-        tr = simulate(sc.replace(Ta=tas), g1, ctrl)
-        for k, ta in enumerate(tas[:, 0]):
-            curves.append((f"{ctrl.upper()} Ta = {ta:g}", np.asarray(tr.t[k]), np.degrees(np.asarray(tr.error[k]))))
-    _error_figure(curves, "Tracking errors with different Ta (cf. Fig. 4)", os.path.join(args.out, "fig4_ta_sweep.png"))
-
-    # Fig. 6: Table 1 vs Table 3 gains, each at its recommended dt.
-    tr3 = simulate(sc.replace(dt=recommended_dt(sc, g3)), g3)
-    _error_figure(
-        [
-            ("Table 1", np.asarray(tr1.t), np.degrees(np.asarray(tr1.error))),
-            ("Table 3", np.asarray(tr3.t), np.degrees(np.asarray(tr3.error))),
-        ],
-        "DSUDE with Table 1 and Table 3 gains (cf. Fig. 6)",
-        os.path.join(args.out, "fig6_tables.png"),
-    )
-
-    # Fig. 7: UDE estimation errors, pitch channel, from the true lumped disturbances.
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
-    for name, tr in (("Table 1", tr1), ("Table 3", tr3)):
-        for ax, f, fh, label in zip(
-            axes,
-            (tr.f1, tr.f2, tr.fa),
-            (tr.f1_hat, tr.f2_hat, tr.fa_hat),
-            ("f1 - f1_hat [rad/s]", "f2 - f2_hat [rad/s^2]", "fa - fa_hat [rad/s^2]"),
-        ):
-            ax.plot(np.asarray(tr.t), np.asarray(f[:, 1] - fh[:, 1]), lw=0.8, label=name)
-            ax.set_ylabel(label)
-            ax.grid(alpha=0.3)
-    axes[0].legend()
-    axes[-1].set_xlabel("t [s]")
-    fig.suptitle("UDE estimation errors, pitch channel (cf. Fig. 7)")
-    fig.tight_layout()
-    fig.savefig(os.path.join(args.out, "fig7_ude_errors.png"), dpi=110)
-    plt.close(fig)
+    _figures(args.out, sc, out)
     print(
         f"wrote {args.out}/ts_sweep.png, fig3_references.png, fig4_ta_sweep.png, fig6_tables.png, fig7_ude_errors.png"
     )

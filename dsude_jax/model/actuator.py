@@ -83,10 +83,8 @@ def _read_jvp(primals, tangents):
     # is a scatter, which would keep the gradient's backward walk (adjoint) out
     # of XLA CPU's one-kernel loops (devices.use_cpu_loop_kernels). The same
     # tangent as a one-hot sum over the few slots (exact: one term is nonzero)
-    # transposes to a broadcast. Scratch runs, loop kernels on, the gradient of
-    # the paper scenario's RMS (two alternating runs): batch 16 0.040-0.044 s
-    # with it, 0.186-0.197 s with the plain gather; batch 256 0.68-0.80 s vs
-    # 1.43-1.63 s.
+    # transposes to a broadcast: with the loop kernels on, the gradient at batch
+    # 256 takes about half the time it takes with the plain gather.
     hist, idx = primals
     d_hist, _ = tangents
     onehot = (jnp.arange(hist.shape[0])[:, None] == idx[None, :]).astype(d_hist.dtype)  # (slots, 3)
@@ -105,10 +103,9 @@ def delay_write(hist: jax.Array, n, u_stages: jax.Array, recorded: bool = False)
     per-step outputs. With ``recorded`` the write differentiates through
     ``_write``, whose tangent slot comes out of a scatter that reverse mode
     computes in that recording loop, keeping it kernel by kernel, while the
-    forward loop stays free to be one kernel (scratch runs, gradient of the
-    RMS through ``simulate`` at batch 4, saving every step: 63 ms with it,
-    7.2 s without). ``evaluate``'s own reverse mode (``adjoint``) needs none
-    of this. ``benchmarks/cpu_loops.py`` times these calls with the option
+    forward loop stays free to be one kernel (without it, the gradient of the
+    RMS through ``simulate`` saving every step is two orders of magnitude
+    slower). ``evaluate``'s own reverse mode (``adjoint``) needs none of this. ``benchmarks/cpu_loops.py`` times these calls with the option
     off and on.
     """
     slot = delay_slot(hist.shape[0], n)

@@ -40,9 +40,8 @@ pure-Python Threefry (with Random123's known-answer vectors), and its
 moments, tails and correlations.
 
 The values for the coming step travel in the scan carry, drawn once at the end
-of the step before: drawn inside the step instead, XLA's CPU fusion appeared to
-recompute them for every Runge-Kutta stage that read them, and moving them to
-the carry made noisy runs faster (measured during development).
+of the step before: drawn inside the step instead, XLA's CPU fusion recomputes
+them for every Runge-Kutta stage that reads them.
 """
 
 from __future__ import annotations

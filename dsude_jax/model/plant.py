@@ -44,9 +44,9 @@ class Disturbance(NamedTuple):
         """sin and cos of the sinusoid's argument at t, (2, 3), whole cycles taken out first.
 
         Why the reduction: with the argument growing to 2 pi freq T (250 rad
-        for 2 Hz over 20 s) XLA's CPU sine spent most of its time reducing it
-        (7 ns against 2.7 near zero, measured during development, before
-        ``trig.sincos``, which reduces cheaply itself). It loses nothing: freq t
+        for 2 Hz over 20 s) XLA's CPU sine spends most of its time reducing
+        it, about 2.5x its cost near zero (``trig.sincos`` reduces cheaply
+        itself). It loses nothing: freq t
         carries the same float error as the radian argument did. ``fast_trig``
         (static): ``trig.sin_cos``.
         """

@@ -66,12 +66,11 @@ def use_host_devices(n: int | None = None) -> int:
 
 # XLA's CPU backend leaves multi-output fusion off unless asked. Without it, a
 # value that several fusions consume is recomputed inside each of them rather
-# than computed once: in the gradient's residual-recording loop (jax.checkpoint,
-# before adjoint), each of the 146 residuals a step stores got its own fusion
-# with the upstream stage arithmetic copied in. With it, per time step and batch
-# of 128, the forward fell from 216,350 to 137,730 element-ops, the recording
-# loop from 1,086,926 to 175,490 and the backward from 602,279 to 216,334; the
-# gradient ran 1.39-1.42 s instead of 1.83-1.87 s at batch 256 (session notes).
+# than computed once: in jax.checkpoint's residual-recording loop, each of the
+# about 150 residuals a step stores gets its own fusion with the upstream stage
+# arithmetic copied in. tests/test_devices.py checks that the gradient's loops
+# do clearly less arithmetic with it; benchmarks/tricks.py measures what it buys
+# on the main paths (docs/performance.md).
 CPU_FUSION_KEY = "xla_cpu_use_multi_output_fusion"
 
 # Two more of XLA's CPU compiler options, both off by default, set in XLA_FLAGS:
@@ -176,13 +175,12 @@ def use_cpu_multi_output_fusion() -> bool:
 # SmallWhileLoopHoistingPass), unless it holds an op that form cannot emit,
 # such as a scatter; at XLA's default threshold none of our loops qualifies
 # (tests/test_devices.py). The forward runs about 1.5x as fast this way
-# (benchmarks/throughput.py --cpu-loops on / off; figures in docs/performance.md). But the
+# (benchmarks/tricks.py measures it on the main paths; docs/performance.md). But the
 # one-function form is slow for a loop that stacks several per-step outputs:
 # XLA fuses their writes into multi-output fusions that it does not update in
-# place there, so every step copies the whole stack (in scratch runs, simulate
-# at batch 1 saving every step took 209 ms instead of 14 ms; the gradient at
-# batch 128 with jax.checkpoint's residual recording as one kernel 3.4 s
-# instead of 0.47 s). So our loops write one packed buffer per step each
+# place there, so every step copies the whole stack (simulate saving every step,
+# or jax.checkpoint's residual recording as one kernel, become many times
+# slower). So our loops write one packed buffer per step each
 # (adjoint, rollout.simulate), and reverse mode through simulate keeps its
 # recording loop kernel by kernel (actuator.delay_write). Another program's
 # loops in the same process get no such care, hence opt-in: the command-line

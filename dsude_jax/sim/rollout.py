@@ -164,8 +164,7 @@ def _state_layout(static: Static, ctrl):
     def unpack(a: jax.Array) -> Y:
         # unstack, not list(a): reverse mode then gathers the leaves' cotangents with
         # one concatenate instead of adding up one zero-padded (n_leaves, 3) copy per
-        # leaf and stage (the gradient 2.1 s instead of 3.2 s at batch 256 when this
-        # layout was used for every batch size).
+        # leaf and stage (a third of the gradient's time at batch 256).
         return jax.tree_util.tree_unflatten(y_def, list(unstack(a)))
 
     return pack, unpack

@@ -178,12 +178,12 @@ class Static(NamedTuple):
     noise: bool  # any random input present (else the noise draws are left out of the step)
     sinusoid: bool  # tau_d has a sinusoidal part (else only its constant is evaluated)
     carry_tau_d: bool  # the disturbance torque travels in the scan carry (see rollout.SimState)
-    stacked_state: bool  # the integrator's state as one stacked array (small batches; see rollout._build)
+    stacked_state: bool  # the integrator's state as one stacked array (small batches; see rollout._state_layout)
     fast_trig: bool  # trig.sincos in the kinematics (batches of FAST_TRIG_FROM or more), else XLA's sin, cos
     transient: bool = True  # accumulate overshoot and rate (Scenario.transient)
 
 
-# Below this batch size the rollout stacks its state into one array (rollout._build).
+# Below this batch size the rollout stacks its state into one array (rollout._state_layout).
 # benchmarks/gradients.py, one device, stacked vs pytree: gradient 0.066-0.067 vs
 # 0.076-0.077 s at batch 4, 0.148 vs 0.131 s at 16, 0.401 vs 0.309 s at 64.
 STACKED_BELOW = 16
@@ -268,9 +268,8 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
         _check_dt(sc, params, controller)
     static = _static(sc, controller, params, batch, n_steps, slots)
     # Concrete values stay numpy arrays: jit moves them to the device in its C++
-    # dispatch. A jnp.asarray per leaf (27 of them) and the seed key from
-    # jax.random cost 1-2 ms of a single evaluation: latency 8.7-10.1 ms before,
-    # 7.5-7.8 ms after (benchmarks/throughput.py --batches 1 16, alternating runs).
+    # dispatch, where a jnp.asarray per leaf (27 of them) and a seed key from
+    # jax.random would cost 1-2 ms of a single evaluation's latency.
     dtype = np.dtype(sc.dtype)
     params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype) if is_tracer(x) else np.asarray(x, dtype), params)
     params = params._replace(key=key)
@@ -382,8 +381,8 @@ def _static(sc: Scenario, controller: str, params: SimParams, batch, n_steps: in
     # The static flags below read the values as given (numbers, or tracers from the
     # caller's transformation), before the conversion to the scenario's dtype: under
     # an outer jit that conversion is itself traced, and every flag would read
-    # "traced" (the tuner's jitted loss then ran the noise draws and the sinusoid at
-    # zero amplitude: 0.41-0.49 s instead of 0.29 s per forward at batch 256).
+    # "traced" (a jitted loss would then run the noise draws and the sinusoid at zero
+    # amplitude, half again the forward's time).
     noisy = [params.noise.Theta, params.noise.omega, params.noise.tau]
     noise = any(is_tracer(x) or bool(np.any(np.asarray(x) != 0)) for x in noisy)
     amp = params.plant.tau_d.amp
@@ -405,10 +404,9 @@ def _static(sc: Scenario, controller: str, params: SimParams, batch, n_steps: in
         transient=bool(sc.transient),
         noise=noise,
         sinusoid=sinusoid,
-        # Per-sample sinusoids in a batch of several: carried (1363 vs 1121 eval/s for
-        # the population without random inputs, batch 4096). Shared by the batch, or a
-        # batch of one: evaluated in the step (one population sample per call took
-        # 18 ms that way, 42 ms carried).
+        # Per-sample sinusoids in a batch of several: carried (benchmarks/tricks.py).
+        # Shared by the batch, or a batch of one: evaluated in the step, where carrying
+        # would cost a single airframe's call more than it saves.
         carry_tau_d=bool(
             sinusoid
             and batch is not None

@@ -68,9 +68,14 @@ def claims() -> list[dict]:
     ("agrees", "partly" or "differs"). ``NOT_REPRODUCIBLE`` lists what cannot be checked.
     docs/paper_claims.md explains each; tests/test_paper_claims.py compares its table."""
     sc = paper_scenario()
-    g1, g3 = DSUDEGains.table1(), DSUDEGains.table3()
-    out = []
+    rms, tr, _ = table2(sc)
+    return _fig4(sc) + _table2(rms) + _fig5(tr) + _figs67(sc)
 
+
+def _fig4(sc) -> list[dict]:
+    """Fig. 4: DSUDE against RDSUDE over Ta."""
+    g1 = DSUDEGains.table1()
+    out = []
     tas = np.array([[0.02], [0.05], [0.1]])
     ds, rd = evaluate(sc.replace(Ta=tas), g1, "dsude"), evaluate(sc.replace(Ta=tas), g1, "rdsude")
     r_ds, r_rd = np.degrees(np.asarray(ds.rms)), np.degrees(np.asarray(rd.rms))
@@ -89,7 +94,12 @@ def claims() -> list[dict]:
         )
     )
 
-    rms, tr, dt = table2(sc)
+    return out
+
+
+def _table2(rms) -> list[dict]:
+    """Table 2: the trend with Ts and the values."""
+    out = []
     pitch_yaw_fall = bool(np.all(np.diff(rms[:, 1]) > 0) and np.all(np.diff(rms[:, 2]) > 0))
     roll_fall = bool(np.all(np.diff(rms[:, 0]) > 0))
     out.append(
@@ -111,6 +121,12 @@ def claims() -> list[dict]:
             verdict="agrees" if close == rel.size else ("partly" if 2 * close >= rel.size else "differs"),
         )
     )
+    return out
+
+
+def _fig5(tr) -> list[dict]:
+    """Fig. 5: overshoot, oscillation and convergence against Ts, from Table 2's runs."""
+    out = []
     t = np.asarray(tr.t[0])
     e = np.degrees(np.asarray(tr.error))
     # The reference's true jumps: the roll and yaw steps at t = 0 (the state starts at zero,
@@ -147,6 +163,13 @@ def claims() -> list[dict]:
         )
     )
 
+    return out
+
+
+def _figs67(sc) -> list[dict]:
+    """Figs. 6 and 7: Table 1 against Table 3 (accuracy, transient, UDE errors)."""
+    g1, g3 = DSUDEGains.table1(), DSUDEGains.table3()
+    out = []
     sc3 = sc.replace(dt=recommended_dt(sc, g3))
     m1, m3 = evaluate(sc, g1), evaluate(sc3, g3)
     r1, r3 = np.degrees(np.asarray(m1.rms)), np.degrees(np.asarray(m3.rms))
