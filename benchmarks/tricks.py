@@ -54,24 +54,18 @@ from dsude_jax.cli.tune import PRESETS
 from dsude_jax.sim import scenario as scenario_mod
 warnings.simplefilter("ignore", dj.DtWarning)
 ON = dj.Options()
-_static = scenario_mod._static
 
 @contextlib.contextmanager
 def variant(name):
     # A per-call trick switched off: an option, or a rule of the static configuration.
-    saved = scenario_mod.FAST_TRIG_FROM, scenario_mod.STACKED_BELOW
+    saved = scenario_mod.FAST_TRIG_FROM
     if name == "fast_trig":
         scenario_mod.FAST_TRIG_FROM = 10**9
-    if name == "stacked_state":
-        scenario_mod.STACKED_BELOW = 0
-    if name == "carry_tau_d":
-        scenario_mod._static = lambda *a: _static(*a)._replace(carry_tau_d=False)
     try:
         reverse = "checkpoint" if name == "adjoint" else "auto"
         yield dj.Options(reverse=reverse, cpu_chunk=0 if name == "cpu_chunk" else 128)
     finally:
-        scenario_mod.FAST_TRIG_FROM, scenario_mod.STACKED_BELOW = saved
-        scenario_mod._static = _static
+        scenario_mod.FAST_TRIG_FROM = saved
 
 def timed(f):
     t0 = time.perf_counter(); f(); return time.perf_counter() - t0
@@ -104,9 +98,9 @@ def tune_call(preset, name):
     return run
 
 PATHS = {
-    "montecarlo": (mc_call, ("cpu_chunk", "fast_trig", "carry_tau_d")),
+    "montecarlo": (mc_call, ("cpu_chunk", "fast_trig")),
     "tune_paper": (lambda n: tune_call("paper", n), ("adjoint", "fast_trig")),
-    "tune_nominal": (lambda n: tune_call("nominal", n), ("adjoint", "stacked_state")),
+    "tune_nominal": (lambda n: tune_call("nominal", n), ("adjoint",)),
 }
 out = {"devices": jax.device_count()}
 for path, (make, tricks) in PATHS.items():
@@ -132,8 +126,6 @@ TRICKS = {
     "adjoint": ("our reverse-mode scan instead of jax.checkpoint", "Options.reverse, adjoint.scan", "call"),
     "cpu_chunk": ("sequential chunks of 128 samples per CPU device", "Options.cpu_chunk", "call"),
     "fast_trig": ("our sin and cos from batch 32 on", "trig.sincos, scenario.FAST_TRIG_FROM", "call"),
-    "stacked_state": ("the state as one stacked array below batch 16", "scenario.STACKED_BELOW", "call"),
-    "carry_tau_d": ("per-sample sinusoidal torque carried in the scan", "Static.carry_tau_d", "call"),
 }
 PATHS = ("montecarlo", "tune_paper", "tune_nominal")
 

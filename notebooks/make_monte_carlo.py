@@ -28,8 +28,8 @@ still exceeds 20 deg after 5 s.""",
         "code",
         """import dsude_jax as dj
 from dsude_jax import montecarlo as mc
-from dsude_jax.cli import montecarlo_report as mc_report
 from dsude_jax import uncertainty as U
+from dsude_jax.cli import montecarlo_report as mc_report
 from dsude_jax.model.controllers import PIDGains
 
 dj.runtime.configure(cpu_flags=True, compilation_cache=True)  # XLA CPU options, compilation cache

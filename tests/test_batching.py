@@ -32,10 +32,9 @@ def test_vmap_equals_loop_with_per_sample_td_and_Ta():
             np.testing.assert_allclose(getattr(batch, field)[i], getattr(one, field), rtol=1e-12, atol=1e-15)
 
 
-def test_pytree_state_of_a_batch_equals_stacked_state_one_at_a_time():
-    """A batch of 16 integrates the state as the Y pytree, one sample per call as one
-    stacked array (Static.stacked_state); same numbers, with the nominal actuator model's
-    extra state (xi_source="model") too."""
+def test_batch_of_16_equals_one_at_a_time():
+    """A batch of 16 (gains and per-sample td) gives each sample's own numbers, with the
+    nominal actuator model's extra state (xi_source="model") too."""
     rng = np.random.default_rng(3)
     base = dj.DSUDEGains.table1()
     gains = [base._replace(k1=base.k1 * s, Ts2=base.Ts2 / s) for s in rng.uniform(0.7, 1.3, 16)]
@@ -43,8 +42,6 @@ def test_pytree_state_of_a_batch_equals_stacked_state_one_at_a_time():
     for xi_source in ("measured", "model"):
         sc = dj.paper_scenario(dtype="float64", xi_source=xi_source, **SHORT)
         batched = sc.replace(td=tds[:, None])
-        assert not prepare(batched, _stack(gains)).static.stacked_state
-        assert prepare(sc, gains[0]).static.stacked_state
         m = dj.evaluate(batched, _stack(gains))
         for i, g in enumerate(gains):
             one = dj.evaluate(sc.replace(td=float(tds[i])), g)
@@ -63,20 +60,17 @@ def test_per_channel_td():
         assert abs(first - (td + sc.dt)) < 1e-9, (c, first, td)
 
 
-def test_per_sample_sinusoids_carried_equal_one_at_a_time():
-    """A batch with per-sample sinusoidal torques carries them through the scan
-    (Static.carry_tau_d); one sample per call evaluates them in the step. Same numbers."""
+def test_per_sample_sinusoids_equal_one_at_a_time():
+    """A batch with per-sample sinusoidal torques gives each sample's own numbers."""
     sc = dj.paper_scenario(dtype="float64", **SHORT)
     amp = np.array([[0.05, 0.0, 0.03], [0.02, 0.04, 0.0], [0.0, 0.01, 0.05]])
     freq = np.array([[0.3, 1.0, 2.0], [1.7, 0.2, 0.5], [0.9, 0.9, 0.1]])
     phase = np.array([[0.0, 1.0, 2.0], [3.0, 4.0, 5.0], [6.0, 0.5, 1.5]])
     const = np.array([[0.01, -0.02, 0.0], [0.0, 0.03, 0.01], [-0.01, 0.0, 0.02]])
     batched = sc.replace(tau_d=dj.Disturbance(const, amp, freq, phase))
-    assert prepare(batched, dj.DSUDEGains.table1()).static.carry_tau_d
     m = dj.evaluate(batched, dj.DSUDEGains.table1())
     for i in range(3):
         one = sc.replace(tau_d=dj.Disturbance(const[i], amp[i], freq[i], phase[i]))
-        assert not prepare(one, dj.DSUDEGains.table1()).static.carry_tau_d
         mi = dj.evaluate(one, dj.DSUDEGains.table1())
         np.testing.assert_allclose(m.rms[i], mi.rms, rtol=1e-12)
         np.testing.assert_allclose(m.peak[i], mi.peak, rtol=1e-12)
@@ -96,14 +90,14 @@ def test_scan_equals_python_loop_of_steps():
     """The scanned step equals calling the same step function in a Python loop."""
     sc = dj.paper_scenario(dtype="float64", T=0.1, rms_window=(0.05, 0.1), peak_after=0.05)
     prep = prepare(sc, dj.DSUDEGains.table1())
-    init, invariants, step, _, unpack = rollout._build(prep.static)
+    init, invariants, step, _ = rollout._build(prep.static)
     p = prep.params
     inv = invariants(p)
     carry = init(p, inv)
     for n in range(prep.static.n_steps):
         carry, _ = step(p, inv, carry, jnp.int32(n))
     out = dj.simulate(sc, dj.DSUDEGains.table1())
-    y = unpack(carry[0].y)
+    y = carry[0].y
     np.testing.assert_allclose(y.plant.Theta, out.Theta[-1], rtol=1e-12)
     np.testing.assert_allclose(y.plant.tau, out.tau[-1], rtol=1e-12)
 
@@ -132,7 +126,7 @@ def test_static_flags_same_inside_jit():
     seen = []
     jax.jit(lambda k1: seen.append(prepare(sc, g._replace(k1=k1)).static) or k1)(g.k1)
     assert seen[0] == prepare(sc, g).static
-    assert not (seen[0].noise or seen[0].sinusoid or seen[0].carry_tau_d)
+    assert not (seen[0].noise or seen[0].sinusoid)
 
 
 def test_batch_of_gains_only_broadcasts_scenario():

@@ -177,12 +177,10 @@ def _loops_run(setting: str, batch: int):
     return _script_run(LOOPS_SCRIPT, str(batch), DSUDE_JAX_CPU_LOOPS=setting)
 
 
-@pytest.mark.parametrize("batch", [4, 16])  # the stacked and the pytree state (scenario.STACKED_BELOW)
-def test_cpu_loop_kernels_only_where_they_pay_and_same_numbers(batch):
-    """With the option every loop but simulate's recording one is one kernel, for both state
-    layouts. Without it none is, and the numbers are the same as with it: checked once, on
-    the pytree state (batch 16) that batches of 16 and more run."""
-    on = _loops_run("1", batch)
+def test_cpu_loop_kernels_only_where_they_pay_and_same_numbers():
+    """With the option every loop but simulate's recording one is one kernel; without it none
+    is; the numbers are the same."""
+    on, off = _loops_run("1", 16), _loops_run("0", 16)
     assert on["on"] and "xla_cpu_small_while_loop_byte_threshold" in on["flags"]
     assert on["reverse"] == "adjoint"  # rollout.reverse_mode
     # XLA takes the option: every loop of the forward, of the gradient and of
@@ -194,9 +192,6 @@ def test_cpu_loop_kernels_only_where_they_pay_and_same_numbers(batch):
     # ...but not reverse mode's residual recording through simulate, where that
     # form is slow (actuator.delay_write).
     assert not on["sim_grad"][1]
-    if batch != 16:
-        return
-    off = _loops_run("0", batch)
     assert not off["on"] and "xla_cpu_small_while_loop_byte_threshold" not in off["flags"]
     assert off["forward"][0] == off["gradient"][0] == off["simulate"][0] == 0
     assert off["reverse"] == "checkpoint"

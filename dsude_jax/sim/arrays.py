@@ -1,4 +1,4 @@
-"""Small array helpers that shape what XLA compiles: the gradient's cost, loops as one kernel."""
+"""Small array helpers: one packed row per step (loops as one kernel), padding a batch."""
 
 from __future__ import annotations
 
@@ -7,16 +7,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-
-def unstack(a: jax.Array) -> tuple[jax.Array, ...]:
-    """``tuple(a)`` along the leading axis, by ``lax.split``.
-
-    Same values as ``list(a)``, but reverse mode transposes a split into one
-    concatenate of the pieces' cotangents, where indexing transposes each piece
-    into a zero-padded copy of the whole array and then adds them up.
-    """
-    return tuple(x[0] for x in jax.lax.split(a, (1,) * a.shape[0]))
 
 
 class Packer(NamedTuple):

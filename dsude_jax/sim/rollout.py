@@ -7,6 +7,10 @@ step one dead time back, read from the ring buffer; after the step the stage
 commands are written to it (see ``actuator`` for why this keeps the order).
 Piecewise references switch branch by the step's midpoint ``seg``.
 
+The step is a chain of named parts (``_step``): the Runge-Kutta stages,
+the failure classification, the freeze of a failed sample, the delay-line
+write, the metric accumulators and the next step's random inputs.
+
 Two ways out, from the same step function:
 - ``evaluate``: metrics only, accumulated in the carry (memory independent of T);
   reverse mode through it by ``adjoint.scan`` or ``jax.checkpoint`` (``reverse_mode``);
@@ -31,7 +35,7 @@ from ..model.plant import PlantState, body_rates_dot, euler_rates
 from ..model.references import with_derivatives
 from ..validation import DSUDEInputError
 from . import adjoint
-from .arrays import Packer, pad_rows, unstack
+from .arrays import Packer, pad_rows
 from .devices import loop_kernels_configured
 from .integrators import TABLEAUS
 from .metrics import DIVERGED, LEFT_DOMAIN, OK, Metrics, acc_command, acc_error, acc_init, finalize
@@ -47,12 +51,11 @@ class Y(NamedTuple):
 
 
 class SimState(NamedTuple):
-    y: Any  # the integrated state: Y, or its leaves stacked (n_leaves, 3) if static.stacked_state
+    y: Y  # the integrated state
     hist: jax.Array  # (slots, stages, 3) past stage commands [N m]
     status: jax.Array  # () int32, see metrics
     t_fail: jax.Array  # () [s]
     nz: jax.Array  # (3, 3) random inputs over the coming step: n_Theta, n_omega, eta (see noise)
-    tau_d: jax.Array  # (offsets, 3) external torque at the coming step's stage offsets [N m] (carry_tau_d), else ()
 
 
 class Invariants(NamedTuple):
@@ -129,8 +132,6 @@ class _Kit(NamedTuple):
     offsets: list  # the tableau's distinct stage offsets c (RK4: 0, 1/2, 1)
     slot: list  # stage i's index into offsets
     recorded: bool  # reverse mode records this step's residuals JAX's way (actuator.delay_write)
-    pack: Any  # Y -> the integrated state's layout (see _state_layout)
-    unpack: Any  # and back
 
 
 class StepFns(NamedTuple):
@@ -140,34 +141,6 @@ class StepFns(NamedTuple):
     invariants: Any  # p -> Invariants
     step: Any  # (p, inv, (SimState, acc), n) -> ((SimState, acc), log of step n)
     final_log: Any  # (p, inv, SimState) -> log at the horizon
-    unpack: Any  # integrated state -> Y
-
-
-def _state_layout(static: Static, ctrl):
-    """pack, unpack between the named state Y and the layout the integrator combines.
-
-    The integrator combines stages leaf by leaf (_axpy), on the Y pytree or, for
-    small batches (static.stacked_state, see scenario.prepare), on its leaves
-    stacked as one (n_leaves, 3) array. With CPU multi-output fusion (devices)
-    the pytree is faster at batch >= 16, where the stacking's concatenations
-    cost more than they save; at a few samples per call, where each fused
-    kernel's fixed cost dominates, the stacked array's fewer kernels win. Plant
-    and controller always see the named pytree."""
-    if not static.stacked_state:
-        return (lambda y: y), (lambda y: y)
-    ctrl_zero = ctrl.state_cls(*(0 for _ in ctrl.state_cls._fields))
-    y_def = jax.tree_util.tree_structure(Y(PlantState(0, 0, 0), ctrl_zero, 0 if static.xi_source == "model" else None))
-
-    def pack(y: Y) -> jax.Array:
-        return jnp.stack(jax.tree_util.tree_leaves(y))
-
-    def unpack(a: jax.Array) -> Y:
-        # unstack, not list(a): reverse mode then gathers the leaves' cotangents with
-        # one concatenate instead of adding up one zero-padded (n_leaves, 3) copy per
-        # leaf and stage (a third of the gradient's time at batch 256).
-        return jax.tree_util.tree_unflatten(y_def, list(unstack(a)))
-
-    return pack, unpack
 
 
 def _ref_at(k: _Kit, p: SimParams, t):
@@ -237,7 +210,7 @@ def _stage_inputs(k: _Kit, p: SimParams, inv: Invariants, st: SimState, n):
     t = n * jnp.asarray(k.h, p.Theta0.dtype)
     u_del = delay_read(st.hist, n, inv.N)
     u_nom = delay_read(st.hist, n, inv.N_nom) if k.model_xi else None
-    tau_d = st.tau_d if k.static.carry_tau_d else _tau_d_at(k, p, inv, t)
+    tau_d = _tau_d_at(k, p, inv, t)
     return t, u_del, u_nom, (st.nz[0], st.nz[1], st.nz[2]), tau_d, _ref_at(k, p, t)
 
 
@@ -249,12 +222,10 @@ def _rk_stages(k: _Kit, p: SimParams, inv: Invariants, st: SimState, n):
     for i in range(tab.stages):
         yi = _axpy(st.y, [(h * a, ki) for a, ki in zip(tab.a[i], ks)])
         u_nom_i = None if u_nom is None else u_nom[i]
-        ki, u, aux = _deriv(
-            k, p, k.unpack(yi), ref[k.slot[i]], u_del[i], u_nom_i, inv.N, inv.N_nom, nz, tau_d[k.slot[i]]
-        )
+        ki, u, aux = _deriv(k, p, yi, ref[k.slot[i]], u_del[i], u_nom_i, inv.N, inv.N_nom, nz, tau_d[k.slot[i]])
         if i == 0:
-            log = _observe(k, p, t, k.unpack(st.y), ki, u, aux, nz[2])
-        ks.append(k.pack(ki))
+            log = _observe(k, p, t, st.y, ki, u, aux, nz[2])
+        ks.append(ki)
         us.append(u)
     return _axpy(st.y, [(h * b, ki) for b, ki in zip(tab.b, ks)]), us, log
 
@@ -264,7 +235,7 @@ def _classify(k: _Kit, st: SimState, y_new, t_next):
 
     Returns status, t_fail, live_before (OK when the step began), live (OK after it)."""
     diverged = _diverged(y_new, k.static.state_bound)
-    left = jnp.abs(k.unpack(y_new).plant.Theta[1]) > k.static.theta_limit
+    left = jnp.abs(y_new.plant.Theta[1]) > k.static.theta_limit
     event = jnp.where(diverged, DIVERGED, jnp.where(left, LEFT_DOMAIN, OK))
     live_before = st.status == OK
     status = jnp.where(live_before, event, st.status)
@@ -283,20 +254,14 @@ def _accumulate(k: _Kit, p: SimParams, acc, u0, y_new, n, t_next, live_before, l
     """The metrics' running sums: step n's command, the error at t_next = t_(n+1)."""
     x1d_next = p.reference(t_next, t_next + 0.5 * k.h).x1d
     acc = acc_command(acc, u0, live_before, k.static, n == 0)
-    return acc_error(acc, k.unpack(y_new).plant.Theta - x1d_next, n + 1, live, k.static)
+    return acc_error(acc, y_new.plant.Theta - x1d_next, n + 1, live, k.static)
 
 
-def _advance_inputs(k: _Kit, p: SimParams, inv: Invariants, st: SimState, n, t_next):
-    """The random inputs and (carry_tau_d) the disturbance torque of step n + 1."""
-    nz_next = st.nz
-    if k.static.noise:
-        nz_next = noise_mod.advance(p.noise, p.key, n + 1, st.nz, k.h, k.static.noise_every, k.static.fast_trig)
-    # With per-sample sinusoids in a batch (static.carry_tau_d), the next step's
-    # disturbance torque is made here and carried like the noise: evaluated in the
-    # step that reads it, XLA's CPU fusion recomputed the per-sample sine in every
-    # consumer (see Static.carry_tau_d for the figures).
-    tau_d_next = _tau_d_at(k, p, inv, t_next) if k.static.carry_tau_d else st.tau_d
-    return nz_next, tau_d_next
+def _advance_noise(k: _Kit, p: SimParams, st: SimState, n):
+    """The random inputs of step n + 1 (drawn here and carried: see ``noise``)."""
+    if not k.static.noise:
+        return st.nz
+    return noise_mod.advance(p.noise, p.key, n + 1, st.nz, k.h, k.static.noise_every, k.static.fast_trig)
 
 
 def _step(k: _Kit, p: SimParams, inv: Invariants, carry, n):
@@ -308,8 +273,7 @@ def _step(k: _Kit, p: SimParams, inv: Invariants, carry, n):
     y_new = _freeze(live, y_new, st.y)
     hist = delay_write(st.hist, n, jnp.where(live, jnp.stack(us), 0.0), recorded=k.recorded)
     acc = _accumulate(k, p, acc, us[0], y_new, n, t_next, live_before, live)
-    nz_next, tau_d_next = _advance_inputs(k, p, inv, st, n, t_next)
-    return (SimState(y_new, hist, status, t_fail, nz_next, tau_d_next), acc), log
+    return (SimState(y_new, hist, status, t_fail, _advance_noise(k, p, st, n)), acc), log
 
 
 def _init(k: _Kit, p: SimParams, inv: Invariants):
@@ -321,12 +285,11 @@ def _init(k: _Kit, p: SimParams, inv: Invariants):
     y0 = Y(PlantState(p.Theta0, p.omega0, z), ctrl0, z if k.model_xi else None)
     nz0 = noise_mod.init(p.noise, p.key, static.fast_trig) if static.noise else jnp.zeros((3, 3), dtype)
     st = SimState(
-        k.pack(y0),
+        y0,
         delay_init(static.slots, k.tab.stages, dtype),
         jnp.array(OK, jnp.int32),
         jnp.array(jnp.inf, dtype),
         nz0,
-        _tau_d_at(k, p, inv, jnp.zeros((), dtype)) if static.carry_tau_d else jnp.zeros((), dtype),
     )
     acc = acc_error(acc_init(z, static.transient), p.Theta0 - ref0.x1d, 0, True, static)
     return st, acc
@@ -336,7 +299,7 @@ def _final_log(k: _Kit, p: SimParams, inv: Invariants, st: SimState) -> dict:
     """The Trajectory row at the horizon."""
     n = jnp.array(k.static.n_steps, jnp.int32)
     t, u_del, u_nom, nz, tau_d, ref = _stage_inputs(k, p, inv, st, n)
-    y = k.unpack(st.y)
+    y = st.y
     u_nom_0 = None if u_nom is None else u_nom[0]
     dy, u, aux = _deriv(k, p, y, ref[k.slot[0]], u_del[0], u_nom_0, inv.N, inv.N_nom, nz, tau_d[k.slot[0]])
     return _observe(k, p, t, y, dy, u, aux, nz[2])
@@ -353,13 +316,12 @@ def _build(static: Static, recorded: bool = False) -> StepFns:
     # Stage times t + c h take few distinct values (RK4: 0, h/2, h); the
     # disturbance torque is evaluated once per step at each (see at_offsets).
     offsets = sorted(set(tab.c))
-    pack, unpack = _state_layout(static, ctrl)
     k = _Kit(
         static, tab, ctrl, static.dt, static.xi_source == "model", offsets,
-        [offsets.index(c) for c in tab.c], recorded, pack, unpack,
+        [offsets.index(c) for c in tab.c], recorded,
     )  # fmt: skip
     part = functools.partial
-    return StepFns(part(_init, k), part(_invariants, k), part(_step, k), part(_final_log, k), unpack)
+    return StepFns(part(_init, k), part(_invariants, k), part(_step, k), part(_final_log, k))
 
 
 def _chunk_length(n: int) -> int:
@@ -369,7 +331,7 @@ def _chunk_length(n: int) -> int:
 
 
 def _run_single(static: Static, with_traj: bool, reverse: str, p: SimParams):
-    init, invariants, step, final_log, _ = _build(static, with_traj or reverse == "checkpoint")
+    init, invariants, step, final_log = _build(static, with_traj or reverse == "checkpoint")
     inv = invariants(p)
     carry = init(p, inv)
     body = functools.partial(step, p, inv)

@@ -177,16 +177,10 @@ class Static(NamedTuple):
     noise_every: int  # random inputs are redrawn every noise_every steps and held in between
     noise: bool  # any random input present (else the noise draws are left out of the step)
     sinusoid: bool  # tau_d has a sinusoidal part (else only its constant is evaluated)
-    carry_tau_d: bool  # the disturbance torque travels in the scan carry (see rollout.SimState)
-    stacked_state: bool  # the integrator's state as one stacked array (small batches; see rollout._state_layout)
     fast_trig: bool  # trig.sincos in the kinematics (batches of FAST_TRIG_FROM or more), else XLA's sin, cos
     transient: bool = True  # accumulate overshoot and rate (Scenario.transient)
 
 
-# Below this batch size the rollout stacks its state into one array (rollout._state_layout).
-# benchmarks/gradients.py, one device, stacked vs pytree: gradient 0.066-0.067 vs
-# 0.076-0.077 s at batch 4, 0.148 vs 0.131 s at 16, 0.401 vs 0.309 s at 64.
-STACKED_BELOW = 16
 # From this batch size on, the kinematics take sin and cos from trig.sincos
 # (see there for the figures), below from XLA's own functions.
 FAST_TRIG_FROM = 32
@@ -404,16 +398,6 @@ def _static(sc: Scenario, controller: str, params: SimParams, batch, n_steps: in
         transient=bool(sc.transient),
         noise=noise,
         sinusoid=sinusoid,
-        # Per-sample sinusoids in a batch of several: carried (benchmarks/tricks.py).
-        # Shared by the batch, or a batch of one: evaluated in the step, where carrying
-        # would cost a single airframe's call more than it saves.
-        carry_tau_d=bool(
-            sinusoid
-            and batch is not None
-            and batch > 1
-            and (params.plant.tau_d.freq.ndim == 2 or params.plant.tau_d.phase.ndim == 2)
-        ),
-        stacked_state=batch is None or batch < STACKED_BELOW,
         fast_trig=(batch or 1) >= FAST_TRIG_FROM,  # a single airframe counts as a batch of one
     )
 
