@@ -1,14 +1,15 @@
-"""Render the tables of docs/performance.md from the benchmark results in benchmarks/results/.
+"""Render the benchmark tables of docs/performance.md (and the README's throughput line)
+from the results in benchmarks/results/.
 
-Each table sits between ``<!-- report:NAME -->`` and ``<!-- /report:NAME -->`` in the
-page and is replaced with one rendered from ``benchmarks/results/NAME.json``, under a
+Each table sits between ``<!-- report:NAME -->`` and ``<!-- /report:NAME -->`` in a
+page and is replaced with one rendered from ``benchmarks/results/<json>.json``, under a
 line giving the command, date, machine and versions that produced it. A result
 that is missing leaves its table saying so. The prose around the tables is not
 touched.
 
     python benchmarks/report.py [--check]
 
-``--check`` writes nothing and exits 1 if the page is not what the results render.
+``--check`` writes nothing and exits 1 if a page is not what the results render.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results")
-PAGE = os.path.join(HERE, "..", "docs", "performance.md")
+PAGES = [os.path.join(HERE, "..", "docs", "performance.md"), os.path.join(HERE, "..", "README.md")]
 
 
 def _table(head: list[str], rows: list[list]) -> str:
@@ -63,6 +64,20 @@ def throughput(d: dict) -> str:
         f"{max(d['check'].values()):.0e} in the RMS."
     )
     return f"{_origin(d)} {note}\n\n{_table(head, out)}"
+
+
+def throughput_brief(d: dict) -> str:
+    """The README's line: forward evaluations per second against the same algorithm in numpy."""
+    rows = d["rows"]
+    best = {}
+    for n, rs in rows.items():
+        for r in rs:
+            if r["jax"] > best.get(r["B"], {}).get("jax", 0):
+                best[r["B"]] = dict(r, devices=n)
+    head = ["batch", "eval/s (best device count)", "same RK4 in numpy [eval/s]", "ratio"]
+    out = [[b, f"{r['jax']:.0f} ({r['devices']})", f"{r['numpy']:.1f}", f"{r['jax'] / r['numpy']:.0f}x"]
+           for b, r in sorted(best.items())]  # fmt: skip
+    return f"Forward throughput, {d['machine']} ({d['command']}, {d['date']}):\n\n{_table(head, out)}"
 
 
 def tricks(d: dict) -> str:
@@ -131,20 +146,27 @@ def tuners(d: dict) -> str:
     return f"{_origin(d)} {note}\n\n{_table(head, out)}"
 
 
-RENDER = {"throughput": throughput, "tricks": tricks, "montecarlo": montecarlo, "tuners": tuners}
+RENDER = {
+    "throughput": throughput,
+    "throughput_brief": throughput_brief,
+    "tricks": tricks,
+    "montecarlo": montecarlo,
+    "tuners": tuners,
+}
+SOURCE = {"throughput_brief": "throughput"}  # a table rendered from another table's result
 
 
 def render(page: str) -> str:
     def one(m):
         name = m.group(1)
-        path = os.path.join(RESULTS, f"{name}.json")
         if name not in RENDER:
-            raise SystemExit(f"report.py: docs/performance.md names an unknown table {name!r}")
+            raise SystemExit(f"report.py: a page names an unknown table {name!r}")
+        path = os.path.join(RESULTS, f"{SOURCE.get(name, name)}.json")
         if os.path.exists(path):
             with open(path) as f:
                 body = RENDER[name](json.load(f))
         else:
-            body = f"(No result yet: benchmarks/results/{name}.json is missing.)"
+            body = f"(No result yet: benchmarks/results/{SOURCE.get(name, name)}.json is missing.)"
         return f"<!-- report:{name} -->\n{body}\n<!-- /report:{name} -->"
 
     return re.sub(r"<!-- report:(\w+) -->.*?<!-- /report:\1 -->", one, page, flags=re.S)
@@ -154,17 +176,21 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--check", action="store_true", help="exit 1 if docs/performance.md is out of date")
     args = ap.parse_args(argv)
-    with open(PAGE) as f:
-        page = f.read()
-    new = render(page)
-    if args.check:
-        if new != page:
-            print("report.py: docs/performance.md differs from what benchmarks/results/ renders", file=sys.stderr)
-            return 1
-        return 0
-    with open(PAGE, "w") as f:
-        f.write(new)
-    print(f"wrote {os.path.relpath(PAGE)}")
+    stale = []
+    for path in PAGES:
+        with open(path) as f:
+            page = f.read()
+        new = render(page)
+        if new == page:
+            continue
+        stale.append(os.path.relpath(path))
+        if not args.check:
+            with open(path, "w") as f:
+                f.write(new)
+            print(f"wrote {os.path.relpath(path)}")
+    if args.check and stale:
+        print(f"report.py: {', '.join(stale)} differ from what benchmarks/results/ renders", file=sys.stderr)
+        return 1
     return 0
 
 

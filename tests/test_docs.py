@@ -1,5 +1,5 @@
-"""The docs that are generated stay what their sources say: docs/performance.md's tables are
-what benchmarks/report.py renders from benchmarks/results/*.json."""
+"""The docs that are generated stay what their sources say: docs/performance.md's tables and
+the README's throughput are what benchmarks/report.py renders from benchmarks/results/*.json."""
 
 import importlib.util
 import json
@@ -17,10 +17,11 @@ def _report():
 
 def test_performance_tables_are_rendered_from_the_results():
     report = _report()
-    page = (ROOT / "docs" / "performance.md").read_text()
-    assert report.render(page) == page, "rerun python benchmarks/report.py"
+    pages = {p: Path(p).read_text() for p in report.PAGES}
+    for path, page in pages.items():
+        assert report.render(page) == page, f"{path}: rerun python benchmarks/report.py"
     for name in report.RENDER:
-        assert f"<!-- report:{name} -->" in page, name
+        assert any(f"<!-- report:{name} -->" in page for page in pages.values()), name
 
 
 def test_report_renders_each_result_with_its_provenance():
