@@ -25,6 +25,8 @@ SCRIPT = textwrap.dedent(
     import jax
     jax.config.update("jax_enable_x64", True)
     import numpy as np, dsude_jax as dj
+    # the cache: each program's AOT compile (for its HLO) and its jitted call compile once
+    dj.runtime.configure(compilation_cache=True)
     from dsude_jax import uncertainty as U
     from dsude_jax.sim import rollout
     assert jax.device_count() == 2
@@ -95,6 +97,8 @@ TUNER_SCRIPT = textwrap.dedent(
     import jax
     jax.config.update("jax_enable_x64", True)
     import numpy as np, dsude_jax as dj
+    # the cache: each program's AOT compile (for its HLO) and its jitted call compile once
+    dj.runtime.configure(compilation_cache=True)
     from dsude_jax.studies import tuning as tu
     sc, g = dj.paper_scenario(**json.loads(sys.argv[1])), dj.DSUDEGains.table1()
     starts = [g, g._replace(Tf2=0.3), g._replace(k1=1.5)]  # 3 starts: padded to 4 on 2 devices
