@@ -22,6 +22,14 @@ def parse_value(text: str):
         return text
 
 
+def add_config_arguments(ap, presets: dict, out_default: str) -> None:
+    """The options both commands share: --preset, --config, --set (merged by ``merge_config``), --out."""
+    ap.add_argument("--preset", choices=sorted(presets), default="paper", help="starting configuration (default paper)")
+    ap.add_argument("--config", help="TOML file overriding the preset")
+    ap.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override one key, repeatable")
+    ap.add_argument("--out", default=out_default, help=f"run folder (default {out_default})")
+
+
 def merge_config(preset: dict, config_file: str | None, sets: list[str] | None, example: str) -> dict:
     """A copy of ``preset`` (sections of keys) updated by a TOML file, then by ``section.key=value``
     items; ``section.key.field=value`` sets one field of a table-valued key (a sampler's setting)."""

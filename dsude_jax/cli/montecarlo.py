@@ -45,7 +45,7 @@ import argparse
 import os
 import sys
 
-from .common import ConfigError, check_keys, merge_config, stop_on_sigint
+from .common import ConfigError, add_config_arguments, check_keys, merge_config, stop_on_sigint
 
 PRESETS = {
     "paper": {
@@ -142,10 +142,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         prog="montecarlo.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--preset", choices=sorted(PRESETS), default="paper", help="starting configuration (default paper)")
-    ap.add_argument("--config", help="TOML file overriding the preset")
-    ap.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override one key, repeatable")
-    ap.add_argument("--out", default="runs/montecarlo", help="run folder (default runs/montecarlo)")
+    add_config_arguments(ap, PRESETS, "runs/montecarlo")
     ap.add_argument("--n", type=int, help="number of sampled airframes")
     ap.add_argument("--seed", type=int, help="seed of the population (default 0)")
     ap.add_argument("--chunk", type=int, help="samples per chunk (memory; default 4096)")

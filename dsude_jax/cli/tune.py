@@ -59,7 +59,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .common import ConfigError, check_keys, merge_config
+from .common import ConfigError, add_config_arguments, check_keys, merge_config
 
 TUNING = {
     "method": "hybrid",
@@ -200,10 +200,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         prog="tune.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--preset", choices=sorted(PRESETS), default="paper", help="starting configuration (default paper)")
-    ap.add_argument("--config", help="TOML file overriding the preset")
-    ap.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override one key, repeatable")
-    ap.add_argument("--out", default="runs/tune", help="run folder (default runs/tune)")
+    add_config_arguments(ap, PRESETS, "runs/tune")
     ap.add_argument("--steps", type=int, help="optimizer steps")
     ap.add_argument("--lr", type=float, help="learning rate (on log-gains)")
     ap.add_argument("--starts", type=int, help="starting points optimized at once")
