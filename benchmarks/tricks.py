@@ -84,8 +84,9 @@ def mc_call(name):
 def tune_call(preset, name):
     cfg = copy.deepcopy(PRESETS[preset])
     with variant(name) as opts:
-        sc_t = tune_job.scenario_from(cfg)
-        tuner, _ = tune_job.build_tuner(cfg, sc_t, U.population_from_config(cfg["population"]))
+        jb = tune_job.job(cfg)
+        cfg = jb.cfg
+        tuner, _ = tune_job.build_tuner(cfg, jb.sc, jb.pop)
         tuner.options = opts
         tuner.__post_init__()
         state = [tuner.init(tune_job.starts_for(cfg, tuner, [dj.DSUDEGains.table1(), dj.DSUDEGains.table3()]))]

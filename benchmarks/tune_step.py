@@ -40,11 +40,10 @@ def main():
     from dsude_jax.cli import tune_job
     from dsude_jax.cli.tune import PRESETS
     from dsude_jax.studies import tuning as tu
-    from dsude_jax.studies.uncertainty import population_from_config
 
     cfg = copy.deepcopy(PRESETS["paper"])
-    sc = tune_job.scenario_from(cfg)
-    pop = population_from_config(cfg["population"])
+    jb = tune_job.job(cfg)
+    cfg, sc, pop = jb.cfg, jb.sc, jb.pop
     tuner, _ = tune_job.build_tuner(cfg, sc, pop)
     one = copy.copy(tuner)
     one.devices = jax.local_devices()[:1]

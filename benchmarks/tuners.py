@@ -51,7 +51,6 @@ def main(argv=None) -> int:
     from dsude_jax.cli import tune_job
     from dsude_jax.cli.tune import PRESETS
     from dsude_jax.studies import tuning as tu
-    from dsude_jax.studies.uncertainty import population_from_config
 
     names = {"nominal": "nominal", "robust": "paper"}
     results = {}
@@ -61,8 +60,8 @@ def main(argv=None) -> int:
         for seed in range(args.seeds):
             cfg = json.loads(json.dumps(base))
             cfg["tuning"]["seed"] = seed
-            sc = tune_job.scenario_from(cfg)
-            pop = population_from_config(cfg["population"])
+            jb = tune_job.job(cfg)
+            cfg, sc, pop = jb.cfg, jb.sc, jb.pop
             tuner, default = tune_job.build_tuner(cfg, sc, pop)
             t = cfg["tuning"]
             methods = {

@@ -273,10 +273,10 @@ def test_report_monte_carlo_check_counts_what_the_runs_say():
     from dsude_jax.cli import tune_job
     from dsude_jax.cli.tune import TUNING
 
-    cfg = {"tuning": dict(TUNING, check_n=24, check_seed=7)}
-    pop = U.default_population()
+    jb = tune_job.job({"tuning": dict(TUNING, check_n=24, check_seed=7), "scenario": {}, "population": {}})
+    pop = jb.pop
     named = {"Table 1": dj.DSUDEGains.table1(), "slow": dj.DSUDEGains.table1()._replace(k1=0.5)}
-    rep = tune_job.mc_check(cfg, pop, named, "dsude", progress=False)
+    rep = tune_job.mc_check(jb.cfg, jb, named, "dsude", progress=False)
     sc = dj.paper_scenario(noise_period=5e-3)
     draws, keys = U.sample_batch(pop, sc, 7, np.arange(24))
     for name, g in named.items():
@@ -304,7 +304,7 @@ def _cli(*args, cwd=None):
     "args, match",
     [
         (["--set", "tuning.stepz=3"], r"\[tuning\]: unknown key\(s\) \['stepz'\]"),
-        (["--set", "scenario.Ta=-1", "--steps", "1"], r"Scenario\.Ta: allowed range \(0, inf\)"),
+        (["--set", "scenario.Ta=-1", "--steps", "1"], r"\[scenario\]: Ta: must be a finite number > 0"),
         (["--steps", "0"], r"tuning\.steps: must be an integer >= 1"),
         (["--set", "tuning.optimizer='newton'"], r"optimizer: unknown 'newton'"),
         (["--set", "nonsense"], r"expected section\.key=value"),

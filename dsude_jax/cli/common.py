@@ -30,6 +30,16 @@ def add_config_arguments(ap, presets: dict, out_default: str) -> None:
     ap.add_argument("--out", default=out_default, help=f"run folder (default {out_default})")
 
 
+def add_airframe_argument(ap) -> None:
+    """--airframe FILE: the airframe every part of a job is about (dsude_jax.airframe)."""
+    ap.add_argument(
+        "--airframe",
+        metavar="FILE",
+        help="airframe file (TOML: nominal J, Ta, td, tau_d, uncertainty, limits, sensors, manoeuvre; "
+        "examples/airframes/, docs/airframes.md); default: the paper's",
+    )
+
+
 def merge_config(preset: dict, config_file: str | None, sets: list[str] | None, example: str) -> dict:
     """A copy of ``preset`` (sections of keys) updated by a TOML file, then by ``section.key=value``
     items; ``section.key.field=value`` sets one field of a table-valued key (a sampler's setting)."""

@@ -1,10 +1,13 @@
 """tune.py: tune DSUDE gains through the simulator, for a fleet of uncertain airframes, inside (55).
 
-By default (preset paper) each gain set is scored on the nominal airframe and
-on 31 airframes drawn from the Monte Carlo population (dsude_jax.studies.uncertainty:
-inertia, actuator lag and dead time, torques, sensor noise, initial state,
-limits; the controller knows only the nominal model), on a loss that sees the
-whole response: the 14-16 s RMS, the overshoot, the peak after the 8 s switch,
+The airframe is --airframe FILE (examples/airframes/, docs/airframes.md: the
+nominal model, the uncertainty around it, limits, sensors, the manoeuvre), the
+paper's without it. By default (preset paper) each gain set is scored on the
+nominal airframe and on 31 airframes drawn from its population
+(dsude_jax.studies.uncertainty: inertia, actuator lag and dead time, torques,
+sensor noise, initial state, limits; the controller knows only the nominal
+model), on a loss that sees the whole response: the RMS over the manoeuvre's
+window (14-16 s on the paper's), the overshoot, the peak after the switch,
 the IAE, command effort and rate, and a damping floor on the delay-aware
 linear loop's dominant modes (dsude_jax.studies.tuning.LossWeights). The gains stay
 inside (55) by construction; a candidate that the simulation, the delay-aware
@@ -13,14 +16,19 @@ run's dt refuses is not accepted. The method (tuning.method) is CMA-ES
 followed by gradient steps from its best points ("hybrid"), or "adam",
 "cma", "random" alone. Preset nominal tunes for the nominal airframe only.
 
-The report puts Table 1, Table 3 and the tuned gains side by side: nominal RMS,
-overshoot and peak after the switch; slowest mode and least damping ratio of
-the delay-aware loop; delay margins (linear and simulated); and a Monte Carlo
-check on 10,000 fresh airframes of the population (failures with a Wilson
-interval, median and p95 RMS), then the issue's targets, met or not.
+The report puts Table 1, Table 3, the baseline (--gains: the gains flown today)
+and the tuned gains side by side: nominal RMS, overshoot and peak after the
+switch; slowest mode and least damping ratio of the delay-aware loop; delay
+margins (linear and simulated); and a Monte Carlo check on 10,000 fresh
+airframes of the population (failures with a Wilson interval, median and p95
+RMS), then the targets, met or not, against the baseline (without --gains:
+Table 1, and Table 3 for the nominal RMS on the paper's airframe). Where the
+baseline does not pass the tuner's checks on the airframe, the report says so
+and the search starts from the least slowed version of it that does.
 
 Examples:
   tune.py --preset paper                     # the fleet, the whole response
+  tune.py --airframe examples/airframes/heavy_slow.toml --gains flown.json
   tune.py --preset nominal                   # the nominal airframe only
   tune.py --preset paper --set tuning.check_n=2000 --out runs/quick
   tune.py --config my.toml --set tuning.population=63
@@ -33,18 +41,21 @@ them with the best gains so far (the Monte Carlo check is skipped). Exit codes:
 0 done, 2 bad configuration or input, 130 interrupted.
 
 Config file (TOML), every key optional:
-  [scenario]   Ta, td, dt, T, J, tau_d, integrator, rms_window, peak_after: the
-               nominal airframe and the report's nominal run (dt 1 ms)
-  [population] samplers as in montecarlo.py ("SensorNoise = false" drops one)
+  [scenario]   J, Ta, td, tau_d: the airframe's nominal model (its relative
+               uncertainty follows); dt, T, integrator, rms_window, peak_after: the
+               report's nominal run (dt 1 ms; the rest from the airframe's manoeuvre)
+  [population] samplers as in montecarlo.py, over the airframe's ("SensorNoise = false"
+               drops one)
   [tuning]     method (hybrid|adam|cma|random), steps (all steps; hybrid: the
                first sample_steps are CMA-ES), popsize, sigma (CMA / random step in
                log-gains), starts (gradient starts; hybrid: CMA's best points),
                learning_rate, optimizer (adam|adamw|sgd|lion|rmsprop|adabelief),
                schedule (constant|cosine), clip, margin ((55) margin), seed,
                controller (dsude|rdsude|bsude|pid), dt (tuning dt; the population
-               runs at 5 ms), horizon (tuning runs end there, default 16 s: the end
-               of the RMS window), population (K airframes, 0: nominal only),
-               population_seed, risk (mean|cvar), nominal_weight, switch_at,
+               runs at 5 ms), horizon (tuning runs end there, default: the end
+               of the RMS window, or T where the switch comes after it), population (K airframes, 0: nominal only),
+               population_seed, risk (mean|cvar), nominal_weight, switch_at (default:
+               the airframe's reference.switch_at),
                rms_weights, overshoot_weight, peak_weight, iae_weight,
                effort_weight, rate_weight, damping_weight, damping_floor, corner_floor,
                slow_weight, slow_floor (dsude_jax.studies.tuning.LossWeights), peak_cap_factor,
@@ -59,7 +70,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .common import ConfigError, add_config_arguments, check_keys, merge_config
+from .common import ConfigError, add_airframe_argument, add_config_arguments, check_keys, merge_config
 
 TUNING = {
     "method": "hybrid",
@@ -76,12 +87,12 @@ TUNING = {
     "seed": 0,
     "controller": "dsude",
     "dt": 5e-3,
-    "horizon": 16.0,
+    "horizon": None,
     "population": 31,
     "population_seed": 1,
     "risk": "mean",
     "nominal_weight": 1.0,
-    "switch_at": 8.0,
+    "switch_at": None,
     "rms_weights": [1.0, 1.0, 1.5],
     "overshoot_weight": 0.05,
     "peak_weight": 0.05,
@@ -149,7 +160,6 @@ def load_config(args) -> dict:
         "sigma",
         "learning_rate",
         "nominal_weight",
-        "switch_at",
         "overshoot_weight",
         "peak_weight",
         "iae_weight",
@@ -180,6 +190,9 @@ def load_config(args) -> dict:
         v = t[name]
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0):
             raise ConfigError(f"tuning.{name}: must be a number > 0 [s], got {v!r}")
+    v = t["switch_at"]
+    if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0):
+        raise ConfigError(f"tuning.switch_at: must be a number >= 0 [s], got {v!r}")
     if not 0 <= t["margin"] < 1:
         raise ConfigError(f"tuning.margin: allowed range [0, 1), got {t['margin']!r}")
     # Checked here, not when the Tuner is built: that comes after the reference runs compile.
@@ -207,7 +220,12 @@ def main(argv=None) -> int:
     ap.add_argument("--optimizer", help="optax optimizer name")
     ap.add_argument("--method", help="hybrid (default), adam, cma or random")
     ap.add_argument("--seed", type=int, help="seed of the random starts (default 0)")
-    ap.add_argument("--gains", help="gains.json to start from (default: Table 3 and Table 1)")
+    add_airframe_argument(ap)
+    ap.add_argument(
+        "--gains",
+        help="gains.json flown today: the report's baseline, the targets' reference and the search's start "
+        "(default: Table 1 and Table 3)",
+    )
     ap.add_argument("--resume", action="store_true", help="continue from --out/checkpoint.pkl")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
@@ -220,10 +238,11 @@ def main(argv=None) -> int:
     import dsude_jax as dj
 
     dj.runtime.configure(**dj.runtime.CLI)
-    from dsude_jax.cli.tune_job import run_tuning
+    from dsude_jax.cli.tune_job import airframe_from, run_tuning
 
     try:
-        return run_tuning(cfg, args.out, gains_file=args.gains, resume=args.resume, progress=not args.no_progress)
+        af = airframe_from(cfg, args.airframe)
+        return run_tuning(cfg, args.out, af, gains_file=args.gains, resume=args.resume, progress=not args.no_progress)
     except dj.DSUDEInputError as e:
         print(f"tune.py: {e}", file=sys.stderr)
         return 2

@@ -1,9 +1,14 @@
 """The tune.py job: tune, then check the result the way an engineer would, and write the run folder.
 
-``run_tuning(cfg, out, ...)`` builds the members (the nominal airframe and K
-airframes of the default population), runs the configured method
+``job(cfg, airframe)`` resolves a configuration against an airframe file
+(``dsude_jax.airframe``: the nominal model, the population around it, the
+manoeuvre). ``run_tuning(cfg, out, ...)`` builds the members (the nominal
+airframe and K airframes of its population), sets the reference gains
+(``reference_gains``: the paper's Table 1 and Table 3, the gains the user flies
+today (--gains) as the baseline the targets are measured against, and a stable
+design where Table 1 is not stable on this airframe), runs the configured method
 (``tuning.make_method``) with a progress bar, checkpoints and Ctrl-C, and then
-``engineer_report`` puts Table 1, Table 3 and the tuned gains side by side:
+``engineer_report`` puts the reference and the tuned gains side by side:
 
 - nominal run (the scenario, no random inputs): 14-16 s RMS, overshoot (the
   largest |error| after it first changes sign; whole run where it starts at
@@ -14,7 +19,8 @@ airframes of the default population), runs the configured method
   (``stability.delay_margin_linear``, 1 ms grid) and by simulation (the
   nominal run on a 5 ms td grid, ``stability.simulate_verdict`` converged);
 - a Monte Carlo check on fresh airframes of the same population (a seed the
-  tuning did not use): failure rate with its Wilson interval, median and p95 RMS.
+  tuning did not use), at the airframe's sensor period: failure rate with its
+  Wilson interval, median and p95 RMS.
 """
 
 from __future__ import annotations
@@ -23,13 +29,15 @@ import csv
 import json
 import os
 import time
+from typing import NamedTuple
 
 import numpy as np
 
+from .. import airframe as airframes
 from ..model.controllers import CONTROLLERS, DSUDEGains
 from ..sim.metrics import OK
 from ..sim.rollout import evaluate, simulate
-from ..sim.scenario import Scenario, paper_scenario
+from ..sim.scenario import Scenario, nice_dt
 from ..studies import montecarlo as mc
 from ..studies import stability as st
 from ..studies import tuning as tu
@@ -39,27 +47,74 @@ from .common import stop_on_sigint
 
 DELAY_GRID_STEP = 5e-3  # [s] simulated delay margin: the td grid (a multiple of every dt used here)
 DELAY_GRID_MAX = 0.3  # [s]
+MC_DT = 5e-3  # [s] the Monte Carlo check's dt (montecarlo.resolve_dt refines it where gains need)
+# [scenario] keys that change the airframe's nominal model (and the relative uncertainty with it);
+# the others are simulation settings of the report's nominal runs.
+AIRFRAME_KEYS = ("J", "Ta", "td", "tau_d")
+
+
+class Job(NamedTuple):
+    """A configuration resolved against its airframe: tuning.switch_at and tuning.horizon filled
+    in from the manoeuvre, the report's nominal scenario, the population."""
+
+    cfg: dict
+    airframe: airframes.Airframe
+    sc: Scenario
+    pop: Population
+
+
+def airframe_from(cfg: dict, path: str | None) -> airframes.Airframe:
+    """The airframe file (the paper's without one), with the [scenario] keys J, Ta, td, tau_d over
+    its nominal model."""
+    over = {k: cfg["scenario"][k] for k in AIRFRAME_KEYS if k in cfg["scenario"]}
+    return airframes.load(path, over, "[scenario]") if path else airframes.paper(over, "[scenario]")
+
+
+def job(cfg: dict, airframe: airframes.Airframe | None = None) -> Job:
+    """Resolve ``cfg`` against ``airframe`` (default: the paper's, with cfg's overrides)."""
+    af = airframe or airframe_from(cfg, None)
+    cfg = json.loads(json.dumps(cfg))
+    t = cfg["tuning"]
+    kw = {k: v for k, v in cfg["scenario"].items() if k not in AIRFRAME_KEYS}
+    if "rms_window" in kw:
+        kw["rms_window"] = tuple(kw["rms_window"])
+    try:
+        sc = af.scenario.replace(**kw)
+    except TypeError as e:
+        raise DSUDEInputError(f"[scenario]: {e}") from None
+    if t.get("switch_at") is None:
+        t["switch_at"] = af.switch_at
+    if t.get("horizon") is None:  # the loss's window, and the oscillation check's after the switch
+        t["horizon"] = float(sc.rms_window[1]) if t["switch_at"] < sc.rms_window[1] else float(sc.T)
+    if not 0 <= t["switch_at"] < sc.T:
+        raise DSUDEInputError(f"tuning.switch_at: allowed range [0, T = {sc.T:g}) s, got {t['switch_at']:g}")
+    pop = population_from_config(cfg.get("population", {}), base=af.population)
+    return Job(cfg, af, sc, pop)
 
 
 def scenario_from(cfg: dict) -> Scenario:
-    kw = dict(cfg["scenario"])
-    if "rms_window" in kw:
-        kw["rms_window"] = tuple(kw["rms_window"])
-    return paper_scenario(**kw)
+    """The report's nominal scenario of a configuration on the paper's airframe."""
+    return job(cfg).sc
 
 
-def build_tuner(cfg: dict, sc: Scenario, pop: Population, cap=None) -> tuple[tu.Tuner, object]:
-    """The Tuner and the method of a configuration (shared by the job and benchmarks/tuners.py).
+def build_tuner(cfg: dict, sc: Scenario, pop: Population, cap=None, rms_reference="Table 3") -> tuple[tu.Tuner, object]:
+    """The Tuner and the method of a resolved configuration (``job``; shared by the job and
+    benchmarks/tuners.py).
 
     ``cap``: per-channel caps on the peak after the switch [deg] (peak_cap_factor). With
     nominal_rms_cap_factor > 0 (DSUDE gains), the nominal airframe's RMS is capped at that
-    share of Table 3's, measured on the nominal scenario."""
+    share of ``rms_reference``'s nominal RMS (its ``nominal_rows`` row, gains, or "Table 3";
+    None or a failed run: no cap)."""
     t = cfg["tuning"]
     has_55 = CONTROLLERS[t["controller"]].has_55
     rms_cap = None
-    if t["nominal_rms_cap_factor"] > 0 and has_55:
-        t3 = nominal_rows(sc, {"Table 3": DSUDEGains.table3()}, t["controller"], float(t["switch_at"]))["Table 3"]
-        rms_cap = tuple(float(x) * t["nominal_rms_cap_factor"] for x in t3["rms"])
+    if t["nominal_rms_cap_factor"] > 0 and has_55 and rms_reference is not None:
+        ref = rms_reference
+        if not isinstance(ref, dict):  # gains, or "Table 3": their nominal run
+            g = DSUDEGains.table3() if isinstance(ref, str) else ref
+            ref = nominal_rows(sc, {"reference": g}, t["controller"], float(t["switch_at"]))["reference"]
+        if ref["ok"]:
+            rms_cap = tuple(float(x) * t["nominal_rms_cap_factor"] for x in ref["rms"])
     # Nothing after the RMS window enters the loss but IAE, effort and rate: the tuning
     # runs stop there (``horizon``), a fifth of the paper scenario's 20 s saved per run.
     T = min(sc.T, float(t["horizon"])) if t.get("horizon") else sc.T
@@ -111,14 +166,14 @@ def corner_of(sc: Scenario, pop: Population, t: dict) -> tuple[float, float, flo
     its samplers draw (``ActuatorLag.high``, ``DeadTime.high``; td at least delay_factor x the
     nominal td) and the lightest airframe (``Inertia``: J_nom / J = 1 / (1 - spread))."""
     kinds = {type(c).__name__: c for c in pop.components}
-    Ta = kinds["ActuatorLag"].high if "ActuatorLag" in kinds else float(np.max(sc.Ta))
+    Ta = kinds["ActuatorLag"].max_Ta if "ActuatorLag" in kinds else float(np.max(sc.Ta))
     td = max(pop.max_td, t["delay_factor"] * float(np.max(np.asarray(sc.td))))
     r = 1.0 / (1.0 - kinds["Inertia"].spread) if "Inertia" in kinds else 1.0
     return float(Ta), float(td), float(r)
 
 
 def starts_for(cfg: dict, tuner: tu.Tuner, base: list) -> list:
-    """The user's gains or Tables 1 and 3, then seeded perturbations of the first (in z)."""
+    """The reference starts (``reference_gains``), then seeded perturbations of the first (in z)."""
     t = cfg["tuning"]
     cls = tuner.constraint.gains_cls
     rng = np.random.default_rng(t["seed"])
@@ -178,11 +233,12 @@ def simulated_delay_margin(sc: Scenario, named: dict, controller: str) -> dict:
     return out
 
 
-def mc_check(cfg: dict, pop: Population, named: dict, controller: str, progress: bool, out: str | None = None) -> dict:
-    """The Monte Carlo check: ``check_n`` fresh airframes (seed ``check_seed``), each gain set at
-    the dt it needs (``montecarlo.resolve_dt``); per gain set failures, Wilson 95%, median/p95 RMS."""
+def mc_check(cfg: dict, jb: Job, named: dict, controller: str, progress: bool, out: str | None = None) -> dict:
+    """The Monte Carlo check: ``check_n`` fresh airframes of the job's population (seed
+    ``check_seed``), the noise redrawn at the airframe's sensor period, each gain set at the dt
+    it needs (``montecarlo.resolve_dt``); per gain set failures, Wilson 95%, median/p95 RMS."""
     t = cfg["tuning"]
-    sc = paper_scenario(noise_period=5e-3)  # the Monte Carlo runner's paper scenario (dt 5 ms)
+    sc, pop = mc_scenario(jb), jb.pop
     configs = [mc.Config(name.replace(" ", "_").lower(), g, controller) for name, g in named.items()]
     n = int(t["check_n"])
     from tqdm import tqdm
@@ -212,23 +268,35 @@ def mc_check(cfg: dict, pop: Population, named: dict, controller: str, progress:
     return out
 
 
+def mc_scenario(jb: Job) -> Scenario:
+    """The Monte Carlo check's nominal scenario: the report's, at ``MC_DT`` or the largest nice dt
+    below it on the airframe's sensor grid, the noise redrawn every sensor period."""
+    period = jb.airframe.sensor_period
+    dt = nice_dt(min(MC_DT, period), [period])
+    if dt is None:
+        raise DSUDEInputError(f"sensors.period = {period:g} s: no dt of at least 1 us divides it")
+    return jb.sc.replace(dt=dt, noise_period=period)
+
+
 def targets(rep: dict, tuned: str = "tuned") -> list[tuple[str, bool, str]]:
-    """The issue's targets for the tuned gains, each (name, met, numbers)."""
+    """The targets for the tuned gains, each (name, met, numbers), against the report's
+    references: ``rep["baseline"]`` (fleet median RMS, overshoot) and ``rep["nominal_reference"]``
+    (nominal RMS); on the paper's airframe Table 1 and Table 3."""
     n, lin, dm, m = rep["nominal"], rep["linear"], rep["delay"], rep.get("mc") or {}
-    t1, t3, x = "Table 1", "Table 3", tuned
+    b, nr, x = rep["baseline"], rep["nominal_reference"], tuned
     f = lambda a: "/".join(f"{v:.3g}" for v in a)  # noqa: E731
     rows = []
     if m:
         rows.append(
             ("0 failures in the Monte Carlo check", m[x]["failures"] == 0, f"{m[x]['failures']} of {m[x]['n']}")
         )
-        if m[x]["rms_p50"] and m[t1]["rms_p50"]:
-            ok = all(a <= 0.5 * b for a, b in zip(m[x]["rms_p50"], m[t1]["rms_p50"]))
-            rows.append(("median RMS <= half of Table 1's", ok, f"{f(m[x]['rms_p50'])} vs {f(m[t1]['rms_p50'])}"))
-    ok = all(a < b for a, b in zip(n[x]["rms"], n[t3]["rms"]))
-    rows.append(("nominal RMS below Table 3's", ok, f"{f(n[x]['rms'])} vs {f(n[t3]['rms'])}"))
-    ok = all(a <= b for a, b in zip(n[x]["overshoot"], n[t1]["overshoot"]))
-    rows.append(("overshoot <= Table 1's", ok, f"{f(n[x]['overshoot'])} vs {f(n[t1]['overshoot'])}"))
+        if m[x]["rms_p50"] and b in m and m[b]["rms_p50"]:
+            ok = all(a <= 0.5 * c for a, c in zip(m[x]["rms_p50"], m[b]["rms_p50"]))
+            rows.append((f"median RMS <= half of {b}'s", ok, f"{f(m[x]['rms_p50'])} vs {f(m[b]['rms_p50'])}"))
+    ok = all(a < c for a, c in zip(n[x]["rms"], n[nr]["rms"]))
+    rows.append((f"nominal RMS below {nr}'s", ok, f"{f(n[x]['rms'])} vs {f(n[nr]['rms'])}"))
+    ok = all(a <= c for a, c in zip(n[x]["overshoot"], n[b]["overshoot"]))
+    rows.append((f"overshoot <= {b}'s", ok, f"{f(n[x]['overshoot'])} vs {f(n[b]['overshoot'])}"))
     if x in lin:
         td = rep["td"]
         d = min(lin[x]["delay_margin_linear"], dm[x]["delay_margin_sim"])
@@ -238,46 +306,49 @@ def targets(rep: dict, tuned: str = "tuned") -> list[tuple[str, bool, str]]:
 
 
 def format_report(rep: dict) -> str:
-    sc_line = rep["scenario"]
     f3 = lambda a: " ".join(f"{v:7.4f}" for v in a)  # noqa: E731
     names = list(rep["nominal"])
-    lines = [sc_line, "", "nominal run (no random inputs); angles in degrees"]
+    w = max(10, *(len(k) for k in names))
+    lines = [rep["airframe"], rep["scenario"]]
+    lines += [f"note: {x}" for x in rep.get("notes", [])]
+    lines += ["", "nominal run (no random inputs); angles in degrees"]
+    window = "RMS {:g}-{:g} s (r, p, y)".format(*rep["rms_window"])
     lines.append(
-        f"{'gains':>10s} | {'RMS 14-16 s (r, p, y)':>23s} | {'overshoot (r, p, y)':>23s} | "
+        f"{'gains':>{w}s} | {window:>23s} | {'overshoot (r, p, y)':>23s} | "
         f"{'peak after ' + format(rep['switch_at'], 'g') + ' s':>23s} | sim"
     )
     for k in names:
         r = rep["nominal"][k]
         lines.append(
-            f"{k:>10s} | {f3(r['rms'])} | {f3(r['overshoot'])} | {f3(r['peak_switch'])} | "
+            f"{k:>{w}s} | {f3(r['rms'])} | {f3(r['overshoot'])} | {f3(r['peak_switch'])} | "
             f"{'ok' if r['ok'] else 'FAILED'}"
         )
     if rep["linear"]:
         lines += ["", f"delay-aware linear loop at td = {rep['td'] * 1e3:g} ms, and delay margins"]
         lines.append(
-            f"{'gains':>10s} | {'slowest mode [1/s]':>18s} | {'least zeta':>10s} | "
+            f"{'gains':>{w}s} | {'slowest mode [1/s]':>18s} | {'least zeta':>10s} | "
             f"{'margin linear':>13s} | {'margin sim':>10s}"
         )
         for k in names:
             r, d = rep["linear"][k], rep["delay"][k]
             lines.append(
-                f"{k:>10s} | {r['slowest']:18.3f} | {r['zeta']:10.3f} | "
+                f"{k:>{w}s} | {r['slowest']:18.3f} | {r['zeta']:10.3f} | "
                 f"{r['delay_margin_linear'] * 1e3:10.0f} ms | {d['delay_margin_sim'] * 1e3:7.0f} ms"
             )
     if rep.get("mc"):
         m0 = next(iter(rep["mc"].values()))
         lines += ["", f"Monte Carlo check: {m0['n']} fresh airframes of the population (seed {rep['check_seed']})"]
         lines.append(
-            f"{'gains':>10s} | {'dt':>6s} | {'failures [Wilson 95%]':>24s} | "
+            f"{'gains':>{w}s} | {'dt':>6s} | {'failures [Wilson 95%]':>24s} | "
             f"{'median RMS (r, p, y)':>23s} | {'p95 RMS (r, p, y)':>23s}"
         )
-        for k in names:
+        for k in (k for k in names if k in rep["mc"]):
             r = rep["mc"][k]
             fr = f"{r['failures']} ({100 * r['failures'] / r['n']:.2f}% [{100 * r['wilson95'][0]:.2f}, "
             fr += f"{100 * r['wilson95'][1]:.2f}])"
             p50 = f3(r["rms_p50"]) if r["rms_p50"] else "-"
             p95 = f3(r["rms_p95"]) if r["rms_p95"] else "-"
-            lines.append(f"{k:>10s} | {r['dt'] * 1e3:4.1f}ms | {fr:>24s} | {p50:>23s} | {p95:>23s}")
+            lines.append(f"{k:>{w}s} | {r['dt'] * 1e3:4.1f}ms | {fr:>24s} | {p50:>23s} | {p95:>23s}")
     elif rep.get("mc_note"):
         lines += ["", rep["mc_note"]]
     if "targets" in rep:
@@ -288,28 +359,134 @@ def format_report(rep: dict) -> str:
 
 
 def engineer_report(
-    cfg: dict, sc: Scenario, pop: Population, named: dict, progress: bool, check: bool, mc_out: str | None = None
+    cfg: dict,
+    jb: Job,
+    named: dict,
+    refs: Refs,
+    progress: bool,
+    check: bool,
+    mc_out: str | None = None,
 ) -> dict:
+    """The report of gain sets ``named`` (the references and the tuned ones) on the job's airframe."""
     t = cfg["tuning"]
     controller = t["controller"]
     switch_at = float(t["switch_at"])
+    sc = jb.sc
     rep = dict(
-        scenario=f"scenario: paper, dt = {sc.dt:g} s, T = {sc.T:g} s, Ta = {sc.Ta}, td = {sc.td}",
+        airframe=jb.airframe.describe(),
+        scenario=f"dt = {sc.dt:g} s, T = {sc.T:g} s, population: {len(jb.pop.components)} samplers "
+        f"({', '.join(type(c).__name__ for c in jb.pop.components)})",
+        notes=list(refs.notes),
+        rms_window=list(sc.rms_window),
         switch_at=switch_at,
         td=float(np.max(np.asarray(sc.td))),
         check_seed=int(t["check_seed"]),
+        baseline=refs.baseline,
+        nominal_reference=refs.nominal_reference,
     )
-    rep["nominal"] = nominal_rows(sc, named, controller, switch_at)
+    todo = {k: g for k, g in named.items() if k not in refs.nominal}
+    rep["nominal"] = {**refs.nominal, **nominal_rows(sc, todo, controller, switch_at)}
+    rep["nominal"] = {k: rep["nominal"][k] for k in named}
     linearized = CONTROLLERS[controller].has_rates and all(isinstance(g, DSUDEGains) for g in named.values())
     rep["linear"] = linear_rows(sc, named, controller) if linearized else {}
     rep["delay"] = simulated_delay_margin(sc, named, controller)
     if check and int(t["check_n"]) > 0:
-        rep["mc"] = mc_check(cfg, pop, named, controller, progress, out=mc_out)
+        checked = {k: g for k, g in named.items() if k not in refs.unchecked}
+        rep["mc"] = mc_check(cfg, jb, checked, controller, progress, out=mc_out)
     elif int(t["check_n"]) > 0:
         rep["mc_note"] = "Monte Carlo check: skipped (interrupted; rerun with --resume)"
     if "tuned" in named:
         rep["targets"] = targets(rep)
     return rep
+
+
+class Refs(NamedTuple):
+    """The gain sets a tuning run is set against (``reference_gains``)."""
+
+    named: dict  # the report's rows beside the tuned gains, in order
+    baseline: str  # what the fleet median RMS and the overshoot targets compare with
+    nominal_reference: str  # what the nominal RMS target (and the tuner's RMS cap) compares with
+    starts: list  # the search's starting gains, best first
+    notes: list  # lines for the report: what was not stable here and what the search starts from
+    nominal: dict  # the rows' nominal runs (``nominal_rows``), computed once
+    unchecked: tuple  # rows left out of the Monte Carlo check
+    cap: tuple | None  # caps on the peak after the switch [deg] (peak_cap_factor)
+
+
+def reference_gains(jb: Job, gains_file: str | None) -> Refs:
+    """The gains a run is set against, and where its search starts.
+
+    Rows: Table 1 and Table 3 (DSUDE-gain controllers; the controller's hand-placed gains
+    otherwise) and, with --gains, "baseline": the gains flown today. The targets compare with
+    the baseline; without --gains, on the paper's airframe, with Table 1 (fleet, overshoot)
+    and Table 3 (nominal RMS) as the paper does, and elsewhere with Table 1. A baseline that
+    does not pass the tuner's checks on this airframe (the linear ones, and a converged
+    nominal run) is reported so, and the search starts from the least slowed version of it
+    that passes (``tuning.stable_design``), a row of its own."""
+    cfg, sc, pop, af = jb.cfg, jb.sc, jb.pop, jb.airframe
+    t = cfg["tuning"]
+    controller = t["controller"]
+    cls = CONTROLLERS[controller].gains_cls
+    if cls is DSUDEGains:
+        named = {"Table 1": DSUDEGains.table1(), "Table 3": DSUDEGains.table3()}
+    else:
+        named = {"hand-placed": cls.hand_placed()}
+    if gains_file:
+        named["baseline"] = cls.load(gains_file)
+    baseline = "baseline" if gains_file else next(iter(named))
+    paper_roles = cls is DSUDEGains and not gains_file and af.is_paper()
+    nominal_reference = "Table 3" if paper_roles else baseline
+    probe, _ = build_tuner(cfg, sc, pop, rms_reference=None)
+    switch_at = float(t["switch_at"])
+    rows = nominal_rows(sc, named, controller, switch_at)
+    notes, unchecked = [], () if af.is_paper() or cls is not DSUDEGains else ("Table 3",)
+    failing = {name: _failed_checks(probe, g, rows[name]) for name, g in named.items()}
+    for name, why in failing.items():
+        if why:
+            notes.append(f"{name} does not pass the tuner's checks on this airframe: {'; '.join(why)}")
+    starts = [named[baseline]] + ([named["Table 3"]] if paper_roles else [])
+    if failing[baseline] and not paper_roles and cls is DSUDEGains:
+        found = tu.stable_design(probe, named[baseline])
+        if found is None:
+            notes.append(
+                f"no slowing of {baseline} up to {tu.DESIGN_SCALES[-1]:g}x passes them: the search starts from "
+                f"{baseline} and may find nothing admissible"
+            )
+        else:
+            scale, design = found
+            label = f"slowed {baseline}" if len(baseline) < 9 else "design"
+            named[label] = design
+            rows[label] = nominal_rows(sc, {label: design}, controller, switch_at)[label]
+            why = _failed_checks(probe, design, rows[label])
+            notes.append(
+                f"the search starts from {label!r}: {baseline} on a {scale:.2f}x slower time scale (gains / "
+                f"{scale:.2f}, time constants x {scale:.2f}), the least slowing that passes the linear checks"
+                + (f"; its nominal run does not ({'; '.join(why)})" if why else "")
+            )
+            starts = [design]
+            if not gains_file:
+                baseline = nominal_reference = label
+    cap = None
+    if t["peak_cap_factor"] > 0:
+        cap = tuple(float(x) * t["peak_cap_factor"] for x in rows[baseline]["peak_switch"])
+    return Refs(named, baseline, nominal_reference, starts, notes, rows, unchecked, cap)
+
+
+def _failed_checks(tuner: tu.Tuner, g, row: dict) -> list[str]:
+    """What of the tuner's admissibility a gain set fails on the job's airframe: its linear
+    checks, and the nominal run (OK, and within the oscillation bound after the switch)."""
+    why = []
+    if isinstance(g, DSUDEGains):
+        g1 = type(g)(*(np.asarray(v)[None] for v in g.per_channel()))
+        why = [name for name, ok in tuner.linear_checks(g1).items() if not ok[0]]
+    if not row["ok"]:
+        why.append("the nominal run fails")
+    elif tuner.oscillation_tol is not None and max(row["peak_switch"]) > np.degrees(tuner.oscillation_tol):
+        why.append(
+            f"the nominal run's peak after the switch ({max(row['peak_switch']):.2f} deg) exceeds "
+            f"{np.degrees(tuner.oscillation_tol):g} deg"
+        )
+    return why
 
 
 # ---------------------------------------------------------------- the job
@@ -324,23 +501,6 @@ def _check_writable(out: str) -> None:
         os.remove(probe)
     except OSError as e:
         raise DSUDEInputError(f"--out {out}: cannot write there ({e.strerror or e})") from None
-
-
-def _reference_gains(cfg: dict, sc: Scenario, gains_file: str | None):
-    """The gains the tuned ones are set against (Table 1 and 3, or the controller's hand-placed
-    ones), the user's start from --gains, and the caps on the peak after the switch."""
-    t = cfg["tuning"]
-    cls = CONTROLLERS[t["controller"]].gains_cls
-    if cls is DSUDEGains:
-        reference_gains = {"Table 1": DSUDEGains.table1(), "Table 3": DSUDEGains.table3()}
-    else:
-        reference_gains = {"hand-placed": cls.hand_placed()}
-    user = [cls.load(gains_file)] if gains_file else None
-    cap = None
-    if t["peak_cap_factor"] > 0:
-        first = nominal_rows(sc, dict(list(reference_gains.items())[:1]), t["controller"], float(t["switch_at"]))
-        cap = tuple(float(x) * t["peak_cap_factor"] for x in next(iter(first.values()))["peak_switch"])
-    return reference_gains, user, cap
 
 
 def _tune_loop(method, state, t: dict, history: list, t_start: float, ckpt: str, hist_path: str, progress: bool):
@@ -379,15 +539,25 @@ def _tune_loop(method, state, t: dict, history: list, t_start: float, ckpt: str,
     return state, stop
 
 
-def run_tuning(cfg: dict, out: str, gains_file: str | None = None, resume: bool = False, progress: bool = True) -> int:
-    """The tune.py job: returns the exit code (0 done, 130 interrupted)."""
+def run_tuning(
+    cfg: dict,
+    out: str,
+    airframe: airframes.Airframe | None = None,
+    gains_file: str | None = None,
+    resume: bool = False,
+    progress: bool = True,
+) -> int:
+    """The tune.py job on ``airframe`` (default: the paper's): returns the exit code (0 done,
+    130 interrupted)."""
+    jb = job(cfg, airframe)
+    cfg, sc = jb.cfg, jb.sc
     t = cfg["tuning"]
-    sc = scenario_from(cfg)
-    pop = population_from_config(cfg.get("population", {}))
     _check_writable(out)
-    reference_gains, user, cap = _reference_gains(cfg, sc, gains_file)
-    tuner, method = build_tuner(cfg, sc, pop, cap)
-    starts = starts_for(cfg, tuner, user or list(reference_gains.values()))
+    refs = reference_gains(jb, gains_file)
+    has_55 = CONTROLLERS[t["controller"]].has_55
+    rms_reference = refs.nominal[refs.nominal_reference] if has_55 else None
+    tuner, method = build_tuner(cfg, sc, jb.pop, refs.cap, rms_reference=rms_reference)
+    starts = starts_for(cfg, tuner, refs.starts)
     state = method.init(starts)
     ckpt, hist_path = os.path.join(out, "checkpoint.pkl"), os.path.join(out, "history.csv")
     history = []
@@ -406,8 +576,8 @@ def run_tuning(cfg: dict, out: str, gains_file: str | None = None, resume: bool 
     wall = time.perf_counter() - t_start
     g_best, loss_best = method.best(state)
     g_best.save(os.path.join(out, "gains.json"))
-    named = {**reference_gains, "tuned": g_best}
-    rep = engineer_report(cfg, sc, pop, named, progress, check=not interrupted, mc_out=os.path.join(out, "mc_check"))
+    named = {**refs.named, "tuned": g_best}
+    rep = engineer_report(cfg, jb, named, refs, progress, check=not interrupted, mc_out=os.path.join(out, "mc_check"))
     members = tuner.K
     rep["tuning_line"] = (
         f"tuning: {t['method']}, {state.step} steps, {members} airframe{'s' if members > 1 else ''} "

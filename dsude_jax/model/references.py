@@ -20,6 +20,7 @@ values, so that the scenario can check they lie on the dt grid.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -156,3 +157,108 @@ class FromFunction:
 
     def breakpoints(self) -> tuple[float, ...]:
         return tuple(float(b) for b in self.breaks)
+
+
+class FrozenArray:
+    """A read-only numpy array that hashes and compares by content: a static field that holds
+    a table (the jit cache key compares it, so equal tables share one compilation)."""
+
+    def __init__(self, a):
+        self.a = np.array(a, np.float64)
+        self.a.setflags(write=False)
+        self._digest = hashlib.sha1(repr(self.a.shape).encode() + self.a.tobytes()).hexdigest()
+
+    def __hash__(self) -> int:
+        return hash(self._digest)
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, FrozenArray) and self._digest == other._digest
+
+    def __repr__(self) -> str:
+        return f"FrozenArray(shape={self.a.shape}, sha1={self._digest[:16]})"
+
+
+def _tridiagonal(sub: np.ndarray, diag: np.ndarray, sup: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Solve the tridiagonal system (Thomas algorithm) for rhs (n, k); sub[0], sup[-1] unused."""
+    n = diag.size
+    c, d = np.zeros(n), np.zeros_like(rhs)
+    c[0], d[0] = sup[0] / diag[0], rhs[0] / diag[0]
+    for i in range(1, n):
+        m = diag[i] - sub[i] * c[i - 1]
+        c[i] = sup[i] / m if i < n - 1 else 0.0
+        d[i] = (rhs[i] - sub[i] * d[i - 1]) / m
+    x = np.zeros_like(rhs)
+    x[-1] = d[-1]
+    for i in range(n - 2, -1, -1):
+        x[i] = d[i] - c[i] * x[i + 1]
+    return x
+
+
+def _second_derivatives(t: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The natural cubic spline's second derivatives at the knots t (n,), values y (n, k)."""
+    n, h = t.size, np.diff(t)
+    sub, diag, sup, rhs = np.zeros(n), np.ones(n), np.zeros(n), np.zeros_like(y)
+    sub[1:-1], diag[1:-1], sup[1:-1] = h[:-1], 2 * (h[:-1] + h[1:]), h[1:]
+    rhs[1:-1] = 6 * ((y[2:] - y[1:-1]) / h[1:, None] - (y[1:-1] - y[:-2]) / h[:-1, None])
+    return _tridiagonal(sub, diag, sup, rhs)
+
+
+def natural_spline(y: np.ndarray, h: float) -> np.ndarray:
+    """Coefficients (n - 1, 4, 3) of the natural cubic spline through y (n, 3) at spacing h:
+    on interval i, y(t_i + s) = c0 + s (c1 + s (c2 + s c3)); C2 at every knot."""
+    M = _second_derivatives(h * np.arange(y.shape[0]), y)
+    b = (y[1:] - y[:-1]) / h - h * (2 * M[:-1] + M[1:]) / 6.0
+    return np.stack([y[:-1], b, M[:-1] / 2.0, (M[1:] - M[:-1]) / (6.0 * h)], axis=1)
+
+
+def _uneven_spline(t: np.ndarray, y: np.ndarray, tq: np.ndarray) -> np.ndarray:
+    """The natural cubic spline through uneven samples (t, y), evaluated at tq (numpy)."""
+    M = _second_derivatives(t, y)
+    i = np.clip(np.searchsorted(t, tq, side="right") - 1, 0, t.size - 2)
+    h = (t[i + 1] - t[i])[:, None]
+    a, b = (t[i + 1][:, None] - tq[:, None]) / h, (tq[:, None] - t[i][:, None]) / h
+    return a * y[i] + b * y[i + 1] + ((a**3 - a) * M[i] + (b**3 - b) * M[i + 1]) * h**2 / 6.0
+
+
+@_static_dataclass
+class Tabulated:
+    """Reference angles tabulated against time (a manoeuvre from a CSV file) [s, rad].
+
+    A natural cubic spline through samples at uniform spacing ``h`` from ``t0``:
+    angles, rates and their higher derivatives are continuous (C2), so no step
+    is a switch and ``breakpoints`` is empty. The interval is chosen by ``seg``
+    as for the piecewise references. ``from_samples`` builds one from (possibly
+    uneven) samples. The table is static: a new manoeuvre compiles once.
+    """
+
+    coef: FrozenArray = _static(None)  # (n - 1, 4, 3) spline coefficients
+    t0: float = _static(0.0)
+    h: float = _static(0.01)
+
+    @classmethod
+    def from_samples(cls, t, angles) -> Tabulated:
+        """The spline through (t (n,), angles (n, 3)); uneven samples are first resampled by
+        the spline through them, at about their median spacing (the span divided evenly)."""
+        t, y = np.asarray(t, np.float64), np.asarray(angles, np.float64)
+        span = float(t[-1] - t[0])
+        n = int(round(span / float(np.median(np.diff(t))))) + 1
+        h = span / (n - 1)
+        if not np.allclose(np.diff(t), h, rtol=1e-6, atol=1e-9):
+            y = _uneven_spline(t, y, np.minimum(t[0] + h * np.arange(n), t[-1]))
+        return cls(FrozenArray(natural_spline(y, h)), float(t[0]), h)
+
+    @property
+    def t_end(self) -> float:
+        return self.t0 + self.h * self.coef.a.shape[0]
+
+    def __call__(self, t, seg) -> RefSample:
+        coef = jnp.asarray(self.coef.a, jnp.result_type(t))
+        i = jnp.clip(jnp.floor((seg - self.t0) / self.h).astype(jnp.int32), 0, coef.shape[0] - 1)
+        s = t - (self.t0 + i.astype(coef.dtype) * self.h)
+        c0, c1, c2, c3 = coef[i]
+        x1d = c0 + s * (c1 + s * (c2 + s * c3))
+        x1d_dot = c1 + s * (2.0 * c2 + 3.0 * s * c3)
+        return RefSample(x1d, x1d_dot)
+
+    def breakpoints(self) -> tuple[float, ...]:
+        return ()

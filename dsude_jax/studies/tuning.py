@@ -490,6 +490,12 @@ class Tuner:
         """(S,) The linear part of ``admissible`` (all True without DSUDE's linearization)."""
         return self._linear_verdict(self._linearize(g), np.shape(g[0])[0])
 
+    def linear_checks(self, g) -> dict[str, np.ndarray]:
+        """The linear checks one by one, each (S,) True where it passes (``linear_admissible`` is
+        their conjunction), named as a report states them; empty without a rate analysis."""
+        lin = self._linearize(g)
+        return {} if lin is None else self._checks(lin)
+
     def _linearize(self, g):
         """The linear checks' JAX part: the candidates' loop matrices, the controller with its
         nominal model, on the nominal airframe and at the worst corner (``stability.loop_matrices``);
@@ -502,22 +508,30 @@ class Tuner:
         c = self.controller
         return g, st.loop_matrices(g, self._Ta_nom, Tp0, r0, c), st.loop_matrices(g, self._Ta_nom, Tp, r, c)
 
-    def _linear_verdict(self, lin, n: int) -> np.ndarray:
-        """The linear checks' numpy part (eigenvalues) for n candidates, from ``_linearize``."""
-        if lin is None:
-            return np.ones(n, bool)
+    def _checks(self, lin) -> dict[str, np.ndarray]:
+        """The linear checks' numpy part (eigenvalues), from ``_linearize``."""
         g, (A0, A1), (C0, C1) = lin
         roots = st.loop_roots(A0, A1, self._td0)
         corner = st.loop_roots(C0, C1, self._corner[1])
         sc = self.scenario
         rate = fastest_rate(self.controller, g, self._Ta_nom, float(np.min(np.asarray(sc.Ta))))
-        return (
-            (roots.real.max(-1).max(-1) < self.alpha_max)
-            & (st.least_damping(roots).min(-1) >= self.damping_min)
-            & (corner.real.max(-1).max(-1) < self.alpha_max)
-            & (st.least_damping(corner).min(-1) >= self.corner_damping_min)
-            & (sc.dt <= stiff_limit(sc.integrator, rate))
-        )
+        Ta, td, r = self._corner
+        at = f"at the worst corner (Ta {Ta * 1e3:.0f} ms, td {td * 1e3:.0f} ms, J x {1 / r:.2f})"
+        return {
+            f"slowest mode below {self.alpha_max:g} 1/s": roots.real.max(-1).max(-1) < self.alpha_max,
+            f"least damping ratio >= {self.damping_min:g}": st.least_damping(roots).min(-1) >= self.damping_min,
+            f"slowest mode below {self.alpha_max:g} 1/s {at}": corner.real.max(-1).max(-1) < self.alpha_max,
+            f"least damping ratio >= {self.corner_damping_min:g} {at}": (
+                st.least_damping(corner).min(-1) >= self.corner_damping_min
+            ),
+            f"fastest mode resolved at dt = {sc.dt:g} s": sc.dt <= stiff_limit(sc.integrator, rate),
+        }
+
+    def _linear_verdict(self, lin, n: int) -> np.ndarray:
+        """The linear checks' conjunction for n candidates, from ``_linearize``."""
+        if lin is None:
+            return np.ones(n, bool)
+        return np.logical_and.reduce(list(self._checks(lin).values()))
 
     # ------------------------------------------------------------ gradient steps (optax)
 
@@ -581,6 +595,30 @@ class Tuner:
         i = int(np.argmin(s.best_loss))
         g = self.constraint.gains(jax.tree_util.tree_map(lambda x: jnp.asarray(x[i : i + 1]), s.best_z))
         return self.constraint.gains_cls(*(np.asarray(v[0], np.float64) for v in g)), float(s.best_loss[i])
+
+
+def slowed(g: DSUDEGains, s) -> DSUDEGains:
+    """``g`` on an ``s`` times slower time scale: gains k / s, time constants T s (s broadcasts
+    against the channels, (S, 1) gives S designs). An airframe whose Ta and td are s times
+    longer has the loop of ``g`` with every root divided by s, and (55) holds for the slowed
+    gains exactly where it holds for ``g`` (both sides of each inequality scale alike)."""
+    g = g.per_channel()
+    return DSUDEGains(*(v / s if f in ("k1", "k2", "k3") else v * s for f, v in zip(g._fields, g)))
+
+
+# Time scales stable_design tries: 1 to 8 in steps of 8 %.
+DESIGN_SCALES = tuple(float(x) for x in np.geomspace(1.0, 8.0, 28))
+
+
+def stable_design(tuner: Tuner, g: DSUDEGains, scales=DESIGN_SCALES) -> tuple[float, DSUDEGains] | None:
+    """The least slowed ``g`` (``slowed``, over ``scales``) that passes ``tuner``'s linear checks
+    on the nominal airframe and at the worst corner; (scale, gains) or None if none does."""
+    s = np.asarray(scales, np.float64)[:, None]
+    ok = tuner.linear_admissible(slowed(g, s))
+    if not ok.any():
+        return None
+    i = int(np.argmax(ok))
+    return float(s[i, 0]), DSUDEGains(*(np.asarray(v[i]) for v in slowed(g, s)))
 
 
 # ---------------------------------------------------------------- gradient-free searches

@@ -13,6 +13,11 @@ components does not change what the others draw (one sampler of each kind).
 The plant gets the sampled values; the controller keeps the nominal J, Ta and
 td of ``sc`` and sees only noisy measurements.
 
+Bounds are absolute (an airframe file's relative ranges are resolved into them,
+``dsude_jax.airframe``). Where a setting is per axis it takes one number for all
+three axes or three numbers (roll, pitch, yaw): a per-axis nominal Ta or torque
+limit scaled by a relative range gives three bounds.
+
 Samples are indexed: sample i of a run with seed s uses ``fold_in(key(s), i)``,
 so the same seed gives the same samples whatever the chunk size or device
 count (``sample_batch``).
@@ -38,18 +43,57 @@ from ..validation import DSUDEInputError, channels
 _TAU_D_PARTS = ("const", "amp", "freq", "phase")
 
 
+def _axes(v):
+    """A setting as given (one number) or as a (3,) array (three numbers); anything else is refused."""
+    if isinstance(v, (tuple, list)):
+        a = np.asarray(v, np.float64)
+        if a.shape != (3,):
+            raise DSUDEInputError(f"expected one number or three (roll, pitch, yaw), got {v!r}")
+        return a
+    return float(v)
+
+
 def _check_range(owner: str, name: str, lo_hi, low: float = 0.0, low_inclusive: bool = True, high=math.inf):
-    lo, hi = (float(v) for v in lo_hi)
+    try:
+        lo, hi = (np.asarray(_axes(v), np.float64) for v in lo_hi)
+    except (DSUDEInputError, TypeError, ValueError):
+        raise DSUDEInputError(
+            f"population.{owner}.{name}: expected numbers (one, or three: roll, pitch, yaw), got {lo_hi!r}"
+        ) from None
     ok_lo = lo >= low if low_inclusive else lo > low
-    if not (math.isfinite(lo) and math.isfinite(hi) and ok_lo and lo <= hi <= high):
+    if not np.all(np.isfinite(lo) & np.isfinite(hi) & ok_lo & (lo <= hi) & (hi <= high)):
         bracket = "[" if low_inclusive else "("
         raise DSUDEInputError(
             f"population.{owner}.{name}: need low <= high inside {bracket}{low:g}, {high:g}], got {tuple(lo_hi)!r}"
         )
 
 
+def _log(v):
+    return tuple(math.log(x) for x in v) if isinstance(v, (tuple, list)) else math.log(v)
+
+
 def _uniform(key, lo, hi, shape=(3,)):
+    lo, hi = (jnp.asarray(v) if isinstance(v, (tuple, list)) else v for v in (lo, hi))
     return jax.random.uniform(key, shape, minval=lo, maxval=hi)
+
+
+def _centred(key, center, magnitude):
+    """U(center - magnitude, center + magnitude) per axis; the zero centre draws exactly as
+    U(-magnitude, magnitude)."""
+    draw = _uniform(key, _neg(magnitude), magnitude)
+    return draw if _is_zero(center) else jnp.asarray(center) + draw
+
+
+def _neg(v):
+    return tuple(-x for x in v) if isinstance(v, (tuple, list)) else -v
+
+
+def _is_zero(v) -> bool:
+    return not np.any(np.asarray(v, np.float64))
+
+
+def _largest(v) -> float:
+    return float(np.max(np.asarray(v, np.float64)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,17 +113,27 @@ class Inertia:
 @dataclasses.dataclass(frozen=True)
 class ActuatorLag:
     """Actuator time constant Ta ~ U(low, high) [s] (default 30-70 ms around the nominal 50 ms),
-    one value for all three channels unless ``per_channel``."""
+    one value for all three channels unless ``per_channel``. With three bounds per side, one
+    uniform draw places every axis at the same point of its own range (a shared lag factor)."""
 
-    low: float = 0.03
-    high: float = 0.07
+    low: float | tuple = 0.03
+    high: float | tuple = 0.07
     per_channel: bool = False
 
     def check(self, sc: Scenario) -> None:
         _check_range("ActuatorLag", "(low, high)", (self.low, self.high), low_inclusive=False)
 
+    @property
+    def max_Ta(self) -> float:
+        return _largest(self.high)
+
     def __call__(self, key, sc: Scenario) -> dict:
-        Ta = _uniform(key, self.low, self.high, (3,) if self.per_channel else (1,))
+        shape = (3,) if self.per_channel else (1,)
+        if isinstance(self.low, tuple) or isinstance(self.high, tuple):
+            u = jax.random.uniform(key, shape)
+            lo, hi = jnp.asarray(self.low), jnp.asarray(self.high)
+            return {"Ta": jnp.broadcast_to(lo + u * (hi - lo), (3,))}
+        Ta = _uniform(key, self.low, self.high, shape)
         return {"Ta": jnp.broadcast_to(Ta, (3,))}
 
 
@@ -111,22 +165,24 @@ class DeadTime:
 
 @dataclasses.dataclass(frozen=True)
 class ConstantTorque:
-    """Constant external torque tau_d.const ~ U(-magnitude, magnitude) per axis [N m] (default 0.1,
-    twice the paper's largest component)."""
+    """Constant external torque tau_d.const ~ U(center - magnitude, center + magnitude) per axis
+    [N m] (default 0 +- 0.1, twice the paper's largest component)."""
 
-    magnitude: float = 0.1
+    magnitude: float | tuple = 0.1
+    center: float | tuple = 0.0
 
     def check(self, sc: Scenario) -> None:
         _check_range("ConstantTorque", "magnitude", (self.magnitude, self.magnitude))
+        _check_range("ConstantTorque", "center", (self.center, self.center), low=-math.inf)
 
     def __call__(self, key, sc: Scenario) -> dict:
-        return {"tau_d.const": _uniform(key, -self.magnitude, self.magnitude)}
+        return {"tau_d.const": _centred(key, self.center, self.magnitude)}
 
 
 @dataclasses.dataclass(frozen=True)
 class SinusoidalTorque:
     """tau_d.amp ~ U(amp) [N m], freq log-uniform in ``freq`` [Hz], phase ~ U(0, 2 pi), per axis
-    (default amplitude 0-0.05 N m, 0.1-2 Hz)."""
+    (default amplitude 0-0.05 N m, 0.1-2 Hz; each bound one number or three)."""
 
     amp: tuple = (0.0, 0.05)
     freq: tuple = (0.1, 2.0)
@@ -137,7 +193,7 @@ class SinusoidalTorque:
 
     def __call__(self, key, sc: Scenario) -> dict:
         ka, kf, kp = jax.random.split(key, 3)
-        log_f = _uniform(kf, math.log(self.freq[0]), math.log(self.freq[1]))
+        log_f = _uniform(kf, *(_log(f) for f in self.freq))
         return {
             "tau_d.amp": _uniform(ka, *self.amp),
             "tau_d.freq": jnp.exp(log_f),
@@ -147,8 +203,9 @@ class SinusoidalTorque:
 
 @dataclasses.dataclass(frozen=True)
 class BandLimitedTorque:
-    """Ornstein-Uhlenbeck disturbance torque (see ``noise``): stationary std ~ U(std) per axis [N m],
-    correlation time tc [s] (default 0-0.03 N m, tc = 0.1 s: flat up to 1.6 Hz)."""
+    """Ornstein-Uhlenbeck disturbance torque (see ``noise``): stationary std ~ U(std) per axis [N m]
+    (each bound one number or three), correlation time tc [s] (default 0-0.03 N m, tc = 0.1 s:
+    flat up to 1.6 Hz)."""
 
     std: tuple = (0.0, 0.03)
     tc: float = 0.1
@@ -163,15 +220,18 @@ class BandLimitedTorque:
 
 @dataclasses.dataclass(frozen=True)
 class ActuatorBias:
-    """Actuator disturbance d_a ~ U(-magnitude, magnitude) per axis [N m] (default 0.02)."""
+    """Actuator disturbance d_a ~ U(center - magnitude, center + magnitude) per axis [N m]
+    (default 0 +- 0.02)."""
 
-    magnitude: float = 0.02
+    magnitude: float | tuple = 0.02
+    center: float | tuple = 0.0
 
     def check(self, sc: Scenario) -> None:
         _check_range("ActuatorBias", "magnitude", (self.magnitude, self.magnitude))
+        _check_range("ActuatorBias", "center", (self.center, self.center), low=-math.inf)
 
     def __call__(self, key, sc: Scenario) -> dict:
-        return {"d_a": _uniform(key, -self.magnitude, self.magnitude)}
+        return {"d_a": _centred(key, self.center, self.magnitude)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -212,8 +272,8 @@ class TorqueLimit:
     """Actuator saturation |u_a| <= u_limit, u_limit ~ U(low, high) [N m], per axis (default 2-4 N m:
     the paper's yaw command peaks at 15.7 N m at the 8 s switch, roll and pitch stay under 1)."""
 
-    low: float = 2.0
-    high: float = 4.0
+    low: float | tuple = 2.0
+    high: float | tuple = 4.0
 
     def check(self, sc: Scenario) -> None:
         _check_range("TorqueLimit", "(low, high)", (self.low, self.high), low_inclusive=False)
@@ -226,8 +286,8 @@ class TorqueLimit:
 class RateLimit:
     """Actuator slew limit |tau_dot| <= rate_limit ~ U(low, high) [N m/s], per axis (default 50-200)."""
 
-    low: float = 50.0
-    high: float = 200.0
+    low: float | tuple = 50.0
+    high: float | tuple = 200.0
 
     def check(self, sc: Scenario) -> None:
         _check_range("RateLimit", "(low, high)", (self.low, self.high), low_inclusive=False)
@@ -298,27 +358,34 @@ def default_population() -> Population:
     return Population(tuple(cls() for cls in SAMPLERS.values()))
 
 
-def population_from_config(cfg: dict[str, Any]) -> Population:
-    """``{"Inertia": {"spread": 0.3}, "TorqueLimit": false, ...}``: the default population with
-    components changed (a table of settings) or removed (false). Unknown names are refused."""
-    comps = {name: cls() for name, cls in SAMPLERS.items()}
+def population_from_config(cfg: dict[str, Any], base: Population | None = None) -> Population:
+    """``{"Inertia": {"spread": 0.3}, "TorqueLimit": false, ...}``: ``base`` (default: the default
+    population) with components changed (a table of settings, over the component's own) or
+    removed (false); a sampler ``base`` lacks starts from its defaults. Unknown names are refused."""
+    base = default_population() if base is None else base
+    comps = {type(c).__name__: c for c in base.components}
     for name, value in cfg.items():
         if name not in SAMPLERS:
             raise DSUDEInputError(f"population: unknown sampler {name!r}; choose from {sorted(SAMPLERS)}")
         if value is False:
-            comps.pop(name)
+            comps.pop(name, None)
         elif value is True:
-            continue
+            comps.setdefault(name, SAMPLERS[name]())
         elif isinstance(value, dict):
             fields = {f.name for f in dataclasses.fields(SAMPLERS[name])}
             bad = set(value) - fields
             if bad:
                 raise DSUDEInputError(f"population.{name}: unknown setting(s) {sorted(bad)}; allowed {sorted(fields)}")
-            value = {k: tuple(v) if isinstance(v, list) else v for k, v in value.items()}
-            comps[name] = SAMPLERS[name](**value)
+            comps[name] = dataclasses.replace(comps.get(name, SAMPLERS[name]()), **_frozen(value))
         else:
             raise DSUDEInputError(f"population.{name}: expected a table of settings or false, got {value!r}")
     return Population(tuple(comps.values()))
+
+
+def _frozen(value: dict) -> dict:
+    """Settings from a config file made hashable: lists (of lists) become tuples."""
+    freeze = lambda v: tuple(freeze(x) for x in v) if isinstance(v, (list, tuple)) else v  # noqa: E731
+    return {k: freeze(v) for k, v in value.items()}
 
 
 def sample_keys(seed: int, index: np.ndarray):
