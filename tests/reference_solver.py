@@ -201,3 +201,126 @@ class Loop:
         tp = np.linspace(peak_after, T, int((T - peak_after) * n_per_s) + 1)
         peak = np.abs(self.error(tp)).max(axis=0)
         return rms, peak
+
+
+def excitation(t: float):
+    """A manoeuvre that excites every axis: sums of sines (roll, pitch to 12 deg, yaw to 20 deg)
+    plus square steps, so the log sees fast and slow motion [rad]."""
+    s = lambda f, ph=0.0: math.sin(2 * math.pi * f * t + ph)  # noqa: E731
+    sq = lambda f: 1.0 if math.sin(2 * math.pi * f * t) >= 0 else -1.0  # noqa: E731
+    return D2R * np.array(
+        [
+            6 * s(0.45) + 3 * s(1.3, 1.0) + 3 * sq(0.35),
+            5 * s(0.55, 0.5) + 3 * s(1.1, 2.0) + 4 * sq(0.28),
+            10 * s(0.2) + 5 * s(0.8, 1.5) + 5 * sq(0.22),
+        ]
+    )
+
+
+class SampledFlight:
+    """A logged flight: the plant (1)-(2) and the first-order-plus-dead-time actuator (5) with a
+    constant and a sinusoidal disturbance torque, integrated by DOP853 between the sample
+    instants and the instants the delayed command changes, flown by a cascaded PID (angle P,
+    rate PI, on J_nom) sampled every ``period`` on noisy measurements, its command held.
+
+    Not DSUDE, and sharing no code with dsude_jax: the logs tests/test_identify.py fits. Before
+    t = 0 the drone flew on the first command (the actuator at rest on it)."""
+
+    def __init__(
+        self,
+        J,
+        Ta,
+        td,
+        tau_d,
+        amp=(0.0, 0.0, 0.0),
+        freq=(1.0, 1.0, 1.0),
+        phase=(0.0, 0.0, 0.0),
+        period=4e-3,
+        J_nom=None,
+        angle_kp=(2.5, 2.5, 2.0),
+        rate_kp=(7.0, 7.0, 5.0),
+        rate_ki=(3.0, 3.0, 2.0),
+        noise=(0.1 * D2R, 0.5 * D2R),
+        seed=0,
+        reference=excitation,
+    ):
+        self.J, self.Ta, self.td = np.asarray(J, float), np.broadcast_to(np.asarray(Ta, float), (3,)), float(td)
+        self.tau_d = np.asarray(tau_d, float)
+        self.amp, self.freq, self.phase = (np.asarray(v, float) for v in (amp, freq, phase))
+        self.period, self.noise = float(period), noise
+        self.J_nom = self.J if J_nom is None else np.asarray(J_nom, float)
+        self.gains = tuple(np.asarray(v, float) for v in (angle_kp, rate_kp, rate_ki))
+        self.rng = np.random.default_rng(seed)
+        self.reference = reference
+
+    def rhs(self, t, y, u_delayed):
+        phi, theta = y[0], y[1]
+        p, q, r = y[3], y[4], y[5]
+        J = self.J
+        sphi, cphi = math.sin(phi), math.cos(phi)
+        dTheta = [
+            p + (q * sphi + r * cphi) * math.tan(theta),
+            q * cphi - r * sphi,
+            (q * sphi + r * cphi) / math.cos(theta),
+        ]
+        tau = y[6:9]
+        ext = self.tau_d + self.amp * np.sin(2 * math.pi * self.freq * t + self.phase)
+        domega = (tau + np.array([(J[1] - J[2]) * q * r, (J[2] - J[0]) * p * r, (J[0] - J[1]) * p * q]) + ext) / J
+        return np.concatenate([dTheta, domega, (u_delayed - tau) / self.Ta])
+
+    def fly(self, T: float, rtol=1e-9, atol=1e-11) -> dict:
+        """Fly T seconds; the log as a flight controller records it at every sample: the noisy
+        angles and rates it read, the command it computed, the reference."""
+        h, n = self.period, int(round(T / self.period))
+        kp, kr, ki = self.gains
+        y = np.zeros(9)
+        integ = np.zeros(3)
+        cmds, log = [], {k: [] for k in ("t", "Theta", "omega", "u", "Theta_d")}
+        for k in range(n + 1):
+            t = k * h
+            Th = y[0:3] + self.rng.normal(0, self.noise[0], 3)
+            om = y[3:6] + self.rng.normal(0, self.noise[1], 3)
+            ref = self.reference(t)
+            e = ref - Th
+            e[2] = (e[2] + math.pi) % (2 * math.pi) - math.pi
+            rate_err = kp * e - om
+            integ += h * rate_err
+            u = self.J_nom * (kr * rate_err + ki * integ)
+            if k == 0:
+                y[6:9] = u  # at rest on the first command
+            cmds.append(u)
+            for key, v in zip(log, (t, Th, om, u, ref)):
+                log[key].append(v)
+            if k == n:
+                break
+            # the delayed command changes at j h + td inside [t, t + h)
+            cuts = {t, t + h}
+            j0 = math.floor((t - self.td) / h + 1e-9)
+            for j in (j0, j0 + 1):
+                c = j * h + self.td
+                if t + 1e-12 < c < t + h - 1e-12:
+                    cuts.add(c)
+            cuts = sorted(cuts)
+            for a, b in zip(cuts[:-1], cuts[1:]):
+                j = math.floor((0.5 * (a + b) - self.td) / h)
+                ud = cmds[max(j, 0)]
+                sol = solve_ivp(
+                    lambda s, z, ud=ud: self.rhs(s, z, ud), (a, b), y, method="DOP853", rtol=rtol, atol=atol
+                )
+                if not sol.success:
+                    raise RuntimeError(sol.message)
+                y = sol.y[:, -1]
+        return {k: np.asarray(v) for k, v in log.items()}
+
+
+def write_log_csv(path, log: dict, rates: bool = True, reference: bool = True) -> None:
+    """A log of ``SampledFlight.fly`` as tuning/identify.py reads it."""
+    cols = ["t", "phi", "theta", "psi"] + (["p", "q", "r"] if rates else []) + ["u_phi", "u_theta", "u_psi"]
+    cols += ["phi_d", "theta_d", "psi_d"] if reference else []
+    parts = [log["t"][:, None], log["Theta"]] + ([log["omega"]] if rates else []) + [log["u"]]
+    parts += [log["Theta_d"]] if reference else []
+    data = np.concatenate(parts, 1)
+    with open(path, "w") as f:
+        f.write(",".join(cols) + "\n")
+        for row in data:
+            f.write(",".join(repr(float(v)) for v in row) + "\n")

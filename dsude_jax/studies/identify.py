@@ -1,0 +1,806 @@
+"""Identify an airframe from a flight log: J, Ta, td and the disturbance torques, by least squares.
+
+The model is the simulator's plant and actuator, eqs. (1), (2) and (5), driven
+open loop by the logged commands (held between samples), so the loop that flew
+the log may be any controller:
+
+    Ta tau_dot = -tau + u(t - td)                        (5)
+    omega_dot  = b * tau + d + d_s(t) + coupling/J       (2), b = 1/J, d = tau_d/J
+    Theta_dot  = E(Theta) omega                          (1)
+
+with ``d_s(t) = alpha sin(2 pi f t) + beta cos(2 pi f t)`` the sinusoidal torque
+(per axis, over J). Commands normalised to -1..1 (a PX4 log) make ``b`` the
+torque scale over J: from such a log J and the torque scale cannot be told apart,
+only their ratio, and J comes from the user (``J_known``).
+
+A whole-flight open-loop simulation drifts (a double integrator driven by the
+model's error), so the log is cut into segments (``segment`` seconds) that each
+start from a free initial state, Theta and omega, fitted with the physical
+parameters (multiple shooting); the actuator's torque is the exact response of
+(5) to the held commands over the whole log, started at the first command. The
+residuals are the angle and, where logged, rate errors at the logged times
+(interpolated on the simulation grid), each over its own noise level, which a
+first fit estimates (its residual RMS) and a second uses.
+
+The fit is Levenberg-Marquardt on the residuals' Jacobian (forward mode, float64),
+with the dead time scanned over the dead-time grid (``td_step``: the simulator's
+ring buffer holds whole steps; the airframe file's ``uncertainty.td.step``): a
+short fit at every grid value, the full fit at the best. Uncertainty:
+
+- J, Ta and the torques: the covariance (J^T J)^-1 of the normalised residuals,
+  the segments' initial states marginalised out; positive parameters (J, Ta, f)
+  are fitted as logs, so their standard error is relative. It assumes white
+  residuals: where the model's error is correlated in time it is too small.
+- td: the profile of the cost over the grid, the values within
+  chi2_min + 3.84 (95%).
+
+A parameter is ``determined`` when its 95% interval is narrower than
+``RELATIVE_LIMIT`` (relative) or ``TORQUE_LIMIT`` (the torques, in angular
+acceleration), the td profile has its 95% set within ``TD_LIMIT`` of the
+estimate and away from the scan's ends. An undetermined parameter is reported
+as such and left to the airframe file's defaults by ``airframe_tables``; a
+sinusoid whose amplitude is within three standard errors of zero is "not detected".
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..flightlog import FlightLog
+from ..model.plant import euler_rates
+from ..validation import DSUDEInputError
+
+AXES = ("phi", "theta", "psi")
+RELATIVE_LIMIT = 0.5  # a positive parameter is determined when its 95% interval is within x 1/1.5 .. x 1.5
+TORQUE_LIMIT = 0.2  # [rad/s^2] ... and a torque over J within +-0.2 rad/s^2
+TD_LIMIT = 0.5  # ... and td's 95% set within +-50% of the estimate (at least one grid step)
+Z95 = 1.96
+CHI2_95 = 3.84  # one degree of freedom
+THETA_LIMIT = math.radians(85.0)  # the clip of eq. (1)'s tan(theta), as in the simulator
+
+
+class Problem:
+    """A log on the simulation grid: held commands, segments, the measurements' grid positions."""
+
+    def __init__(self, log: FlightLog, dt: float, segment: float, J_known=None):
+        a, b = log.span
+        self.log, self.dt, self.t0 = log, dt, a
+        K = int(math.floor((b - a) / dt + 1e-9))
+        L = max(int(round(segment / dt)), 1)
+        S = max(int(math.ceil(K / L)), 1)
+        self.K, self.L, self.S = K, L, S
+        tg = a + dt * np.arange(S * L)
+        # the command held from its sample to the next (what a zero-order-hold output does)
+        iu = np.clip(np.searchsorted(log.t_u, tg + 1e-9 * dt, side="right") - 1, 0, len(log.t_u) - 1)
+        self.u = log.u[iu]
+        self.normalised = log.normalised
+        self.J_known = None if J_known is None else np.asarray(J_known, float)
+        self.meas = []  # (name, segment, index within it, fraction to the next grid point, values, rows)
+        sets = [("angle", log.t, log.Theta)] + ([("rate", log.t_omega, log.omega)] if log.omega is not None else [])
+        for name, t, x in sets:
+            keep = (t >= a) & (t <= a + K * dt)
+            t, x = t[keep], x[keep]
+            pos = (t - a) / dt
+            k = np.clip(np.floor(pos).astype(int), 0, S * L - 1)
+            s = np.minimum(k // L, S - 1)
+            self.meas.append((name, s, k - s * L, pos - k, x))
+        # the segments' measured starts: the initial guess of their free states
+        self.Theta0 = np.stack([_interp(log.t, log.Theta, a + s * L * dt) for s in range(S)])
+        if log.omega is not None:
+            self.omega0 = np.stack([_interp(log.t_omega, log.omega, a + s * L * dt) for s in range(S)])
+        else:  # body rates from the angles' slope (eq. (1) inverted at small angles is Theta_dot)
+            slope = np.gradient(log.Theta, log.t, axis=0)
+            self.omega0 = np.stack([_interp(log.t, slope, a + s * L * dt) for s in range(S)])
+
+    @property
+    def n_residuals(self) -> int:
+        return sum(3 * len(m[4]) for m in self.meas)
+
+
+def _interp(t, x, at):
+    return np.array([np.interp(at, t, x[:, i]) for i in range(x.shape[1])])
+
+
+# ---------------------------------------------------------------- parameters
+
+GLOBAL_BASE = ("log_b", "log_Ta", "d")  # (3,), (), (3,)
+GLOBAL_SINE = ("alpha", "beta", "log_f")  # (3,) each
+
+
+def _sizes(sine: bool):
+    names = GLOBAL_BASE + (GLOBAL_SINE if sine else ())
+    return names, {n: (1 if n == "log_Ta" else 3) for n in names}
+
+
+def _split(x, sine: bool, S: int):
+    names, size = _sizes(sine)
+    out, i = {}, 0
+    for n in names:
+        out[n] = x[i : i + size[n]] if size[n] > 1 else x[i]
+        i += size[n]
+    out["Theta0"] = x[i : i + 3 * S].reshape(S, 3)
+    out["omega0"] = x[i + 3 * S : i + 6 * S].reshape(S, 3)
+    return out
+
+
+def n_global(sine: bool) -> int:
+    return sum(_sizes(sine)[1].values())
+
+
+def simulate(x, N, pb: Problem, sine: bool):
+    """States (Theta, omega) at the grid points of every segment, (S, L + 1, 6), for parameters x
+    and a dead time of N grid steps."""
+    p = _split(x, sine, pb.S)
+    dt, L, S = pb.dt, pb.L, pb.S
+    b, Ta, d = jnp.exp(p["log_b"]), jnp.exp(p["log_Ta"]), p["d"]
+    u = jnp.asarray(pb.u)
+    k = jnp.arange(S * L)
+    ud = u[jnp.maximum(k - N, 0)]  # before the log the drone flew on its first command
+    a = jnp.exp(-dt / Ta)
+
+    def act(tau, uk):  # eq. (5), exact over a step with the command held
+        return a * tau + (1 - a) * uk, tau
+
+    _, tau = jax.lax.scan(act, ud[0], ud)  # torque at every step's start
+    J = (1.0 / b) if pb.J_known is None else jnp.asarray(pb.J_known)
+    t = dt * k
+
+    def accel(omega, tau_t, tt):
+        p_, q, r = omega[0], omega[1], omega[2]
+        coupling = jnp.stack([(J[1] - J[2]) * q * r, (J[2] - J[0]) * p_ * r, (J[0] - J[1]) * p_ * q]) / J
+        out = b * tau_t + d + coupling
+        if sine:
+            w = 2 * jnp.pi * jnp.exp(p["log_f"])
+            out = out + p["alpha"] * jnp.sin(w * tt) + p["beta"] * jnp.cos(w * tt)
+        return out
+
+    def step(y, inp):
+        tau0, uk, tt = inp
+        # tau over the step, exactly: uk + (tau0 - uk) exp(-s / Ta)
+        tau_at = lambda s: uk + (tau0 - uk) * jnp.exp(-s / Ta)  # noqa: E731
+
+        def f(y, s):
+            Th, om = y[:3], y[3:]
+            return jnp.concatenate([euler_rates(Th, om, THETA_LIMIT), accel(om, tau_at(s), tt + s)])
+
+        h = dt
+        k1 = f(y, 0.0)
+        k2 = f(y + 0.5 * h * k1, 0.5 * h)
+        k3 = f(y + 0.5 * h * k2, 0.5 * h)
+        k4 = f(y + h * k3, h)
+        y1 = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return y1, y1
+
+    def segment(y0, tau_s, u_s, t_s):
+        _, ys = jax.lax.scan(step, y0, (tau_s, u_s, t_s))
+        return jnp.concatenate([y0[None], ys])
+
+    y0 = jnp.concatenate([p["Theta0"], p["omega0"]], 1)
+    return jax.vmap(segment)(y0, tau.reshape(S, L, 3), ud.reshape(S, L, 3), t.reshape(S, L))
+
+
+def residuals(x, N, pb: Problem, sine: bool, sigma):
+    """Angle and rate errors at the logged times over their noise levels (sigma: angle, rate)."""
+    ys = simulate(x, N, pb, sine)
+    out = []
+    for (name, s, i, frac, meas), sg in zip(pb.meas, sigma):
+        cols = slice(0, 3) if name == "angle" else slice(3, 6)
+        f = jnp.asarray(frac)[:, None]
+        sim = (1 - f) * ys[s, i, cols] + f * ys[s, i + 1, cols]
+        e = sim - meas
+        if name == "angle":  # psi may cross +-pi between the measurement and the simulation
+            e = (e + jnp.pi) % (2 * jnp.pi) - jnp.pi
+        out.append((e / sg).reshape(-1))
+    return jnp.concatenate(out)
+
+
+# ---------------------------------------------------------------- the fit
+
+
+@dataclass
+class Estimate:
+    name: str
+    value: float
+    std: float  # standard error, in the parameter's unit (relative for "relative")
+    relative: bool
+    lo: float
+    hi: float
+    determined: bool
+    unit: str = ""
+    why: str = ""
+
+
+@dataclass
+class Fit:
+    """The identification's result: estimates with their uncertainty and what the log determines."""
+
+    estimates: dict
+    td_profile: tuple  # (td grid [s], chi2)
+    sigma: tuple  # the residuals' noise levels (angle [rad], rate [rad/s])
+    rms: dict  # residual RMS per signal and axis
+    condition: float  # condition number of the physical parameters' normalised information matrix
+    segments: int
+    segment: float  # [s] the segments' length
+    dt: float
+    normalised: bool
+    J_known: tuple | None
+    x: np.ndarray = field(repr=False)
+    N: int = 0
+    sine: bool = False
+    iterations: int = 0
+    notes: list = field(default_factory=list)
+
+    def undetermined(self) -> list[str]:
+        """Parameters the log does not determine (a sinusoid not detected is not one of them)."""
+        quiet = {f"tau_sin_{p}_{a}" for a in self.not_detected() for p in ("amp", "freq", "phase")}
+        return [k for k, e in self.estimates.items() if not e.determined and k not in quiet]
+
+    def not_detected(self) -> list[str]:
+        """Axes with no sinusoidal torque: amplitude within 3 standard errors of zero."""
+        return [
+            a
+            for a in AXES
+            if f"tau_sin_amp_{a}" in self.estimates and not self.estimates[f"tau_sin_amp_{a}"].determined
+        ]
+
+    def table(self) -> str:
+        rows = [f"{'parameter':>18} | {'estimate':>12} | {'95% interval':>25} | determined"]
+        for e in self.estimates.values():
+            rows.append(
+                f"{e.name:>18} | {_g(e.value):>12} | {'[' + _g(e.lo) + ', ' + _g(e.hi) + ']':>25} | "
+                + ("yes" if e.determined else f"NO: {e.why}")
+                + (f" [{e.unit}]" if e.unit else "")
+            )
+        return "\n".join(rows)
+
+
+def _g(v):
+    return f"{v:.4g}" if np.isfinite(v) else str(v)
+
+
+class _Jitted:
+    """The residual and Jacobian functions of one problem, compiled once (N traced).
+
+    A segment's initial state moves only that segment's residuals, so the Jacobian's
+    columns for them are found together: one tangent per state component, set in every
+    segment at once, and spread to the segments' own columns afterwards. G + 6 tangents, not
+    G + 6 S."""
+
+    def __init__(self, pb: Problem, sine: bool):
+        G, S = n_global(sine), pb.S
+        P = G + 6 * S
+        T = np.zeros((G + 6, P))
+        T[np.arange(G), np.arange(G)] = 1.0
+        for i in range(6):
+            base = G + (3 * S if i >= 3 else 0) + i % 3
+            T[G + i, base : base + 3 * S : 3] = 1.0
+        seg = np.concatenate([np.repeat(m[1], 3) for m in pb.meas])
+        rows = np.arange(seg.size)
+        self.cols = [G + (3 * S if i >= 3 else 0) + 3 * seg + i % 3 for i in range(6)]
+        self.rows, self.G, self.P = rows, G, P
+        f = lambda x, N, sg: residuals(x, N, pb, sine, sg)  # noqa: E731
+        self.r = jax.jit(f)
+        self._jt = jax.jit(
+            lambda x, N, sg: jax.vmap(lambda v: jax.jvp(lambda y: f(y, N, sg), (x,), (v,))[1])(jnp.asarray(T))
+        )
+
+    def j(self, x, N, sg) -> np.ndarray:
+        Jt = np.asarray(self._jt(x, N, sg))
+        J = np.zeros((Jt.shape[1], self.P))
+        J[:, : self.G] = Jt[: self.G].T
+        for i, c in enumerate(self.cols):
+            J[self.rows, c] = Jt[self.G + i]
+        return J
+
+
+def _lm(fn: _Jitted, x, N, sigma, iterations: int, mu: float = 1e-3, tol: float = 1e-9):
+    """Levenberg-Marquardt with Marquardt's diagonal scaling; returns (x, chi2, J, iterations)."""
+    sg = jnp.asarray(sigma)
+    r = np.asarray(fn.r(x, N, sg))
+    cost = float(r @ r)
+    Jm = np.asarray(fn.j(x, N, sg))
+    it = 0
+    while it < iterations:
+        it += 1
+        A = Jm.T @ Jm
+        g = Jm.T @ r
+        D = np.maximum(np.diag(A), 1e-12)
+        improved = False
+        for _ in range(12):
+            try:
+                dx = -np.linalg.solve(A + mu * np.diag(D), g)
+            except np.linalg.LinAlgError:
+                mu *= 10
+                continue
+            xn = x + dx
+            rn = np.asarray(fn.r(xn, N, sg))
+            cn = float(rn @ rn) if np.all(np.isfinite(rn)) else np.inf
+            if cn < cost:
+                improved = True
+                done = (cost - cn) <= tol * cost
+                x, r, cost = xn, rn, cn
+                mu = max(mu / 3, 1e-12)
+                break
+            mu *= 4
+        if not improved:
+            break
+        Jm = np.asarray(fn.j(x, N, sg))
+        if done:
+            break
+    return x, cost, Jm, it
+
+
+def _x0(pb: Problem, sine: bool, b0, Ta0, freq0=None):
+    g = [np.log(b0), [np.log(Ta0)], np.zeros(3)]
+    if sine:
+        g += [np.zeros(3), np.zeros(3), np.log(freq0)]
+    return np.concatenate(
+        [np.asarray(v, float).reshape(-1) for v in g] + [pb.Theta0.reshape(-1), pb.omega0.reshape(-1)]
+    )
+
+
+def _b_guess(log: FlightLog, pb: Problem, J_known):
+    """A start for b: J_known's (a normalised log: 1 / J, the torque scale 1) or a regression of
+    the rates' slope on the commands (a long lag or delay biases it low; the fit moves it)."""
+    if log.normalised:
+        return 1.0 / np.asarray(J_known if J_known is not None else (0.1, 0.1, 0.1), float)
+    if log.omega is not None:
+        acc = np.gradient(log.omega, log.t_omega, axis=0)
+        u = np.stack([np.interp(log.t_omega, log.t_u, log.u[:, i]) for i in range(3)], 1)
+    else:
+        acc = np.gradient(np.gradient(log.Theta, log.t, axis=0), log.t, axis=0)
+        u = np.stack([np.interp(log.t, log.t_u, log.u[:, i]) for i in range(3)], 1)
+    du = u - u.mean(0)
+    b = (du * (acc - acc.mean(0))).sum(0) / np.maximum((du * du).sum(0), 1e-30)
+    return np.clip(np.abs(b), 1.0, 1e4)
+
+
+def identify(
+    log: FlightLog,
+    *,
+    dt: float | None = None,
+    segment: float = 1.0,
+    td_step: float = 5e-3,
+    td_max: float = 0.2,
+    sinusoid: bool = True,
+    J_known=None,
+    Ta0: float = 0.05,
+    iterations: int = 40,
+    scan_iterations: int = 6,
+    progress=None,
+) -> Fit:
+    """Fit the log (see the module docstring); ``progress(i, n)`` is called along the td scan."""
+    with jax.enable_x64(True):
+        return _identify(
+            log, dt, segment, td_step, td_max, sinusoid, J_known, Ta0, iterations, scan_iterations, progress
+        )
+
+
+def pick_dt(log: FlightLog, td_step: float) -> float:
+    """The simulation step: the largest of 5, 2.5, 1, 0.5 ms that divides td_step and is at most
+    the commands' median period (the held command changes at most once per step) and, where
+    the commands come at a steady rate, divides their period (it changes on the grid)."""
+    d = np.diff(log.t_u)
+    period = float(np.median(d))
+    steady = np.ptp(d) <= 1e-6 * period + 1e-9
+    whole = lambda a, b: abs(a / b - round(a / b)) < 1e-6  # noqa: E731
+    for dt in (5e-3, 2.5e-3, 1e-3, 5e-4):
+        if dt <= period * 1.0001 and whole(td_step, dt) and (not steady or whole(period, dt)):
+            return dt
+    return 5e-4
+
+
+def _identify(log, dt, segment, td_step, td_max, sinusoid, J_known, Ta0, iterations, scan_iterations, progress):
+    dt = pick_dt(log, td_step) if dt is None else float(dt)
+    ratio = td_step / dt
+    if abs(ratio - round(ratio)) > 1e-9 or ratio < 1:
+        raise DSUDEInputError(f"td_step = {td_step:g} s: must be a whole multiple of dt = {dt:g} s")
+    if segment < 10 * dt:
+        raise DSUDEInputError(f"segment = {segment:g} s: must be at least 10 steps of dt = {dt:g} s")
+    if log.normalised and J_known is None:
+        raise DSUDEInputError(
+            f"{log.source}: the commands are normalised, so J cannot be told from the torque scale; give J (--J)"
+        )
+    pb = Problem(log, dt, segment, J_known)
+    notes = []
+    sigma = (math.radians(0.1), math.radians(0.5))
+    b0 = _b_guess(log, pb, J_known)
+    fn = _Jitted(pb, False)
+    step = int(round(ratio))
+    grid = np.arange(0, int(round(td_max / dt)) + 1, step)
+    x0 = _x0(pb, False, b0, Ta0)
+    # the noise levels first, at a middle dead time, then the scan with them
+    x1, _, _, _ = _lm(fn, x0, int(grid[len(grid) // 3]), sigma, scan_iterations)
+    sigma = _noise(fn, x1, int(grid[len(grid) // 3]), pb, sigma)
+    chi2 = np.empty(len(grid))
+    fits = []
+    for i, N in enumerate(grid):
+        xi, c, _, _ = _lm(fn, x1, int(N), sigma, scan_iterations)
+        chi2[i] = c
+        fits.append(xi)
+        if progress:
+            progress(i + 1, len(grid))
+    best = int(np.argmin(chi2))
+    N = int(grid[best])
+    x, cost, Jm, its = _lm(fn, fits[best], N, sigma, iterations)
+    sigma = _noise(fn, x, N, pb, sigma)
+    x, cost, Jm, more = _lm(fn, x, N, sigma, iterations)
+    its += more
+    sine = False
+    if sinusoid:
+        f0 = _peak_frequency(fn, x, N, pb, sigma)
+        if f0 is not None:
+            fs = _Jitted(pb, True)
+            xs0 = np.concatenate([x[:7], np.zeros(6), np.log(f0), x[7:]])
+            xs, cs, Js, its_s = _lm(fs, xs0, N, sigma, iterations)
+            its += its_s
+            if cs < cost:
+                fn, x, cost, Jm, sine = fs, xs, cs, Js, True
+            else:
+                notes.append("a sinusoid at the residual's peak frequency did not lower the cost")
+    # td's profile at the final model and noise levels: short refits walking out from the
+    # estimate until the cost is well past the 95% level; a lower cost on the way moves the
+    # estimate there (the scan's short fits may rank neighbours wrongly)
+    for _ in range(6):
+        chi2 = np.full(len(grid), np.nan)
+        i0 = int(np.searchsorted(grid, N))
+        chi2[i0] = cost
+        moved = None
+        for direction in (-1, 1):
+            i = i0 + direction
+            while 0 <= i < len(grid):
+                chi2[i] = _lm(fn, x, int(grid[i]), sigma, scan_iterations)[1]
+                if chi2[i] < cost * (1 - 1e-9) and (moved is None or chi2[i] < chi2[moved]):
+                    moved = i
+                if chi2[i] > cost + 10 * CHI2_95 and moved is None:
+                    break
+                i += direction
+        if moved is None:
+            break
+        N = int(grid[moved])
+        x, cost, Jm, more = _lm(fn, x, N, sigma, iterations)
+        its += more
+    est, cond = _estimates(x, Jm, sine, pb, J_known, grid * dt, chi2, N * dt, td_step, notes)
+    r = np.asarray(fn.r(x, N, jnp.asarray(sigma)))
+    rms, i = {}, 0
+    for (name, *_rest, meas), sgm in zip(pb.meas, sigma):
+        n = meas.size
+        e = r[i : i + n].reshape(-1, 3) * sgm
+        rms[name] = tuple(float(v) for v in np.sqrt((e**2).mean(0)))
+        i += n
+    return Fit(
+        est,
+        (tuple(grid * dt), tuple(float(c) for c in chi2)),
+        tuple(float(s) for s in sigma),
+        rms,
+        cond,
+        pb.S,
+        pb.L * dt,
+        dt,
+        log.normalised,
+        None if J_known is None else tuple(float(v) for v in J_known),
+        x,
+        N,
+        sine,
+        its,
+        notes,
+    )
+
+
+def _noise(fn, x, N, pb: Problem, sigma):
+    """Each signal's noise level: the RMS of its residual (at least 1e-6)."""
+    r = np.asarray(fn.r(x, N, jnp.asarray(sigma)))
+    out, i = [], 0
+    for (*_rest, meas), sg in zip(pb.meas, sigma):
+        n = meas.size
+        out.append(max(float(np.sqrt(np.mean((r[i : i + n] * sg) ** 2))), 1e-6))
+        i += n
+    return tuple(out) + sigma[len(out) :]
+
+
+def _peak_frequency(fn, x, N, pb: Problem, sigma, band=(0.2, 20.0)):
+    """Per axis, the frequency [Hz] where the rate residual (or the angle residual's slope) has
+    its largest periodogram peak in ``band``, below 0.4 of the signal's Nyquist frequency (an
+    aliased peak is no torque the model can fit); None if no axis has a peak 4x the median."""
+    ys = np.asarray(simulate(x, N, pb, False))
+    name, s, i, frac, meas = pb.meas[-1]
+    cols = slice(3, 6) if name == "rate" else slice(0, 3)
+    f = frac[:, None]
+    e = (1 - f) * ys[s, i, cols] + f * ys[s, i + 1, cols] - meas
+    t = pb.log.t_omega if name == "rate" else pb.log.t
+    t = t[(t >= pb.t0) & (t <= pb.t0 + pb.K * pb.dt)]
+    if name == "angle":
+        e = np.gradient(e, t, axis=0)
+    tu = np.linspace(t[0], t[-1], len(t))
+    e = np.stack([np.interp(tu, t, e[:, j]) for j in range(3)], 1)
+    e = e - e.mean(0)
+    P = np.abs(np.fft.rfft(e * np.hanning(len(tu))[:, None], axis=0)) ** 2
+    fr = np.fft.rfftfreq(len(tu), tu[1] - tu[0])
+    nyquist = 0.5 / float(np.median(np.diff(t)))
+    sel = (fr >= band[0]) & (fr <= min(band[1], 0.4 * nyquist))
+    if sel.sum() < 8:
+        return None
+    Ps, fs = P[sel], fr[sel]
+    peak = Ps.argmax(0)
+    strong = Ps[peak, np.arange(3)] > 4 * np.median(Ps, 0)
+    if not strong.any():
+        return None
+    f0 = fs[peak]
+    return np.where(strong, f0, f0[strong].mean())
+
+
+def _estimates(x, Jm, sine, pb: Problem, J_known, td_grid, chi2, td, td_step, notes):
+    """Estimates with standard errors (the physical parameters' block of (J^T J)^-1, the
+    segments' states marginalised) and the determined flags."""
+    G = n_global(sine)
+    A = Jm.T @ Jm
+    d = np.sqrt(np.maximum(np.diag(A), 1e-300))
+    As = A / d[:, None] / d[None, :]
+    w, V = np.linalg.eigh(As)
+    keep = w > w.max() * 1e-13
+    cov = (V[:, keep] / w[keep]) @ V[:, keep].T / d[:, None] / d[None, :]
+    # the physical parameters' information with the segments' states eliminated (Schur complement)
+    Ag = np.linalg.inv(cov[:G, :G]) if np.all(np.isfinite(cov[:G, :G])) else A[:G, :G]
+    dg = np.sqrt(np.maximum(np.diag(Ag), 1e-300))
+    ev = np.linalg.eigvalsh(Ag / dg[:, None] / dg[None, :])
+    cond = float(ev.max() / max(ev.min(), 1e-300))
+    # a direction the data barely see gives a variance the pseudo-inverse caps: undetermined too
+    var = np.diag(cov)[:G].copy()
+    var[~np.isfinite(var)] = np.inf
+    p = _split(x, sine, pb.S)
+    std = _split(np.concatenate([np.sqrt(var), np.zeros(len(x) - G)]), sine, pb.S)
+    est = {}
+    b, sb = np.exp(p["log_b"]), std["log_b"]
+    Jk = None if J_known is None else np.asarray(J_known, float)
+    for i, ax in enumerate(AXES):
+        if pb.normalised:
+            scale = b[i] * Jk[i]
+            est[f"torque_scale_{ax}"] = _positive(f"torque_scale_{ax}", scale, sb[i], "N m per unit")
+        else:
+            est[f"J_{ax}"] = _positive(f"J_{ax}", 1.0 / b[i], sb[i], "kg m^2")
+    est["Ta"] = _positive("Ta", float(np.exp(p["log_Ta"])), float(std["log_Ta"]), "s")
+    J_of = (1.0 / b) if not pb.normalised else Jk
+    for i, ax in enumerate(AXES):
+        est[f"tau_d_{ax}"] = _additive(f"tau_d_{ax}", p["d"][i], std["d"][i], J_of[i], "N m")
+    if sine:
+        cov_g = cov[:G, :G]
+        names, size = _sizes(True)
+        off = {n: sum(size[m] for m in names[: names.index(n)]) for n in names}
+        for i, ax in enumerate(AXES):
+            al, be = p["alpha"][i], p["beta"][i]
+            amp = math.hypot(al, be)
+            ia, ib = off["alpha"] + i, off["beta"] + i
+            grad = np.zeros(G)
+            if amp > 0:
+                grad[ia], grad[ib] = al / amp, be / amp
+            s_amp = float(np.sqrt(max(grad @ cov_g @ grad, 0.0)))
+            seen = amp > 3 * s_amp
+            e = _additive(f"tau_sin_amp_{ax}", amp, s_amp, J_of[i], "N m")
+            e.lo = max(e.lo, 0.0)
+            if not seen:
+                e.determined, e.why = False, "not detected (amplitude within 3 standard errors of 0)"
+            est[e.name] = e
+            f = _positive(f"tau_sin_freq_{ax}", float(np.exp(p["log_f"][i])), float(std["log_f"][i]), "Hz")
+            if not seen:
+                f.determined, f.why = False, "no sinusoid detected"
+            est[f.name] = f
+            gph = np.zeros(G)
+            if amp > 0:
+                gph[ia], gph[ib] = -be / amp**2, al / amp**2
+            s_ph = float(np.sqrt(max(gph @ cov_g @ gph, 0.0)))
+            phase = float(math.atan2(be, al))
+            why = "" if seen else "no sinusoid detected"
+            ph = Estimate(
+                f"tau_sin_phase_{ax}", phase, s_ph, False, phase - Z95 * s_ph, phase + Z95 * s_ph, seen, "rad", why
+            )
+            est[ph.name] = ph
+    # td from its profile
+    inside = td_grid[chi2 <= np.nanmin(chi2) + CHI2_95]
+    lo, hi = float(inside.min()), float(inside.max())
+    width = max(TD_LIMIT * td, td_step)
+    ok, why = True, ""
+    if lo <= td_grid[0] + 1e-12 and td > 0 and td - lo > width:
+        ok, why = False, "the 95% set reaches the scan's start"
+    if hi >= td_grid[-1] - 1e-12:
+        ok, why = False, "the 95% set reaches the scan's end (raise --td-max)"
+    if td - lo > width or hi - td > width:
+        ok, why = False, f"the 95% set {lo * 1e3:.0f}-{hi * 1e3:.0f} ms is wider than +-{width * 1e3:.0f} ms"
+    est["td"] = Estimate("td", float(td), (hi - lo) / (2 * Z95), False, lo, hi, ok, "s", why)
+    if cond > 1e8:
+        notes.append(f"the physical parameters' normalised information matrix has condition number {cond:.3g}")
+    return est, cond
+
+
+def _positive(name, value, s_log, unit):
+    factor = float(np.exp(min(Z95 * s_log, 700.0)))
+    ok = bool(np.isfinite(s_log) and Z95 * s_log <= math.log1p(RELATIVE_LIMIT))
+    why = "" if ok else f"95% interval x/ {factor:.3g} around the estimate"
+    return Estimate(name, float(value), float(s_log), True, value / factor, value * factor, ok, unit, why)
+
+
+def _additive(name, accel, s, J, unit):
+    v, sv = float(accel * J), float(s * J)
+    ok = np.isfinite(s) and Z95 * s <= TORQUE_LIMIT
+    why = "" if ok else f"95% interval +-{Z95 * s:.3g} rad/s^2 (over J)"
+    return Estimate(name, v, sv, False, v - Z95 * sv, v + Z95 * sv, bool(ok), unit, why)
+
+
+def simulated(fit: Fit, log: FlightLog):
+    """The fit's simulation at the grid (t [s], (S (L + 1)) times, Theta, omega), for the plot."""
+    pb = Problem(log, fit.dt, fit.segment, fit.J_known)
+    with jax.enable_x64(True):
+        ys = np.asarray(simulate(jnp.asarray(fit.x), fit.N, pb, fit.sine))
+    t = pb.t0 + pb.dt * (np.arange(pb.S)[:, None] * pb.L + np.arange(pb.L + 1)[None])
+    return t, ys
+
+
+# ---------------------------------------------------------------- the airframe file
+
+
+def airframe_tables(fit: Fit, log: FlightLog, name: str = "identified", td_step: float = 5e-3):
+    """The fit as airframe tables (``airframe.dumps``) and their comments: determined estimates
+    as the nominal model, their 95% intervals (widened to at least ``MIN_SPREAD``) as the
+    uncertainty, undetermined ones left to the defaults (``airframe.PAPER``'s nominal value, the
+    default range), the residual RMS as the sensor noise."""
+    from ..airframe import PAPER
+
+    e = fit.estimates
+    nom = PAPER["airframe"]
+    comments, left = {}, []
+    if fit.normalised:
+        J = list(fit.J_known)
+        scale = [e[f"torque_scale_{a}"] for a in AXES]
+        comments["airframe.J"] = "given (--J): a log of normalised commands determines J / torque scale only"
+        J_ok = False
+    else:
+        Je = [e[f"J_{a}"] for a in AXES]
+        J_ok = all(x.determined for x in Je)
+        J = [x.value for x in Je] if J_ok else list(nom["J"])
+        if not J_ok:
+            left.append("J")
+    Ta_ok = e["Ta"].determined
+    td_ok = e["td"].determined
+    tau_ok = [e[f"tau_d_{a}"].determined for a in AXES]
+    if not Ta_ok:
+        left.append("Ta")
+    if not td_ok:
+        left.append("td")
+    left += [f"tau_d_{a}" for a, ok in zip(AXES, tau_ok) if not ok]
+    af = {
+        "name": name,
+        "J": [_sig(v) for v in J],
+        "Ta": _sig(e["Ta"].value if Ta_ok else nom["Ta"]),
+        "td": round(e["td"].value if td_ok else nom["td"], 6),
+        "tau_d": [_sig(e[f"tau_d_{a}"].value) if ok else 0.0 for a, ok in zip(AXES, tau_ok)],
+    }
+    tables = {"airframe": af}
+    if fit.sine:
+        seen = [e[f"tau_sin_amp_{a}"].determined for a in AXES]
+        if any(seen):
+            tables["disturbance"] = {
+                "amp": [_sig(e[f"tau_sin_amp_{a}"].value) if ok else 0.0 for a, ok in zip(AXES, seen)],
+                "freq": [_sig(e[f"tau_sin_freq_{a}"].value) if ok else 1.0 for a, ok in zip(AXES, seen)],
+                "phase": [_sig(e[f"tau_sin_phase_{a}"].value) if ok else 0.0 for a, ok in zip(AXES, seen)],
+            }
+            comments["disturbance"] = "the sinusoidal torque found in the log (phase at the log's start)"
+    t_meas = log.t_omega if log.omega is not None else log.t
+    sensors = {"Theta_std_deg": _sig(math.degrees(float(np.mean(fit.rms["angle"]))))}
+    if "rate" in fit.rms:
+        sensors["omega_std_deg_s"] = _sig(math.degrees(float(np.mean(fit.rms["rate"]))))
+    sensors["period"] = round(float(np.median(np.diff(t_meas))), 4)
+    tables["sensors"] = sensors
+    comments["sensors"] = "the fit's residual RMS: the sensors' noise and what the model leaves (an upper bound)"
+    unc = {}
+    if J_ok:
+        w = min(max(float(np.expm1(Z95 * max(x.std for x in Je))), MIN_SPREAD["J"]), 0.9)
+        unc["J"] = {"relative": [_sig(1 - w), _sig(1 + w)]}  # the Inertia sampler's symmetric form
+    if Ta_ok:
+        f = max(float(np.exp(Z95 * e["Ta"].std)), 1 + MIN_SPREAD["Ta"])
+        unc["Ta"] = {"relative": [_sig(1 / f), _sig(f)]}
+    if td_ok:
+        td, lo, hi = e["td"].value, e["td"].lo, e["td"].hi
+        w = max(math.ceil(round(max(td - lo, hi - td) / td_step, 9)) * td_step, MIN_SPREAD["td"])
+        unc["td"] = {"offset": [round(-min(w, td), 6), round(w, 6)], "step": td_step}
+    if all(tau_ok):
+        w = [max(Z95 * e[f"tau_d_{a}"].std, MIN_SPREAD["tau_d"] * Jv) for a, Jv in zip(AXES, J)]
+        unc["tau_d"] = {"offset": [[_sig(-x) for x in w], [_sig(x) for x in w]]}
+    if unc:
+        tables["uncertainty"] = unc
+        comments["uncertainty"] = (
+            "the fit's 95% intervals, widened to at least "
+            + ", ".join(f"{k} {v:g}" for k, v in MIN_SPREAD.items())
+            + " (J, Ta relative; td [s]; tau_d [rad/s^2] x J); the rest the defaults"
+        )
+    head = [f"identified by tuning/identify.py from {os.path.basename(log.source)} ({log.span[1] - log.span[0]:.1f} s)"]
+    if left:
+        head.append("the log does not determine " + ", ".join(left) + ": the paper's nominal values stand in")
+    if fit.normalised:
+        head.append(
+            "torque scale [N m per unit command]: "
+            + ", ".join(
+                f"{a} {x.value:.4g}" + ("" if x.determined else " (not determined)") for a, x in zip(AXES, scale)
+            )
+        )
+    comments["airframe"] = "\n".join(head)
+    return tables, comments
+
+
+MIN_SPREAD = {"J": 0.1, "Ta": 0.2, "td": 0.01, "tau_d": 0.1}  # J, Ta relative; td [s]; tau_d [rad/s^2]
+
+
+def _sig(v, digits: int = 4) -> float:
+    return float(f"{float(v):.{digits}g}")
+
+
+def plot(fit: Fit, log: FlightLog, path: str) -> None:
+    """Measured against simulated angles and rates, each segment started from its fitted state."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    t, ys = simulated(fit, log)
+    rows = 2 if log.omega is not None else 1
+    fig, ax = plt.subplots(rows, 3, figsize=(13, 3.2 * rows), sharex=True, squeeze=False)
+    sets = [(log.t, log.Theta, slice(0, 3), "deg", "angle")]
+    if log.omega is not None:
+        sets.append((log.t_omega, log.omega, slice(3, 6), "deg/s", "rate"))
+    for r, (tm, xm, cols, unit, what) in enumerate(sets):
+        for c, axis in enumerate(AXES if what == "angle" else ("p", "q", "r")):
+            a = ax[r, c]
+            a.plot(tm, np.degrees(xm[:, c]), ".", ms=2, color="0.5", label="measured")
+            for s in range(ys.shape[0]):
+                a.plot(
+                    t[s], np.degrees(ys[s, :, cols][:, c]), "-", lw=1, color="C0", label="simulated" if s == 0 else None
+                )
+            a.set_title(f"{axis} [{unit}]")
+            a.grid(alpha=0.3)
+    ax[-1, 0].set_xlabel("t [s]")
+    ax[0, 0].legend(fontsize=8)
+    fig.suptitle(f"identification: td = {fit.estimates['td'].value * 1e3:.0f} ms, {fit.segments} segments")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def to_json(fit: Fit) -> dict:
+    """The fit as plain data (the CLI's fit.json)."""
+    return dict(
+        estimates={k: dict(vars(v)) for k, v in fit.estimates.items()},
+        undetermined=fit.undetermined(),
+        sinusoid_not_detected=fit.not_detected() if fit.sine else list(AXES),
+        td_profile=dict(
+            td=list(fit.td_profile[0]), chi2=[None if not np.isfinite(c) else c for c in fit.td_profile[1]]
+        ),
+        residual_rms=fit.rms,
+        condition=fit.condition,
+        segments=fit.segments,
+        segment=fit.segment,
+        dt=fit.dt,
+        normalised=fit.normalised,
+        J_known=fit.J_known,
+        sinusoid=fit.sine,
+        iterations=fit.iterations,
+        notes=fit.notes,
+    )
+
+
+__all__ = [
+    "Estimate",
+    "Fit",
+    "Problem",
+    "airframe_tables",
+    "identify",
+    "pick_dt",
+    "plot",
+    "residuals",
+    "simulate",
+    "simulated",
+    "to_json",
+]
