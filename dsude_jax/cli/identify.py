@@ -93,6 +93,11 @@ def main(argv=None) -> int:
         log = flightlog.read(args.log, args.topic)
         if args.t0 is not None or args.t1 is not None:
             log = log.window(args.t0, args.t1)
+        if log.normalised and args.J is None:
+            raise DSUDEInputError(
+                f"{args.log}: the commands are normalised (-1..1), so J cannot be told from the torque scale; "
+                "give J with --J JX JY JZ [kg m^2]"
+            )
     except DSUDEInputError as e:
         print(f"identify.py: {e}", file=sys.stderr)
         return 2

@@ -47,6 +47,7 @@ from .common import stop_on_sigint
 
 DELAY_GRID_STEP = 5e-3  # [s] simulated delay margin: the td grid (a multiple of every dt used here)
 DELAY_GRID_MAX = 0.3  # [s]
+STABLE_DESIGN_TRIES = 8  # slowed baselines whose nominal run reference_gains tries, least slowed first
 MC_DT = 5e-3  # [s] the Monte Carlo check's dt (montecarlo.resolve_dt refines it where gains need)
 # [scenario] keys that change the airframe's nominal model (and the relative uncertainty with it);
 # the others are simulation settings of the report's nominal runs.
@@ -422,7 +423,8 @@ def reference_gains(jb: Job, gains_file: str | None) -> Refs:
     and Table 3 (nominal RMS) as the paper does, and elsewhere with Table 1. A baseline that
     does not pass the tuner's checks on this airframe (the linear ones, and a converged
     nominal run) is reported so, and the search starts from the least slowed version of it
-    that passes (``tuning.stable_design``), a row of its own."""
+    that passes them (``tuning.stable_designs``; its nominal run tried for the first
+    ``STABLE_DESIGN_TRIES``), a row of its own."""
     cfg, sc, pop, af = jb.cfg, jb.sc, jb.pop, jb.airframe
     t = cfg["tuning"]
     controller = t["controller"]
@@ -446,22 +448,29 @@ def reference_gains(jb: Job, gains_file: str | None) -> Refs:
             notes.append(f"{name} does not pass the tuner's checks on this airframe: {'; '.join(why)}")
     starts = [named[baseline]] + ([named["Table 3"]] if paper_roles else [])
     if failing[baseline] and not paper_roles and cls is DSUDEGains:
-        found = tu.stable_design(probe, named[baseline])
+        label = f"slowed {baseline}" if len(baseline) < 9 else "design"
+        found, tried = None, 0
+        for scale, design in tu.stable_designs(probe, named[baseline]):
+            if scale == 1.0 and not any(w for w in failing[baseline] if "nominal run" not in w):
+                continue  # the linear checks pass unslowed: its nominal run is what fails
+            row = nominal_rows(sc, {label: design}, controller, switch_at)[label]
+            tried += 1
+            if not _failed_checks(probe, design, row) or tried == STABLE_DESIGN_TRIES:
+                found = scale, design, row
+                break
         if found is None:
             notes.append(
                 f"no slowing of {baseline} up to {tu.DESIGN_SCALES[-1]:g}x passes them: the search starts from "
                 f"{baseline} and may find nothing admissible"
             )
         else:
-            scale, design = found
-            label = f"slowed {baseline}" if len(baseline) < 9 else "design"
+            scale, design, rows[label] = found
             named[label] = design
-            rows[label] = nominal_rows(sc, {label: design}, controller, switch_at)[label]
             why = _failed_checks(probe, design, rows[label])
             notes.append(
                 f"the search starts from {label!r}: {baseline} on a {scale:.2f}x slower time scale (gains / "
-                f"{scale:.2f}, time constants x {scale:.2f}), the least slowing that passes the linear checks"
-                + (f"; its nominal run does not ({'; '.join(why)})" if why else "")
+                f"{scale:.2f}, time constants x {scale:.2f}), the least slowing that passes "
+                + (f"the linear checks; its nominal run does not ({'; '.join(why)})" if why else "the checks")
             )
             starts = [design]
             if not gains_file:

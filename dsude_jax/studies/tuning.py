@@ -606,19 +606,17 @@ def slowed(g: DSUDEGains, s) -> DSUDEGains:
     return DSUDEGains(*(v / s if f in ("k1", "k2", "k3") else v * s for f, v in zip(g._fields, g)))
 
 
-# Time scales stable_design tries: 1 to 8 in steps of 8 %.
+# Time scales stable_designs tries: 1 to 8 in steps of 8 %.
 DESIGN_SCALES = tuple(float(x) for x in np.geomspace(1.0, 8.0, 28))
 
 
-def stable_design(tuner: Tuner, g: DSUDEGains, scales=DESIGN_SCALES) -> tuple[float, DSUDEGains] | None:
-    """The least slowed ``g`` (``slowed``, over ``scales``) that passes ``tuner``'s linear checks
-    on the nominal airframe and at the worst corner; (scale, gains) or None if none does."""
+def stable_designs(tuner: Tuner, g: DSUDEGains, scales=DESIGN_SCALES) -> list[tuple[float, DSUDEGains]]:
+    """Every slowed ``g`` (``slowed``, over ``scales``) that passes ``tuner``'s linear checks on
+    the nominal airframe and at the worst corner, least slowed first, as (scale, gains)."""
     s = np.asarray(scales, np.float64)[:, None]
     ok = tuner.linear_admissible(slowed(g, s))
-    if not ok.any():
-        return None
-    i = int(np.argmax(ok))
-    return float(s[i, 0]), DSUDEGains(*(np.asarray(v[i]) for v in slowed(g, s)))
+    gs = slowed(g, s)
+    return [(float(s[i, 0]), DSUDEGains(*(np.asarray(v[i]) for v in gs))) for i in np.flatnonzero(ok)]
 
 
 # ---------------------------------------------------------------- gradient-free searches

@@ -1,0 +1,171 @@
+"""Identification (dsude_jax.studies.identify, tuning/identify.py) on logs it did not make.
+
+The logs come from tests/reference_solver.py's SampledFlight: the plant and actuator
+integrated by DOP853, flown by a sampled cascaded PID on noisy measurements (0.1 deg,
+0.5 deg/s), so neither the loop nor the integrator is the one the fit uses, and the
+log's rate is not the fit's dt.
+"""
+
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from reference_solver import SampledFlight, write_log_csv
+
+from dsude_jax import airframe as airframes
+from dsude_jax import flightlog
+from dsude_jax.cli import identify as cli
+from dsude_jax.studies import identify as idf
+
+ROOT = os.path.join(os.path.dirname(__file__), "..")
+ULOG = os.path.join(os.path.dirname(__file__), "data", "sample_px4_events.ulg")
+
+# a non-paper airframe: lighter, slower actuator, shorter dead time, a sinusoid on roll
+TRUTH = dict(J=(0.05, 0.062, 0.09), Ta=0.07, td=0.03, tau_d=(0.02, -0.012, 0.006))
+SINE = dict(amp=(0.012, 0.0, 0.0), freq=(1.3, 1.0, 1.0), phase=(0.4, 0.0, 0.0))
+
+
+def _log(period, T, seed=0, sine=True, **kw):
+    fl = SampledFlight(**{**TRUTH, **kw}, **(SINE if sine else {}), period=period, seed=seed)
+    return fl.fly(T)
+
+
+@pytest.fixture(scope="module")
+def fit_250hz(tmp_path_factory):
+    path = str(tmp_path_factory.mktemp("logs") / "flight.csv")
+    write_log_csv(path, _log(4e-3, 6.0))
+    log = flightlog.read(path)
+    return log, idf.identify(log, td_max=0.1)
+
+
+def test_recovers_every_parameter_of_a_pid_flown_log(fit_250hz):
+    """250 Hz log, fit at dt = 1 ms (it divides the log period and the 5 ms td grid). The
+    recovered errors: J and Ta within 2 %, td exact on its grid, constant torques within
+    0.1 rad/s^2 x J, the sinusoid's amplitude within 10 % and frequency within 2 %."""
+    log, fit = fit_250hz
+    e = fit.estimates
+    assert fit.dt == 1e-3 and fit.segments == 6
+    for i, a in enumerate(idf.AXES):
+        assert e[f"J_{a}"].value == pytest.approx(TRUTH["J"][i], rel=0.02), a
+        assert e[f"tau_d_{a}"].value == pytest.approx(TRUTH["tau_d"][i], abs=0.1 * TRUTH["J"][i]), a
+    assert e["Ta"].value == pytest.approx(TRUTH["Ta"], rel=0.02)
+    assert e["td"].value == pytest.approx(TRUTH["td"], abs=1e-9)
+    assert fit.sine and fit.not_detected() == ["theta", "psi"]
+    assert e["tau_sin_amp_phi"].value == pytest.approx(SINE["amp"][0], rel=0.1)
+    assert e["tau_sin_freq_phi"].value == pytest.approx(SINE["freq"][0], rel=0.02)
+    assert fit.undetermined() == []
+    # the residuals are the sensors' noise: 0.1 deg and 0.5 deg/s
+    assert np.degrees(fit.rms["angle"]) == pytest.approx([0.1] * 3, rel=0.15)
+    assert np.degrees(fit.rms["rate"]) == pytest.approx([0.5] * 3, rel=0.15)
+
+
+def test_airframe_file_from_the_fit_loads_with_its_ranges(fit_250hz):
+    """The written airframe: the estimates as the nominal model (td on the grid), ranges that
+    hold the truth, and it loads as tune.py --airframe reads it."""
+    log, fit = fit_250hz
+    tables, comments = idf.airframe_tables(fit, log, "fitted")
+    af = airframes.from_tables(tables, "fitted")
+    assert af.scenario.td == pytest.approx(TRUTH["td"])
+    inertia = next(c for c in af.population.components if type(c).__name__ == "Inertia")
+    assert 0.1 <= inertia.spread < 0.2  # the 95 % interval is below 10 %: the floor
+    text = airframes.dumps(tables, comments)
+    assert "does not determine" not in text and "fitted" in text
+
+
+def test_cli_on_a_100hz_log_without_rates(tmp_path):
+    """The command end to end on a 100 Hz log with angles only (rates from their slope), fit
+    at dt = 5 ms: exit 0, the airframe file, its fit.json and plot; J within 3 %, td exact."""
+    path = tmp_path / "slow.csv"
+    write_log_csv(path, _log(1e-2, 8.0, seed=3, sine=False), rates=False, reference=False)
+    out = tmp_path / "quad.toml"
+    res = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "tuning", "identify.py"), str(path), "--out", str(out), "--td-max", "0.1",
+         "--no-progress", "--no-sinusoid"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    fit = __import__("json").loads((tmp_path / "quad_fit.json").read_text())
+    assert fit["dt"] == 5e-3 and (tmp_path / "quad_fit.png").stat().st_size > 10_000
+    af = airframes.load(out)
+    assert af.scenario.td == pytest.approx(TRUTH["td"])
+    np.testing.assert_allclose(np.asarray(af.scenario.J), TRUTH["J"], rtol=0.03)
+    assert "J_phi" in res.stdout and "wrote" in res.stdout
+
+
+def test_ulog_hover_says_what_it_does_not_determine(tmp_path):
+    """pyulog's SITL sample (PX4, BSD-3; tests/data): a hover with almost no excitation and
+    normalised commands. The fit must not hand back confident numbers: the dead time and
+    the actuator lag are not determined, and the file says so and keeps the defaults."""
+    log = flightlog.read(ULOG)
+    assert log.normalised and log.span[1] - log.span[0] > 10
+    fit = idf.identify(log, J_known=(0.03, 0.03, 0.05))
+    assert {"Ta", "td"} <= set(fit.undetermined())
+    tables, comments = idf.airframe_tables(fit, log, "sitl")
+    assert tables["airframe"]["Ta"] == airframes.PAPER["airframe"]["Ta"]
+    assert tables["airframe"]["td"] == airframes.PAPER["airframe"]["td"]
+    assert "Ta" not in tables.get("uncertainty", {}) and "td" not in tables.get("uncertainty", {})
+    assert "does not determine" in comments["airframe"] and "torque scale" in comments["airframe"]
+
+
+def _bad(tmp_path, name, rows, header="t,phi,theta,psi,u_phi,u_theta,u_psi"):
+    p = tmp_path / name
+    p.write_text(header + "\n" + "\n".join(",".join(str(v) for v in r) for r in rows) + "\n")
+    return str(p)
+
+
+def _good_rows(n=400, dt=0.01, scale=1.0):
+    t = np.arange(n) * dt
+    s = np.sin(2 * math.pi * 0.5 * t)
+    return [[ti, 0.1 * si, 0.05 * si, 0.0, 0.2 * scale * si, 0.1 * scale, 0.05 * scale] for ti, si in zip(t, s)]
+
+
+@pytest.mark.parametrize(
+    "case, match",
+    [
+        ("missing", r"missing column\(s\) u_psi"),
+        ("nan", r"row 12, column theta: 'nan' is not finite"),
+        ("time", r"time not increasing: t goes from"),
+        ("short", r"1\.99 s of flight; a fit needs at least 2 s"),
+        ("milli", r"largest \|u\| is 200: more than 50 N m; torques must be in N m"),
+        ("kilo", r"less than 0\.0001 N m; torques must be in N m"),
+        ("degrees", r"are the angles in degrees"),
+        ("ulog_no_J", r"normalised.*give J with --J"),
+        ("no_file", r"no such file"),
+        ("td_step", r"--td-step: allowed \(0, 0\.1\]"),
+    ],
+)
+def test_bad_log_is_one_line_exit_2(case, match, tmp_path, capsys):
+    rows = _good_rows()
+    args = []
+    if case == "missing":
+        path = _bad(tmp_path, "a.csv", [r[:-1] for r in rows], "t,phi,theta,psi,u_phi,u_theta")
+    elif case == "nan":
+        rows[10][2] = "nan"
+        path = _bad(tmp_path, "a.csv", rows)
+    elif case == "time":
+        rows[20][0] = rows[19][0]
+        path = _bad(tmp_path, "a.csv", rows)
+    elif case == "short":
+        path = _bad(tmp_path, "a.csv", _good_rows(200))
+    elif case == "milli":
+        path = _bad(tmp_path, "a.csv", _good_rows(scale=1000.0))
+    elif case == "kilo":
+        path = _bad(tmp_path, "a.csv", _good_rows(scale=1e-4))
+    elif case == "degrees":
+        for r in rows:
+            r[1] *= 57.3 * 20
+        path = _bad(tmp_path, "a.csv", rows)
+    elif case == "ulog_no_J":
+        path = ULOG
+    elif case == "no_file":
+        path = str(tmp_path / "none.csv")
+    else:
+        path, args = _bad(tmp_path, "a.csv", rows), ["--td-step", "0.5"]
+    rc = cli.main([path, "--out", str(tmp_path / "x.toml"), "--no-progress", *args])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1, err
+    assert __import__("re").search(match, err[0]), err[0]
+    assert not (tmp_path / "x.toml").exists()
