@@ -40,6 +40,20 @@ def add_airframe_argument(ap) -> None:
     )
 
 
+# [scenario] keys that change the airframe's nominal model (and the uncertainty relative to it);
+# the others are simulation settings.
+AIRFRAME_KEYS = ("J", "Ta", "td", "tau_d")
+
+
+def airframe_from(scenario: dict, path: str | None):
+    """The airframe file (the paper's without one), with a configuration's [scenario] keys J, Ta,
+    td, tau_d over its nominal model."""
+    from .. import airframe as airframes
+
+    over = {k: scenario[k] for k in AIRFRAME_KEYS if k in scenario}
+    return airframes.load(path, over, "[scenario]") if path else airframes.paper(over, "[scenario]")
+
+
 def merge_config(preset: dict, config_file: str | None, sets: list[str] | None, example: str) -> dict:
     """A copy of ``preset`` (sections of keys) updated by a TOML file, then by ``section.key=value``
     items; ``section.key.field=value`` sets one field of a table-valued key (a sampler's setting)."""

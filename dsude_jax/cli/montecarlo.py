@@ -6,8 +6,14 @@ torque and slew limits: dsude_jax.studies.uncertainty, documented defaults) and 
 every configuration on the same samples, in chunks sharded over all devices.
 The controller keeps the nominal model and sees noisy measurements.
 
+The airframe (--airframe FILE, default the paper's: examples/airframes/, docs/airframes.md)
+gives the nominal model the controller knows, the population around it (its
+[uncertainty]; [population] below changes samplers over it), the manoeuvre, and
+the sensor period at which the noise is redrawn.
+
 Examples:
   montecarlo.py --preset paper                          # Table 1, Table 3, RDSUDE; 10,000 runs
+  montecarlo.py --airframe examples/airframes/heavy_slow.toml --gains runs/heavy/gains.json
   montecarlo.py --n 100000 --configs table1 --out runs/mc100k
   montecarlo.py --gains runs/tune/gains.json            # adds the tuned gains as "tuned"
   montecarlo.py --set population.SensorNoise=false --set run.peak_limit_deg=5
@@ -28,7 +34,8 @@ Ctrl-C finishes the chunk in progress and writes everything so far (exit 130);
 --resume continues. Exit codes: 0 done, 2 bad configuration, 130 interrupted.
 
 Config file (TOML), every key optional:
-  [scenario]    Ta, td, dt, T, J, tau_d, integrator, rms_window, peak_after, noise_period
+  [scenario]    Ta, td, J, tau_d (the airframe's nominal model, its relative ranges follow),
+                dt, T, integrator, rms_window, peak_after, noise_period (default sensors.period)
   [population]  one table per sampler to change its settings, or NAME = false to drop it:
                 Inertia, ActuatorLag, DeadTime, ConstantTorque, SinusoidalTorque,
                 BandLimitedTorque, ActuatorBias, SensorNoise, InitialState, TorqueLimit, RateLimit
@@ -45,12 +52,13 @@ import argparse
 import os
 import sys
 
-from .common import ConfigError, add_config_arguments, check_keys, merge_config, stop_on_sigint
+from .common import ConfigError, add_airframe_argument, add_config_arguments, check_keys, merge_config, stop_on_sigint
 
 PRESETS = {
     "paper": {
-        # Sensor noise redrawn every 5 ms (a 200 Hz attitude estimate) whatever dt a config runs at.
-        "scenario": {"noise_period": 5e-3},
+        # Sensor noise redrawn every sensor period of the airframe (sensors.period; the paper's
+        # file: 5 ms, a 200 Hz attitude estimate) whatever dt a config runs at.
+        "scenario": {},
         "population": {},
         "run": {
             "n": 10000,
@@ -129,13 +137,17 @@ def make_configs(names: list[str], gains_file: str | None):
     return out
 
 
-def scenario_from(cfg: dict):
-    import dsude_jax as dj
+def scenario_from(cfg: dict, af=None):
+    """The airframe's scenario (the paper's without one; [scenario]'s J, Ta, td, tau_d over its
+    nominal model), the noise redrawn every sensor period, the other [scenario] keys over it."""
+    from .common import AIRFRAME_KEYS, airframe_from
 
-    s = dict(cfg["scenario"])
-    if "tau_d" in s and isinstance(s["tau_d"], dict):
-        s["tau_d"] = dj.Disturbance(**{k: s["tau_d"].get(k, 0.0) for k in ("const", "amp", "freq", "phase")})
-    return dj.paper_scenario(**s)
+    af = af or airframe_from(cfg["scenario"], None)
+    s = {k: v for k, v in cfg["scenario"].items() if k not in AIRFRAME_KEYS}
+    if "rms_window" in s:
+        s["rms_window"] = tuple(s["rms_window"])
+    s.setdefault("noise_period", af.sensor_period)
+    return af.scenario.replace(**s)
 
 
 def main(argv=None) -> int:
@@ -143,6 +155,7 @@ def main(argv=None) -> int:
         prog="montecarlo.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     add_config_arguments(ap, PRESETS, "runs/montecarlo")
+    add_airframe_argument(ap)
     ap.add_argument("--n", type=int, help="number of sampled airframes")
     ap.add_argument("--seed", type=int, help="seed of the population (default 0)")
     ap.add_argument("--chunk", type=int, help="samples per chunk (memory; default 4096)")
@@ -184,9 +197,15 @@ def main(argv=None) -> int:
 
     try:
         configs = make_configs(cfg["run"]["configs"], args.gains)
-        sc = scenario_from(cfg)
-        pop = population_from_config(cfg["population"])
-        return run_job(sc, configs, pop, cfg, args.out, args.resume, not args.no_progress)
+        from .common import airframe_from
+
+        af = airframe_from(cfg["scenario"], args.airframe)
+        try:
+            sc = scenario_from(cfg, af)
+        except TypeError as e:
+            raise ConfigError(f"[scenario]: {e}") from None
+        pop = population_from_config(cfg["population"], base=af.population)
+        return run_job(sc, configs, pop, cfg, args.out, args.resume, not args.no_progress, af)
     except ConfigError as e:
         print(f"montecarlo.py: {e}", file=sys.stderr)
         return 2
@@ -195,7 +214,7 @@ def main(argv=None) -> int:
         return 2
 
 
-def run_job(sc, configs, pop, cfg: dict, out: str, resume: bool, progress: bool) -> int:
+def run_job(sc, configs, pop, cfg: dict, out: str, resume: bool, progress: bool, af=None) -> int:
     import time
 
     import numpy as np
@@ -248,10 +267,14 @@ def run_job(sc, configs, pop, cfg: dict, out: str, resume: bool, progress: bool)
         return 130
     summary = mc.summarize(results, peak_limit_deg=r["peak_limit_deg"])
     summary["population"] = pop.describe()
+    if af is not None:
+        summary["airframe"] = af.describe()
     summary["rms_window"], summary["peak_after"] = list(sc.rms_window), sc.peak_after
     summary["dt"] = {c.name: mc.resolve_dt(sc, c, pop) for c in configs}
     summary["wall_s_this_process"] = round(wall, 2)
     table = report.format_table(summary)
+    if af is not None:
+        table = af.describe() + "\n" + table
     if r["step_check"] and summary["complete"]:
         summary["step_check"] = mc.step_check(sc, configs, pop, r["step_check"], seed=r["seed"])
         table += "\n" + report.format_step_check(summary["step_check"])

@@ -1,6 +1,6 @@
 """The paper's scenario end to end: Table 2 next to the paper's numbers, and a Fig. 5-style plot.
 
-    python -m dsude_jax.cli.paper [--out DIR] [--claims]
+    python -m dsude_jax.cli.paper [--out DIR] [--claims] [--airframe FILE]
 
 Runs DSUDE with Table 1 gains and Ts2 = Ts3 = Ts for Ts in Table 2, as one
 batch, at the dt recommended for the stiffest of them; prints the 14-16 s RMS
@@ -9,18 +9,25 @@ then Table 1 vs Table 3; writes the tracking errors to DIR/ts_sweep.png (Fig. 5)
 and Figs. 3, 4, 6, 7 to DIR/fig*.png (the CMUDE curves of Figs. 6 and 7 cannot
 be reproduced: that controller's equations are not available). ``--claims``
 prints only Section 4's claims as the table in docs/paper_claims.md.
+
+``--airframe FILE`` runs the same study on another airframe (its nominal model,
+manoeuvre and RMS window): the Ts sweep, Table 1 vs Table 3 and the figures,
+without the paper's numbers to compare with (they are the paper's airframe's).
+The default is the paper's file, examples/airframes/paper.toml.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 
 import numpy as np
 
 from .. import DSUDEGains, evaluate, paper_scenario, recommended_dt, runtime, simulate
 from ..studies.paper import NOT_REPRODUCIBLE, TABLE2_PAPER, TABLE2_TS, claims, claims_table, table2
+from .common import add_airframe_argument, airframe_from
 
 
 def _error_figure(curves, title, path, ylabel="{} error [deg]"):
@@ -114,8 +121,21 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="out/paper", help="folder for the figures (default: out/paper)")
     ap.add_argument("--claims", action="store_true", help="print only the claims as docs/paper_claims.md's table")
+    add_airframe_argument(ap)
     args = ap.parse_args(argv)
+    from ..validation import DSUDEInputError
+
+    try:
+        af = airframe_from({}, args.airframe)
+    except DSUDEInputError as e:
+        print(f"paper: {e}", file=sys.stderr)
+        return 2
+    if args.claims and not af.is_paper():
+        print("paper: --claims checks the paper's own airframe; leave out --airframe", file=sys.stderr)
+        return 2
     runtime.configure(cpu_flags=True, compilation_cache=True)
+    if not af.is_paper():
+        return _other_airframe(af, args.out)
     if args.claims:
         print(claims_table(claims()))
         return 0
@@ -154,6 +174,31 @@ def main(argv=None) -> int:
     print(
         f"wrote {args.out}/ts_sweep.png, fig3_references.png, fig4_ta_sweep.png, fig6_tables.png, fig7_ude_errors.png"
     )
+    return 0
+
+
+def _other_airframe(af, out_dir: str) -> int:
+    """The paper's study on another airframe: Table 2's Ts sweep and Table 1 vs Table 3, no
+    paper numbers beside them."""
+    os.makedirs(out_dir, exist_ok=True)
+    sc = af.scenario
+    t0 = time.perf_counter()
+    rms, out, dt = table2(sc)
+    lo, hi = sc.rms_window
+    print(af.describe())
+    print(f"Table 2's Ts sweep on this airframe: RMS {lo:g}-{hi:g} s [deg], DSUDE, Table 1 gains, dt = {dt:g} s")
+    print(f"{'Ts':>7s} | {'roll':>9s} {'pitch':>9s} {'yaw':>9s}")
+    for i, ts in enumerate(TABLE2_TS):
+        print(f"{ts:7.3f} | " + " ".join(f"{rms[i, c]:9.4f}" for c in range(3)))
+    g1, g3 = DSUDEGains.table1(), DSUDEGains.table3()
+    print(f"\nTable 1 vs Table 3 gains: RMS {lo:g}-{hi:g} s [deg] and peak |error| after {sc.peak_after:g} s [deg]")
+    for name, g in (("Table 1", g1), ("Table 3", g3)):
+        m = evaluate(sc.replace(dt=recommended_dt(sc, g)), g)
+        r, p = np.degrees(np.asarray(m.rms)), np.degrees(np.asarray(m.peak))
+        print(f"  {name}: RMS {r.round(4)}  peak {p.round(3)}  ({m.summary()})")
+    print(f"\n(simulated in {time.perf_counter() - t0:.1f} s including compilation)")
+    _figures(out_dir, sc, out)
+    print(f"wrote {out_dir}/ts_sweep.png, fig3_references.png, fig4_ta_sweep.png, fig6_tables.png, fig7_ude_errors.png")
     return 0
 
 

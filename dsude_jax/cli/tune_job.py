@@ -43,15 +43,13 @@ from ..studies import stability as st
 from ..studies import tuning as tu
 from ..studies.uncertainty import Population, population_from_config
 from ..validation import DSUDEInputError
-from .common import stop_on_sigint
+from . import common
+from .common import AIRFRAME_KEYS, stop_on_sigint
 
 DELAY_GRID_STEP = 5e-3  # [s] simulated delay margin: the td grid (a multiple of every dt used here)
 DELAY_GRID_MAX = 0.3  # [s]
 STABLE_DESIGN_TRIES = 8  # slowed baselines whose nominal run reference_gains tries, least slowed first
 MC_DT = 5e-3  # [s] the Monte Carlo check's dt (montecarlo.resolve_dt refines it where gains need)
-# [scenario] keys that change the airframe's nominal model (and the relative uncertainty with it);
-# the others are simulation settings of the report's nominal runs.
-AIRFRAME_KEYS = ("J", "Ta", "td", "tau_d")
 
 
 class Job(NamedTuple):
@@ -66,9 +64,8 @@ class Job(NamedTuple):
 
 def airframe_from(cfg: dict, path: str | None) -> airframes.Airframe:
     """The airframe file (the paper's without one), with the [scenario] keys J, Ta, td, tau_d over
-    its nominal model."""
-    over = {k: cfg["scenario"][k] for k in AIRFRAME_KEYS if k in cfg["scenario"]}
-    return airframes.load(path, over, "[scenario]") if path else airframes.paper(over, "[scenario]")
+    its nominal model (``common.airframe_from``)."""
+    return common.airframe_from(cfg["scenario"], path)
 
 
 def job(cfg: dict, airframe: airframes.Airframe | None = None) -> Job:
