@@ -6,10 +6,12 @@ integrated by DOP853, flown by a sampled cascaded PID on noisy measurements (0.1
 log's rate is not the fit's dt.
 """
 
+import json
 import math
 import os
 import subprocess
 import sys
+import tomllib
 
 import numpy as np
 import pytest
@@ -33,46 +35,64 @@ def _log(period, T, seed=0, sine=True, **kw):
     return fl.fly(T)
 
 
+def _identify_cli(*args):
+    """tuning/identify.py in its own process, without the XLA CPU options the suite sets
+    (conftest: multi-output fusion, in XLA_FLAGS), as a user runs it: they make this fit's
+    scans, which stack their per-step states, several times slower."""
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    res = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "tuning", "identify.py"), *map(str, args), "--no-progress"],
+        capture_output=True, text=True, timeout=600, env=env,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    return res.stdout
+
+
+def _fit_json(toml_path):
+    return json.loads(toml_path.with_name(toml_path.stem + "_fit.json").read_text())
+
+
 @pytest.fixture(scope="module")
 def fit_250hz(tmp_path_factory):
-    path = str(tmp_path_factory.mktemp("logs") / "flight.csv")
-    write_log_csv(path, _log(4e-3, 6.0))
-    log = flightlog.read(path)
-    return log, idf.identify(log, td_max=0.1)
+    d = tmp_path_factory.mktemp("logs")
+    write_log_csv(d / "flight.csv", _log(4e-3, 6.0))
+    out = d / "fitted.toml"
+    stdout = _identify_cli(d / "flight.csv", "--out", out, "--td-max", "0.08", "--name", "fitted")
+    return _fit_json(out), out, stdout
 
 
 def test_recovers_every_parameter_of_a_pid_flown_log(fit_250hz):
     """250 Hz log, fit at dt = 1 ms (it divides the log period and the 5 ms td grid). The
     recovered errors: J and Ta within 2 %, td exact on its grid, constant torques within
     0.1 rad/s^2 x J, the sinusoid's amplitude within 10 % and frequency within 2 %."""
-    log, fit = fit_250hz
-    e = fit.estimates
-    assert fit.dt == 1e-3 and fit.segments == 6
+    fit, _, stdout = fit_250hz
+    e = {k: v["value"] for k, v in fit["estimates"].items()}
+    assert fit["dt"] == 1e-3 and fit["segments"] == 6
     for i, a in enumerate(idf.AXES):
-        assert e[f"J_{a}"].value == pytest.approx(TRUTH["J"][i], rel=0.02), a
-        assert e[f"tau_d_{a}"].value == pytest.approx(TRUTH["tau_d"][i], abs=0.1 * TRUTH["J"][i]), a
-    assert e["Ta"].value == pytest.approx(TRUTH["Ta"], rel=0.02)
-    assert e["td"].value == pytest.approx(TRUTH["td"], abs=1e-9)
-    assert fit.sine and fit.not_detected() == ["theta", "psi"]
-    assert e["tau_sin_amp_phi"].value == pytest.approx(SINE["amp"][0], rel=0.1)
-    assert e["tau_sin_freq_phi"].value == pytest.approx(SINE["freq"][0], rel=0.02)
-    assert fit.undetermined() == []
+        assert e[f"J_{a}"] == pytest.approx(TRUTH["J"][i], rel=0.02), a
+        assert e[f"tau_d_{a}"] == pytest.approx(TRUTH["tau_d"][i], abs=0.1 * TRUTH["J"][i]), a
+    assert e["Ta"] == pytest.approx(TRUTH["Ta"], rel=0.02)
+    assert e["td"] == pytest.approx(TRUTH["td"], abs=1e-9)
+    assert fit["sinusoid"] and fit["sinusoid_not_detected"] == ["theta", "psi"]
+    assert e["tau_sin_amp_phi"] == pytest.approx(SINE["amp"][0], rel=0.1)
+    assert e["tau_sin_freq_phi"] == pytest.approx(SINE["freq"][0], rel=0.02)
+    assert fit["undetermined"] == []
     # the residuals are the sensors' noise: 0.1 deg and 0.5 deg/s
-    assert np.degrees(fit.rms["angle"]) == pytest.approx([0.1] * 3, rel=0.15)
-    assert np.degrees(fit.rms["rate"]) == pytest.approx([0.5] * 3, rel=0.15)
+    assert np.degrees(fit["residual_rms"]["angle"]) == pytest.approx([0.1] * 3, rel=0.15)
+    assert np.degrees(fit["residual_rms"]["rate"]) == pytest.approx([0.5] * 3, rel=0.15)
+    assert "J_phi" in stdout and "wrote" in stdout
 
 
 def test_airframe_file_from_the_fit_loads_with_its_ranges(fit_250hz):
     """The written airframe: the estimates as the nominal model (td on the grid), ranges that
     hold the truth, and it loads as tune.py --airframe reads it."""
-    log, fit = fit_250hz
-    tables, comments = idf.airframe_tables(fit, log, "fitted")
-    af = airframes.from_tables(tables, "fitted")
+    _, out, _ = fit_250hz
+    af = airframes.load(out)
     assert af.scenario.td == pytest.approx(TRUTH["td"])
     inertia = next(c for c in af.population.components if type(c).__name__ == "Inertia")
     assert 0.1 <= inertia.spread < 0.2  # the 95 % interval is below 10 %: the floor
-    text = airframes.dumps(tables, comments)
-    assert "does not determine" not in text and "fitted" in text
+    text = out.read_text()
+    assert "does not determine" not in text and "fitted" in text and "[disturbance]" in text
 
 
 def test_cli_on_a_100hz_log_without_rates(tmp_path):
@@ -81,33 +101,31 @@ def test_cli_on_a_100hz_log_without_rates(tmp_path):
     path = tmp_path / "slow.csv"
     write_log_csv(path, _log(1e-2, 8.0, seed=3, sine=False), rates=False, reference=False)
     out = tmp_path / "quad.toml"
-    res = subprocess.run(
-        [sys.executable, os.path.join(ROOT, "tuning", "identify.py"), str(path), "--out", str(out), "--td-max", "0.1",
-         "--no-progress", "--no-sinusoid"],
-        capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
-    assert res.returncode == 0, res.stderr
-    fit = __import__("json").loads((tmp_path / "quad_fit.json").read_text())
+    _identify_cli(path, "--out", out, "--td-max", "0.1", "--no-sinusoid")
+    fit = _fit_json(out)
     assert fit["dt"] == 5e-3 and (tmp_path / "quad_fit.png").stat().st_size > 10_000
     af = airframes.load(out)
     assert af.scenario.td == pytest.approx(TRUTH["td"])
     np.testing.assert_allclose(np.asarray(af.scenario.J), TRUTH["J"], rtol=0.03)
-    assert "J_phi" in res.stdout and "wrote" in res.stdout
 
 
 def test_ulog_hover_says_what_it_does_not_determine(tmp_path):
     """pyulog's SITL sample (PX4, BSD-3; tests/data): a hover with almost no excitation and
-    normalised commands. The fit must not hand back confident numbers: the dead time and
-    the actuator lag are not determined, and the file says so and keeps the defaults."""
+    normalised commands. The fit must not hand back confident numbers: the dead time, the
+    actuator lag and the torque scales are not determined, and the file says so and keeps
+    the defaults."""
     log = flightlog.read(ULOG)
     assert log.normalised and log.span[1] - log.span[0] > 10
-    fit = idf.identify(log, J_known=(0.03, 0.03, 0.05))
-    assert {"Ta", "td"} <= set(fit.undetermined())
-    tables, comments = idf.airframe_tables(fit, log, "sitl")
+    out = tmp_path / "sitl.toml"
+    _identify_cli(ULOG, "--J", 0.03, 0.03, 0.05, "--td-max", "0.1", "--out", out)
+    fit = _fit_json(out)
+    assert {"Ta", "td", "torque_scale_phi", "torque_scale_psi"} <= set(fit["undetermined"])
+    tables = tomllib.loads(out.read_text())
     assert tables["airframe"]["Ta"] == airframes.PAPER["airframe"]["Ta"]
     assert tables["airframe"]["td"] == airframes.PAPER["airframe"]["td"]
     assert "Ta" not in tables.get("uncertainty", {}) and "td" not in tables.get("uncertainty", {})
-    assert "does not determine" in comments["airframe"] and "torque scale" in comments["airframe"]
+    text = out.read_text()
+    assert "does not determine" in text and "torque scale" in text
 
 
 def _bad(tmp_path, name, rows, header="t,phi,theta,psi,u_phi,u_theta,u_psi"):

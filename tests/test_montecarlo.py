@@ -225,7 +225,7 @@ SHORT_SET = ["--set", "scenario.T=2.0", "--set", "scenario.rms_window=[1.0, 2.0]
         (["--configs", "table1,lqr"], "run.configs: unknown 'lqr'"),
         (["--configs", "tuned"], "needs --gains FILE"),
         (["--set", "run.colour=1"], r"\[run\]: unknown key"),
-        (["--set", "scenario.Ta=-1"], r"Scenario\.Ta: allowed range"),
+        (["--set", "scenario.Ta=-1"], r"\[scenario\]: Ta: must be a finite number > 0"),
     ],
 )
 def test_cli_bad_config_exits_2(tmp_path, args, match):

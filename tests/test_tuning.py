@@ -376,3 +376,35 @@ def test_ctrl_c_stops_cleanly_then_resume_writes_the_whole_run_folder(tmp_path):
     assert d["delay_margin_sim"] == (round(bad[0] - 0.005, 9) if bad else d["td"][-1])
     text = (out / "report.txt").read_text()
     assert "Monte Carlo check: 16 fresh airframes" in text and "targets for the tuned gains" in text
+
+
+@pytest.mark.slow
+def test_own_airframe_file_and_baseline_gains_carry_through_the_whole_job(tmp_path):
+    """tune.py --airframe (a file with [airframe] alone) --gains: the report is about the file's
+    airframe, the targets compare with the baseline, not Table 1 / Table 3 (whose Monte Carlo
+    check is left out there); the check draws around the file's nominal model (its J +- 20 %,
+    Ta x [0.6, 1.4])."""
+    af = tmp_path / "mine.toml"
+    af.write_text("[airframe]\nJ = [0.2, 0.17, 0.23]\nTa = 0.08\ntd = 0.03\ntau_d = [0.02, 0.0, 0.0]\n")
+    gains = tmp_path / "flown.json"
+    dj.DSUDEGains.table1()._replace(k1=2.0, k2=4.0).save(gains)
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(SHORT_TOML)
+    out = tmp_path / "run"
+    res = _cli("--config", str(cfg), "--airframe", str(af), "--gains", str(gains), "--out", str(out), "--no-progress")
+    assert res.returncode == 0, res.stderr[-3000:]
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["airframe"].startswith("airframe: mine (") and "J = (0.2, 0.17, 0.23)" in rep["airframe"]
+    assert set(rep["nominal"]) >= {"baseline", "tuned"} and "Table 3" not in rep["mc"]  # not its airframe
+    assert rep["baseline"] in ("baseline", "slowed baseline") and rep["mc"]["tuned"]["n"] == 16
+    assert rep["nominal_reference"] == rep["baseline"]
+    from dsude_jax import airframe as A
+
+    sc = A.load(af).scenario.replace(T=3.0, rms_window=(2.0, 3.0), peak_after=1.5, dt=5e-3, dt_check="off")
+    m = dj.evaluate(sc, dj.DSUDEGains.load(gains))
+    np.testing.assert_allclose(rep["nominal"]["baseline"]["rms"], np.degrees(np.asarray(m.rms)), rtol=1e-5)
+    with np.load(out / "mc_check" / "results.npz") as r:
+        J, Ta = r["param/J"], r["param/Ta"]
+    ratio = J / np.array([0.2, 0.17, 0.23])
+    assert 0.8 <= ratio.min() and ratio.max() <= 1.2 and 0.048 <= Ta.min() and Ta.max() <= 0.112
+    assert "airframe: mine" in (out / "report.txt").read_text()

@@ -268,11 +268,16 @@ def mc_check(cfg: dict, jb: Job, named: dict, controller: str, progress: bool, o
 
 def mc_scenario(jb: Job) -> Scenario:
     """The Monte Carlo check's nominal scenario: the report's, at ``MC_DT`` or the largest nice dt
-    below it on the airframe's sensor grid, the noise redrawn every sensor period."""
+    below it that divides the airframe's sensor period and puts every dead time (the nominal one
+    and the population's grid) on its grid, the noise redrawn every sensor period."""
     period = jb.airframe.sensor_period
-    dt = nice_dt(min(MC_DT, period), [period])
+    grid = [period, *np.atleast_1d(np.asarray(jb.sc.td, float))]
+    grid += [c.step for c in jb.pop.components if getattr(c, "step", None) is not None]
+    dt = nice_dt(min(MC_DT, period), grid)
     if dt is None:
-        raise DSUDEInputError(f"sensors.period = {period:g} s: no dt of at least 1 us divides it")
+        raise DSUDEInputError(
+            f"sensors.period = {period:g} s: no dt of at least 1 us divides it and the dead-time grid"
+        )
     return jb.sc.replace(dt=dt, noise_period=period)
 
 

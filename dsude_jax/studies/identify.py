@@ -375,7 +375,10 @@ def identify(
     scan_iterations: int = 6,
     progress=None,
 ) -> Fit:
-    """Fit the log (see the module docstring); ``progress(i, n)`` is called along the td scan."""
+    """Fit the log (see the module docstring); ``progress(i, n)`` is called along the td scan.
+
+    XLA's CPU multi-output fusion (``runtime.configure(cpu_flags=True)``) makes these scans,
+    which stack every step's state, several times slower; tuning/identify.py leaves it off."""
     with jax.enable_x64(True):
         return _identify(
             log, dt, segment, td_step, td_max, sinusoid, J_known, Ta0, iterations, scan_iterations, progress
@@ -434,7 +437,7 @@ def _identify(log, dt, segment, td_step, td_max, sinusoid, J_known, Ta0, iterati
     its += more
     sine = False
     if sinusoid:
-        f0 = _peak_frequency(fn, x, N, pb, sigma)
+        f0 = _sine_start(fn, x, N, pb, sigma, Jm)
         if f0 is not None:
             fs = _Jitted(pb, True)
             xs0 = np.concatenate([x[:7], np.zeros(6), np.log(f0), x[7:]])
@@ -443,7 +446,7 @@ def _identify(log, dt, segment, td_step, td_max, sinusoid, J_known, Ta0, iterati
             if cs < cost:
                 fn, x, cost, Jm, sine = fs, xs, cs, Js, True
             else:
-                notes.append("a sinusoid at the residual's peak frequency did not lower the cost")
+                notes.append("a sinusoid at the matched filter's best frequency did not lower the cost")
     # td's profile at the final model and noise levels: short refits walking out from the
     # estimate until the cost is well past the 95% level; a lower cost on the way moves the
     # estimate there (the scan's short fits may rank neighbours wrongly)
@@ -458,7 +461,7 @@ def _identify(log, dt, segment, td_step, td_max, sinusoid, J_known, Ta0, iterati
                 chi2[i] = _lm(fn, x, int(grid[i]), sigma, scan_iterations)[1]
                 if chi2[i] < cost * (1 - 1e-9) and (moved is None or chi2[i] < chi2[moved]):
                     moved = i
-                if chi2[i] > cost + 10 * CHI2_95 and moved is None:
+                if chi2[i] > (cost if moved is None else chi2[moved]) + 10 * CHI2_95:
                     break
                 i += direction
         if moved is None:
@@ -504,34 +507,66 @@ def _noise(fn, x, N, pb: Problem, sigma):
     return tuple(out) + sigma[len(out) :]
 
 
-def _peak_frequency(fn, x, N, pb: Problem, sigma, band=(0.2, 20.0)):
-    """Per axis, the frequency [Hz] where the rate residual (or the angle residual's slope) has
-    its largest periodogram peak in ``band``, below 0.4 of the signal's Nyquist frequency (an
-    aliased peak is no torque the model can fit); None if no axis has a peak 4x the median."""
-    ys = np.asarray(simulate(x, N, pb, False))
-    name, s, i, frac, meas = pb.meas[-1]
-    cols = slice(3, 6) if name == "rate" else slice(0, 3)
-    f = frac[:, None]
-    e = (1 - f) * ys[s, i, cols] + f * ys[s, i + 1, cols] - meas
-    t = pb.log.t_omega if name == "rate" else pb.log.t
-    t = t[(t >= pb.t0) & (t <= pb.t0 + pb.K * pb.dt)]
-    if name == "angle":
-        e = np.gradient(e, t, axis=0)
-    tu = np.linspace(t[0], t[-1], len(t))
-    e = np.stack([np.interp(tu, t, e[:, j]) for j in range(3)], 1)
-    e = e - e.mean(0)
-    P = np.abs(np.fft.rfft(e * np.hanning(len(tu))[:, None], axis=0)) ** 2
-    fr = np.fft.rfftfreq(len(tu), tu[1] - tu[0])
-    nyquist = 0.5 / float(np.median(np.diff(t)))
-    sel = (fr >= band[0]) & (fr <= min(band[1], 0.4 * nyquist))
-    if sel.sum() < 8:
+def _sine_columns(pb: Problem, sigma, freq: float) -> np.ndarray:
+    """(n, 6) residual columns of a sinusoidal torque at ``freq`` [Hz] per axis, its sine then
+    its cosine amplitude (over J), in the linearised model: a rate error is the torque's
+    integral since its segment's start, an angle error the double integral (small angles, no
+    coupling). Residual order and scaling as ``residuals``."""
+    w = 2 * math.pi * freq
+    cols = []
+    for (name, s, i, frac, _), sg in zip(pb.meas, sigma):
+        ts = pb.t0 + s * pb.L * pb.dt
+        t = ts + (i + frac) * pb.dt
+        if name == "rate":
+            a = (np.cos(w * ts) - np.cos(w * t)) / w
+            b = (np.sin(w * t) - np.sin(w * ts)) / w
+        else:
+            a = np.cos(w * ts) * (t - ts) / w - (np.sin(w * t) - np.sin(w * ts)) / w**2
+            b = (np.cos(w * ts) - np.cos(w * t)) / w**2 - np.sin(w * ts) * (t - ts) / w
+        block = np.zeros((len(t), 3, 6))
+        for ax in range(3):
+            block[:, ax, ax], block[:, ax, 3 + ax] = a / sg, b / sg
+        cols.append(block.reshape(-1, 6))
+    return np.concatenate(cols)
+
+
+def _sine_start(fn, x, N, pb: Problem, sigma, Jm, band=(0.1, 20.0)):
+    """Per axis, the frequency [Hz] at which a sinusoidal torque would lower the fit's cost
+    most, or None if no axis's best lowers it by 25 (chi-squared units) and by 4x its median
+    over the frequencies; an axis without one takes the mean of those with.
+
+    A matched filter through the model: at the fit (J^T r = 0), adding the columns C of a
+    sinusoid's two amplitudes (``_sine_columns``) with the other parameters refitted lowers
+    the cost by g^T (C^T (I - P) C)^-1 g, g = C^T r, P the projection on the fit's Jacobian.
+    Unlike the residual's spectrum it sees a slow sinusoid that the segments' restarts
+    absorb in part. The frequencies: from 1.5 periods per log to 0.4 of the measurements'
+    Nyquist frequency (an aliased peak is no torque the model can fit), at half the log's
+    frequency resolution, where the refit's basin reaches."""
+    t = pb.log.t_omega if pb.meas[-1][0] == "rate" else pb.log.t
+    span = pb.K * pb.dt
+    top = min(band[1], 0.2 / float(np.median(np.diff(t))))
+    freqs = np.arange(max(band[0], 1.5 / span), top, 0.5 / span)
+    if len(freqs) < 3:
         return None
-    Ps, fs = P[sel], fr[sel]
-    peak = Ps.argmax(0)
-    strong = Ps[peak, np.arange(3)] > 4 * np.median(Ps, 0)
+    r = np.asarray(fn.r(x, N, jnp.asarray(sigma)))
+    Q, _ = np.linalg.qr(Jm)
+    red = np.zeros((len(freqs), 3))
+    for k, f in enumerate(freqs):
+        C = _sine_columns(pb, sigma, float(f))
+        C = C - Q @ (Q.T @ C)
+        for a in range(3):
+            c = C[:, [a, 3 + a]]
+            g = c.T @ r
+            try:
+                red[k, a] = float(g @ np.linalg.solve(c.T @ c, g))
+            except np.linalg.LinAlgError:
+                pass
+    best = red.argmax(0)
+    peak = red[best, np.arange(3)]
+    strong = (peak > 25.0) & (peak > 4 * np.median(red, 0))
     if not strong.any():
         return None
-    f0 = fs[peak]
+    f0 = freqs[best]
     return np.where(strong, f0, f0[strong].mean())
 
 
@@ -546,13 +581,20 @@ def _estimates(x, Jm, sine, pb: Problem, J_known, td_grid, chi2, td, td_step, no
     keep = w > w.max() * 1e-13
     cov = (V[:, keep] / w[keep]) @ V[:, keep].T / d[:, None] / d[None, :]
     # the physical parameters' information with the segments' states eliminated (Schur complement)
-    Ag = np.linalg.inv(cov[:G, :G]) if np.all(np.isfinite(cov[:G, :G])) else A[:G, :G]
+    Ag = A[:G, :G]
+    if np.all(np.isfinite(cov[:G, :G])):
+        try:
+            Ag = np.linalg.inv(cov[:G, :G])
+        except np.linalg.LinAlgError:  # a direction no residual sees: the pseudo-inverse's
+            Ag = np.linalg.pinv(cov[:G, :G], hermitian=True)
     dg = np.sqrt(np.maximum(np.diag(Ag), 1e-300))
     ev = np.linalg.eigvalsh(Ag / dg[:, None] / dg[None, :])
     cond = float(ev.max() / max(ev.min(), 1e-300))
-    # a direction the data barely see gives a variance the pseudo-inverse caps: undetermined too
+    # a direction the data barely see gives a variance the pseudo-inverse caps (or drops, to
+    # zero): a parameter with a share in it is undetermined
     var = np.diag(cov)[:G].copy()
     var[~np.isfinite(var)] = np.inf
+    var[(np.abs(V[:G, ~keep]) > 1e-3).any(1)] = np.inf
     p = _split(x, sine, pb.S)
     std = _split(np.concatenate([np.sqrt(var), np.zeros(len(x) - G)]), sine, pb.S)
     est = {}
