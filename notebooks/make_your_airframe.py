@@ -23,7 +23,7 @@ The loop a user with their own quadrotor runs, end to end (docs/airframes.md):
 
 We have no real flight here, so the log comes from `tests/reference_solver.py`: the plant and
 actuator integrated by DOP853 (not the simulator's integrator), flown by a cascaded PID sampled
-at 250 Hz on noisy angle and rate measurements (0.1 deg, 0.5 deg/s). Neither the loop nor the
+at 200 Hz on noisy angle and rate measurements (0.1 deg, 0.5 deg/s). Neither the loop nor the
 integrator is the one the fit uses. The drone is `examples/airframes/heavy_slow.toml`'s: a heavy
 airframe with slow motors (Ta = 110 ms), 25 ms of dead time, a constant torque from an offset
 centre of gravity and a 0.3 Hz torque from a swinging payload. The fit is not told any of it.""",
@@ -52,11 +52,11 @@ TRUTH = {
 }
 work = tempfile.mkdtemp()
 log_path = os.path.join(work, "my_quad_flight.csv")
-flight = SampledFlight(**TRUTH, period=4e-3, seed=1)
+flight = SampledFlight(**TRUTH, period=5e-3, seed=1)
 log = flight.fly(LOG_SECONDS)
 write_log_csv(log_path, log)
 err = np.degrees(np.abs(log["Theta"] - log["Theta_d"]).max(0))
-print(f"logged {log['t'][-1]:g} s at 250 Hz; the PID's largest tracking error {np.round(err, 1)} deg")""",
+print(f"logged {log['t'][-1]:g} s at 200 Hz; the PID's largest tracking error {np.round(err, 1)} deg")""",
     ),
     (
         "md",
@@ -75,7 +75,9 @@ over its 5 ms grid and reports each estimate with a 95 % interval from the fit's
     return res.stdout
 
 airframe_path = os.path.join(work, "my_quad.toml")
-print(run("../tuning/identify.py", log_path, "--out", airframe_path, "--name", "my_quad", "--no-progress"))
+# fit at dt = 1 ms, finer than the log's 5 ms (the default step would be the log's)
+print(run("../tuning/identify.py", log_path, "--out", airframe_path, "--name", "my_quad", "--dt", "0.001",
+          "--no-progress"))
 display(Image(filename=os.path.join(work, "my_quad_fit.png")))""",
     ),
     (

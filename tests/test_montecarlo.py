@@ -228,10 +228,19 @@ SHORT_SET = ["--set", "scenario.T=2.0", "--set", "scenario.rms_window=[1.0, 2.0]
         (["--set", "scenario.Ta=-1"], r"\[scenario\]: Ta: must be a finite number > 0"),
     ],
 )
-def test_cli_bad_config_exits_2(tmp_path, args, match):
-    res = _cli(*args, "--out", str(tmp_path / "x"), "--no-progress")
-    assert res.returncode == 2, res.stderr[-2000:]
-    assert match.replace("\\", "") in res.stderr or __import__("re").search(match, res.stderr), res.stderr
+def test_cli_bad_config_is_one_line_and_exit_2(tmp_path, args, match, capsys):
+    """In this process (the command's main): the error is caught before anything compiles."""
+    from dsude_jax.cli import montecarlo as cli
+
+    rc = cli.main([*args, "--out", str(tmp_path / "x"), "--no-progress"])
+    lines = [line for line in capsys.readouterr().err.strip().splitlines() if line.strip()]
+    assert rc == 2 and len(lines) == 1 and __import__("re").search(match, lines[0]), lines
+
+
+def test_cli_bad_config_exits_2_as_a_command(tmp_path):
+    res = _cli("--n", "0", "--out", str(tmp_path / "x"), "--no-progress")
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.strip() == "montecarlo.py: run.n: must be an integer >= 1, got 0"
 
 
 @pytest.mark.slow

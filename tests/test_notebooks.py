@@ -56,7 +56,17 @@ def test_reproduce_paper_notebook_runs_and_prints_the_verdicts_of_the_docs(tmp_p
     assert "Not checked, and why:" in text and "CMUDE" in text.split("Not checked, and why:")[1]
 
 
+def test_your_airframe_notebook_runs(tmp_path):
+    """The own-airframe loop at small sizes: a log from the independent solver, identified
+    (every parameter's error printed), tuned for with tune.py --airframe, checked on the truth."""
+    text, outputs = _run_builder("make_your_airframe.py", tmp_path, "--small")
+    assert "logged 4 s at 200 Hz" in text and "95% interval holds the truth" in text
+    assert "airframe: my_quad" in text and "Monte Carlo check: 32 fresh airframes" in text
+    assert "tuned" in text.split("Monte Carlo check")[-1]
+    assert sum("image/png" in o.get("data", {}) for o in outputs) == 3
+
+
 def test_committed_notebooks_have_outputs():
-    for name in ("stability_maps.ipynb", "monte_carlo.ipynb", "reproduce_paper.ipynb"):
+    for name in ("stability_maps.ipynb", "monte_carlo.ipynb", "reproduce_paper.ipynb", "your_airframe.ipynb"):
         nb = nbformat.read(os.path.join(ROOT, "notebooks", name), 4)
         assert all(c.get("outputs") for c in nb.cells if c.cell_type == "code"), name

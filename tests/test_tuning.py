@@ -313,12 +313,20 @@ def _cli(*args, cwd=None):
         (["--set", "tuning.method='newton'"], r"tuning\.method: unknown 'newton'"),
     ],
 )
-def test_bad_config_exits_2_with_one_line(args, match, tmp_path):
+def test_bad_config_is_one_line_and_exit_2(args, match, tmp_path, capsys):
+    """In this process (the command's main): the error is caught before anything compiles."""
+    from dsude_jax.cli import tune as cli
+
     out = [] if "--out" in args else ["--out", str(tmp_path / "run")]
-    res = _cli(*args, *out, "--no-progress")
-    assert res.returncode == 2, res.stderr[-2000:]
-    lines = [line for line in res.stderr.strip().splitlines() if line.strip()]
-    assert len(lines) == 1 and __import__("re").search(match, lines[0]), res.stderr
+    rc = cli.main([*args, *out, "--no-progress"])
+    lines = [line for line in capsys.readouterr().err.strip().splitlines() if line.strip()]
+    assert rc == 2 and len(lines) == 1 and __import__("re").search(match, lines[0]), lines
+
+
+def test_bad_config_exits_2_as_a_command(tmp_path):
+    res = _cli("--steps", "0", "--out", str(tmp_path / "run"), "--no-progress")
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.strip() == "tune.py: tuning.steps: must be an integer >= 1, got 0"
 
 
 SHORT_TOML = (
