@@ -149,6 +149,17 @@ print(run("../tuning/montecarlo.py", "--airframe", "../examples/airframes/heavy_
           "--n", str(MC_N), "--out", mc_dir, "--no-progress"))
 display(Image(filename=os.path.join(mc_dir, "cdf.png")))""",
     ),
+    (
+        "md",
+        """The two checks differ, and that is the point of running both. The report's check draws
+around the *identified* airframe, with the uncertainty the fit left: intervals of a few per cent,
+widened only to the identification's floor (J +-10 %, Ta x/ 1.2, td +-10 ms). The last check draws
+from `heavy_slow.toml`'s `[uncertainty]`, which is wider on every axis (Ta x [0.8, 1.5], td 15-40 ms,
+torque and slew limits down to 70-85 % with battery sag, larger torques): the range the drone
+will fly in, not the one airframe it was on the day of the log. Gains tuned for the narrow
+population can fail in the wide one more often than the baseline does. A log pins down today's
+airframe; before tuning, widen the identified file's `[uncertainty]` to what the drone will meet.""",
+    ),
 ]
 
 
@@ -162,7 +173,8 @@ def main():
                 "--set", "tuning.starts=2", "--set", "tuning.population=3", "--set", "tuning.check_n=32"]  # fmt: skip
         first = f"LOG_SECONDS = 4.0\nTUNE_ARGS = {tune!r}\nMC_N = 32"
     else:
-        first = "LOG_SECONDS = 8.0\nTUNE_ARGS = []  # the paper preset: the main job's settings\nMC_N = 10000"
+        tune = ["--set", "tuning.check_n=2000"]  # the main job's settings, a 2,000-airframe check
+        first = f"LOG_SECONDS = 8.0\nTUNE_ARGS = {tune!r}\nMC_N = 2000"
     build_and_run([CELLS[0], ("code", first), *CELLS[1:]], args.out, timeout=1800)
 
 
