@@ -77,7 +77,7 @@ over its 5 ms grid and reports each estimate with a 95 % interval from the fit's
 airframe_path = os.path.join(work, "my_quad.toml")
 # fit at dt = 1 ms, finer than the log's 5 ms (the default step would be the log's)
 print(run("../tuning/identify.py", log_path, "--out", airframe_path, "--name", "my_quad", "--dt", "0.001",
-          "--no-progress"))
+          *IDENTIFY_ARGS, "--no-progress"))
 display(Image(filename=os.path.join(work, "my_quad_fit.png")))""",
     ),
     (
@@ -171,10 +171,10 @@ def main():
     if args.small:
         tune = ["--set", "tuning.steps=3", "--set", "tuning.sample_steps=2", "--set", "tuning.popsize=4",
                 "--set", "tuning.starts=2", "--set", "tuning.population=3", "--set", "tuning.check_n=32"]  # fmt: skip
-        first = f"LOG_SECONDS = 4.0\nTUNE_ARGS = {tune!r}\nMC_N = 32"
+        first = f"LOG_SECONDS = 4.0\nIDENTIFY_ARGS = ['--td-max', '0.06']\nTUNE_ARGS = {tune!r}\nMC_N = 32"
     else:
         tune = ["--set", "tuning.check_n=2000"]  # the main job's settings, a 2,000-airframe check
-        first = f"LOG_SECONDS = 8.0\nTUNE_ARGS = {tune!r}\nMC_N = 2000"
+        first = f"LOG_SECONDS = 8.0\nIDENTIFY_ARGS = []\nTUNE_ARGS = {tune!r}\nMC_N = 2000"
     build_and_run([CELLS[0], ("code", first), *CELLS[1:]], args.out, timeout=1800)
 
 

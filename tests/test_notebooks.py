@@ -13,12 +13,16 @@ ROOT = os.path.join(os.path.dirname(__file__), "..")
 
 
 def _run_builder(script, tmp_path, *args):
+    """The builder in a process without the suite's XLA_FLAGS (conftest's CPU options): the
+    notebook's cells and the commands they run set their own, as a user's would."""
     out = tmp_path / "nb.ipynb"
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     res = subprocess.run(
         [sys.executable, os.path.join(ROOT, "notebooks", script), *args, "--out", str(out)],
         capture_output=True,
         text=True,
         timeout=900,
+        env=env,
     )
     assert res.returncode == 0, res.stderr[-3000:]
     nb = nbformat.read(str(out), 4)
