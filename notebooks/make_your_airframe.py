@@ -175,7 +175,11 @@ def main():
     else:
         tune = ["--set", "tuning.check_n=2000"]  # the main job's settings, a 2,000-airframe check
         first = f"LOG_SECONDS = 8.0\nIDENTIFY_ARGS = []\nTUNE_ARGS = {tune!r}\nMC_N = 2000"
-    build_and_run([CELLS[0], ("code", first), *CELLS[1:]], args.out, timeout=1800)
+    # the sizes go into the first code cell, after its imports (a cell of its own would print nothing)
+    kind, source = CELLS[1]
+    anchor = 'with open("../examples/airframes/heavy_slow.toml", "rb") as f:'
+    source = source.replace(anchor, first + "\n\n" + anchor, 1)
+    build_and_run([CELLS[0], (kind, source), *CELLS[2:]], args.out, timeout=1800)
 
 
 if __name__ == "__main__":
