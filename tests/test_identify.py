@@ -117,7 +117,7 @@ def test_ulog_hover_says_what_it_does_not_determine(tmp_path):
     log = flightlog.read(ULOG)
     assert log.normalised and log.span[1] - log.span[0] > 10
     out = tmp_path / "sitl.toml"
-    _identify_cli(ULOG, "--J", 0.03, 0.03, 0.05, "--td-max", "0.1", "--out", out)
+    _identify_cli(ULOG, "--J", 0.03, 0.03, 0.05, "--td-max", "0.06", "--out", out)
     fit = _fit_json(out)
     assert {"Ta", "td", "torque_scale_phi", "torque_scale_psi"} <= set(fit["undetermined"])
     tables = tomllib.loads(out.read_text())
