@@ -22,3 +22,14 @@ def _quiet_dt_warning():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", dj.DtWarning)
         yield
+
+
+@pytest.fixture
+def run_main(capsys):
+    """A command's ``main(argv)`` in this process: its return code and stderr's non-blank lines."""
+
+    def run(main, argv):
+        rc = main(argv)
+        return rc, [line for line in capsys.readouterr().err.strip().splitlines() if line.strip()]
+
+    return run

@@ -228,12 +228,11 @@ SHORT_SET = ["--set", "scenario.T=2.0", "--set", "scenario.rms_window=[1.0, 2.0]
         (["--set", "scenario.Ta=-1"], r"\[scenario\]: Ta: must be a finite number > 0"),
     ],
 )
-def test_cli_bad_config_is_one_line_and_exit_2(tmp_path, args, match, capsys):
+def test_cli_bad_config_is_one_line_and_exit_2(tmp_path, args, match, run_main):
     """In this process (the command's main): the error is caught before anything compiles."""
     from dsude_jax.cli import montecarlo as cli
 
-    rc = cli.main([*args, "--out", str(tmp_path / "x"), "--no-progress"])
-    lines = [line for line in capsys.readouterr().err.strip().splitlines() if line.strip()]
+    rc, lines = run_main(cli.main, [*args, "--out", str(tmp_path / "x"), "--no-progress"])
     assert rc == 2 and len(lines) == 1 and __import__("re").search(match, lines[0]), lines
 
 

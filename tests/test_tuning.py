@@ -313,13 +313,12 @@ def _cli(*args, cwd=None):
         (["--set", "tuning.method='newton'"], r"tuning\.method: unknown 'newton'"),
     ],
 )
-def test_bad_config_is_one_line_and_exit_2(args, match, tmp_path, capsys):
+def test_bad_config_is_one_line_and_exit_2(args, match, tmp_path, run_main):
     """In this process (the command's main): the error is caught before anything compiles."""
     from dsude_jax.cli import tune as cli
 
     out = [] if "--out" in args else ["--out", str(tmp_path / "run")]
-    rc = cli.main([*args, *out, "--no-progress"])
-    lines = [line for line in capsys.readouterr().err.strip().splitlines() if line.strip()]
+    rc, lines = run_main(cli.main, [*args, *out, "--no-progress"])
     assert rc == 2 and len(lines) == 1 and __import__("re").search(match, lines[0]), lines
 
 
