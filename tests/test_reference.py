@@ -4,6 +4,8 @@ Bar from the core issue: within 0.5% on the 14-16 s RMS and on the peak |error|
 after 5 s, at the default dt (Table 3 at the dt the simulator recommends).
 The measured agreement is ~1e-5, so the assertions use 0.1% to catch regressions
 well before they reach the bar.
+The five 20 s CASES compare with the solver's metrics stored by make_reference.py;
+the other checks integrate the solver in the run.
 """
 
 import jax.numpy as jnp
@@ -44,29 +46,48 @@ CASES = {
 }
 
 
-def _reference(gains, controller, ref_kw, method="DOP853"):
+def method(name: str) -> str:
+    # Table 3's 1 ms filters make the loop stiff: DOP853 needed 32,000 steps; the implicit
+    # Radau gives the same metrics to 7 digits in a quarter of the time.
+    return "Radau" if name.startswith("table3") else "DOP853"
+
+
+def reference(name: str):
+    """The independent solver's (RMS 14-16 s, peak after 5 s) for a case (what make_reference.py stores)."""
+    gains, controller, _, ref_kw = CASES[name]
     kw = dict(J=J, Ta=0.05, td=0.04, tau_d=TAU_D)
     kw.update(ref_kw)
     g = {k: np.asarray(v, float) for k, v in gains._asdict().items()}
-    return Loop(g, controller=controller, **kw).solve(rtol=1e-9, atol=1e-11, method=method).metrics()
+    return Loop(g, controller=controller, **kw).solve(rtol=1e-9, atol=1e-11, method=method(name)).metrics()
 
 
-@pytest.mark.slow
+def test_stored_reference_is_the_solvers_for_these_cases():
+    """tests/data/reference_metrics.json was written by the solver as it is, for the cases as they
+    are (else: python tests/make_reference.py)."""
+    import make_reference as mr
+
+    data = mr.load()
+    assert data["solver_sha256"] == mr.solver_sha256(), "the solver changed: run python tests/make_reference.py"
+    assert sorted(data["cases"]) == sorted(CASES), "CASES changed: run python tests/make_reference.py"
+    for name in CASES:
+        assert data["cases"][name]["spec"] == mr.spec(name), f"{name} changed: run python tests/make_reference.py"
+
+
 @pytest.mark.parametrize("name", list(CASES))
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
-def test_against_adaptive_solver(name, dtype, monkeypatch, ref_cache={}):  # noqa: B006 (cache across params)
-    gains, controller, sc_kw, ref_kw = CASES[name]
+def test_against_adaptive_solver(name, dtype, monkeypatch):
+    """Against the solver's metrics stored by make_reference.py (test_stored_reference_is_the_solvers_for_these_cases
+    holds them to the solver and the cases; the tests below integrate the solver in the run)."""
+    import make_reference as mr
+
+    gains, controller, sc_kw, _ = CASES[name]
     sc = dj.paper_scenario(dtype=dtype, **sc_kw)
     if name.startswith("table3"):
         dt = dj.recommended_dt(sc, gains, controller)
         assert dt < sc.dt, "Table 3 is stiffer than the default dt allows"
         sc = sc.replace(dt=dt)
-    if name not in ref_cache:
-        # Table 3's 1 ms filters make the loop stiff: DOP853 needed 32,000 steps (43 s); the
-        # implicit Radau gives the same metrics to 7 digits in 11 s.
-        method = "Radau" if name.startswith("table3") else "DOP853"
-        ref_cache[name] = _reference(gains, controller, ref_kw, method)
-    rms_ref, peak_ref = ref_cache[name]
+    stored = mr.load()["cases"][name]
+    rms_ref, peak_ref = np.asarray(stored["rms"]), np.asarray(stored["peak"])
     # float32 runs both trigonometries: XLA's (a single airframe) and trig.sincos (what
     # batches of scenario.FAST_TRIG_FROM or more use), forced here on the single airframe;
     # on the mismatched-model case only (every channel moving, the largest angles), to save

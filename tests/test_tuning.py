@@ -336,20 +336,29 @@ SHORT_TOML = (
 
 
 @pytest.mark.slow
-def test_ctrl_c_stops_cleanly_then_resume_writes_the_whole_run_folder(tmp_path):
-    """The main job end to end on a small problem (one run, two processes): Ctrl-C stops it after
-    the step in progress (exit 130, gains written, no Monte Carlo check); --resume finishes it
-    and writes the run folder, with a report whose numbers are the simulator's and whose check
-    ran on 16 fresh airframes."""
+def test_ctrl_c_then_resume_on_an_own_airframe_with_baseline_gains(tmp_path):
+    """The main job end to end on a small problem (one run, two processes), on an airframe file
+    with [airframe] alone and baseline gains (--airframe, --gains). Ctrl-C stops it after the
+    step in progress (exit 130, gains written, no Monte Carlo check); --resume finishes it and
+    writes the run folder. The report is the simulator's about the file's airframe; the targets
+    compare with the baseline; the Monte Carlo check (Table 3 left out, not its airframe) drew
+    16 airframes around the file's nominal model (its J +- 20 %, Ta x [0.6, 1.4])."""
     import re
     import signal
     import time
 
+    from dsude_jax import airframe as A
+
+    af = tmp_path / "mine.toml"
+    af.write_text("[airframe]\nJ = [0.2, 0.17, 0.23]\nTa = 0.08\ntd = 0.03\ntau_d = [0.02, 0.0, 0.0]\n")
+    gains = tmp_path / "flown.json"
+    dj.DSUDEGains.table1()._replace(k1=2.0, k2=4.0).save(gains)
     cfg = tmp_path / "c.toml"
     cfg.write_text(SHORT_TOML.replace("steps = 3\n", "steps = 100000\n"))
     out = tmp_path / "run"
+    args = ["--config", str(cfg), "--airframe", str(af), "--gains", str(gains), "--out", str(out)]
     proc = subprocess.Popen(
-        [sys.executable, os.path.join(ROOT, "tuning", "tune.py"), "--config", str(cfg), "--out", str(out)],
+        [sys.executable, os.path.join(ROOT, "tuning", "tune.py"), *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -366,7 +375,7 @@ def test_ctrl_c_stops_cleanly_then_resume_writes_the_whole_run_folder(tmp_path):
     assert st.conditions_55(dj.DSUDEGains.load(out / "gains.json")).holds.all()
     steps_done = len((out / "history.csv").read_text().strip().splitlines()) - 1
     cfg.write_text(cfg.read_text().replace("steps = 100000", f"steps = {steps_done + 2}"))
-    res = _cli("--config", str(cfg), "--out", str(out), "--no-progress", "--resume")
+    res = _cli(*args, "--no-progress", "--resume")
     assert res.returncode == 0, res.stderr[-3000:]
     assert len((out / "history.csv").read_text().strip().splitlines()) - 1 == steps_done + 2
     for f in ("gains.json", "report.txt", "report.json", "loss.png", "response.png", "margins.png"):
@@ -374,44 +383,23 @@ def test_ctrl_c_stops_cleanly_then_resume_writes_the_whole_run_folder(tmp_path):
     g = dj.DSUDEGains.load(out / "gains.json")
     assert np.shape(g.k1) == (3,) and st.conditions_55(g).holds.all()
     rep = json.loads((out / "report.json").read_text())
-    assert set(rep["nominal"]) == {"Table 1", "Table 3", "tuned"} and rep["mc"]["tuned"]["n"] == 16
-    m = dj.evaluate(dj.paper_scenario(T=3.0, rms_window=(2.0, 3.0), peak_after=1.5, dt=5e-3, dt_check="off"), g)
-    np.testing.assert_allclose(rep["nominal"]["tuned"]["rms"], np.degrees(np.asarray(m.rms)), rtol=1e-5)
-    np.testing.assert_allclose(rep["linear"]["Table 1"]["slowest"], -0.970, atol=2e-3)
+    assert rep["airframe"].startswith("airframe: mine (") and "J = (0.2, 0.17, 0.23)" in rep["airframe"]
+    assert set(rep["nominal"]) >= {"Table 1", "baseline", "tuned"} and "Table 3" not in rep["mc"]
+    assert rep["baseline"] in ("baseline", "slowed baseline") and rep["nominal_reference"] == rep["baseline"]
+    assert rep["mc"]["tuned"]["n"] == 16
+    sc = A.load(af).scenario.replace(T=3.0, rms_window=(2.0, 3.0), peak_after=1.5, dt=5e-3, dt_check="off")
+    for name, gs in (("tuned", g), ("baseline", dj.DSUDEGains.load(gains))):
+        m = dj.evaluate(sc, gs)
+        np.testing.assert_allclose(rep["nominal"][name]["rms"], np.degrees(np.asarray(m.rms)), rtol=1e-5)
+    A0, A1, td = st.hover_loop(sc, dj.DSUDEGains.table1())
+    np.testing.assert_allclose(rep["linear"]["Table 1"]["slowest"], st.rightmost_root(A0, A1, td).max(), rtol=1e-6)
     d = rep["delay"]["Table 1"]  # the largest grid td with every grid td up to it converged
     bad = [td for td, v in zip(d["td"], d["verdict"]) if v != st.CONVERGED]
     assert d["delay_margin_sim"] == (round(bad[0] - 0.005, 9) if bad else d["td"][-1])
-    text = (out / "report.txt").read_text()
-    assert "Monte Carlo check: 16 fresh airframes" in text and "targets for the tuned gains" in text
-
-
-@pytest.mark.slow
-def test_own_airframe_file_and_baseline_gains_carry_through_the_whole_job(tmp_path):
-    """tune.py --airframe (a file with [airframe] alone) --gains: the report is about the file's
-    airframe, the targets compare with the baseline, not Table 1 / Table 3 (whose Monte Carlo
-    check is left out there); the check draws around the file's nominal model (its J +- 20 %,
-    Ta x [0.6, 1.4])."""
-    af = tmp_path / "mine.toml"
-    af.write_text("[airframe]\nJ = [0.2, 0.17, 0.23]\nTa = 0.08\ntd = 0.03\ntau_d = [0.02, 0.0, 0.0]\n")
-    gains = tmp_path / "flown.json"
-    dj.DSUDEGains.table1()._replace(k1=2.0, k2=4.0).save(gains)
-    cfg = tmp_path / "c.toml"
-    cfg.write_text(SHORT_TOML)
-    out = tmp_path / "run"
-    res = _cli("--config", str(cfg), "--airframe", str(af), "--gains", str(gains), "--out", str(out), "--no-progress")
-    assert res.returncode == 0, res.stderr[-3000:]
-    rep = json.loads((out / "report.json").read_text())
-    assert rep["airframe"].startswith("airframe: mine (") and "J = (0.2, 0.17, 0.23)" in rep["airframe"]
-    assert set(rep["nominal"]) >= {"baseline", "tuned"} and "Table 3" not in rep["mc"]  # not its airframe
-    assert rep["baseline"] in ("baseline", "slowed baseline") and rep["mc"]["tuned"]["n"] == 16
-    assert rep["nominal_reference"] == rep["baseline"]
-    from dsude_jax import airframe as A
-
-    sc = A.load(af).scenario.replace(T=3.0, rms_window=(2.0, 3.0), peak_after=1.5, dt=5e-3, dt_check="off")
-    m = dj.evaluate(sc, dj.DSUDEGains.load(gains))
-    np.testing.assert_allclose(rep["nominal"]["baseline"]["rms"], np.degrees(np.asarray(m.rms)), rtol=1e-5)
     with np.load(out / "mc_check" / "results.npz") as r:
         J, Ta = r["param/J"], r["param/Ta"]
     ratio = J / np.array([0.2, 0.17, 0.23])
     assert 0.8 <= ratio.min() and ratio.max() <= 1.2 and 0.048 <= Ta.min() and Ta.max() <= 0.112
-    assert "airframe: mine" in (out / "report.txt").read_text()
+    text = (out / "report.txt").read_text()
+    assert "Monte Carlo check: 16 fresh airframes" in text and "targets for the tuned gains" in text
+    assert "airframe: mine" in text
