@@ -22,7 +22,11 @@ import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results")
-PAGES = [os.path.join(HERE, "..", "docs", "performance.md"), os.path.join(HERE, "..", "README.md")]
+PAGES = [
+    os.path.join(HERE, "..", "docs", "performance.md"),
+    os.path.join(HERE, "..", "docs", "worst_case.md"),
+    os.path.join(HERE, "..", "README.md"),
+]
 
 
 def _table(head: list[str], rows: list[list]) -> str:
@@ -146,12 +150,56 @@ def tuners(d: dict) -> str:
     return f"{_origin(d)} {note}\n\n{_table(head, out)}"
 
 
+def worst_case(d: dict) -> str:
+    head = ["gains", "method", "falsification rate", "simulations to first failure", "seconds to it",
+            "worst peak found [deg], median", "largest"]  # fmt: skip
+    names = {"often": "RDSUDE, Table 1 (often)", "rarely": "tuned, td to 70 ms (rarely)", "tuned": "tuned"}
+    out = []
+    for case, rows in d["table"].items():
+        for method, r in rows.items():
+            n = r["sims_to_first_failure"]
+            sec = r["seconds_to_first_failure"]
+            out.append(
+                [
+                    names.get(case, case),
+                    method,
+                    f"{round(r['falsification_rate'] * d['seeds'])} of {d['seeds']}",
+                    "-" if n is None else f"{n:.0f}",
+                    "-" if sec is None else f"{sec:.1f}",
+                    _peak(r["worst_peak_deg_median"]),
+                    _peak(r["worst_peak_deg_max"]),
+                ]
+            )
+    note = (
+        f"{d['budget_s']:g} s of wall time per method, gains and seed (programs compiled first), {d['seeds']} seeds; "
+        f"gradient: {d['starts']} starts in a batch; random and CMA-ES: batches of {d['batch']}. Simulations count "
+        "forward and gradient runs alike (medians over the seeds that found a failure)."
+    )
+    return f"{_origin(d)} {note}\n\n{_table(head, out)}"
+
+
+def _peak(x) -> str:
+    """A worst peak [deg]; a diverged run's is infinite."""
+    return "diverged" if x is None or x == float("inf") else f"{x:.2f}"
+
+
+def worst_case_calibration(d: dict) -> str:
+    lo, hi = d["wilson95"]
+    return (
+        f"{_origin(d)}\n\nThe rare case's failure rate by sampling: {d['failures']} failures in {d['n']:,} draws "
+        f"({100 * d['rate']:.3f} %, Wilson 95 % [{100 * lo:.3f}, {100 * hi:.3f}] %), the largest peak "
+        f"{d['max_peak_deg']:.1f} deg; {d['wall_s']:.0f} s."
+    )
+
+
 RENDER = {
     "throughput": throughput,
     "throughput_brief": throughput_brief,
     "tricks": tricks,
     "montecarlo": montecarlo,
     "tuners": tuners,
+    "worst_case": worst_case,
+    "worst_case_calibration": worst_case_calibration,
 }
 SOURCE = {"throughput_brief": "throughput"}  # a table rendered from another table's result
 

@@ -19,9 +19,10 @@ table3, rdsude, bsude, pid, tuned (DSUDE with --gains), or CONTROLLER:GAINS.
 
 Writes --out/worst.json: the airframes found, worst first, each {"params": {...}
 (the Monte Carlo results' param/* fields), "peak_deg": [r, p, y], "score",
-"failed"}, and the simulations it took (forward and gradient apart; the first
-failure's counts). Exit codes: 0 done (failure found or not), 2 bad input,
-130 interrupted (what was found so far is written).
+"failed", "noise_key": the sensor noise's key data, to simulate it again; a
+diverged run's peak is null}, and the simulations it took (forward and gradient
+apart; the first failure's counts). Exit codes: 0 done (failure found or not),
+2 bad input, 130 interrupted (what was found so far is written).
 """
 
 from __future__ import annotations
@@ -228,6 +229,8 @@ def format_report(rep: dict) -> str:
 
 
 def _short(v) -> str:
+    if any(x is None for x in v):
+        return "diverged"
     if len(set(round(x, 12) for x in v)) == 1:
         return f"{v[0]:.4g}"
     return "(" + ", ".join(f"{x:.4g}" for x in v) + ")"

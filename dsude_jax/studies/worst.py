@@ -142,10 +142,10 @@ class Support:
         for c in self.coords:
             w = xp.broadcast_to(u[:, i : i + c.width], (B, 3))
             i += c.width
-            lo, hi = xp.asarray(c.lo, u.dtype), xp.asarray(c.hi, u.dtype)
+            lo, hi = xp.asarray(c.lo, u.dtype)[None], xp.asarray(c.hi, u.dtype)[None]
             out[c.field] = lo * (hi / lo) ** w if c.log else lo + w * (hi - lo)
         for f, v in self.fixed.items():
-            out[f] = xp.broadcast_to(xp.asarray(v, u.dtype), (B, 3))
+            out[f] = xp.broadcast_to(xp.asarray(v, u.dtype)[None], (B, 3))
         if td is not None:
             out["td"] = xp.broadcast_to(xp.asarray(td, u.dtype)[:, None], (B, 3))
         return out
@@ -195,7 +195,8 @@ def closeness(m, measure: str, limit: float) -> jax.Array:
 
 @dataclasses.dataclass
 class Found:
-    """What a search simulated: every airframe (u, td index, score, failed, peak [deg]) and its counts."""
+    """What a search simulated: every airframe (u, td index, noise key, score, failed, peak [deg])
+    and the simulations counted."""
 
     support: Support
     u: list = dataclasses.field(default_factory=list)
@@ -203,13 +204,14 @@ class Found:
     score: list = dataclasses.field(default_factory=list)
     peak_deg: list = dataclasses.field(default_factory=list)
     failed: list = dataclasses.field(default_factory=list)
+    noise: list = dataclasses.field(default_factory=list)
     forward: int = 0
     gradient: int = 0
     first_failure: dict | None = None  # {"forward", "gradient", "seconds"} when the first failure came
     seconds: float = 0.0
     start: float = dataclasses.field(default_factory=time.perf_counter)
 
-    def add(self, u, td_index, score, peak_deg, failed, kind: str) -> None:
+    def add(self, u, td_index, noise, score, peak_deg, failed, kind: str) -> None:
         n = len(score)
         if kind == "forward":
             self.forward += n
@@ -220,6 +222,7 @@ class Found:
         self.score.append(np.asarray(score, np.float64))
         self.peak_deg.append(np.asarray(peak_deg, np.float64))
         self.failed.append(np.asarray(failed, bool))
+        self.noise.append(np.asarray(noise))
         self.seconds = time.perf_counter() - self.start
         if self.first_failure is None and np.any(failed):
             self.first_failure = dict(forward=self.forward, gradient=self.gradient, seconds=self.seconds)
@@ -235,6 +238,7 @@ class Found:
         score = np.concatenate(self.score)
         u, td = np.concatenate(self.u), np.concatenate(self.td_index)
         peak, bad = np.concatenate(self.peak_deg), np.concatenate(self.failed)
+        noise = np.concatenate(self.noise)
         order, keep = np.argsort(-score, kind="stable"), []
         for i in order:
             if all(np.abs(u[i] - u[j]).max() > 1e-6 or td[i] != td[j] for j in keep):
@@ -244,7 +248,14 @@ class Found:
         keep = np.asarray(keep, int)
         params = self.support.params(u[keep], td[keep] if self.support.td_grid is not None else None)
         return [
-            {"params": p, "peak_deg": [float(x) for x in peak[i]], "score": float(score[i]), "failed": bool(bad[i])}
+            {
+                "params": p,
+                "peak_deg": [float(x) if np.isfinite(x) else None for x in peak[i]],
+                "score": float(score[i]),
+                "failed": bool(bad[i]),
+                "diverged": bool(score[i] >= FAILED_SCORE),
+                "noise_key": [int(x) for x in noise[i]],
+            }
             for p, i in zip(params, keep)
         ]
 
@@ -281,19 +292,23 @@ class Problem:
         self.pop, self.nominal = pop, sc
         dt = mc.resolve_dt(sc, mc.Config(name, gains, controller), pop)
         self.scenario = sc.replace(dt=dt, max_delay_steps=mc.ring_slots(pop, sc, dt), dt_check="off")
-        self.gains, self.controller = gains, controller
+        # per channel, whatever was given (a scalar gain is the same for the three): one program shape
+        self.gains = type(gains)(*(np.broadcast_to(np.asarray(v, np.float64), (3,)) for v in gains))
+        self.controller = controller
         self.measure, self.limit = measure, math.radians(limit_deg)
         self.limit_deg = float(limit_deg)
         grid = self.support.td_grid
         self._grid = None if grid is None else jnp.asarray(grid)
 
-        def run(u, idx, noise):
+        # the gains are an argument, not a constant: gain sets at one dt share the programs
+        # (the compilation cache's key is the program, not the Python function)
+        def run(u, idx, noise, g):
             td = None if self._grid is None else self._grid[idx]
-            m = evaluate(apply(self.scenario, self.support.fields(u, td), noise), gains, controller)
+            m = evaluate(apply(self.scenario, self.support.fields(u, td), noise), g, controller)
             return closeness(m, measure, self.limit), m
 
-        def loss(u, idx, noise):
-            s, m = run(u, idx, noise)
+        def loss(u, idx, noise, g):
+            s, m = run(u, idx, noise, g)
             return jnp.sum(jnp.where(s <= 1.0, s, 0.0)), (s, m)  # failed starts: no gradient
 
         self._forward = jax.jit(run)
@@ -309,15 +324,15 @@ class Problem:
         return np.degrees(np.asarray(m.peak))
 
     def forward(self, u, idx, noise, found: Found) -> np.ndarray:
-        s, m = self._forward(jnp.asarray(u), jnp.asarray(idx), jnp.asarray(noise))
+        s, m = self._forward(jnp.asarray(u), jnp.asarray(idx), jnp.asarray(noise), self.gains)
         s = np.asarray(s, np.float64)
-        found.add(u, idx, s, self._peak(m), s > 1.0, "forward")
+        found.add(u, idx, noise, s, self._peak(m), s > 1.0, "forward")
         return s
 
     def value_and_grad(self, u, idx, noise, found: Found):
-        (_, (s, m)), g = self._grad(jnp.asarray(u), jnp.asarray(idx), jnp.asarray(noise))
+        (_, (s, m)), g = self._grad(jnp.asarray(u), jnp.asarray(idx), jnp.asarray(noise), self.gains)
         s, g = np.asarray(s, np.float64), np.asarray(g, np.float64)
-        found.add(u, idx, s, self._peak(m), s > 1.0, "gradient")
+        found.add(u, idx, noise, s, self._peak(m), s > 1.0, "gradient")
         return s, np.where(np.isfinite(g), g, 0.0)
 
 

@@ -1,0 +1,149 @@
+"""Worst-case search: the support box, the objective and its gradient, the searches, the command."""
+
+import json
+
+import numpy as np
+import pytest
+
+import dsude_jax as dj
+from dsude_jax import uncertainty as U
+from dsude_jax.studies import worst as W
+
+SHORT = dict(T=2.0, rms_window=(1.0, 2.0), peak_after=1.0, noise_period=5e-3)
+SHORT_SET = ["--set", "scenario.T=2.0", "--set", "scenario.rms_window=[1.0, 2.0]", "--set", "scenario.peak_after=1.0"]
+
+
+def test_support_holds_every_draw_and_maps_it_back():
+    """Every field the default population draws is a box coordinate or fixed; a draw's point
+    maps back onto the draw (Ta one coordinate for the three axes, freq log-spaced, td on
+    its grid); the box's corners are the samplers' bounds."""
+    sc = dj.paper_scenario()
+    pop = U.default_population()
+    box = W.support(pop, sc)
+    draws, _ = U.sample_batch(pop, sc, seed=5, index=np.arange(64))
+    u, idx = box.point(draws)
+    assert u.shape == (64, box.size) and np.all((u >= 0) & (u <= 1))
+    assert box.td_grid == tuple(round(0.02 + 0.005 * k, 9) for k in range(9))
+    back = box.fields(u, np.asarray(box.td_grid)[idx], xp=np)
+    assert set(back) == set(draws)  # the Monte Carlo results' param/* fields
+    for k, v in draws.items():
+        np.testing.assert_allclose(back[k], v, rtol=2e-6, atol=1e-7, err_msg=k)
+    ta = next(c for c in box.coords if c.field == "Ta")
+    assert ta.shared and ta.width == 1
+    hi = box.fields(np.ones((1, box.size)), np.array([0.06]), xp=np)
+    np.testing.assert_allclose(hi["J"][0], 1.2 * np.asarray(sc.J))
+    np.testing.assert_allclose(hi["tau_d.freq"][0], 2.0) and np.testing.assert_allclose(hi["rate_limit"][0], 200.0)
+
+
+def test_a_sampler_without_a_support_is_refused():
+    class Mine:
+        def check(self, sc):
+            pass
+
+    with pytest.raises(dj.DSUDEInputError, match="no support for sampler 'Mine'"):
+        W.support(U.Population((Mine(),)), dj.paper_scenario())
+
+
+def test_closeness_is_the_worst_channel_against_the_limit():
+    lim = np.radians(20.0)
+    peak = np.radians(np.array([[10.0, 5.0, 2.0], [19.0, 19.0, 1.0], [25.0, 1.0, 1.0], [1.0, 1.0, 1.0]]))
+    z = np.zeros((4, 3))
+    m = dj.Metrics(z, peak, z, z, z, None, None, np.array([0, 0, 0, 1]), np.zeros(4))
+    s = np.asarray(W.closeness(m, "peak", lim))
+    np.testing.assert_allclose(s[0], 0.5, atol=1e-4)  # one channel dominates
+    assert 0.95 < s[1] < 0.95 + W.TEMP * np.log(2) + 1e-6  # two channels close: a little above either
+    assert s[2] > 1.0 and s[3] == W.FAILED_SCORE  # fails by its peak; diverged
+
+
+@pytest.fixture(scope="module")
+def short_problem():
+    """Table 3's gains (the least damped loop) on the default population, 2 s runs in float64
+    (for the central differences; the search runs in float32 as well, its gradient within
+    0.3 % of float64's on this problem)."""
+    sc = dj.paper_scenario(**SHORT, dtype="float64")
+    return W.Problem(sc, dj.DSUDEGains.table3(), U.default_population(), "dsude", name="table3")
+
+
+def test_score_gradient_matches_central_differences(short_problem):
+    """d score / d u through the simulator (the search's direction) against central differences,
+    on a few coordinates of four starts (float64)."""
+    p = short_problem
+    u, idx, noise = p.draws(0, np.arange(4))  # 4: the batch of every test here (one compile)
+    found = W.Found(p.support)
+    s, g = p.value_and_grad(u, idx, noise, found)
+    assert found.gradient == 4 and np.all(s <= 1.0)
+    assert np.all(np.abs(g).max(axis=1) > 0.05)
+    u = np.clip(u, 1e-4, 1 - 1e-4)  # central differences inside the box
+    s, g = p.value_and_grad(u, idx, noise, found)
+    for j in (0, 3, 5, 11, 29, 32):  # J, Ta, tau_d.const, tau_d.freq, u_limit, rate_limit
+        h = 1e-6 * np.eye(p.support.size)[j]
+        fd = (p.forward(u + h, idx, noise, found) - p.forward(u - h, idx, noise, found)) / 2e-6
+        np.testing.assert_allclose(g[:, j], fd, rtol=1e-4, atol=1e-5 * np.abs(g).max(), err_msg=f"coordinate {j}")
+
+
+def test_gradient_search_climbs_and_beats_its_starts(short_problem):
+    """Rounds raise the worst score above the start draws' own; td moves up its grid (a longer
+    dead time is worse for this loop); the counts add up."""
+    p = short_problem
+    f = W.gradient_search(p, starts=4, seed=0, rounds=4, budget_s=None)
+    start = f.score[0]  # the first gradient call scores the start draws
+    assert max(s.max() for s in f.score) > start.max() + 0.02
+    assert f.gradient == 4 * 4 and f.forward == 4 * 4 * 3
+    worst = f.worst(3)
+    assert [w["score"] for w in worst] == sorted((w["score"] for w in worst), reverse=True)
+    assert worst[0]["params"]["td"][0] > np.median(U.sample_batch(p.pop, p.nominal, 0, np.arange(4))[0]["td"])
+    json.dumps(worst)  # plain data
+
+
+def test_baselines_count_their_simulations(short_problem):
+    p = short_problem
+    r = W.random_search(p, batch=4, seed=0, rounds=2, budget_s=None)
+    assert r.forward == 8 and r.gradient == 0
+    c = W.cma_search(p, batch=4, seed=0, rounds=2, budget_s=None)
+    assert c.forward == 8 and len(c.worst(1)) == 1
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--budget", "0"], r"--budget: must be a number > 0, got 0"),
+        (["--config", "nonsense"], r"--config: unknown 'nonsense'"),
+        (["--config", "tuned"], r"'tuned' needs --gains FILE"),
+        (["--gains", "/no/such.json"], r"--gains /no/such.json: no such file"),
+        (["--set", "search.measure='max'"], r"search.measure: 'peak' or 'rms', got 'max'"),
+        (["--starts", "0"], r"search.starts: must be an integer >= 1, got 0"),
+        (["--set", "search.nonsense=1"], r"\[search\]: unknown key\(s\) \['nonsense'\]"),
+        (["--set", "population.DeadTime.high=-1"], r"population.DeadTime"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(tmp_path, args, match, run_main):
+    from dsude_jax.cli import worst as cli
+
+    rc, lines = run_main(cli.main, [*args, "--out", str(tmp_path / "w"), "--no-progress"])
+    assert rc == 2 and len(lines) == 1 and __import__("re").search(match, lines[0]), lines
+
+
+@pytest.mark.slow
+def test_command_writes_the_airframes_found_worst_first(tmp_path, run_main, capsys):
+    """worst.py on RDSUDE (which fails on a few percent of the population) at 2 s runs: its
+    worst.json lists airframes worst first with the Monte Carlo fields, and the failures found
+    are failures when the airframe is simulated again by itself."""
+    from dsude_jax.cli import worst as cli
+
+    out = tmp_path / "w"
+    args = ["--config", "rdsude", "--budget", "1", "--starts", "4", *SHORT_SET, "--out", str(out), "--no-progress"]
+    rc = cli.main(args)
+    assert rc == 0
+    rep = json.loads((out / "worst.json").read_text())
+    assert rep["config"] == "rdsude" and rep["simulations"]["gradient"] >= 4
+    scores = [a["score"] for a in rep["airframes"]]
+    assert scores == sorted(scores, reverse=True)
+    sc = dj.paper_scenario(**SHORT)
+    draws, _ = U.sample_batch(U.default_population(), sc, 0, np.arange(1))
+    p = W.Problem(sc, dj.DSUDEGains.table1(), U.default_population(), "rdsude", name="rdsude")
+    for a in rep["airframes"][:2]:  # simulated again from the file's parameters and noise key
+        assert set(a["params"]) == set(draws)
+        fields = {k: np.asarray([v]) for k, v in a["params"].items()}
+        m = dj.evaluate(U.apply(p.scenario, fields, np.asarray([a["noise_key"]], np.uint32)), p.gains, "rdsude")
+        np.testing.assert_allclose(np.degrees(np.asarray(m.peak))[0], a["peak_deg"], rtol=1e-4)
+    assert "worst found: peak" in capsys.readouterr().out
