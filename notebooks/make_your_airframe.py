@@ -170,7 +170,8 @@ def main():
     args = ap.parse_args()
     if args.small:
         tune = ["--set", "tuning.steps=3", "--set", "tuning.sample_steps=2", "--set", "tuning.popsize=4",
-                "--set", "tuning.starts=2", "--set", "tuning.population=3", "--set", "tuning.check_n=32"]  # fmt: skip
+                "--set", "tuning.starts=2", "--set", "tuning.population=3", "--set", "tuning.check_n=32",
+                "--set", "tuning.worst_rounds=0"]  # fmt: skip
         first = f"LOG_SECONDS = 4.0\nIDENTIFY_ARGS = ['--td-max', '0.06']\nTUNE_ARGS = {tune!r}\nMC_N = 32"
     else:
         tune = ["--set", "tuning.check_n=2000"]  # the main job's settings, a 2,000-airframe check

@@ -331,7 +331,7 @@ def test_bad_config_exits_2_as_a_command(tmp_path):
 SHORT_TOML = (
     "[scenario]\nT = 3.0\nrms_window = [2.0, 3.0]\npeak_after = 1.0\ndt = 5e-3\n"
     "[tuning]\nsteps = 3\nsample_steps = 2\npopsize = 4\nstarts = 2\npopulation = 3\nswitch_at = 1.5\n"
-    "check_n = 16\n"
+    "check_n = 16\nworst_rounds = 1\nworst_starts = 2\n"
 )
 
 
@@ -400,6 +400,10 @@ def test_ctrl_c_then_resume_on_an_own_airframe_with_baseline_gains(tmp_path):
         J, Ta = r["param/J"], r["param/Ta"]
     ratio = J / np.array([0.2, 0.17, 0.23])
     assert 0.8 <= ratio.min() and ratio.max() <= 1.2 and 0.048 <= Ta.min() and Ta.max() <= 0.112
+    w = rep["worst"]["tuned"]  # the worst-case search's row: 2 starts, 1 round (test_worst re-simulates its finds)
+    assert set(rep["worst"]) == set(rep["mc"]) and w["simulations"] == {"forward": 6, "gradient": 2}
+    assert w["failed"] == (max(w["peak_deg"]) > 20.0) and 0.8 <= w["params"]["J"][0] / 0.2 <= 1.2
     text = (out / "report.txt").read_text()
     assert "Monte Carlo check: 16 fresh airframes" in text and "targets for the tuned gains" in text
-    assert "airframe: mine" in text
+    assert "airframe: mine" in text and "worst airframe found" in text
+    assert "no failure found by the worst-case search" in text

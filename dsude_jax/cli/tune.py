@@ -62,7 +62,8 @@ Config file (TOML), every key optional:
                nominal_rms_cap_factor (the nominal airframe's RMS capped at this share
                of Table 3's, hinge weight 10), alpha_max, damping_min,
                corner_damping_min, delay_factor (admissibility: dsude_jax.studies.tuning.Tuner),
-               check_n (0: no Monte Carlo check), check_seed, check_peak_limit_deg
+               check_n (0: no Monte Carlo check), check_seed, check_peak_limit_deg,
+               worst_rounds (0: no worst-case search), worst_starts (dsude_jax.studies.worst)
 """
 
 from __future__ import annotations
@@ -113,6 +114,8 @@ TUNING = {
     "check_n": 10000,
     "check_seed": 0,
     "check_peak_limit_deg": 20.0,
+    "worst_rounds": 10,
+    "worst_starts": 16,
 }
 PRESETS = {
     # The fleet: nominal airframe + 31 of the default population, tuned at 5 ms (the
@@ -153,6 +156,8 @@ def load_config(args) -> dict:
         ("seed", 0),
         ("check_n", 0),
         ("check_seed", 0),
+        ("worst_rounds", 0),
+        ("worst_starts", 1),
     ):
         if not isinstance(t[name], int) or isinstance(t[name], bool) or t[name] < lo:
             raise ConfigError(f"tuning.{name}: must be an integer >= {lo}, got {t[name]!r}")

@@ -20,7 +20,9 @@ design where Table 1 is not stable on this airframe), runs the configured method
   nominal run on a 5 ms td grid, ``stability.simulate_verdict`` converged);
 - a Monte Carlo check on fresh airframes of the same population (a seed the
   tuning did not use), at the airframe's sensor period: failure rate with its
-  Wilson interval, median and p95 RMS.
+  Wilson interval, median and p95 RMS;
+- the worst airframe found in the population's support by gradient search
+  (``studies.worst``, ``worst_rows``): its peak, whether it fails, td, Ta, J.
 """
 
 from __future__ import annotations
@@ -266,6 +268,41 @@ def mc_check(cfg: dict, jb: Job, named: dict, controller: str, progress: bool, o
     return out
 
 
+def worst_rows(cfg: dict, jb: Job, named: dict, controller: str, progress: bool) -> dict:
+    """Per gain set, the worst airframe the gradient search finds in the population's support
+    (``studies.worst``: ``worst_starts`` starts from the check seed's draws, ``worst_rounds``
+    rounds, the Monte Carlo check's scenario and failure limit): its parameters, peak [deg],
+    whether it fails, and the simulations it took. Rounds, not seconds: the same report on
+    every machine."""
+    from tqdm import tqdm
+
+    from ..studies import worst as W
+
+    t = cfg["tuning"]
+    rounds, starts = int(t["worst_rounds"]), int(t["worst_starts"])
+    sc = mc_scenario(jb)
+    bar = tqdm(total=rounds * len(named), disable=not progress, desc="worst-case search", unit="round")
+    out = {}
+    for name, g in named.items():
+        p = W.Problem(sc, g, jb.pop, controller, "peak", float(t["check_peak_limit_deg"]), name)
+        f = W.gradient_search(
+            p, starts=starts, seed=int(t["check_seed"]), rounds=rounds, budget_s=None, progress=lambda _: bar.update(1)
+        )
+        w, s = f.worst(1)[0], f.summary()
+        out[name] = dict(
+            peak_deg=w["peak_deg"],
+            failed=w["failed"],
+            diverged=w["diverged"],
+            params=w["params"],
+            noise_key=w["noise_key"],
+            simulations=s["simulations"],
+            failing=s["failing_simulations"],
+            dt=float(p.scenario.dt),
+        )
+    bar.close()
+    return out
+
+
 def mc_scenario(jb: Job) -> Scenario:
     """The Monte Carlo check's nominal scenario: the report's, at ``MC_DT`` or the largest nice dt
     below it that divides the airframe's sensor period and puts every dead time (the nominal one
@@ -296,6 +333,10 @@ def targets(rep: dict, tuned: str = "tuned") -> list[tuple[str, bool, str]]:
         if m[x]["rms_p50"] and b in m and m[b]["rms_p50"]:
             ok = all(a <= 0.5 * c for a, c in zip(m[x]["rms_p50"], m[b]["rms_p50"]))
             rows.append((f"median RMS <= half of {b}'s", ok, f"{f(m[x]['rms_p50'])} vs {f(m[b]['rms_p50'])}"))
+    if x in rep.get("worst", {}):
+        w = rep["worst"][x]
+        peak = "diverged" if w["diverged"] else f"peak {max(w['peak_deg']):.2f} deg"
+        rows.append(("no failure found by the worst-case search", not w["failed"], peak))
     ok = all(a < c for a, c in zip(n[x]["rms"], n[nr]["rms"]))
     rows.append((f"nominal RMS below {nr}'s", ok, f"{f(n[x]['rms'])} vs {f(n[nr]['rms'])}"))
     ok = all(a <= c for a, c in zip(n[x]["overshoot"], n[b]["overshoot"]))
@@ -354,6 +395,26 @@ def format_report(rep: dict) -> str:
             lines.append(f"{k:>{w}s} | {r['dt'] * 1e3:4.1f}ms | {fr:>24s} | {p50:>23s} | {p95:>23s}")
     elif rep.get("mc_note"):
         lines += ["", rep["mc_note"]]
+    if rep.get("worst"):
+        ws, J0 = rep["worst_search"], np.asarray(rep["J_nominal"])
+        lines += ["", f"worst airframe found (gradient search in the population's support, {ws['starts']} starts "
+                  f"x {ws['rounds']} rounds per gain set); angles in degrees"]  # fmt: skip
+        lines.append(
+            f"{'gains':>{w}s} | {'peak after ' + format(rep['peak_after'], 'g') + ' s (r, p, y)':>23s} | "
+            f"{'':6s} | {'td':>5s} | {'Ta':>5s} | {'J / nominal (r, p, y)':>21s} | simulations"
+        )
+        for k in (k for k in names if k in rep["worst"]):
+            r = rep["worst"][k]
+            p = r["params"]
+            peak = "diverged" if r["diverged"] else f3(r["peak_deg"])
+            td = f"{p['td'][0] * 1e3:3.0f}ms" if "td" in p else "-"
+            Ta = f"{p['Ta'][0] * 1e3:3.0f}ms" if "Ta" in p else "-"
+            J = " ".join(f"{v:6.3f}" for v in np.asarray(p["J"]) / J0) if "J" in p else "-"
+            sims = f"{r['simulations']['forward']} + {r['simulations']['gradient']} grad"
+            lines.append(
+                f"{k:>{w}s} | {peak:>23s} | {'FAILS' if r['failed'] else 'passes':6s} | {td:>5s} | {Ta:>5s} | "
+                f"{J:>21s} | {sims}"
+            )
     if "targets" in rep:
         lines += ["", "targets for the tuned gains"]
         lines += [f"  [{'met' if ok else 'NOT MET'}] {name}: {nums}" for name, ok, nums in rep["targets"]]
@@ -383,6 +444,8 @@ def engineer_report(
         rms_window=list(sc.rms_window),
         switch_at=switch_at,
         td=float(np.max(np.asarray(sc.td))),
+        J_nominal=[float(x) for x in np.broadcast_to(np.asarray(sc.J, np.float64), (3,))],
+        peak_after=float(sc.peak_after),
         check_seed=int(t["check_seed"]),
         baseline=refs.baseline,
         nominal_reference=refs.nominal_reference,
@@ -398,6 +461,10 @@ def engineer_report(
         rep["mc"] = mc_check(cfg, jb, checked, controller, progress, out=mc_out)
     elif int(t["check_n"]) > 0:
         rep["mc_note"] = "Monte Carlo check: skipped (interrupted; rerun with --resume)"
+    if check and int(t["worst_rounds"]) > 0:
+        checked = {k: g for k, g in named.items() if k not in refs.unchecked}
+        rep["worst"] = worst_rows(cfg, jb, checked, controller, progress)
+        rep["worst_search"] = dict(starts=int(t["worst_starts"]), rounds=int(t["worst_rounds"]))
     if "tuned" in named:
         rep["targets"] = targets(rep)
     return rep
