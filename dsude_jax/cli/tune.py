@@ -63,7 +63,9 @@ Config file (TOML), every key optional:
                of Table 3's, hinge weight 10), alpha_max, damping_min,
                corner_damping_min, delay_factor (admissibility: dsude_jax.studies.tuning.Tuner),
                check_n (0: no Monte Carlo check), check_seed, check_peak_limit_deg,
-               worst_rounds (0: no worst-case search), worst_starts (dsude_jax.studies.worst)
+               worst_rounds (0: no worst-case search), worst_starts (dsude_jax.studies.worst),
+               adversarial_rounds (0: none; each adds adversarial_members of the worst airframes
+               found to the members and takes adversarial_steps gradient steps)
 """
 
 from __future__ import annotations
@@ -116,6 +118,9 @@ TUNING = {
     "check_peak_limit_deg": 20.0,
     "worst_rounds": 10,
     "worst_starts": 16,
+    "adversarial_rounds": 0,
+    "adversarial_members": 4,
+    "adversarial_steps": 20,
 }
 PRESETS = {
     # The fleet: nominal airframe + 31 of the default population, tuned at 5 ms (the
@@ -158,6 +163,9 @@ def load_config(args) -> dict:
         ("check_seed", 0),
         ("worst_rounds", 0),
         ("worst_starts", 1),
+        ("adversarial_rounds", 0),
+        ("adversarial_members", 1),
+        ("adversarial_steps", 1),
     ):
         if not isinstance(t[name], int) or isinstance(t[name], bool) or t[name] < lo:
             raise ConfigError(f"tuning.{name}: must be an integer >= {lo}, got {t[name]!r}")

@@ -97,9 +97,11 @@ def scenario_from(cfg: dict) -> Scenario:
     return job(cfg).sc
 
 
-def build_tuner(cfg: dict, sc: Scenario, pop: Population, cap=None, rms_reference="Table 3") -> tuple[tu.Tuner, object]:
+def build_tuner(
+    cfg: dict, sc: Scenario, pop: Population, cap=None, rms_reference="Table 3", extra=None
+) -> tuple[tu.Tuner, object]:
     """The Tuner and the method of a resolved configuration (``job``; shared by the job and
-    benchmarks/tuners.py).
+    benchmarks/tuners.py); ``extra``: adversarial members (``tuning.tuning_members``).
 
     ``cap``: per-channel caps on the peak after the switch [deg] (peak_cap_factor). With
     nominal_rms_cap_factor > 0 (DSUDE gains), the nominal airframe's RMS is capped at that
@@ -120,7 +122,7 @@ def build_tuner(cfg: dict, sc: Scenario, pop: Population, cap=None, rms_referenc
     T = min(sc.T, float(t["horizon"])) if t.get("horizon") else sc.T
     sc_tune = sc.replace(dt=float(t["dt"]) if t.get("dt") else sc.dt, peak_after=float(t["switch_at"]), T=T)
     if t["population"]:
-        sc_tune = tu.tuning_members(sc_tune, pop, int(t["population"]), seed=int(t["population_seed"]))
+        sc_tune = tu.tuning_members(sc_tune, pop, int(t["population"]), seed=int(t["population_seed"]), extra=extra)
     w = tu.LossWeights(
         channels=tuple(float(x) for x in t["rms_weights"]),
         overshoot=t["overshoot_weight"],
@@ -415,6 +417,16 @@ def format_report(rep: dict) -> str:
                 f"{k:>{w}s} | {peak:>23s} | {'FAILS' if r['failed'] else 'passes':6s} | {td:>5s} | {Ta:>5s} | "
                 f"{J:>21s} | {sims}"
             )
+    if rep.get("adversarial"):
+        lines += ["", "adversarial members (the worst airframes found for the gains so far, added between rounds)"]
+        for r in rep["adversarial"]:
+            peaks = ", ".join(
+                "diverged" if any(x is None for x in a["peak_deg"]) else f"{max(a['peak_deg']):.1f}" for a in r["added"]
+            )
+            lines.append(
+                f"  round {r['round']}: +{len(r['added'])} (peaks {peaks} deg), {r['members']} members, "
+                f"loss on them {r['loss_before']:.4f} -> {r['loss_after']:.4f}"
+            )
     if "targets" in rep:
         lines += ["", "targets for the tuned gains"]
         lines += [f"  [{'met' if ok else 'NOT MET'}] {name}: {nums}" for name, ok, nums in rep["targets"]]
@@ -570,6 +582,71 @@ def _failed_checks(tuner: tu.Tuner, g, row: dict) -> list[str]:
 # ---------------------------------------------------------------- the job
 
 
+def adversarial_rounds(cfg: dict, jb: Job, refs: Refs, g, progress: bool):
+    """After the tuning: ``adversarial_rounds`` rounds of (the worst-case search on the best gains
+    so far, ``adversarial_members`` of the worst airframes it found added to the members,
+    ``adversarial_steps`` gradient steps from those gains on the members so grown).
+
+    The search runs on the Monte Carlo check's scenario with seeds the check's worst-case
+    row does not use (check_seed + 1 + round). Returns (gains, one dict per round, whether
+    Ctrl-C stopped it); an interrupted round keeps the gains before it."""
+    from ..studies import worst as W
+
+    t = cfg["tuning"]
+    has_55 = CONTROLLERS[t["controller"]].has_55
+    rms_reference = refs.nominal[refs.nominal_reference] if has_55 else None
+    cfg_adv = {**cfg, "tuning": {**t, "method": "adam", "steps": int(t["adversarial_steps"])}}
+    added, rounds = [], []
+    sc_mc = mc_scenario(jb)
+    with stop_on_sigint("tune.py: interrupted; the adversarial round in progress is dropped") as stop:
+        for r in range(int(t["adversarial_rounds"])):
+            p = W.Problem(sc_mc, g, jb.pop, t["controller"], "peak", float(t["check_peak_limit_deg"]), "tuned")
+            found = W.gradient_search(
+                p, starts=int(t["worst_starts"]), seed=int(t["check_seed"]) + 1 + r, rounds=int(t["worst_rounds"]),
+                budget_s=None, should_stop=lambda: bool(stop),
+            )  # fmt: skip
+            worst = found.worst(int(t["adversarial_members"]))
+            if stop or not worst:
+                break
+            added += worst
+            extra = (
+                {f: np.asarray([w["params"][f] for w in added]) for f in added[0]["params"]},
+                np.asarray([w["noise_key"] for w in added], np.uint32),
+            )
+            tuner, method = build_tuner(cfg_adv, jb.sc, jb.pop, refs.cap, rms_reference, extra=extra)
+            state = method.init([g])
+            _, before = method.best(state)
+            from tqdm import tqdm
+
+            bar = tqdm(total=int(t["adversarial_steps"]), disable=not progress, desc=f"adversarial round {r + 1}")
+            for _ in range(int(t["adversarial_steps"])):
+                if stop:
+                    break
+                state, _ = method.step(state)
+                bar.update(1)
+            bar.close()
+            if stop:
+                break
+            g_new, after = method.best(state)
+            rounds.append(
+                dict(
+                    round=r + 1,
+                    added=[
+                        dict(
+                            peak_deg=w["peak_deg"], failed=w["failed"], td=w["params"]["td"][0], Ta=w["params"]["Ta"][0]
+                        )
+                        for w in worst
+                    ],  # fmt: skip
+                    members=tuner.K,
+                    loss_before=float(before),
+                    loss_after=float(after),
+                )
+            )
+            if np.isfinite(after):
+                g = g_new
+    return g, rounds, bool(stop)
+
+
 def _check_writable(out: str) -> None:
     try:
         os.makedirs(out, exist_ok=True)
@@ -653,9 +730,15 @@ def run_tuning(
     _write_history(hist_path, history)
     wall = time.perf_counter() - t_start
     g_best, loss_best = method.best(state)
+    adversarial = []
+    if not interrupted and int(t["adversarial_rounds"]) > 0 and t["population"]:
+        g_best, adversarial, stop_adv = adversarial_rounds(cfg, jb, refs, g_best, progress)
+        interrupted = stop_adv
     g_best.save(os.path.join(out, "gains.json"))
     named = {**refs.named, "tuned": g_best}
     rep = engineer_report(cfg, jb, named, refs, progress, check=not interrupted, mc_out=os.path.join(out, "mc_check"))
+    if adversarial:
+        rep["adversarial"] = adversarial
     members = tuner.K
     rep["tuning_line"] = (
         f"tuning: {t['method']}, {state.step} steps, {members} airframe{'s' if members > 1 else ''} "

@@ -179,14 +179,22 @@ def sample_loss(m: Metrics, w: LossWeights, T: float, nominal=None) -> jax.Array
     return jnp.where(ok, value, w.fail)
 
 
-def tuning_members(sc: Scenario, pop: Population, K: int, seed: int = 0) -> Scenario:
+def tuning_members(sc: Scenario, pop: Population, K: int, seed: int = 0, extra=None) -> Scenario:
     """The airframes a gain set is scored on: member 0 the nominal ``sc`` (no random
     inputs), members 1..K samples 0..K-1 of ``pop`` with ``seed`` (``uncertainty``: the
-    plant takes the draws, the controller keeps sc's nominal model). One batched Scenario."""
+    plant takes the draws, the controller keeps sc's nominal model), then the airframes
+    of ``extra`` (draws {field: (A, 3)} with the population's fields, noise keys (A, 2):
+    adversarial members, ``studies.worst``). One batched Scenario."""
     if not isinstance(K, int) or K < 1:
         raise DSUDEInputError(f"tuning.population: must be an integer >= 1 (airframes), got {K!r}")
     pop.check(sc)
     draws, keys = sample_batch(pop, sc, seed, np.arange(K))
+    if extra is not None:
+        more, more_keys = extra
+        if set(more) != set(draws):
+            raise DSUDEInputError(f"tuning_members: extra members need the fields {sorted(draws)}, got {sorted(more)}")
+        draws = {f: np.concatenate([v, np.asarray(more[f], np.float64)]) for f, v in draws.items()}
+        keys = np.concatenate([keys, np.asarray(more_keys, keys.dtype)])
     tau_d = sc.tau_d if isinstance(sc.tau_d, Disturbance) else Disturbance(sc.tau_d, 0.0, 0.0, 0.0)
     nominal = {}
     for f, v in draws.items():
