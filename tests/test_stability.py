@@ -190,3 +190,31 @@ def test_region_map_flags_collocation_that_has_not_converged():
     np.testing.assert_allclose(coarse.alpha_td[i, j], st.spectral_abscissa(g, 0.05, 0.04, M=4).max(), rtol=1e-9)
     assert abs(st.spectral_abscissa(g, 0.05, 0.04, M=2).max() - coarse.alpha_td[i, j]) > 1e-3
     assert coarse.summary()["delay-aware not converged in M (M vs 2M)"] == int(coarse.unconverged.sum())
+
+
+def test_trajectory_exponent_at_hover_is_the_rightmost_root():
+    """A constant reference held from rest: the loop stays at its equilibrium, where the
+    tangent dynamics are the linear loop's, so the exponent is the rightmost delay-aware root
+    (Table 1: a slow complex pair, -0.970 +- 0.08j; at td = 120 ms past the margin, +1.107).
+    float64, 40 s runs at 5 ms averaged after 10 s (the next pair, -1.72, has died out by then)."""
+    g = dj.DSUDEGains.table1()
+    hover = dict(reference=dj.Step((0.0, 0.0, 0.0)), tau_d=(0.0, 0.0, 0.0), T=40.0, dtype="float64",
+                 rms_window=(39.0, 40.0), peak_after=10.0)  # fmt: skip
+    for td, tol in ((0.04, 0.02), (0.12, 0.03)):  # measured: 0.003 and 0.021 away
+        sc = dj.paper_scenario(td=td, **hover)
+        A0, A1, _ = st.hover_loop(sc, g)
+        want = st.rightmost_root(A0, A1, td).max()
+        lam, status = st.trajectory_exponent(sc, g)
+        assert int(status) == dj.OK and abs(float(lam) - want) < tol, (td, float(lam), want)
+
+
+def test_trajectory_exponent_batched_equals_one_by_one():
+    """Per gain set in a batch (chunked, the last chunk padded) as alone; the paper's manoeuvre."""
+    sc = dj.paper_scenario(T=4.0, rms_window=(3.0, 4.0), peak_after=1.0, dtype="float64")
+    gs = [dj.DSUDEGains.table1(), dj.DSUDEGains.table1()._replace(k1=1.0), dj.DSUDEGains.table1()._replace(k2=6.0)]
+    batch = dj.DSUDEGains(*(np.stack([np.broadcast_to(np.asarray(v, float), (3,)) for v in f]) for f in zip(*gs)))
+    lam, status = st.trajectory_exponent(sc, batch, chunk=2)
+    for i, g in enumerate(gs):
+        one, s1 = st.trajectory_exponent(sc, g)
+        np.testing.assert_allclose(lam[i], float(one), rtol=1e-9)
+        assert status[i] == int(s1) == dj.OK

@@ -583,6 +583,71 @@ def evaluate(sc: Scenario, gains: DSUDEGains, controller: str = "dsude", devices
     return _call(sc, gains, controller, with_traj=False, devices=devices, options=options)
 
 
+def _lyapunov_single(static: Static, t0: float, p: SimParams):
+    """The largest Lyapunov exponent of one airframe's loop along its run (see ``lyapunov``)."""
+    init, invariants, step, _ = _build(static)
+    inv = invariants(p)
+    st, acc = init(p, inv)
+    dtype = p.Theta0.dtype
+
+    def norm(tree):
+        return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree_util.tree_leaves(tree)))
+
+    # The state of the delay system: the integrated state and the buffer of past commands.
+    v = jax.tree_util.tree_map(jnp.ones_like, (st.y, st.hist))
+    v = jax.tree_util.tree_map(lambda x: x / norm(v), v)
+    n0 = int(round(t0 / static.dt))
+
+    def body(c, n):
+        st, acc, v, total = c
+
+        def f(y, hist):
+            (st2, acc2), _ = step(p, inv, (st._replace(y=y, hist=hist), acc), n)
+            return (st2.y, st2.hist), (st2, acc2)
+
+        _, w, (st2, acc2) = jax.jvp(f, (st.y, st.hist), v, has_aux=True)
+        g = norm(w)
+        # after t0, while the run is alive: the log growth over this step, the tangent renormalised
+        total = total + jnp.where((n >= n0) & (st2.status == OK), jnp.log(g), 0.0)
+        w = jax.tree_util.tree_map(lambda x: x / g, w)
+        return (st2, acc2, w, total), None
+
+    ns = jnp.arange(static.n_steps, dtype=jnp.int32)
+    (st, _, _, total), _ = jax.lax.scan(body, (st, acc, v, jnp.zeros((), dtype)), ns)
+    span = (static.n_steps - n0) * static.dt
+    return total / span, st.status
+
+
+@functools.partial(jax.jit, static_argnames=("static", "batched", "t0"))
+def _lyapunov_core(static: Static, batched: tuple, t0: float, params: SimParams):
+    fn = functools.partial(_lyapunov_single, static, t0)
+    if not any(batched):
+        return fn(params)
+    treedef = jax.tree_util.tree_structure(params)
+    in_axes = jax.tree_util.tree_unflatten(treedef, [0 if b else None for b in batched])
+    return jax.vmap(fn, in_axes=(in_axes,))(params)
+
+
+def lyapunov(sc: Scenario, gains, controller: str = "dsude", t0: float | None = None):
+    """The largest Lyapunov exponent of the closed loop along the scenario's run [1/s], and
+    the run's status, per airframe ([B]).
+
+    The loop with its dead time is a delay system: its state is the integrated state
+    (plant, controller) and the buffer of the commands still in flight. A tangent
+    vector of that whole state goes through each step by ``jax.jvp`` with it and is
+    renormalised every step; the exponent is the mean log growth per second from ``t0``
+    (default: the scenario's ``peak_after``, past the start-up transient) to ``T``. Below
+    zero, small perturbations of the trajectory decay along this manoeuvre; for a
+    constant reference and a run that has settled it is the rightmost root of the
+    (discretised) loop about that point. Not for a run that failed (status not OK).
+    """
+    prep = prepare(sc, gains, controller)
+    t0 = float(sc.peak_after if t0 is None else t0)
+    if not 0.0 <= t0 < float(sc.T):
+        raise DSUDEInputError(f"t0: allowed range [0, T = {float(sc.T):g}), got {t0:g}")
+    return _lyapunov_core(prep.static, prep.batched, t0, prep.params)
+
+
 def rms(out: Trajectory, t0: float = 14.0, t1: float = 16.0) -> jax.Array:
     """Per-channel RMS of the tracking error over [t0, t1] (trapezoid on the saved grid) [rad]."""
     t = out.t[..., :]

@@ -374,6 +374,7 @@ class RegionMap(NamedTuple):
     scenario_dt: float
     seconds: dict
     sim_groups: tuple = ()
+    lyapunov: np.ndarray | None = None  # (ny, nx) exponent along the run [1/s] (trajectory=True), nan: not run
 
     def summary(self) -> dict:
         """Counts of agreement between (55) and the three other notions of stability."""
@@ -540,6 +541,30 @@ def _simulated_cells(sc, g: DSUDEGains, controller, max_halvings: int, progress)
     return sim, dts, rms, groups
 
 
+def trajectory_exponent(sc, g, controller: str = "dsude", t0: float | None = None, chunk: int = 1024):
+    """The largest Lyapunov exponent of the loop along the scenario's run [1/s] and the run's
+    status, per gain set or airframe (``sim.rollout.lyapunov``), batches of ``chunk`` at a
+    time (one compilation: the last chunk padded). A verdict along the manoeuvre: below
+    zero, small perturbations of this trajectory decay; unlike the verdicts about hover it
+    sees the reference and the nonlinear loop, and unlike the simulated one it has a margin.
+    """
+    from ..sim.rollout import lyapunov
+
+    flat = [np.asarray(v) for v in g]
+    B = max((v.shape[0] for v in flat if v.ndim == 2), default=0)
+    if B <= chunk:
+        lam, status = lyapunov(sc, g, controller, t0)
+        return np.asarray(lam), np.asarray(status)
+    lam, status = np.empty(B), np.empty(B, np.int32)
+    for lo in range(0, B, chunk):
+        idx = np.minimum(np.arange(lo, lo + chunk), B - 1)
+        sub = type(g)(*(v[idx] if v.ndim == 2 else v for v in flat))
+        l_, s_ = lyapunov(sc, sub, controller, t0)
+        n = min(chunk, B - lo)
+        lam[lo : lo + n], status[lo : lo + n] = np.asarray(l_)[:n], np.asarray(s_)[:n]
+    return lam, status
+
+
 def region_map(
     x_name: str,
     x_range,
@@ -556,6 +581,7 @@ def region_map(
     converge_band: float = 0.5,
     converge_tol: float = 1e-3,
     progress=None,
+    trajectory: bool = False,
 ) -> RegionMap:
     """Evaluate all four verdicts on an n x n grid over two gains (any of DSUDEGains' fields).
 
@@ -568,7 +594,9 @@ def region_map(
     ``unconverged``. Cells whose fastest mode is too stiff for the scenario's dt
     (``recommended_dt``'s bound) are simulated at dt / 2^k, the first that resolves
     them, k <= ``max_halvings``: one batch, and one compilation, per k. The rest
-    are UNRESOLVED. ``progress(dt, cells)`` is called before each batch.
+    are UNRESOLVED. ``progress(dt, cells)`` is called before each batch. ``trajectory``: also
+    the largest Lyapunov exponent along the run of every simulated cell, at its dt
+    (``trajectory_exponent``; nan where the run failed or was not simulated).
     """
     from ..sim.scenario import paper_scenario
 
@@ -602,6 +630,18 @@ def region_map(
         sim, dts, rms, groups = np.full(n * n, UNRESOLVED), np.full(n * n, sc.dt), np.full((n * n, 3), np.inf), []
     secs["simulation"] = time.perf_counter() - t0
 
+    lam = None
+    if trajectory and simulate:
+        t0 = time.perf_counter()
+        lam = np.full(n * n, np.nan)
+        for dt in np.unique(dts[sim != UNRESOLVED]):
+            sel = (dts == dt) & (sim != UNRESOLVED)
+            l_, s_ = trajectory_exponent(sc.replace(dt=float(dt), dt_check="off"), DSUDEGains(*(v[sel] for v in g)),
+                                         controller)  # fmt: skip
+            lam[sel] = np.where(s_ == OK, l_, np.nan)
+        secs["trajectory"] = time.perf_counter() - t0
+        lam = lam.reshape(n, n)
+
     shape = (n, n)
     return RegionMap(
         x_name=x_name,
@@ -621,4 +661,5 @@ def region_map(
         scenario_dt=sc.dt,
         seconds=secs,
         sim_groups=tuple(groups),
+        lyapunov=lam,
     )
