@@ -400,6 +400,7 @@ def test_ctrl_c_then_resume_on_an_own_airframe_with_baseline_gains(tmp_path):
         J, Ta = r["param/J"], r["param/Ta"]
     ratio = J / np.array([0.2, 0.17, 0.23])
     assert 0.8 <= ratio.min() and ratio.max() <= 1.2 and 0.048 <= Ta.min() and Ta.max() <= 0.112
+    assert set(rep["lyapunov"]) == set(rep["nominal"]) and rep["lyapunov"]["Table 1"] < 0
     w = rep["worst"]["tuned"]  # the worst-case search's row: 2 starts, 1 round (test_worst re-simulates its finds)
     assert set(rep["worst"]) == set(rep["mc"]) and w["simulations"] == {"forward": 6, "gradient": 2}
     assert w["failed"] == (max(w["peak_deg"]) > 20.0) and 0.8 <= w["params"]["J"][0] / 0.2 <= 1.2

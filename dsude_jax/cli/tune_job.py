@@ -21,6 +21,8 @@ design where Table 1 is not stable on this airframe), runs the configured method
 - a Monte Carlo check on fresh airframes of the same population (a seed the
   tuning did not use), at the airframe's sensor period: failure rate with its
   Wilson interval, median and p95 RMS;
+- the largest Lyapunov exponent of the loop along the nominal run (``trajectory_rows``):
+  below zero, small perturbations of the manoeuvre decay;
 - the worst airframe found in the population's support by gradient search
   (``studies.worst``, ``worst_rows``): its peak, whether it fails, td, Ta, J.
 """
@@ -204,6 +206,18 @@ def nominal_rows(sc: Scenario, named: dict, controller: str, switch_at: float) -
     return out
 
 
+def trajectory_rows(sc: Scenario, named: dict, controller: str) -> dict:
+    """Per gain set: the largest Lyapunov exponent of the loop along the nominal run [1/s]
+    (``stability.trajectory_exponent``; None where the run failed): all gain sets in one batch."""
+    cls = type(next(iter(named.values())))
+    if not all(type(g) is cls for g in named.values()):
+        return {}
+    per = lambda v: np.broadcast_to(np.asarray(v, np.float64), (3,))  # noqa: E731
+    batch = cls(*(np.stack([per(v) for v in f]) for f in zip(*named.values())))
+    lam, status = st.trajectory_exponent(sc.replace(dt_check="off"), batch, controller)
+    return {k: (float(x) if s_ == OK else None) for k, x, s_ in zip(named, np.atleast_1d(lam), np.atleast_1d(status))}
+
+
 def linear_rows(sc: Scenario, named: dict, controller: str = "dsude") -> dict:
     """Per gain set, of the loop about hover (``stability.hover_loop``: the scenario's plant,
     the controller's nominal model): slowest mode, least damping of the dominant modes,
@@ -359,15 +373,18 @@ def format_report(rep: dict) -> str:
     lines += [f"note: {x}" for x in rep.get("notes", [])]
     lines += ["", "nominal run (no random inputs); angles in degrees"]
     window = "RMS {:g}-{:g} s (r, p, y)".format(*rep["rms_window"])
+    lam = rep.get("lyapunov") or {}
     lines.append(
         f"{'gains':>{w}s} | {window:>23s} | {'overshoot (r, p, y)':>23s} | "
         f"{'peak after ' + format(rep['switch_at'], 'g') + ' s':>23s} | sim"
+        + (" | exponent along the run [1/s]" if lam else "")
     )
     for k in names:
         r = rep["nominal"][k]
+        ex = "" if not lam else " | " + ("failed" if lam.get(k) is None else f"{lam[k]:.3f}")
         lines.append(
             f"{k:>{w}s} | {f3(r['rms'])} | {f3(r['overshoot'])} | {f3(r['peak_switch'])} | "
-            f"{'ok' if r['ok'] else 'FAILED'}"
+            f"{'ok' if r['ok'] else 'FAILED':>3s}{ex}"
         )
     if rep["linear"]:
         lines += ["", f"delay-aware linear loop at td = {rep['td'] * 1e3:g} ms, and delay margins"]
@@ -468,6 +485,7 @@ def engineer_report(
     linearized = CONTROLLERS[controller].has_rates and all(isinstance(g, DSUDEGains) for g in named.values())
     rep["linear"] = linear_rows(sc, named, controller) if linearized else {}
     rep["delay"] = simulated_delay_margin(sc, named, controller)
+    rep["lyapunov"] = trajectory_rows(sc, named, controller)
     if check and int(t["check_n"]) > 0:
         checked = {k: g for k, g in named.items() if k not in refs.unchecked}
         rep["mc"] = mc_check(cfg, jb, checked, controller, progress, out=mc_out)
