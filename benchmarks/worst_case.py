@@ -22,6 +22,7 @@ docs/worst_case.md).
     python benchmarks/worst_case.py                      # 3 cases x 3 methods x 3 seeds x 45 s (about 25 min)
     python benchmarks/worst_case.py --cases tuned --seeds 1 --budget 20
     python benchmarks/worst_case.py --calibrate 100000   # the rare case's failure rate by sampling
+    python benchmarks/worst_case.py --cases tuned --tuned-gains runs/tune/gains.json --no-save
 """
 
 from __future__ import annotations
@@ -37,13 +38,13 @@ CASES = ("often", "rarely", "tuned")
 METHODS = ("gradient", "random", "cma")
 
 
-def problem(case: str, rare_td_high: float):
+def problem(case: str, rare_td_high: float, tuned_gains: str | None = None):
     import dsude_jax as dj
     from dsude_jax.studies import worst as W
     from dsude_jax.studies.uncertainty import population_from_config
 
     sc = dj.paper_scenario(noise_period=5e-3)
-    tuned = dj.DSUDEGains.load(os.path.join(ROOT, "docs", "tuned_gains_fleet.json"))
+    tuned = dj.DSUDEGains.load(tuned_gains or os.path.join(ROOT, "docs", "tuned_gains_fleet.json"))
     if case == "often":
         return W.Problem(sc, dj.DSUDEGains.table1(), population_from_config({}), "rdsude", name="rdsude")
     if case == "rarely":
@@ -87,6 +88,7 @@ def main(argv=None) -> int:
     ap.add_argument("--starts", type=int, default=16, help="gradient search: starts in one batch")
     ap.add_argument("--batch", type=int, default=64, help="random and CMA-ES: runs per batch")
     ap.add_argument("--rare-td-high", type=float, default=0.07)
+    ap.add_argument("--tuned-gains", help="gains.json for the rarely and tuned cases (default docs/tuned_gains_fleet.json)")
     ap.add_argument("--calibrate", type=int, metavar="N", help="only: the rare case's failure rate over N draws")
     ap.add_argument("--no-save", action="store_true")
     args = ap.parse_args(argv)
@@ -109,7 +111,7 @@ def main(argv=None) -> int:
     cases, methods = args.cases.split(","), args.methods.split(",")
     runs = {c: {m: [] for m in methods} for c in cases}
     for case in cases:
-        p = problem(case, args.rare_td_high)
+        p = problem(case, args.rare_td_high, args.tuned_gains)
         for seed in range(args.seeds):
             for method in methods:
                 f = run_method(p, method, seed, args.budget, args.starts, args.batch)
