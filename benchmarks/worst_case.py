@@ -88,7 +88,10 @@ def main(argv=None) -> int:
     ap.add_argument("--starts", type=int, default=16, help="gradient search: starts in one batch")
     ap.add_argument("--batch", type=int, default=64, help="random and CMA-ES: runs per batch")
     ap.add_argument("--rare-td-high", type=float, default=0.07)
-    ap.add_argument("--tuned-gains", help="gains.json for the rarely and tuned cases (default docs/tuned_gains_fleet.json)")
+    ap.add_argument(
+        "--tuned-gains",
+        help="gains.json of the rarely and tuned cases (default: docs/tuned_gains_fleet.json)",
+    )
     ap.add_argument("--calibrate", type=int, metavar="N", help="only: the rare case's failure rate over N draws")
     ap.add_argument("--no-save", action="store_true")
     args = ap.parse_args(argv)
