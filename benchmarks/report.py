@@ -185,11 +185,11 @@ def _peak(x) -> str:
 
 def worst_case_calibration(d: dict) -> str:
     lo, hi = d["wilson95"]
-    return (
-        f"{_origin(d)}\n\nThe rare case's failure rate by sampling: {d['failures']} failures in {d['n']:,} draws "
-        f"({100 * d['rate']:.3f} %, Wilson 95 % [{100 * lo:.3f}, {100 * hi:.3f}] %), the largest peak "
-        f"{d['max_peak_deg']:.1f} deg; {d['wall_s']:.0f} s."
-    )
+    head = ["population", "draws", "failures", "rate", "Wilson 95 %", "largest peak [deg]", "wall [s]"]
+    row = [f"default, td {1e3 * 0.02:.0f}-{1e3 * d['td_high']:.0f} ms", f"{d['n']:,}", d["failures"],
+           f"{100 * d['rate']:.3f} %", f"[{100 * lo:.3f}, {100 * hi:.3f}] %", f"{d['max_peak_deg']:.1f}",
+           f"{d['wall_s']:.0f}"]  # fmt: skip
+    return f"{_origin(d)} The rare case's failure rate by sampling.\n\n{_table(head, [row])}"
 
 
 RENDER = {
