@@ -32,7 +32,8 @@ def test_support_holds_every_draw_and_maps_it_back():
     assert ta.shared and ta.width == 1
     hi = box.fields(np.ones((1, box.size)), np.array([0.06]), xp=np)
     np.testing.assert_allclose(hi["J"][0], 1.2 * np.asarray(sc.J))
-    np.testing.assert_allclose(hi["tau_d.freq"][0], 2.0) and np.testing.assert_allclose(hi["rate_limit"][0], 200.0)
+    np.testing.assert_allclose(hi["tau_d.freq"][0], 2.0)
+    np.testing.assert_allclose(hi["rate_limit"][0], 200.0)
 
 
 def test_a_sampler_without_a_support_is_refused():

@@ -150,6 +150,21 @@ def scenario_from(cfg: dict, af=None):
     return af.scenario.replace(**s)
 
 
+def resolve(cfg: dict, airframe_path: str | None):
+    """(airframe, scenario, population) of a configuration: the file's (the paper's without one),
+    [scenario] over it (``scenario_from``), [population] over the file's uncertainty."""
+    from dsude_jax.studies.uncertainty import population_from_config
+
+    from .common import airframe_from
+
+    af = airframe_from(cfg["scenario"], airframe_path)
+    try:
+        sc = scenario_from(cfg, af)
+    except TypeError as e:
+        raise ConfigError(f"[scenario]: {e}") from None
+    return af, sc, population_from_config(cfg["population"], base=af.population)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         prog="montecarlo.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -193,18 +208,10 @@ def main(argv=None) -> int:
 
         dj.init_distributed(args.coordinator, args.num_processes, args.process_id)
         args.no_progress = args.no_progress or jax.process_index() != 0
-    from dsude_jax.studies.uncertainty import population_from_config
 
     try:
         configs = make_configs(cfg["run"]["configs"], args.gains)
-        from .common import airframe_from
-
-        af = airframe_from(cfg["scenario"], args.airframe)
-        try:
-            sc = scenario_from(cfg, af)
-        except TypeError as e:
-            raise ConfigError(f"[scenario]: {e}") from None
-        pop = population_from_config(cfg["population"], base=af.population)
+        af, sc, pop = resolve(cfg, args.airframe)
         return run_job(sc, configs, pop, cfg, args.out, args.resume, not args.no_progress, af)
     except ConfigError as e:
         print(f"montecarlo.py: {e}", file=sys.stderr)

@@ -121,20 +121,12 @@ def main(argv=None) -> int:
     import dsude_jax as dj
 
     dj.runtime.configure(**dj.runtime.CLI)
-    from dsude_jax.studies.uncertainty import population_from_config
-
-    from .common import airframe_from
-    from .montecarlo import make_configs, scenario_from
+    from .montecarlo import make_configs, resolve
 
     name = args.config or ("tuned" if args.gains else "table1")
     try:
         (config,) = make_configs([name], args.gains)
-        af = airframe_from(cfg["scenario"], args.airframe)
-        try:
-            sc = scenario_from(cfg, af)
-        except TypeError as e:
-            raise ConfigError(f"[scenario]: {e}") from None
-        pop = population_from_config(cfg["population"], base=af.population)
+        af, sc, pop = resolve(cfg, args.airframe)
         from dsude_jax.studies import worst as W
 
         s = cfg["search"]

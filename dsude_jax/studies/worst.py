@@ -336,10 +336,22 @@ class Problem:
         return s, np.where(np.isfinite(g), g, 0.0)
 
 
-def _stop(found: Found, budget_s: float | None, should_stop: Callable[[], bool] | None) -> bool:
-    if should_stop is not None and should_stop():
-        return True
-    return budget_s is not None and found.seconds >= budget_s
+def _check_budget(name: str, budget_s, rounds) -> None:
+    if budget_s is None and rounds is None:
+        raise DSUDEInputError(f"{name}: give budget_s or rounds")
+
+
+def _rounds(found: Found, budget_s, rounds, should_stop, progress):
+    """A search's rounds: until ``budget_s`` seconds, ``rounds`` rounds or ``should_stop()``;
+    ``progress(found)`` after each."""
+    done = 0
+    while not (should_stop is not None and should_stop()) and (budget_s is None or found.seconds < budget_s):
+        if rounds is not None and done >= rounds:
+            return
+        yield done
+        done += 1
+        if progress is not None:
+            progress(found)
 
 
 def gradient_search(
@@ -359,16 +371,14 @@ def gradient_search(
     td - 1, td, td + 1 grid steps). A start whose airframe fails is recorded and restarts
     from the next population draw. Runs for ``budget_s`` seconds or ``rounds`` rounds
     (whichever ends first; one of them is needed)."""
-    if budget_s is None and rounds is None:
-        raise DSUDEInputError("gradient_search: give budget_s or rounds")
+    _check_budget("gradient_search", budget_s, rounds)
     found = Found(problem.support)
     u, idx, noise = problem.draws(seed, np.arange(starts))
     drawn = starts
     n_grid = 1 if problem.support.td_grid is None else len(problem.support.td_grid)
     b1, b2, eps = 0.9, 0.999, 1e-8  # Adam (Kingma and Ba), kept per start so that a restart resets it
     m, v, t = np.zeros_like(u), np.zeros_like(u), np.zeros(starts)
-    done = 0
-    while not _stop(found, budget_s, should_stop) and (rounds is None or done < rounds):
+    for _ in _rounds(found, budget_s, rounds, should_stop, progress):
         s, g = problem.value_and_grad(u, idx, noise, found)
         live = s <= 1.0
         t = t + 1
@@ -391,9 +401,6 @@ def gradient_search(
             drawn += dead.size
             u[dead], idx[dead], noise[dead] = u_new, idx_new, noise_new
             m[dead], v[dead], t[dead] = 0.0, 0.0, 0.0
-        done += 1
-        if progress is not None:
-            progress(found)
     return found
 
 
@@ -407,15 +414,11 @@ def random_search(
     should_stop: Callable[[], bool] | None = None,
 ) -> Found:
     """Plain sampling: batches of fresh population draws (what the Monte Carlo check does)."""
-    if budget_s is None and rounds is None:
-        raise DSUDEInputError("random_search: give budget_s or rounds")
-    found, done = Found(problem.support), 0
-    while not _stop(found, budget_s, should_stop) and (rounds is None or done < rounds):
+    _check_budget("random_search", budget_s, rounds)
+    found = Found(problem.support)
+    for done in _rounds(found, budget_s, rounds, should_stop, progress):
         u, idx, noise = problem.draws(seed, np.arange(done * batch, (done + 1) * batch))
         problem.forward(u, idx, noise, found)
-        done += 1
-        if progress is not None:
-            progress(found)
     return found
 
 
@@ -434,9 +437,8 @@ def cma_search(
     runs with the noise seed of population draw i (held, as the gradient search holds its)."""
     import cma
 
-    if budget_s is None and rounds is None:
-        raise DSUDEInputError("cma_search: give budget_s or rounds")
-    found, done = Found(problem.support), 0
+    _check_budget("cma_search", budget_s, rounds)
+    found = Found(problem.support)
     k = problem.support.size
     grid = problem.support.td_grid
     dim = k + (0 if grid is None else 1)
@@ -446,13 +448,10 @@ def cma_search(
     es = cma.CMAEvolutionStrategy(
         np.full(dim, 0.5), sigma0, {"bounds": [0.0, 1.0], "popsize": batch, "seed": seed + 1, "verbose": -9}
     )
-    while not _stop(found, budget_s, should_stop) and (rounds is None or done < rounds):
+    for _ in _rounds(found, budget_s, rounds, should_stop, progress):
         x = np.clip(np.asarray(es.ask()), 0.0, 1.0)
         u = x[:, :k]
         idx = np.zeros(batch, int) if grid is None else np.rint(x[:, k] * (len(grid) - 1)).astype(int)
         s = problem.forward(u, idx, noise, found)
         es.tell(list(x), list(-s))
-        done += 1
-        if progress is not None:
-            progress(found)
     return found
