@@ -62,19 +62,26 @@ def delay_init(slots: int, stages: int, dtype) -> jax.Array:
     return jnp.zeros((slots, stages, 3), dtype)
 
 
-def delay_read(hist: jax.Array, n, N: jax.Array) -> jax.Array:
+def delay_read(hist: jax.Array, n, N: jax.Array, forward_only: bool = False) -> jax.Array:
     """Stage commands of step ``n - N`` per channel, shape (stages, 3).
 
     For n < N the slot ``(n - N) mod L`` has not been written yet and reads zero.
     For N = 0 this returns a stale slot; the caller substitutes the current
-    stage's own command.
+    stage's own command. ``forward_only`` (static): the read is differentiated in
+    forward mode only, so its tangent can be the plain gather, one slot per channel,
+    instead of the one-hot sum over every slot that reverse mode wants (``_read``);
+    a tangent pushed through the whole buffer every step (``rollout.lyapunov``)
+    would otherwise cost the buffer's length per step.
     """
-    return _read(hist, jnp.mod(n - N, hist.shape[0]))
+    idx = jnp.mod(n - N, hist.shape[0])
+    return _gather(hist, idx) if forward_only else _read(hist, idx)
 
 
-@jax.custom_jvp
-def _read(hist, idx):
+def _gather(hist, idx):
     return hist[idx, :, jnp.arange(3)].T
+
+
+_read = jax.custom_jvp(_gather)
 
 
 @_read.defjvp
@@ -88,7 +95,7 @@ def _read_jvp(primals, tangents):
     hist, idx = primals
     d_hist, _ = tangents
     onehot = (jnp.arange(hist.shape[0])[:, None] == idx[None, :]).astype(d_hist.dtype)  # (slots, 3)
-    return _read(hist, idx), jnp.einsum("sc,skc->kc", onehot, d_hist)
+    return _gather(hist, idx), jnp.einsum("sc,skc->kc", onehot, d_hist)
 
 
 def delay_write(hist: jax.Array, n, u_stages: jax.Array, recorded: bool = False) -> jax.Array:

@@ -132,6 +132,7 @@ class _Kit(NamedTuple):
     offsets: list  # the tableau's distinct stage offsets c (RK4: 0, 1/2, 1)
     slot: list  # stage i's index into offsets
     recorded: bool  # reverse mode records this step's residuals JAX's way (actuator.delay_write)
+    forward_only: bool  # differentiated in forward mode only (actuator.delay_read)
 
 
 class StepFns(NamedTuple):
@@ -208,8 +209,8 @@ def _observe(k: _Kit, p: SimParams, t, y: Y, dy: Y, u_a, aux, eta) -> dict:
 def _stage_inputs(k: _Kit, p: SimParams, inv: Invariants, st: SimState, n):
     """What every stage of step n reads: t, delayed commands, noise, disturbance, references."""
     t = n * jnp.asarray(k.h, p.Theta0.dtype)
-    u_del = delay_read(st.hist, n, inv.N)
-    u_nom = delay_read(st.hist, n, inv.N_nom) if k.model_xi else None
+    u_del = delay_read(st.hist, n, inv.N, k.forward_only)
+    u_nom = delay_read(st.hist, n, inv.N_nom, k.forward_only) if k.model_xi else None
     tau_d = _tau_d_at(k, p, inv, t)
     return t, u_del, u_nom, (st.nz[0], st.nz[1], st.nz[2]), tau_d, _ref_at(k, p, t)
 
@@ -305,12 +306,14 @@ def _final_log(k: _Kit, p: SimParams, inv: Invariants, st: SimState) -> dict:
     return _observe(k, p, t, y, dy, u, aux, nz[2])
 
 
-def _build(static: Static, recorded: bool = False) -> StepFns:
+def _build(static: Static, recorded: bool = False, forward_only: bool = False) -> StepFns:
     """The step functions of one static configuration (Python branches on it only below here).
 
     ``recorded``: reverse mode through the loop that scans this step would
     record its residuals JAX's way, one array at a time (``simulate``, or
     ``evaluate`` under ``jax.checkpoint``; see ``actuator.delay_write``).
+    ``forward_only``: the step is differentiated in forward mode only (``lyapunov``;
+    see ``actuator.delay_read``).
     """
     tab, ctrl = TABLEAUS[static.integrator], CONTROLLERS[static.controller]
     # Stage times t + c h take few distinct values (RK4: 0, h/2, h); the
@@ -318,7 +321,7 @@ def _build(static: Static, recorded: bool = False) -> StepFns:
     offsets = sorted(set(tab.c))
     k = _Kit(
         static, tab, ctrl, static.dt, static.xi_source == "model", offsets,
-        [offsets.index(c) for c in tab.c], recorded,
+        [offsets.index(c) for c in tab.c], recorded, forward_only,
     )  # fmt: skip
     part = functools.partial
     return StepFns(part(_init, k), part(_invariants, k), part(_step, k), part(_final_log, k))
@@ -384,7 +387,12 @@ def _run_single(static: Static, with_traj: bool, reverse: str, p: SimParams):
 
 @functools.partial(jax.jit, static_argnames=("static", "with_traj", "reverse", "batched", "mesh", "chunk"))
 def _core(static: Static, with_traj: bool, reverse: str, batched: tuple, mesh, chunk, params: SimParams):
-    fn = functools.partial(_run_single, static, with_traj, reverse)
+    return _over_batch(functools.partial(_run_single, static, with_traj, reverse), batched, mesh, chunk, params)
+
+
+def _over_batch(fn, batched: tuple, mesh, chunk, params: SimParams):
+    """``fn`` (one airframe's params -> outputs) over the batched fields of ``params``:
+    vmapped, in sequential chunks of ``chunk``, sharded over ``mesh``."""
     if not any(batched):
         return fn(params)
     treedef = jax.tree_util.tree_structure(params)
@@ -428,6 +436,7 @@ def _chunked(fn, batched, chunk):
 BATCH_AXIS = "batch"
 
 REVERSE_MODES = ("auto", "adjoint", "checkpoint")
+RENORM_S = 0.01  # [s] simulated time between renormalisations of the tangent in ``lyapunov``
 
 
 class Options(NamedTuple):
@@ -585,7 +594,7 @@ def evaluate(sc: Scenario, gains: DSUDEGains, controller: str = "dsude", devices
 
 def _lyapunov_single(static: Static, t0: float, p: SimParams):
     """The largest Lyapunov exponent of one airframe's loop along its run (see ``lyapunov``)."""
-    init, invariants, step, _ = _build(static)
+    init, invariants, step, _ = _build(static, forward_only=True)
     inv = invariants(p)
     st, acc = init(p, inv)
     dtype = p.Theta0.dtype
@@ -598,6 +607,15 @@ def _lyapunov_single(static: Static, t0: float, p: SimParams):
     v = jax.tree_util.tree_map(lambda x: x / norm(v), v)
     n0 = int(round(t0 / static.dt))
 
+    # Renormalising costs the whole buffer (td / dt slots), so it happens once per
+    # RENORM_S of simulated time, not every step: the cost per step stays independent
+    # of dt, and the growth in between (exp(lambda RENORM_S)) stays far inside the range
+    # of the dtype for any loop that has not already failed. The log growths telescope,
+    # so the exponent is the same; a renormalisation also falls on step n0 - 1 so that
+    # exactly the steps from n0 on are counted.
+    every = max(1, int(round(RENORM_S / static.dt)))
+    last = static.n_steps - 1
+
     def body(c, n):
         st, acc, v, total = c
 
@@ -606,10 +624,15 @@ def _lyapunov_single(static: Static, t0: float, p: SimParams):
             return (st2.y, st2.hist), (st2, acc2)
 
         _, w, (st2, acc2) = jax.jvp(f, (st.y, st.hist), v, has_aux=True)
-        g = norm(w)
-        # after t0, while the run is alive: the log growth over this step, the tangent renormalised
-        total = total + jnp.where((n >= n0) & (st2.status == OK), jnp.log(g), 0.0)
-        w = jax.tree_util.tree_map(lambda x: x / g, w)
+
+        def renormalise(w, total):
+            g = norm(w)
+            # after t0, while the run is alive: the log growth since the last renormalisation
+            total = total + jnp.where((n >= n0) & (st2.status == OK), jnp.log(g), 0.0)
+            return jax.tree_util.tree_map(lambda x: x / g, w), total
+
+        due = ((n + 1) % every == 0) | (n + 1 == n0) | (n == last)
+        w, total = jax.lax.cond(due, renormalise, lambda w, total: (w, total), w, total)
         return (st2, acc2, w, total), None
 
     ns = jnp.arange(static.n_steps, dtype=jnp.int32)
@@ -618,34 +641,35 @@ def _lyapunov_single(static: Static, t0: float, p: SimParams):
     return total / span, st.status
 
 
-@functools.partial(jax.jit, static_argnames=("static", "batched", "t0"))
-def _lyapunov_core(static: Static, batched: tuple, t0: float, params: SimParams):
-    fn = functools.partial(_lyapunov_single, static, t0)
-    if not any(batched):
-        return fn(params)
-    treedef = jax.tree_util.tree_structure(params)
-    in_axes = jax.tree_util.tree_unflatten(treedef, [0 if b else None for b in batched])
-    return jax.vmap(fn, in_axes=(in_axes,))(params)
+@functools.partial(jax.jit, static_argnames=("static", "batched", "t0", "mesh", "chunk"))
+def _lyapunov_core(static: Static, batched: tuple, t0: float, mesh, chunk, params: SimParams):
+    return _over_batch(functools.partial(_lyapunov_single, static, t0), batched, mesh, chunk, params)
 
 
-def lyapunov(sc: Scenario, gains, controller: str = "dsude", t0: float | None = None):
+def lyapunov(sc: Scenario, gains, controller: str = "dsude", t0: float | None = None, devices=None, options=None):
     """The largest Lyapunov exponent of the closed loop along the scenario's run [1/s], and
     the run's status, per airframe ([B]).
 
     The loop with its dead time is a delay system: its state is the integrated state
     (plant, controller) and the buffer of the commands still in flight. A tangent
     vector of that whole state goes through each step by ``jax.jvp`` with it and is
-    renormalised every step; the exponent is the mean log growth per second from ``t0``
-    (default: the scenario's ``peak_after``, past the start-up transient) to ``T``. Below
+    renormalised every ``RENORM_S`` of simulated time; the exponent is the mean log
+    growth per second from ``t0`` (default: the scenario's ``peak_after``, past the
+    start-up transient) to ``T``. Below
     zero, small perturbations of the trajectory decay along this manoeuvre; for a
     constant reference and a run that has settled it is the rightmost root of the
     (discretised) loop about that point. Not for a run that failed (status not OK).
+    A batch is laid out over ``devices`` as ``evaluate`` lays it out.
     """
-    prep = prepare(sc, gains, controller)
     t0 = float(sc.peak_after if t0 is None else t0)
     if not 0.0 <= t0 < float(sc.T):
         raise DSUDEInputError(f"t0: allowed range [0, T = {float(sc.T):g}), got {t0:g}")
-    return _lyapunov_core(prep.static, prep.batched, t0, prep.params)
+    options = (options or Options()).check()
+    prep, mesh, padded, chunk, params = _placed(sc, gains, controller, devices, options)
+    out = _lyapunov_core(prep.static, prep.batched, t0, mesh, chunk, params)
+    if prep.batch is None:
+        return out
+    return tuple(to_host(x)[: prep.batch] for x in out)
 
 
 def rms(out: Trajectory, t0: float = 14.0, t1: float = 16.0) -> jax.Array:
