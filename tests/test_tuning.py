@@ -13,6 +13,7 @@ import pytest
 import dsude_jax as dj
 from dsude_jax import stability as st
 from dsude_jax import uncertainty as U
+from dsude_jax.studies import checkpoint
 from dsude_jax.studies import tuning as tu
 
 SMALL = dict(T=3.0, rms_window=(2.0, 3.0), peak_after=1.0, reference=dj.PaperReference(psi_switch=1.5))
@@ -252,9 +253,10 @@ def test_resume_continues_the_same_trajectory(method, tmp_path):
     straight = run(4)
     s = run(1)
     for k in (1, 2):
-        path = str(tmp_path / f"ck{k}.pkl")
-        tu.save_checkpoint(path, s)
-        s = tu.load_checkpoint(path, tu.make_method(method, tn, **kw).init(starts))
+        path = str(tmp_path / f"ck{k}.npz")
+        checkpoint.save(path, s)
+        m = tu.make_method(method, tn, **kw)
+        s = checkpoint.load(path, m.init(starts), m)
         s = run(2 if k == 1 else 1, s)
     assert s.step == straight.step == 4
     np.testing.assert_array_equal(np.asarray(s.best_loss), np.asarray(straight.best_loss))
@@ -264,6 +266,48 @@ def test_resume_continues_the_same_trajectory(method, tmp_path):
         np.testing.assert_array_equal(straight.search.sampler.mean, s.search.sampler.mean)
         for a, b in zip(jax.tree_util.tree_leaves(straight.grad.z), jax.tree_util.tree_leaves(s.grad.z)):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        _tampered_checkpoints_are_refused(tmp_path, s, tn, kw, starts)
+
+
+def _tampered_checkpoints_are_refused(tmp_path, s, tn, kw, starts):
+    """A checkpoint is read as numbers, checked against the configuration's own state: a
+    pickle, a changed shape, a rewritten CMA-ES history, another format version or another
+    method's file is refused in one line, and nothing in it runs."""
+    import pickle
+
+    good = str(tmp_path / "good.npz")
+    checkpoint.save(good, s)
+    with np.load(good) as f:
+        arrays = {k: f[k] for k in f.files}
+
+    def write(name, **change):
+        path = str(tmp_path / name)
+        np.savez(path, **{**arrays, **change})
+        return path
+
+    meta = json.loads(arrays["meta"].tobytes().decode())
+    ran = tmp_path / "ran"
+    evil = tmp_path / "evil.npz"
+    evil.write_bytes(pickle.dumps(eval, protocol=2))  # any pickle: np.load must not unpickle it
+    first = next(k for k in arrays if k.startswith("state.grad."))
+    asked = arrays["state.search.asked_z"].copy()
+    asked[0, 0, 0] += 1e-3
+    cases = {
+        str(evil): "not a tune.py checkpoint",
+        write("shape.npz", **{first: np.zeros((7, 3), arrays[first].dtype)}): "has shape",
+        write("cma.npz", **{"state.search.asked_z": asked}): "does not replay",
+        write("version.npz", meta=np.frombuffer(json.dumps({**meta, "version": 99}).encode(), np.uint8)): "version 99",
+        write("extra.npz", **{"state.other": np.zeros(1)}): "fields this configuration does not",
+    }
+    for path, message in cases.items():
+        m = tu.make_method("hybrid", tn, **kw)
+        with pytest.raises(dj.DSUDEInputError, match=message) as e:
+            checkpoint.load(path, m.init(starts), m)
+        assert "\n" not in str(e.value)
+    other = tu.make_method("random", tn, popsize=4, seed=5)
+    with pytest.raises(dj.DSUDEInputError, match="of method 'hybrid'; this configuration runs 'random'"):
+        checkpoint.load(good, other.init(starts), other)
+    assert not ran.exists()
 
 
 def test_report_monte_carlo_check_counts_what_the_runs_say():

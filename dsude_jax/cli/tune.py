@@ -36,7 +36,7 @@ Examples:
 
 Outputs in --out: gains.json (dsude_jax.DSUDEGains.load reads it), report.txt,
 report.json, history.csv, loss.png, response.png, margins.png,
-checkpoint.pkl. Ctrl-C stops cleanly after the step in progress and writes
+checkpoint.npz. Ctrl-C stops cleanly after the step in progress and writes
 them with the best gains so far (the Monte Carlo check is skipped). Exit codes:
 0 done, 2 bad configuration or input, 130 interrupted.
 
@@ -239,7 +239,7 @@ def main(argv=None) -> int:
         help="gains.json flown today: the report's baseline, the targets' reference and the search's start "
         "(default: Table 1 and Table 3)",
     )
-    ap.add_argument("--resume", action="store_true", help="continue from --out/checkpoint.pkl")
+    ap.add_argument("--resume", action="store_true", help="continue from --out/checkpoint.npz")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
     try:

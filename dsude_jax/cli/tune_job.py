@@ -42,6 +42,7 @@ from ..model.controllers import CONTROLLERS, DSUDEGains
 from ..sim.metrics import OK
 from ..sim.rollout import evaluate, simulate
 from ..sim.scenario import Scenario, nice_dt
+from ..studies import checkpoint
 from ..studies import montecarlo as mc
 from ..studies import stability as st
 from ..studies import tuning as tu
@@ -705,7 +706,7 @@ def _tune_loop(method, state, t: dict, history: list, t_start: float, ckpt: str,
                 bar.set_postfix(loss=f"{loss_best:.4f}")
                 bar.update(1)
                 if state.step % 10 == 0 or state.step == t["steps"]:
-                    tu.save_checkpoint(ckpt, state)
+                    checkpoint.save(ckpt, state)
                     _write_history(hist_path, history)
     finally:
         bar.close()
@@ -732,19 +733,19 @@ def run_tuning(
     tuner, method = build_tuner(cfg, sc, jb.pop, refs.cap, rms_reference=rms_reference)
     starts = starts_for(cfg, tuner, refs.starts)
     state = method.init(starts)
-    ckpt, hist_path = os.path.join(out, "checkpoint.pkl"), os.path.join(out, "history.csv")
+    ckpt, hist_path = os.path.join(out, "checkpoint.npz"), os.path.join(out, "history.csv")
     history = []
     if resume:
         if not os.path.exists(ckpt):
             raise DSUDEInputError(f"--resume: no checkpoint at {ckpt}")
-        state = tu.load_checkpoint(ckpt, state)
+        state = checkpoint.load(ckpt, state, method)
         if os.path.exists(hist_path):
             with open(hist_path) as f:
                 history = [dict(r) for r in csv.DictReader(f)][: state.step]
     t_start = time.perf_counter() - (float(history[-1]["time_s"]) if history else 0.0)
     state, stop = _tune_loop(method, state, t, history, t_start, ckpt, hist_path, progress)
     interrupted = bool(stop)
-    tu.save_checkpoint(ckpt, state)
+    checkpoint.save(ckpt, state)
     _write_history(hist_path, history)
     wall = time.perf_counter() - t_start
     g_best, loss_best = method.best(state)
@@ -771,7 +772,7 @@ def run_tuning(
     print(text)
     written = _plots(out, sc, history, named, rep, t["controller"])
     print(
-        f"wrote {out}/gains.json, report.txt, report.json, history.csv, checkpoint.pkl, "
+        f"wrote {out}/gains.json, report.txt, report.json, history.csv, checkpoint.npz, "
         + ", ".join(written)
         + (", mc_check/ (results.npz: every airframe's parameters and metrics)" if "mc" in rep else "")
     )

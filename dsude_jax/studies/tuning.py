@@ -27,8 +27,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import os
-import pickle
 from typing import Any, NamedTuple
 
 import jax
@@ -631,8 +629,9 @@ def stable_designs(tuner: Tuner, g: DSUDEGains, scales=DESIGN_SCALES) -> list[tu
 
 
 class _Randn:
-    """cma's ``randn`` option drawing from our own Generator, so that a pickled search
-    carries its random stream with it (cma's default is numpy's global one)."""
+    """cma's ``randn`` option drawing from our own seeded Generator (cma's default is
+    numpy's global one), so that a search's history replays to the same strategy
+    (``checkpoint``)."""
 
     def __init__(self, seed: int):
         self.rng = np.random.default_rng(seed)
@@ -652,6 +651,9 @@ class SearchState(NamedTuple):
     top: tuple = ()  # ((loss, flat z), ...) best first
     free: np.ndarray | None = None  # (n,) the flat z entries searched; the others (PID's u_max = inf) fixed
     fixed: np.ndarray | None = None  # (n,) their values
+    # CMA-ES: every step's (candidates, losses); told again to a fresh strategy they rebuild
+    # it exactly, which is how a checkpoint stores the strategy without pickling it.
+    asked: tuple = ()
 
 
 def _flat(z) -> np.ndarray:
@@ -730,7 +732,8 @@ class CMASearch(Search):
         es.tell(list(X), L.tolist())
         top, best_z, best_loss = self._record(s, X, L, ok)
         info = dict(loss=L, accepted=ok, metrics=m)
-        return s._replace(sampler=es, step=s.step + 1, best_z=best_z, best_loss=best_loss, top=top), info
+        s = s._replace(sampler=es, step=s.step + 1, best_z=best_z, best_loss=best_loss, top=top)
+        return s._replace(asked=s.asked + ((X, np.asarray(L, np.float64)),)), info
 
 
 @dataclasses.dataclass
@@ -815,42 +818,3 @@ def make_method(name: str, tuner: Tuner, **kw):
     if name not in METHODS:
         raise DSUDEInputError(f"tuning.method: unknown {name!r}; choose one of {sorted(METHODS)}")
     return tuner if METHODS[name] is None else METHODS[name](tuner, **kw)
-
-
-def save_checkpoint(path: str, state) -> None:
-    """Checkpoint any method's state (pickle; the gradient steps' cache is left out), atomically."""
-
-    def strip(s):
-        if isinstance(s, TuneState):
-            return jax.tree_util.tree_map(np.asarray, s._replace(at_z=None))
-        if isinstance(s, HybridState):
-            return s._replace(grad=None if s.grad is None else strip(s.grad))
-        return s
-
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
-        pickle.dump(strip(state), f)
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path: str, like):
-    """Read ``save_checkpoint``'s file; it must be of the same method and starts as ``like``."""
-    try:
-        with open(path, "rb") as f:
-            s = pickle.load(f)
-    except (OSError, pickle.UnpicklingError, EOFError, AttributeError) as e:
-        raise DSUDEInputError(f"{path}: not a tune.py checkpoint ({e})") from None
-    shape = lambda x: np.shape((x.search if isinstance(x, HybridState) else x).best_loss)  # noqa: E731
-    if type(s) is not type(like) or shape(s) != shape(like):
-        raise DSUDEInputError(f"{path}: checkpoint does not match this configuration (method or starts)")
-
-    def restore(s):
-        if isinstance(s, TuneState):
-            return jax.tree_util.tree_map(jnp.asarray, s._replace(lr_scale=None, best_loss=None))._replace(
-                lr_scale=s.lr_scale, best_loss=s.best_loss, step=int(s.step)
-            )
-        if isinstance(s, HybridState):
-            return s._replace(grad=None if s.grad is None else restore(s.grad))
-        return s
-
-    return restore(s)
