@@ -72,6 +72,7 @@ def main(argv=None) -> int:
                     learning_rate=0.05,
                     alpha_max=tuner.alpha_max,
                     damping_min=tuner.damping_min,
+                    corner_damping_min=tuner.corner_damping_min,
                     delay_factor=tuner.delay_factor,
                     nominal_weight=tuner.nominal_weight,
                 ),

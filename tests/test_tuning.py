@@ -310,6 +310,39 @@ def _tampered_checkpoints_are_refused(tmp_path, s, tn, kw, starts):
     assert not ran.exists()
 
 
+def test_the_tune_jobs_defaults_are_the_library_classes():
+    """One source: the preset's tuning keys that set a field of LossWeights, Tuner,
+    Constraint55 or HybridSearch equal that field's default, and build_tuner passes each
+    key by name (a non-default value for every mapped key arrives on its field)."""
+    import dataclasses
+
+    from dsude_jax.cli import tune_job
+    from dsude_jax.cli.tune import FIELDS, PRESETS, field_default
+
+    preset = PRESETS["paper"]["tuning"]
+    for key, where in FIELDS.items():
+        assert preset[key] == field_default(*where), key
+    cls = {"LossWeights": tu.LossWeights, "Tuner": tu.Tuner, "Constraint55": tu.Constraint55}
+    cls["HybridSearch"] = tu.HybridSearch
+    for name, field in FIELDS.values():
+        c = cls[name]
+        assert field in (c._fields if name == "LossWeights" else [f.name for f in dataclasses.fields(c)])
+
+    changed = {
+        "rms_weights": [0.5, 0.6, 0.7], "risk": "cvar", "optimizer": "sgd", "schedule": "cosine",
+        "controller": "dsude", "margin": 0.1, "population": 0,
+    }  # fmt: skip
+    for key, v in preset.items():
+        if key in FIELDS and key not in changed:
+            changed[key] = v + 1 if isinstance(v, int) else v * 0.5 if isinstance(v, float) else v
+    jb = tune_job.job({"tuning": dict(preset, **changed, switch_at=8.0), "scenario": {}, "population": {}})
+    tuner, method = tune_job.build_tuner(jb.cfg, jb.sc, jb.pop, rms_reference=None)
+    objs = {"LossWeights": tuner.weights, "Tuner": tuner, "Constraint55": tuner.constraint, "HybridSearch": method}
+    for key, (name, field) in FIELDS.items():
+        got = getattr(objs[name], field)
+        assert (list(got) if isinstance(got, tuple) else got) == changed[key], key
+
+
 def test_report_monte_carlo_check_counts_what_the_runs_say():
     """The report's check: the fresh airframes (check_seed), each gain set at its own dt, the
     failure count and median RMS equal to evaluating those airframes directly."""

@@ -75,44 +75,66 @@ import sys
 
 from .common import ConfigError, add_airframe_argument, add_config_arguments, check_keys, merge_config
 
+# tuning.* keys that set a field of the library's classes (studies.tuning), which own
+# their defaults: key -> (class name, field). build_tuner passes each by this map.
+FIELDS = {
+    "rms_weights": ("LossWeights", "channels"),
+    "overshoot_weight": ("LossWeights", "overshoot"),
+    "peak_weight": ("LossWeights", "peak"),
+    "iae_weight": ("LossWeights", "iae"),
+    "effort_weight": ("LossWeights", "effort"),
+    "rate_weight": ("LossWeights", "rate"),
+    "damping_weight": ("LossWeights", "damping"),
+    "damping_floor": ("LossWeights", "damping_floor"),
+    "corner_floor": ("LossWeights", "corner_floor"),
+    "slow_weight": ("LossWeights", "slow"),
+    "slow_floor": ("LossWeights", "slow_floor"),
+    "steps": ("Tuner", "steps"),
+    "learning_rate": ("Tuner", "learning_rate"),
+    "optimizer": ("Tuner", "optimizer"),
+    "schedule": ("Tuner", "schedule"),
+    "clip": ("Tuner", "clip"),
+    "controller": ("Tuner", "controller"),
+    "risk": ("Tuner", "risk"),
+    "nominal_weight": ("Tuner", "nominal_weight"),
+    "alpha_max": ("Tuner", "alpha_max"),
+    "damping_min": ("Tuner", "damping_min"),
+    "corner_damping_min": ("Tuner", "corner_damping_min"),
+    "delay_factor": ("Tuner", "delay_factor"),
+    "margin": ("Constraint55", "margin"),
+    "sample_steps": ("HybridSearch", "sample_steps"),
+    "starts": ("HybridSearch", "keep"),
+    "popsize": ("HybridSearch", "popsize"),
+    "sigma": ("HybridSearch", "sigma"),
+    "seed": ("HybridSearch", "seed"),
+}
+
+
+def field_default(cls_name: str, field: str):
+    """The default of ``studies.tuning.<cls_name>.<field>`` (a list where it is a tuple, as TOML has it)."""
+    import dataclasses
+
+    from ..studies import tuning as tu
+
+    cls = getattr(tu, cls_name)
+    if dataclasses.is_dataclass(cls):
+        v = next(f.default for f in dataclasses.fields(cls) if f.name == field)
+    else:
+        v = cls._field_defaults[field]
+    return list(v) if isinstance(v, tuple) else v
+
+
+# The tune job's settings: the classes' defaults, and the job's own.
 TUNING = {
     "method": "hybrid",
-    "steps": 140,
-    "sample_steps": 100,
-    "popsize": 16,
-    "sigma": 0.3,
-    "starts": 4,
-    "learning_rate": 0.02,
-    "optimizer": "adam",
-    "schedule": "constant",
-    "clip": 1.0,
-    "margin": 0.05,
-    "seed": 0,
-    "controller": "dsude",
+    **{key: field_default(*where) for key, where in FIELDS.items()},
     "dt": 5e-3,
     "horizon": None,
     "population": 31,
     "population_seed": 1,
-    "risk": "mean",
-    "nominal_weight": 1.0,
     "switch_at": None,
-    "rms_weights": [1.0, 1.0, 1.5],
-    "overshoot_weight": 0.05,
-    "peak_weight": 0.05,
-    "iae_weight": 0.2,
-    "effort_weight": 0.02,
-    "rate_weight": 1e-4,
-    "damping_weight": 10.0,
-    "damping_floor": 0.35,
-    "corner_floor": 0.12,
-    "slow_weight": 10.0,
-    "slow_floor": -0.27,
     "peak_cap_factor": 0.0,
     "nominal_rms_cap_factor": 0.9,
-    "alpha_max": -0.25,
-    "damping_min": 0.3,
-    "corner_damping_min": 0.08,
-    "delay_factor": 1.5,
     "check_n": 10000,
     "check_seed": 0,
     "check_peak_limit_deg": 20.0,

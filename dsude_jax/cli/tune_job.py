@@ -50,6 +50,7 @@ from ..studies.uncertainty import Population, population_from_config
 from ..validation import DSUDEInputError
 from . import common
 from .common import AIRFRAME_KEYS, stop_on_sigint
+from .tune import FIELDS
 
 DELAY_GRID_STEP = 5e-3  # [s] simulated delay margin: the td grid (a multiple of every dt used here)
 DELAY_GRID_MAX = 0.3  # [s]
@@ -126,43 +127,19 @@ def build_tuner(
     sc_tune = sc.replace(dt=float(t["dt"]) if t.get("dt") else sc.dt, peak_after=float(t["switch_at"]), T=T)
     if t["population"]:
         sc_tune = tu.tuning_members(sc_tune, pop, int(t["population"]), seed=int(t["population_seed"]), extra=extra)
-    w = tu.LossWeights(
-        channels=tuple(float(x) for x in t["rms_weights"]),
-        overshoot=t["overshoot_weight"],
-        peak=t["peak_weight"],
-        iae=t["iae_weight"],
-        effort=t["effort_weight"],
-        rate=t["rate_weight"],
-        damping=t["damping_weight"],
-        damping_floor=t["damping_floor"],
-        corner_floor=t["corner_floor"],
-        slow=t["slow_weight"],
-        slow_floor=t["slow_floor"],
-        peak_cap=cap,
-        nominal_rms_cap=rms_cap,
-    )
+    by = lambda cls: {f: t[key] for key, (c, f) in FIELDS.items() if c == cls}  # noqa: E731
+    w = tu.LossWeights(**dict(by("LossWeights"), channels=tuple(float(x) for x in t["rms_weights"])))
+    w = w._replace(peak_cap=cap, nominal_rms_cap=rms_cap)
     tuner = tu.Tuner(
         sc_tune.replace(dt_check="off"),
-        constraint=tu.Constraint55(t["margin"]) if has_55 else None,
+        constraint=tu.Constraint55(**by("Constraint55")) if has_55 else None,
         weights=w,
-        optimizer=t["optimizer"],
-        learning_rate=t["learning_rate"],
-        schedule=t["schedule"],
-        steps=t["steps"],
-        clip=t["clip"],
-        controller=t["controller"],
-        alpha_max=t["alpha_max"],
         corner=corner_of(sc, pop, t) if t["population"] else None,
-        damping_min=t["damping_min"],
-        corner_damping_min=t["corner_damping_min"],
-        delay_factor=t["delay_factor"],
-        risk=t["risk"],
-        nominal_weight=t["nominal_weight"],
+        **by("Tuner"),
     )
-    method = t["method"]
-    kw = dict(popsize=t["popsize"], sigma=t["sigma"], seed=t["seed"])
-    if method == "hybrid":
-        kw.update(sample_steps=t["sample_steps"], keep=t["starts"])
+    method, kw = t["method"], by("HybridSearch")
+    if method != "hybrid":  # CMA-ES and random search alone: no gradient phase
+        kw = {k: v for k, v in kw.items() if k not in ("sample_steps", "keep")}
     return tuner, tu.make_method(method, tuner, **({} if method == "adam" else kw))
 
 

@@ -120,12 +120,11 @@ class LossWeights(NamedTuple):
     and at the worst corner (``Tuner.corner``: the slowest plant actuator, the
     longest dead time), ``stability.damping_hinge``; the slow term keeps the
     slowest modes off the admissibility bound ``Tuner.alpha_max`` smoothly, where
-    a rejection would stop a gradient step dead. The defaults are the tune job's: on the
-    default population (20 s runs) Table 1 scores about 1.7 RMS, 0.43 overshoot, 0.24 peak,
-    0.40 IAE, 0.03 effort and 0.03 rate, and 0 damping (zeta 0.67).
+    a rejection would stop a gradient step dead. These defaults are the tune job's
+    (``cli.tune.TUNING`` takes them from here).
     """
 
-    channels: tuple = (1.0, 1.0, 1.0)
+    channels: tuple = (1.0, 1.0, 1.5)
     overshoot: float = 0.05
     peak: float = 0.05
     iae: float = 0.2
@@ -133,9 +132,9 @@ class LossWeights(NamedTuple):
     rate: float = 1e-4
     damping: float = 10.0
     damping_floor: float = 0.35
-    corner_floor: float = 0.2
+    corner_floor: float = 0.12
     slow: float = 10.0
-    slow_floor: float = -0.35
+    slow_floor: float = -0.27
     fail: float = 100.0
     peak_cap: tuple | None = None
     rms_cap: tuple | None = None
@@ -254,9 +253,9 @@ class Tuner:
     constraint: Any = None  # Constraint55() for DSUDE-gain controllers, LogGains otherwise
     weights: LossWeights = LossWeights()
     optimizer: str = "adam"
-    learning_rate: float = 0.05
+    learning_rate: float = 0.02
     schedule: str = "constant"  # or "cosine"
-    steps: int = 200
+    steps: int = 140  # the schedule's length
     clip: float = 1.0
     controller: str = "dsude"
     # Reject candidates whose delay-aware rightmost root about hover exceeds this [1/s] (a 4 s
@@ -270,7 +269,7 @@ class Tuner:
     # at, with its dominant modes damped at least corner_damping_min; None: the members'
     # largest plant Ta, max(largest td, delay_factor x nominal td) and largest J_nom / J.
     corner: tuple | None = None
-    corner_damping_min: float = 0.1
+    corner_damping_min: float = 0.08
     risk: str = "mean"  # over members 1..K: "mean" or "cvar"
     cvar_alpha: float = 0.8
     nominal_weight: float = 1.0  # weight of member 0 (the nominal airframe) in a batch of members
@@ -780,7 +779,7 @@ class HybridSearch:
     admissible points (one batch): the sampler finds the basin, the gradient descends in it."""
 
     tuner: Tuner
-    sample_steps: int = 60
+    sample_steps: int = 100
     popsize: int = 16
     sigma: float = 0.3
     seed: int = 0
