@@ -16,7 +16,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import dsude_jax as dj  # noqa: E402
-from dsude_jax.sim.scenario import _fastest, prepare  # noqa: E402
+from dsude_jax.sim.scenario import batch_loop_rate, prepare  # noqa: E402
 
 warnings.simplefilter("ignore", dj.DtWarning)
 dj.runtime.configure(cpu_flags=True, compilation_cache=True)
@@ -37,7 +37,7 @@ def main():
     print(f"{'case':8s} {'integ':6s} {'dt':>8s} {'dt*rate':>8s} {'status':>7s} {'rms err':>9s} {'peak err':>9s}")
     for name, g, c in cases:
         sc = dj.paper_scenario(dtype="float64", dt_check="off")
-        rate = _fastest(prepare(sc, g, c).params, c)
+        rate = batch_loop_rate(prepare(sc, g, c).params, c)
         ref = dj.evaluate(sc.replace(dt=5e-5), g, c)
         for integ in integrators:
             for dt in dts:

@@ -358,7 +358,7 @@ def test_report_monte_carlo_check_counts_what_the_runs_say():
     draws, keys = U.sample_batch(pop, sc, 7, np.arange(24))
     for name, g in named.items():
         dt = mc.resolve_dt(sc, mc.Config(name, g), pop)
-        m = dj.evaluate(U.apply(sc.replace(dt=dt, max_delay_steps=mc.ring_slots(pop, sc, dt)), draws, keys), g)
+        m = dj.evaluate(U.apply(sc.replace(dt=dt, max_delay_steps=mc.max_delay_steps(pop, sc, dt)), draws, keys), g)
         bad = (np.asarray(m.status) != dj.OK) | (np.degrees(np.asarray(m.peak)).max(1) > 20.0)
         assert rep[name]["failures"] == int(bad.sum()) and rep[name]["n"] == 24
         ok = np.asarray(m.status) == dj.OK

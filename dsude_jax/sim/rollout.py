@@ -482,7 +482,7 @@ def batch_mesh(devices=None) -> Mesh | None:
     return Mesh(np.array(devices), (BATCH_AXIS,)) if len(devices) > 1 else None
 
 
-def _layout(batch: int, devices, cpu_chunk: int = Options().cpu_chunk) -> tuple[int, int | None]:
+def batch_layout(batch: int, devices, cpu_chunk: int = Options().cpu_chunk) -> tuple[int, int | None]:
     """Padded batch size and CPU chunk length for ``batch`` samples over ``devices``."""
     n_dev = len(devices)
     per_dev = -(-batch // n_dev)
@@ -531,7 +531,7 @@ def _placed(sc: Scenario, gains, controller: str, devices, options: Options):
         return prep, None, None, None, prep.params
     devices = jax.devices() if devices is None else list(devices)
     mesh = batch_mesh(devices)
-    padded, chunk = _layout(prep.batch, devices, options.cpu_chunk)
+    padded, chunk = batch_layout(prep.batch, devices, options.cpu_chunk)
     return prep, mesh, padded, chunk, _pad_and_place(prep, padded, mesh)
 
 

@@ -481,7 +481,7 @@ def _slots(sc: Scenario, params: SimParams) -> int:
     return ring_slots(n_max)
 
 
-def fastest_rate(controller, gains, Ta_nom, Ta) -> np.ndarray | None:
+def loop_rate(controller, gains, Ta_nom, Ta) -> np.ndarray | None:
     """The fastest closed-loop rate per sample [1/s], shape (...,) (max over channels): the
     controller's linear error dynamics (``Controller.rates``, docs/model.md section 5)
     with its nominal Ta_nom, and the plant actuator's pole 1 / Ta. ``controller``: a name
@@ -499,12 +499,12 @@ def stiff_limit(integrator: str, rate) -> np.ndarray:
     return DT_RATE[integrator] / np.asarray(rate)
 
 
-def _fastest(params: SimParams, controller: str) -> float | None:
-    """``fastest_rate`` over the whole batch; None for traced values as well."""
+def batch_loop_rate(params: SimParams, controller: str) -> float | None:
+    """``loop_rate`` over the whole batch; None for traced values as well."""
     g, Ta_nom, Ta = params.ctrl.gains, params.ctrl.Ta, params.act.Ta
     if any(is_tracer(x) for x in (*g, Ta_nom, Ta)):
         return None
-    rate = fastest_rate(controller, g, Ta_nom, Ta)
+    rate = loop_rate(controller, g, Ta_nom, Ta)
     return None if rate is None else float(np.max(rate))
 
 
@@ -532,7 +532,7 @@ def recommended_dt(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -
     window and the reference's switch times all lie on the grid.
     """
     prep = prepare(sc.replace(dt_check="off", dt=_NICE[-1]), gains, controller)
-    rate = _fastest(prep.params, controller)
+    rate = batch_loop_rate(prep.params, controller)
     if rate is None and not CONTROLLERS[controller].has_rates:
         raise DSUDEInputError(
             f"recommended_dt: controller {controller!r} has no linear rate analysis; choose dt yourself "
@@ -554,7 +554,7 @@ def recommended_dt(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -
 
 
 def _check_dt(sc: Scenario, params: SimParams, controller: str) -> None:
-    rate = _fastest(params, controller)
+    rate = batch_loop_rate(params, controller)
     if rate is None:
         return
     limit = _dt_bound(sc, rate)

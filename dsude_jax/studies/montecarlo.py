@@ -30,7 +30,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from ..model.actuator import ring_slots as _ring_length
+from ..model.actuator import ring_slots
 from ..model.controllers import CONTROLLERS, DSUDEGains
 from ..sim.metrics import DIVERGED, LEFT_DOMAIN, OK, STATUS_NAMES
 from ..sim.rollout import evaluate, to_host
@@ -81,9 +81,9 @@ def resolve_dt(sc: Scenario, cfg: Config, pop: Population) -> float:
     return dt
 
 
-def ring_slots(pop: Population, sc: Scenario, dt: float) -> int:
+def max_delay_steps(pop: Population, sc: Scenario, dt: float) -> int:
     """One ring-buffer length for every chunk (no recompiles): the population's largest td."""
-    return _ring_length(math.ceil(max(pop.max_td, float(np.max(np.asarray(sc.td)))) / dt - 1e-9))
+    return ring_slots(math.ceil(max(pop.max_td, float(np.max(np.asarray(sc.td)))) / dt - 1e-9))
 
 
 def _fingerprint(sc: Scenario, configs, pop: Population, n: int, seed: int, chunk: int) -> dict:
@@ -154,7 +154,9 @@ def run(
     chunk = -(-n // -(-n // chunk))
     configs = [c._replace(dt=resolve_dt(sc, c, pop)) for c in configs]
     # The runner keeps neither overshoot nor rate (METRIC_FIELDS): the step need not accumulate them.
-    scen = {c.name: sc.replace(dt=c.dt, max_delay_steps=ring_slots(pop, sc, c.dt), transient=False) for c in configs}
+    scen = {
+        c.name: sc.replace(dt=c.dt, max_delay_steps=max_delay_steps(pop, sc, c.dt), transient=False) for c in configs
+    }
     n_chunks = -(-n // chunk)
     writer = out is not None and jax.process_index() == 0
     chunk_dir = os.path.join(out, "chunks") if out else None
@@ -264,7 +266,7 @@ def step_check(sc: Scenario, configs: list[Config], pop: Population, n: int, see
         dt = resolve_dt(sc, c, pop)
         m = [
             evaluate(
-                apply(sc.replace(dt=h, max_delay_steps=ring_slots(pop, sc, h)), draws, noise_key),
+                apply(sc.replace(dt=h, max_delay_steps=max_delay_steps(pop, sc, h)), draws, noise_key),
                 c.gains,
                 c.controller,
                 devices=devices,

@@ -124,7 +124,7 @@ def _flat_channels(g, *per_channel):
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _jacobians(ctrl: Controller, g, Ta, Ta_plant, J_ratio):
+def loop_jacobians(ctrl: Controller, g, Ta, Ta_plant, J_ratio):
     """A0, A1 (N, n, n) for N channels (fields of g and the rest (N,))."""
     z0 = jnp.zeros(len(loop_state_names(ctrl)), Ta.dtype)
 
@@ -148,7 +148,7 @@ def loop_matrices(g, Ta=0.05, Ta_plant=None, J_ratio=1.0, controller: str = "dsu
     ctrl = _controller(controller)
     with jax.enable_x64(True):
         flat, (Ta_f, Tp_f, r_f), shape = _flat_channels(g, ("Ta", Ta), ("Ta_plant", Ta_plant), ("J_ratio", J_ratio))
-        A0, A1 = _jacobians(
+        A0, A1 = loop_jacobians(
             ctrl, type(flat)(*(jnp.asarray(v) for v in flat)), *(jnp.asarray(x) for x in (Ta_f, Tp_f, r_f))
         )
     n = A0.shape[-1]
@@ -516,7 +516,7 @@ def _delay_aware_roots(A0, A1, td, M, converge_band, converge_tol):
 def _simulated_cells(sc, g: DSUDEGains, controller, max_halvings: int, progress):
     """The simulated verdict of every cell, stiff cells at dt / 2^k (one batch per k):
     (verdicts, dt per cell, RMS where converged, one record per batch)."""
-    from ..sim.scenario import fastest_rate, stiff_limit
+    from ..sim.scenario import loop_rate, stiff_limit
 
     cells = g.k1.shape[0]
     sim, rms, dts, groups = np.full(cells, UNRESOLVED), np.full((cells, 3), np.inf), np.full(cells, sc.dt), []
@@ -524,7 +524,7 @@ def _simulated_cells(sc, g: DSUDEGains, controller, max_halvings: int, progress)
     # A controller without its own rate analysis (BSUDE) shares DSUDE's gains and loops.
     ctrl = _controller(controller)
     ctrl = ctrl if ctrl.has_rates else CONTROLLERS["dsude"]
-    rate = fastest_rate(ctrl, g, channels(Ta_nom, "Scenario.Ta"), channels(sc.Ta, "Scenario.Ta"))
+    rate = loop_rate(ctrl, g, channels(Ta_nom, "Scenario.Ta"), channels(sc.Ta, "Scenario.Ta"))
     # the first k with dt / 2^k <= the stiffness limit; halving keeps td, T and the windows on the grid
     k = np.maximum(np.ceil(np.log2(sc.dt / stiff_limit(sc.integrator, rate)) - 1e-9), 0).astype(int)
     for kk in np.unique(k[k <= max_halvings]):

@@ -38,11 +38,11 @@ from ..model.controllers import CONTROLLERS, DSUDEGains, PIDGains
 from ..model.plant import Disturbance
 from ..sim.arrays import pad_rows
 from ..sim.metrics import OK, Metrics
-from ..sim.rollout import Options, _layout, evaluate
-from ..sim.scenario import Scenario, fastest_rate, stiff_limit
+from ..sim.rollout import Options, batch_layout, evaluate
+from ..sim.scenario import Scenario, loop_rate, stiff_limit
 from ..validation import DSUDEInputError, channels
 from . import stability as st
-from .montecarlo import ring_slots
+from .montecarlo import max_delay_steps
 from .uncertainty import Population, apply, sample_batch
 
 POSITIVE = ("k1", "Tf1", "k2", "Tf2", "k3", "Tfa")
@@ -199,7 +199,7 @@ def tuning_members(sc: Scenario, pop: Population, K: int, seed: int = 0, extra=N
         nominal[f] = np.broadcast_to(np.asarray(channels(x, f), np.float64), (1, v.shape[1]))
     merged = {f: np.concatenate([nominal[f], v]) for f, v in draws.items()}
     keys = np.concatenate([np.zeros((1, keys.shape[1]), keys.dtype), keys])
-    return apply(sc.replace(max_delay_steps=ring_slots(pop, sc, sc.dt)), merged, keys)
+    return apply(sc.replace(max_delay_steps=max_delay_steps(pop, sc, sc.dt)), merged, keys)
 
 
 def _members(sc: Scenario) -> int:
@@ -338,7 +338,7 @@ class Tuner:
                 per = lambda x: jnp.broadcast_to(x.astype(flat.k1.dtype), (S, 3)).reshape(-1)  # noqa: E731
                 Ta = per(Ta_nom)
                 Tp, r = jnp.full_like(Ta, self._corner[0]), jnp.full_like(Ta, self._corner[2])
-                out = st._jacobians(ctrl, flat, Ta, per(Tp0), per(r0)) + st._jacobians(ctrl, flat, Ta, Tp, r)
+                out = st.loop_jacobians(ctrl, flat, Ta, per(Tp0), per(r0)) + st.loop_jacobians(ctrl, flat, Ta, Tp, r)
                 return tuple(a.reshape((S, 3) + a.shape[-2:]) for a in out)
 
             def pull(z, cot):
@@ -378,11 +378,11 @@ class Tuner:
 
     def _pad(self, S: int) -> int:
         """Gain sets padded so that the batch divides the devices and fills the CPU chunks
-        (``rollout._layout``): padding inside a sharded program would take collectives."""
+        (``rollout.batch_layout``): padding inside a sharded program would take collectives."""
         n = len(self._devices)
         S_pad = -(-S // n) * n
         for cand in range(S_pad, S_pad + 64 * n, n):
-            if _layout(cand * self.K, self._devices, (self.options or Options()).cpu_chunk)[0] == cand * self.K:
+            if batch_layout(cand * self.K, self._devices, (self.options or Options()).cpu_chunk)[0] == cand * self.K:
                 return cand
         return S_pad
 
@@ -466,6 +466,17 @@ class Tuner:
                 grads = type(grads)(*(a + np.asarray(b)[:S] for a, b in zip(grads, damp[1])))
         return loss, worst, grads
 
+    def score(self, z, grad: bool = False):
+        """(loss (S,), worst metrics, gradient in z or None, admissible (S,)) of S gain sets in
+        z, on the host: what a step of any method needs of its candidates."""
+        # The linear checks' JAX part goes first: queued behind the simulation on the
+        # same device it would wait for it, and the numpy part with it.
+        lin = self._linearize(self.constraint.gains(z))
+        pending = self._dispatch(z, grad=grad)
+        lin_ok = self._linear_verdict(lin, np.shape(z[0])[0])  # numpy, while the simulation runs
+        loss, m, g = self._collect(pending)
+        return loss, m, g, self.simulated_ok(m) & lin_ok
+
     def loss(self, z):
         """(loss (S,), worst metrics) of S gain sets in z, on the host."""
         return self._collect(self._dispatch(z, grad=False))[:2]
@@ -519,7 +530,7 @@ class Tuner:
         roots = st.loop_roots(A0, A1, self._td0)
         corner = st.loop_roots(C0, C1, self._corner[1])
         sc = self.scenario
-        rate = fastest_rate(self.controller, g, self._Ta_nom, float(np.min(np.asarray(sc.Ta))))
+        rate = loop_rate(self.controller, g, self._Ta_nom, float(np.min(np.asarray(sc.Ta))))
         Ta, td, r = self._corner
         at = f"at the worst corner (Ta {Ta * 1e3:.0f} ms, td {td * 1e3:.0f} ms, J x {1 / r:.2f})"
         return {
@@ -574,14 +585,8 @@ class Tuner:
         # Backtracking acts on the step, not the gradient (Adam would undo a gradient scale).
         updates = jax.tree_util.tree_map(lambda u: u * s.lr_scale[:, None], updates)
         z_new = optax.apply_updates(s.z, updates)
-        # The linear checks' JAX part goes first: queued behind the simulation on the
-        # same device it would wait for it, and the numpy part with it.
-        lin = self._linearize(self.constraint.gains(z_new))
-        pending = self._dispatch(z_new, grad=True)
-        lin_ok = self._linear_verdict(lin, len(s.lr_scale))  # numpy, while the simulation runs
-        at_new = self._collect(pending)
-        per_new, m_new, _ = at_new
-        ok = self.simulated_ok(m_new) & lin_ok
+        per_new, m_new, g_new, ok = self.score(z_new, grad=True)
+        at_new = (per_new, m_new, g_new)
         keep = lambda a, b: jnp.where(ok.reshape((-1,) + (1,) * (np.ndim(a) - 1)), a, b)  # noqa: E731
         z = jax.tree_util.tree_map(keep, z_new, s.z)
         at_z = jax.tree_util.tree_map(lambda a, b: np.asarray(keep(a, b)), at_new, s.at_z)
@@ -679,12 +684,7 @@ class Search:
     def score(self, X: np.ndarray, s: SearchState):
         """(loss with inadmissible = fail, accepted, worst metrics) of flat candidates X."""
         tn = self.tuner
-        z = _unflat(tn.constraint.gains_cls, np.where(s.free, X, s.fixed))
-        lin = tn._linearize(tn.constraint.gains(z))
-        pending = tn._dispatch(z, grad=False)
-        lin_ok = tn._linear_verdict(lin, len(X))
-        per, m, _ = tn._collect(pending)
-        ok = tn.simulated_ok(m) & lin_ok
+        per, m, _, ok = tn.score(_unflat(tn.constraint.gains_cls, np.where(s.free, X, s.fixed)))
         return np.where(ok, per, tn.weights.fail), ok, m
 
     def _first(self, starts: list, sampler) -> SearchState:

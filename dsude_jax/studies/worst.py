@@ -291,7 +291,7 @@ class Problem:
         self.support = support(pop, sc)
         self.pop, self.nominal = pop, sc
         dt = mc.resolve_dt(sc, mc.Config(name, gains, controller), pop)
-        self.scenario = sc.replace(dt=dt, max_delay_steps=mc.ring_slots(pop, sc, dt), dt_check="off")
+        self.scenario = sc.replace(dt=dt, max_delay_steps=mc.max_delay_steps(pop, sc, dt), dt_check="off")
         # per channel, whatever was given (a scalar gain is the same for the three): one program shape
         self.gains = type(gains)(*(np.broadcast_to(np.asarray(v, np.float64), (3,)) for v in gains))
         self.controller = controller
