@@ -60,8 +60,8 @@ def main():
     for lo, hi in zip(edges[:-1], edges[1:]):
         row = []
         for zname, zsel in (("zeta < 0.3", zeta < 0.3), ("zeta >= 0.3", zeta >= 0.3)):
-            sel = (m.alpha_td >= lo) & (m.alpha_td < hi) & (m.sim != st.UNRESOLVED) & zsel
-            conv = int((sel & (m.sim == st.CONVERGED)).sum())
+            sel = (m.alpha_td >= lo) & (m.alpha_td < hi) & (m.sim != dj.Status.UNRESOLVED) & zsel
+            conv = int((sel & (m.sim == dj.OK)).sum())
             row.append(f"{zname}: {int(sel.sum()):5d}, {conv:5d}")
         print(f"    [{lo:5.2f}, {hi:5.2f}): " + "; ".join(row))
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)

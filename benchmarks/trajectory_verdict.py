@@ -45,10 +45,10 @@ def main(argv=None) -> int:
     t = time.perf_counter()
     m = st.region_map("Ts2", (1e-4, 1.0), "Tf1", (1e-3, 1.0), n=args.n, trajectory=True)
     wall = time.perf_counter() - t
-    simulated = m.sim != st.UNRESOLVED
+    simulated = m.sim != dj.Status.UNRESOLVED
     lam = m.lyapunov
     decays = np.isfinite(lam) & (lam < 0)
-    converged = m.sim == st.CONVERGED
+    converged = m.sim == dj.OK
     local = m.alpha_td < 0
     hidden = simulated & local & ~converged  # locally stable, not converging
     out = dict(

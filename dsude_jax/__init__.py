@@ -38,7 +38,7 @@ from .model.plant import Disturbance
 from .model.references import DEG, FromFunction, PaperReference, RefSample, Sinusoid, Step
 from .sim import devices
 from .sim.devices import enable_compilation_cache, init_distributed, use_cpu_loop_kernels, use_host_devices
-from .sim.metrics import DIVERGED, LEFT_DOMAIN, OK, Metrics
+from .sim.metrics import DIVERGED, LEFT_DOMAIN, OK, Metrics, Status
 from .sim.rollout import Options, Trajectory, batch_mesh, evaluate, rms, simulate
 from .sim.scenario import DtWarning, Scenario, paper_scenario, prepare, recommended_dt
 from .studies import montecarlo, stability, uncertainty
@@ -61,6 +61,7 @@ __all__ = [
     "DIVERGED",
     "LEFT_DOMAIN",
     "OK",
+    "Status",
     "Metrics",
     "Disturbance",
     "DEG",

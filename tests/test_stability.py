@@ -60,16 +60,16 @@ def test_55_holds_but_delay_free_loop_unstable_confirmed_by_simulation():
     sc = dj.paper_scenario(td=0.0, T=2.0, rms_window=(1.0, 2.0), peak_after=1.0)
     sc = sc.replace(dt=dj.recommended_dt(sc, G_BAD))
     verdict, m = st.simulate_verdict(sc, G_BAD)
-    assert int(verdict) == st.DIVERGED_SIM and float(m.t_fail) < 2.0
+    assert int(verdict) in (dj.DIVERGED, dj.LEFT_DOMAIN) and float(m.t_fail) < 2.0
 
 
 def test_delay_destabilizes_a_55_and_hurwitz_point_confirmed_by_simulation():
     assert st.conditions_55(G1).holds.all() and np.all(st.spectral_abscissa(G1, 0.05) < 0)
     assert np.all(st.spectral_abscissa(G1, 0.05, td=0.12) > 1.0)
     verdict, _ = st.simulate_verdict(dj.paper_scenario(td=0.12), G1)
-    assert int(verdict) == st.DIVERGED_SIM
+    assert int(verdict) in (dj.DIVERGED, dj.LEFT_DOMAIN)
     verdict, _ = st.simulate_verdict(dj.paper_scenario(td=0.04), G1)
-    assert int(verdict) == st.CONVERGED
+    assert int(verdict) == dj.OK
 
 
 def test_delay_aware_root_converges_with_collocation_nodes():

@@ -471,7 +471,7 @@ def test_ctrl_c_then_resume_on_an_own_airframe_with_baseline_gains(tmp_path):
     A0, A1, td = st.hover_loop(sc, dj.DSUDEGains.table1())
     np.testing.assert_allclose(rep["linear"]["Table 1"]["slowest"], st.rightmost_root(A0, A1, td).max(), rtol=1e-6)
     d = rep["delay"]["Table 1"]  # the largest grid td with every grid td up to it converged
-    bad = [td for td, v in zip(d["td"], d["verdict"]) if v != st.CONVERGED]
+    bad = [td for td, v in zip(d["td"], d["verdict"]) if v != dj.OK]
     assert d["delay_margin_sim"] == (round(bad[0] - 0.005, 9) if bad else d["td"][-1])
     with np.load(out / "mc_check" / "results.npz") as r:
         J, Ta = r["param/J"], r["param/Ta"]

@@ -221,7 +221,7 @@ def simulated_delay_margin(sc: Scenario, named: dict, controller: str) -> dict:
     for name, g in named.items():
         s = sc.replace(td=tds[:, None], dt_check="off")
         verdict, _ = st.simulate_verdict(s, g, controller)
-        bad = np.flatnonzero(verdict != st.CONVERGED)
+        bad = np.flatnonzero(verdict != OK)
         margin = float(tds[bad[0] - 1]) if bad.size and bad[0] > 0 else (0.0 if bad.size else float(tds[-1]))
         out[name] = dict(delay_margin_sim=margin, td=tds.tolist(), verdict=verdict.tolist())
     return out
@@ -826,7 +826,7 @@ def _plots(out: str, sc: Scenario, history: list[dict], named: dict, rep: dict, 
             alpha = [float(st.rightmost_root(A0, A1, float(td)).max()) for td in tds]
             (line,) = a1.plot(tds * 1e3, alpha, label=name)
             d = rep["delay"][name]
-            sim_bad = [td for td, v in zip(d["td"], d["verdict"]) if v != st.CONVERGED and td <= 0.2]
+            sim_bad = [td for td, v in zip(d["td"], d["verdict"]) if v != OK and td <= 0.2]
             a1.plot(np.array(sim_bad) * 1e3, np.zeros(len(sim_bad)), "x", color=line.get_color(), ms=4)
             r = rep["linear"][name]["roots"].ravel()
             r = r[(np.abs(r) <= st.OMEGA_DOMINANT) & (r.imag >= 0)]

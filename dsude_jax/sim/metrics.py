@@ -24,14 +24,46 @@ bad" loudly and its neighbours are untouched.
 
 from __future__ import annotations
 
+import enum
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-OK, DIVERGED, LEFT_DOMAIN = 0, 1, 2
-STATUS_NAMES = {OK: "ok", DIVERGED: "diverged", LEFT_DOMAIN: "left domain"}
+
+class Status(enum.IntEnum):
+    """How a run ended, one vocabulary for every layer (as diffrax's ``RESULTS``: a code and
+    a message). The engine's scan sets the first three per sample; the verdicts built on a
+    run add the others: ``stability.simulate_verdict`` calls a run that is OK and settles
+    OK, and one that is OK but does not settle OSCILLATING; a region-map cell that no dt
+    tried resolves is UNRESOLVED. The codes are plain ints inside JAX programs."""
+
+    OK = 0
+    DIVERGED = 1
+    LEFT_DOMAIN = 2
+    OSCILLATING = 3
+    UNRESOLVED = 4
+
+    @property
+    def label(self) -> str:
+        """The word the tools print and write for this code ("left domain")."""
+        return self.name.lower().replace("_", " ")
+
+    @property
+    def message(self) -> str:
+        return _MESSAGES[self]
+
+
+_MESSAGES = {
+    Status.OK: "the run stayed finite and inside the Euler domain (a verdict: and settled within its tolerance)",
+    Status.DIVERGED: "a state became non-finite or exceeded state_bound",
+    Status.LEFT_DOMAIN: "|theta| exceeded theta_limit, where the Euler kinematics are singular",
+    Status.OSCILLATING: "finite, but the peak |error| after peak_after exceeds the tolerance",
+    Status.UNRESOLVED: "not simulated: the loop is too stiff for every dt tried",
+}
+OK, DIVERGED, LEFT_DOMAIN = Status.OK, Status.DIVERGED, Status.LEFT_DOMAIN
+RUN_STATUSES = (OK, DIVERGED, LEFT_DOMAIN)  # the codes a run itself ends with
 
 
 class Metrics(NamedTuple):
@@ -52,7 +84,7 @@ class Metrics(NamedTuple):
     def summary(self) -> str:
         """One line: how many samples are ok, diverged, left the domain."""
         s = np.atleast_1d(np.asarray(self.status))
-        parts = [f"{int(np.sum(s == k))} {name}" for k, name in STATUS_NAMES.items()]
+        parts = [f"{int(np.sum(s == k))} {k.label}" for k in RUN_STATUSES]
         return f"{s.size} samples: " + ", ".join(parts)
 
 

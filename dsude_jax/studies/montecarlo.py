@@ -32,7 +32,7 @@ import numpy as np
 
 from ..model.actuator import ring_slots
 from ..model.controllers import CONTROLLERS, DSUDEGains
-from ..sim.metrics import DIVERGED, LEFT_DOMAIN, OK, STATUS_NAMES
+from ..sim.metrics import OK, RUN_STATUSES, Status
 from ..sim.rollout import evaluate, to_host
 from ..sim.scenario import Scenario, nice_dt, prepare, recommended_dt
 from ..validation import DSUDEInputError, on_grid
@@ -408,7 +408,7 @@ def summarize(results: dict, peak_limit_deg: float | None = None, n_worst: int =
         worst = [
             dict(
                 index=int(results["index"][i]),
-                status=STATUS_NAMES[int(status[i])],
+                status=Status(int(status[i])).label,
                 t_fail=None if ok[i] else float(results[f"{name}/t_fail"][i]),
                 peak_deg=[float(v) for v in np.degrees(results[f"{name}/peak"][i])] if ok[i] else None,
                 rms_deg=[float(v) for v in np.degrees(results[f"{name}/rms"][i])] if ok[i] else None,
@@ -448,7 +448,7 @@ def summarize(results: dict, peak_limit_deg: float | None = None, n_worst: int =
             failures=k,
             failure_rate=k / n,
             wilson95=[lo, hi],
-            status={STATUS_NAMES[s]: int(np.sum(status == s)) for s in (OK, DIVERGED, LEFT_DOMAIN)},
+            status={s.label: int(np.sum(status == s)) for s in RUN_STATUSES},
             out_of_spec=int(np.sum(bad & ok)),
             metrics=metrics,
             worst=worst,

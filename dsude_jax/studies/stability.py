@@ -29,7 +29,7 @@ import numpy as np
 
 from ..model.controllers import CONTROLLERS, Controller, ControllerParams, DSUDEGains, Measurement
 from ..model.references import RefSample
-from ..sim.metrics import OK
+from ..sim.metrics import OK, Status
 from ..validation import DSUDEInputError, channels
 
 # ---------------------------------------------------------------- (55)
@@ -318,30 +318,24 @@ def delay_margin_linear(A0, A1, td_max: float = 0.5, step: float = 1e-3, M: int 
 
 # ---------------------------------------------------------------- simulation
 
-CONVERGED, OSCILLATING, DIVERGED_SIM = 0, 1, 2
-SIM_NAMES = {CONVERGED: "converged", OSCILLATING: "oscillating", DIVERGED_SIM: "diverged"}
-
 
 def simulate_verdict(sc, g: DSUDEGains, controller: str = "dsude", tol: float = np.radians(3.0)):
-    """Classify batched nonlinear rollouts: (verdict (B,), metrics).
+    """Classify batched nonlinear rollouts: (verdict (B,), metrics), codes of ``Status``.
 
-    diverged: the rollout's status is not OK (non-finite, |state| > state_bound,
-    or pitch beyond theta_limit); oscillating: finite, but the peak |error| after
-    ``peak_after`` exceeds ``tol`` (default 3 deg) on some channel, i.e. the loop
-    did not settle onto the reference; converged: otherwise. The paper's Table 1
-    run peaks at 1.65 deg after 5 s; RDSUDE at Ta = 0.1 at 20 deg.
+    DIVERGED or LEFT_DOMAIN: the rollout's own status (non-finite, |state| >
+    state_bound, or pitch beyond theta_limit); OSCILLATING: finite, but the peak
+    |error| after ``peak_after`` exceeds ``tol`` (default 3 deg) on some channel, i.e.
+    the loop did not settle onto the reference; OK ("converged"): otherwise.
     """
     from ..sim.rollout import evaluate
 
     m = evaluate(sc, g, controller)
     status, peak = np.asarray(m.status), np.asarray(m.peak)
-    verdict = np.where(status != OK, DIVERGED_SIM, np.where(np.max(peak, axis=-1) > tol, OSCILLATING, CONVERGED))
+    verdict = np.where(status != OK, status, np.where(np.max(peak, axis=-1) > tol, Status.OSCILLATING, OK))
     return verdict, m
 
 
 # ---------------------------------------------------------------- region maps
-
-UNRESOLVED = -1  # simulated verdict not computed: the cell needs a dt below the finest one tried
 
 
 class RegionMap(NamedTuple):
@@ -350,9 +344,9 @@ class RegionMap(NamedTuple):
     margins: Conditions55 of (ny, nx, 3); holds55 (ny, nx); alpha0, alpha_td:
     worst channel's rightmost real part about hover without / with the dead time
     [1/s] (local verdicts); unconverged: cells where the collocation with M and 2M
-    nodes disagree (their alpha_td is the 2M value, not trusted); sim: CONVERGED /
-    OSCILLATING / DIVERGED_SIM / UNRESOLVED; dt: the step each cell was simulated at [s]
-    (the scenario's, or halved until the cell's fastest mode is resolved); rms:
+    nodes disagree (their alpha_td is the 2M value, not trusted); sim: ``Status``
+    (OK: converged, OSCILLATING, DIVERGED / LEFT_DOMAIN, UNRESOLVED); dt: the step
+    each cell was simulated at [s] (the scenario's, or halved until the cell's fastest mode is resolved); rms:
     14-16 s RMS per channel [rad] (inf where not converged); seconds: time per
     verdict; sim_groups: per simulated dt, the cells and seconds it took.
     """
@@ -379,8 +373,8 @@ class RegionMap(NamedTuple):
     def summary(self) -> dict:
         """Counts of agreement between (55) and the three other notions of stability."""
         lin, dly = self.alpha0 < 0, self.alpha_td < 0
-        resolved = self.sim != UNRESOLVED
-        sim_ok = self.sim == CONVERGED
+        resolved = self.sim != Status.UNRESOLVED
+        sim_ok = self.sim == OK
         h = self.holds55
         local_only = dly & resolved & ~sim_ok
         return {
@@ -426,7 +420,9 @@ class RegionMap(NamedTuple):
             ),
             (
                 "nonlinear simulation",
-                np.where(self.sim == UNRESOLVED, 3, self.sim),
+                np.select(
+                    [self.sim == OK, self.sim == Status.OSCILLATING, self.sim == Status.UNRESOLVED], [0, 1, 3], 2
+                ),
                 [good, "#f7d58b", bad, grey],
                 ["converged", "oscillating", "diverged", "unresolved"],
             ),
@@ -449,7 +445,7 @@ class RegionMap(NamedTuple):
                 ax.set_xscale("log")
                 ax.set_yscale("log")
         if rms:
-            r = np.where(self.sim == CONVERGED, np.degrees(np.max(self.rms, axis=-1)), np.nan)
+            r = np.where(self.sim == OK, np.degrees(np.max(self.rms, axis=-1)), np.nan)
             if np.isfinite(r).any():
                 cs = axes[1, 1].contour(X, Y, r, levels=6, colors="k", linewidths=0.6, alpha=0.7)
                 axes[1, 1].clabel(cs, fmt="%.2f deg", fontsize=6)
@@ -519,7 +515,7 @@ def _simulated_cells(sc, g: DSUDEGains, controller, max_halvings: int, progress)
     from ..sim.scenario import loop_rate, stiff_limit
 
     cells = g.k1.shape[0]
-    sim, rms, dts, groups = np.full(cells, UNRESOLVED), np.full((cells, 3), np.inf), np.full(cells, sc.dt), []
+    sim, rms, dts, groups = np.full(cells, Status.UNRESOLVED), np.full((cells, 3), np.inf), np.full(cells, sc.dt), []
     Ta_nom = sc.Ta if sc.Ta_nom is None else sc.Ta_nom
     # A controller without its own rate analysis (BSUDE) shares DSUDE's gains and loops.
     ctrl = _controller(controller)
@@ -536,7 +532,7 @@ def _simulated_cells(sc, g: DSUDEGains, controller, max_halvings: int, progress)
         sub = DSUDEGains(*(v[sel] for v in g))
         verdict, m = simulate_verdict(sc.replace(dt=dt, dt_check="off"), sub, controller)
         sim[sel], dts[sel] = verdict, dt
-        rms[sel] = np.where(verdict[:, None] == CONVERGED, np.asarray(m.rms), np.inf)
+        rms[sel] = np.where(verdict[:, None] == OK, np.asarray(m.rms), np.inf)
         groups.append(dict(dt=dt, cells=int(sel.sum()), seconds=time.perf_counter() - t1))
     return sim, dts, rms, groups
 
@@ -594,7 +590,7 @@ def region_map(
     ``unconverged``. Cells whose fastest mode is too stiff for the scenario's dt
     (``recommended_dt``'s bound) are simulated at dt / 2^k, the first that resolves
     them, k <= ``max_halvings``: one batch, and one compilation, per k. The rest
-    are UNRESOLVED. ``progress(dt, cells)`` is called before each batch. ``trajectory``: also
+    are ``Status.UNRESOLVED``. ``progress(dt, cells)`` is called before each batch. ``trajectory``: also
     the largest Lyapunov exponent along the run of every simulated cell, at its dt
     (``trajectory_exponent``; nan where the run failed or was not simulated).
     """
@@ -627,15 +623,16 @@ def region_map(
     if simulate:
         sim, dts, rms, groups = _simulated_cells(sc, g, controller, max_halvings, progress)
     else:
-        sim, dts, rms, groups = np.full(n * n, UNRESOLVED), np.full(n * n, sc.dt), np.full((n * n, 3), np.inf), []
+        sim, dts, groups = np.full(n * n, Status.UNRESOLVED), np.full(n * n, sc.dt), []
+        rms = np.full((n * n, 3), np.inf)
     secs["simulation"] = time.perf_counter() - t0
 
     lam = None
     if trajectory and simulate:
         t0 = time.perf_counter()
         lam = np.full(n * n, np.nan)
-        for dt in np.unique(dts[sim != UNRESOLVED]):
-            sel = (dts == dt) & (sim != UNRESOLVED)
+        for dt in np.unique(dts[sim != Status.UNRESOLVED]):
+            sel = (dts == dt) & (sim != Status.UNRESOLVED)
             l_, s_ = trajectory_exponent(sc.replace(dt=float(dt), dt_check="off"), DSUDEGains(*(v[sel] for v in g)),
                                          controller)  # fmt: skip
             lam[sel] = np.where(s_ == OK, l_, np.nan)
