@@ -12,14 +12,30 @@ import sys
 DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 
 
+def commit() -> str:
+    """The checkout's commit (short hash), "+changes" where tracked files differ from it."""
+    import subprocess
+
+    root = os.path.dirname(DIR)
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True)
+    except OSError:
+        return "unknown (no git)"
+    if head.returncode:
+        return "unknown (not a git checkout)"
+    return head.stdout.strip() + ("+changes" if dirty.stdout.strip() else "")
+
+
 def provenance() -> dict:
-    """The command that ran, when, where and on what."""
+    """The command that ran, at which commit, when, where and on what."""
     import jax
     import jaxlib
     import numpy
 
     return dict(
         command="python " + " ".join([os.path.relpath(sys.argv[0])] + sys.argv[1:]),
+        commit=commit(),
         date=datetime.date.today().isoformat(),
         machine=f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.system()}",
         versions=f"python {platform.python_version()}, jax {jax.__version__}, jaxlib {jaxlib.__version__}, "

@@ -1,9 +1,9 @@
-"""Render the benchmark tables of docs/performance.md (and the README's throughput line)
-from the results in benchmarks/results/.
+"""Render the benchmark tables of docs/ (performance.md, worst_case.md, stability.md) and the
+README's throughput line from the results in benchmarks/results/.
 
 Each table sits between ``<!-- report:NAME -->`` and ``<!-- /report:NAME -->`` in a
 page and is replaced with one rendered from ``benchmarks/results/<json>.json``, under a
-line giving the command, date, machine and versions that produced it. A result
+line giving the command, commit, date, machine and versions that produced it. A result
 that is missing leaves its table saying so. The prose around the tables is not
 touched.
 
@@ -25,6 +25,7 @@ RESULTS = os.path.join(HERE, "results")
 PAGES = [
     os.path.join(HERE, "..", "docs", "performance.md"),
     os.path.join(HERE, "..", "docs", "worst_case.md"),
+    os.path.join(HERE, "..", "docs", "stability.md"),
     os.path.join(HERE, "..", "README.md"),
 ]
 
@@ -37,7 +38,8 @@ def _table(head: list[str], rows: list[list]) -> str:
 
 def _origin(d: dict) -> str:
     versions = d.get("versions") or f"jax {d.get('jax', '?')}"
-    return f"`{d['command']}`, {d['date']}, {d['machine']}; {versions}."
+    at = f" at commit {d['commit']}" if d.get("commit") else ""
+    return f"`{d['command']}`{at}, {d['date']}, {d['machine']}; {versions}."
 
 
 def throughput(d: dict) -> str:
@@ -192,6 +194,23 @@ def worst_case_calibration(d: dict) -> str:
     return f"{_origin(d)} The rare case's failure rate by sampling.\n\n{_table(head, [row])}"
 
 
+def trajectory_verdict(d: dict) -> str:
+    n, sim = d["cells"], d["simulated"]
+    pct = lambda k: f"{d[k]:,} ({100 * d[k] / max(sim, 1):.1f} %)"  # noqa: E731
+    rows = [
+        ["cells simulated", f"{sim:,} of {n:,}"],
+        ["exponent < 0 and run finite, agrees with simulated 'converged'", pct("agree_cells")],
+        ["delay-aware root about hover < 0, agrees with 'converged'", f"{100 * d['local_agreement']:.1f} %"],
+        ["locally stable (root < 0), not converging", f"{d['locally_stable_not_converging']:,}"],
+        ["... of those, flagged by the exponent (>= 0 or run failed)", f"{d['of_those_flagged']:,}"],
+        ["exponent < 0, not converging", f"{d['exponent_stable_sim_not']:,}"],
+        ["exponent >= 0, converging", f"{d['exponent_unstable_sim_converged']:,}"],
+    ]
+    secs = ", ".join(f"{k} {v:.0f} s" for k, v in d["seconds"].items())
+    note = f"{d['n']} x {d['n']} map of Ts2 x Tf1, the other gains Table 1, the paper scenario; seconds: {secs}."
+    return f"{_origin(d)} {note}\n\n{_table(['', 'cells'], rows)}"
+
+
 RENDER = {
     "throughput": throughput,
     "throughput_brief": throughput_brief,
@@ -200,6 +219,7 @@ RENDER = {
     "tuners": tuners,
     "worst_case": worst_case,
     "worst_case_calibration": worst_case_calibration,
+    "trajectory_verdict": trajectory_verdict,
 }
 SOURCE = {"throughput_brief": "throughput"}  # a table rendered from another table's result
 
