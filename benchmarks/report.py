@@ -1,5 +1,5 @@
-"""Render the benchmark tables of docs/ (performance.md, worst_case.md, stability.md) and the
-README's throughput line from the results in benchmarks/results/.
+"""Render the benchmark tables of docs/ (performance.md, worst_case.md, stability.md,
+tuning.md) and the README's throughput line and main-job table from the results in benchmarks/results/.
 
 Each table sits between ``<!-- report:NAME -->`` and ``<!-- /report:NAME -->`` in a
 page and is replaced with one rendered from ``benchmarks/results/<json>.json``, under a
@@ -26,6 +26,7 @@ PAGES = [
     os.path.join(HERE, "..", "docs", "performance.md"),
     os.path.join(HERE, "..", "docs", "worst_case.md"),
     os.path.join(HERE, "..", "docs", "stability.md"),
+    os.path.join(HERE, "..", "docs", "tuning.md"),
     os.path.join(HERE, "..", "README.md"),
 ]
 
@@ -211,6 +212,46 @@ def trajectory_verdict(d: dict) -> str:
     return f"{_origin(d)} {note}\n\n{_table(['', 'cells'], rows)}"
 
 
+def main_job(d: dict) -> str:
+    """docs/tuning.md: the main job's report.txt as it wrote it."""
+    body = "\n".join("    " + line if line else "" for line in d["report_txt"].rstrip("\n").splitlines())
+    return f"{_origin(d)} The whole command took {d['wall_s']:.0f} s; `report.txt`:\n\n{body}"
+
+
+def main_job_brief(d: dict) -> str:
+    """The README's table: the main job's report on Table 1, Table 3 and the tuned gains."""
+    rep = d["report"]
+    names = [k for k in ("Table 1", "Table 3", "tuned") if k in rep["nominal"]]
+    f = lambda xs, p=3: " / ".join(f"{x:.{p}f}" for x in xs)  # noqa: E731
+    rows = [
+        ["nominal RMS 14-16 s [deg] (r, p, y)"] + [f(rep["nominal"][k]["rms"]) for k in names],
+        ["nominal overshoot [deg]"] + [f(rep["nominal"][k]["overshoot"], 2) for k in names],
+        ["slowest mode [1/s], least zeta"] + [f"{rep['linear'][k]['slowest']:.2f}, {rep['linear'][k]['zeta']:.2f}"
+                                              for k in names],
+        ["delay margin linear / simulated"] + [
+            f"{rep['linear'][k]['delay_margin_linear'] * 1e3:.0f} / {rep['delay'][k]['delay_margin_sim'] * 1e3:.0f} ms"
+            for k in names
+        ],
+    ]  # fmt: skip
+    mc = rep.get("mc") or {}
+    if mc:
+        n = next(iter(mc.values()))["n"]
+        fails = lambda r: f"{r['failures']:,}" + (f" ({100 * r['failures'] / r['n']:.0f} %)" if r["failures"] else "")  # noqa: E731
+        rows.append([f"{n:,} fresh airframes: failures"] + [fails(mc[k]) if k in mc else "-" for k in names])
+        rows.append(["their median RMS [deg]"] + [f(mc[k]["rms_p50"]) if k in mc and mc[k]["rms_p50"] else "-"
+                                                  for k in names])  # fmt: skip
+    worst = rep.get("worst") or {}
+    if worst:
+        cell = lambda r: (
+            "diverged" if r["diverged"] else f"{max(r['peak_deg']):.1f}" + (" (fails)" if r["failed"] else "")
+        )  # noqa: E731
+        rows.append(["worst airframe found: peak [deg]"] + [cell(worst[k]) if k in worst else "-" for k in names])
+    return (
+        f"{_origin(d)} {d['wall_s']:.0f} s for the whole command; every figure in "
+        f"[docs/tuning.md](docs/tuning.md).\n\n{_table([''] + names, rows)}"
+    )
+
+
 RENDER = {
     "throughput": throughput,
     "throughput_brief": throughput_brief,
@@ -220,8 +261,13 @@ RENDER = {
     "worst_case": worst_case,
     "worst_case_calibration": worst_case_calibration,
     "trajectory_verdict": trajectory_verdict,
+    "main_job": main_job,
+    "main_job_brief": main_job_brief,
 }
-SOURCE = {"throughput_brief": "throughput"}  # a table rendered from another table's result
+SOURCE = {
+    "throughput_brief": "throughput",
+    "main_job_brief": "main_job",
+}  # a table rendered from another table's result
 
 
 def render(page: str) -> str:

@@ -5,11 +5,15 @@ tuning/worst.py: the peak |error| after 5 s over the 20 deg failure limit):
 
 - often: RDSUDE with Table 1's gains on the default population (about 4.5 %
   of its draws fail, docs/montecarlo.md);
-- rarely: the main job's gains (docs/tuned_gains_fleet.json) on the default
+- rarely: tuned gains (benchmarks/data/worst_case_gains.json) on the default
   population with the dead time's range widened to 20-70 ms (``--rare-td-high``;
   its failure rate in 100,000 draws is measured by ``--calibrate``);
-- tuned: the main job's gains on the default population (0 failures in 10,000
-  draws).
+- tuned: the same gains on the default population (0 failures in 10,000 draws).
+
+The gains are a main job's output frozen with the results measured on them (an
+earlier version of the job, best loss 2.3711; docs/tuned_gains_fleet.json is what
+the job writes today): the rare case is calibrated for them, and a benchmark whose
+gains moved with every change to the tuner would not compare from run to run.
 
 For each case and seed every method gets the same budget of wall time, its
 programs compiled before the clock starts; each starts from the seed's draws.
@@ -44,7 +48,7 @@ def problem(case: str, rare_td_high: float, tuned_gains: str | None = None):
     from dsude_jax.studies.uncertainty import population_from_config
 
     sc = dj.paper_scenario(noise_period=5e-3)
-    tuned = dj.DSUDEGains.load(tuned_gains or os.path.join(ROOT, "docs", "tuned_gains_fleet.json"))
+    tuned = dj.DSUDEGains.load(tuned_gains or os.path.join(ROOT, "benchmarks", "data", "worst_case_gains.json"))
     if case == "often":
         return W.Problem(sc, dj.DSUDEGains.table1(), population_from_config({}), "rdsude", name="rdsude")
     if case == "rarely":
@@ -90,7 +94,7 @@ def main(argv=None) -> int:
     ap.add_argument("--rare-td-high", type=float, default=0.07)
     ap.add_argument(
         "--tuned-gains",
-        help="gains.json of the rarely and tuned cases (default: docs/tuned_gains_fleet.json)",
+        help="gains.json of the rarely and tuned cases (default: benchmarks/data/worst_case_gains.json)",
     )
     ap.add_argument("--calibrate", type=int, metavar="N", help="only: the rare case's failure rate over N draws")
     ap.add_argument("--no-save", action="store_true")
