@@ -35,7 +35,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-save", action="store_true", help="leave benchmarks/results and docs/ as they are")
     args = ap.parse_args(argv)
     sys.path.insert(0, HERE)
-    from provenance import save
+    from provenance import provenance, save
+
+    origin = provenance()  # the commit that runs, not whatever is checked out when it ends
 
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, "run")
@@ -54,7 +56,7 @@ def main(argv=None) -> int:
         if args.no_save:
             return 0
         save("main_job", dict(job="python tuning/tune.py --preset paper", wall_s=round(wall, 1), report=report,
-                              report_txt=text))  # fmt: skip
+                              report_txt=text), origin)  # fmt: skip
         shutil.copyfile(os.path.join(out, "gains.json"), os.path.join(ROOT, "docs", "tuned_gains_fleet.json"))
         for name in ("response", "margins"):
             shutil.copyfile(

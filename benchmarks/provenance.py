@@ -43,12 +43,13 @@ def provenance() -> dict:
     )
 
 
-def save(name: str, data: dict) -> str:
-    """Write ``data`` with its provenance to benchmarks/results/<name>.json; returns the path."""
+def save(name: str, data: dict, origin: dict | None = None) -> str:
+    """Write ``data`` with its provenance (``origin``: taken when the run started; default now)
+    to benchmarks/results/<name>.json; returns the path."""
     os.makedirs(DIR, exist_ok=True)
     path = os.path.join(DIR, f"{name}.json")
     with open(path, "w") as f:
-        json.dump({**provenance(), **data}, f, indent=1)
+        json.dump({**(origin or provenance()), **data}, f, indent=1)
         f.write("\n")
     print(f"wrote {os.path.relpath(path)}")
     return path

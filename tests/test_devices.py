@@ -44,7 +44,7 @@ def test_second_process_hits_the_cache(tmp_path):
     assert _run(tmp_path) >= 1
 
 
-# A script's start: imports, benchmarks/ (argv[1]) on the path; then, after
+# A script's start: imports, benchmarks/dev/ (argv[1]) on the path; then, after
 # whatever must come before JAX starts, a short scenario, 8 gain sets, the
 # jitted metrics and the gradient of the summed RMS. Each program compiles once
 # (the cache is off): the numbers come from the compiled objects whose HLO is read.
@@ -88,11 +88,11 @@ FUSION_SCRIPT = (
 
 
 def _script_run(script: str, *args: str, **env_vars: str) -> dict:
-    """Run ``script`` in a fresh process (benchmarks/ importable, cache off, XLA_FLAGS
+    """Run ``script`` in a fresh process (benchmarks/dev/ importable, cache off, XLA_FLAGS
     left to dsude_jax) and return the JSON it prints after "OUT"."""
     env = dict(os.environ, DSUDE_JAX_CACHE="0", **env_vars)
     env.pop("XLA_FLAGS", None)
-    bench = str(Path(__file__).resolve().parents[1] / "benchmarks")
+    bench = str(Path(__file__).resolve().parents[1] / "benchmarks" / "dev")
     res = subprocess.run(
         [sys.executable, "-c", script, bench, *args], capture_output=True, text=True, env=env, timeout=300
     )
@@ -109,7 +109,7 @@ def test_cpu_multi_output_fusion_same_numbers_less_arithmetic():
     assert on["on"] and "xla_cpu_use_multi_output_fusion" in on["flags"]
     assert not off["on"] and "xla_cpu_use_multi_output_fusion" not in off["flags"]
     # XLA takes the option: the gradient's scan bodies do clearly less work
-    # (3.6x less at the paper scenario, batch 128: benchmarks/gradient_hlo.py).
+    # (3.6x less at the paper scenario, batch 128: benchmarks/dev/gradient_hlo.py).
     assert on["ops"] < 0.8 * off["ops"], (on["ops"], off["ops"])
     # Fusion regroups float32 arithmetic, nothing else.
     for key in ("rms", "peak", "grad"):

@@ -2,16 +2,11 @@
 algorithm as dsude_jax (so their speeds compare like with like), the plain one
 converges at first order in dt to the same limit (why it needs a finer dt)."""
 
-import sys
-from pathlib import Path
-
 import numpy as np
+import numpy_baseline  # benchmarks/, on the path by pyproject's pytest pythonpath
 import pytest
 
 import dsude_jax as dj
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import numpy_baseline  # noqa: E402
 
 T, WINDOW = 3.0, (1.0, 3.0)
 

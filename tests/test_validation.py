@@ -55,6 +55,22 @@ def test_bad_input_raises_before_compiling(sc_kw, g_kw, controller, match):
     assert rollout._core._cache_size() == before
 
 
+def test_a_controller_object_runs_as_its_name_does():
+    """evaluate takes a Controller as stability does: a registered one shares its name's
+    program (nothing new compiles), and one of the user's own runs through the same engine."""
+    from dsude_jax.model import controllers as C
+
+    by_name = dj.evaluate(SC, G, "dsude")
+    before = rollout._core._cache_size()
+    np.testing.assert_array_equal(dj.evaluate(SC, G, C.CONTROLLERS["dsude"]).rms, by_name.rms)
+    assert rollout._core._cache_size() == before
+    update = C.CONTROLLERS["dsude"].update
+    mine = C.CONTROLLERS["dsude"]._replace(update=lambda *a, **k: update(*a, **k))  # the same law, not registered
+    np.testing.assert_allclose(dj.evaluate(SC, G, mine).rms, by_name.rms, rtol=1e-12)
+    with pytest.raises(dj.DSUDEInputError, match="gains: controller '<lambda>' takes dsude_jax.DSUDEGains"):
+        dj.evaluate(SC, dj.PIDGains.hand_placed(), mine)
+
+
 def test_gains_file_that_is_not_a_gains_json(tmp_path):
     bad = tmp_path / "g.json"
     bad.write_text("k1 = 2")

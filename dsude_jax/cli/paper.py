@@ -26,7 +26,15 @@ import time
 import numpy as np
 
 from .. import DSUDEGains, evaluate, paper_scenario, recommended_dt, runtime, simulate
-from ..studies.paper import NOT_REPRODUCIBLE, TABLE2_PAPER, TABLE2_TS, claims, claims_table, table2
+from ..studies.paper import (
+    NOT_REPRODUCIBLE,
+    TABLE2_PAPER,
+    TABLE2_TS,
+    claims,
+    claims_table,
+    table2,
+    table2_sensitivity,
+)
 from .common import add_airframe_argument, airframe_from
 
 
@@ -153,6 +161,10 @@ def main(argv=None) -> int:
             f"{rms[i, c]:.4f}/{TABLE2_PAPER[i, c]:.4f}/{rms[i, c] / TABLE2_PAPER[i, c] - 1:+5.0%}" for c in range(3)
         ]
         print(f"{ts:7.3f} | " + " ".join(f"{c:>18s}" for c in cells))
+    print("\nTable 2's sensitivity to what the paper leaves unstated: mean |relative difference| to its 12 values")
+    print(f"{'setting':>36s} | {'roll':>6s} {'pitch':>6s} {'yaw':>6s} | all 12")
+    for r in table2_sensitivity(runs=(rms, out, dt)):
+        print(f"{r['setting']:>36s} | " + " ".join(f"{x:6.1%}" for x in r["mean_abs"]) + f" | {r['mean_abs_all']:6.1%}")
 
     sc = paper_scenario()
     g1, g3 = DSUDEGains.table1(), DSUDEGains.table3()

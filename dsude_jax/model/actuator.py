@@ -113,7 +113,7 @@ def delay_write(hist: jax.Array, n, u_stages: jax.Array, recorded: bool = False)
     forward loop stays free to be one kernel (without it, the gradient of the
     RMS through ``simulate`` saving every step is two orders of magnitude
     slower). ``evaluate``'s own reverse mode (``adjoint``) needs none of this.
-    ``benchmarks/cpu_loops.py`` times these calls with the option off and on.
+    ``benchmarks/dev/cpu_loops.py`` times these calls with the option off and on.
     """
     slot = delay_slot(hist.shape[0], n)
     return _write(hist, slot, u_stages) if recorded else _put(hist, slot, u_stages)

@@ -366,10 +366,9 @@ class PIDGains(NamedTuple):
     @classmethod
     def default(cls) -> PIDGains:
         """``hand_placed`` tuned on the paper's scenario by the same machinery as DSUDE:
-        ``tune.py --set tuning.controller=pid --set scenario.dt=5e-3`` (150 Adam steps, 4 starts,
-        51.8 s; RMS 0.134 / 0.138 / 0.161 deg vs 0.778 / 1.218 / 1.655 hand-placed), rounded to
-        4 digits. Tuned for the nominal airframe only: it fails in 48% of the Monte Carlo
-        notebook's airframes, where Table 1 DSUDE fails in none (notebooks/monte_carlo.ipynb)."""
+        ``tune.py --set tuning.controller=pid --set scenario.dt=5e-3`` (150 Adam steps, 4 starts),
+        rounded to 4 digits. Tuned for the nominal airframe only: it fails in many of the Monte
+        Carlo notebook's airframes, where Table 1 DSUDE fails in none (notebooks/monte_carlo.ipynb)."""
         return cls(
             Kp_att=(17.17, 13.14, 15.89),
             Kp_rate=(11.66, 14.89, 9.781),
@@ -423,3 +422,20 @@ def _pid_update(params: ControllerParams, st: PIDState, meas: Measurement, ref: 
 pid = Controller(init=_pid_init, update=_pid_update, gains_cls=PIDGains, state_cls=PIDState)
 
 CONTROLLERS = {"dsude": dsude, "rdsude": rdsude, "bsude": bsude, "pid": pid}
+
+
+def resolve(controller) -> Controller:
+    """A controller given by name (a key of ``CONTROLLERS``) or as a ``Controller``: every entry
+    point takes either, and an unknown name gets this one line."""
+    if isinstance(controller, Controller):
+        return controller
+    if not isinstance(controller, str) or controller not in CONTROLLERS:
+        raise DSUDEInputError(
+            f"controller: unknown {controller!r}; choose one of {sorted(CONTROLLERS)} or pass a Controller"
+        )
+    return CONTROLLERS[controller]
+
+
+def controller_name(controller) -> str:
+    """How messages name a controller: its key, or the name of its update function."""
+    return controller if isinstance(controller, str) else getattr(controller.update, "__name__", "Controller")

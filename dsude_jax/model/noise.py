@@ -34,7 +34,7 @@ threefry it costs ten hashes (one per word plus the fold-in) and an erfinv per
 normal, and these draws cost about as much as the RK4 step of the whole model.
 The counter layout above needs five hashes of the same generator and no
 erfinv: 2.2-2.5x cheaper per step (186 vs 413 and 184 vs 466 ns per sample
-and step on one device here, two runs of benchmarks/noise_cost.py).
+and step on one device here, two runs of benchmarks/dev/noise_cost.py).
 tests/test_noise_limits.py checks the stream against an independent
 pure-Python Threefry (with Random123's known-answer vectors), and its
 moments, tails and correlations.

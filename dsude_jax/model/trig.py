@@ -1,17 +1,14 @@
-"""sin and cos of one argument together, in float32 about nine times as fast as XLA's CPU sin and cos.
+"""sin and cos of one argument together, in float32 several times as fast as XLA's CPU sin and cos.
 
 Why hand-written: the Euler kinematics (1) need sin and cos of roll and pitch
 at every Runge-Kutta stage, 16 evaluations per sample and step, and XLA's CPU
-sine and cosine cost about a quarter of the forward pass at a few hundred
-samples. ``python benchmarks/trig_cost.py --gradient --seconds 8 --batches 1
-4 16 32 64 128 256`` (one device, the two alternating in one process): sin +
-cos of a large array 0.48 ns per element here against 4.19 for XLA's; the
-paper scenario's forward pass 0.76x the time with ``sincos`` at batch 128 and
-256, 0.82x at 64, 0.90x at 32, and the gradient 0.89-0.91x from 64 on. At a
-few samples per call XLA's functions are the faster (forward 1.27x the time
-with ``sincos`` at batch 4, 1.11x at 16; equal at 1), so the rollout chooses
-by batch size (``scenario.FAST_TRIG_FROM``, ``sin_cos``). ``tests/test_trig.py``
-holds ``sincos`` to the float64 values; the two agree to within an ulp.
+sine and cosine cost a large share of the forward pass at a few hundred
+samples. ``python benchmarks/dev/trig_cost.py --gradient --seconds 8 --batches 1
+4 16 32 64 128 256`` times the two alternating in one process: ``sincos`` wins
+from a few tens of samples per call on, XLA's functions below that, so the
+rollout chooses by batch size (``scenario.FAST_TRIG_FROM``, ``sin_cos``).
+``tests/test_trig.py`` holds ``sincos`` to the float64 values; the two agree to
+within an ulp.
 
 The scheme is the classic one of Cephes' ``sinf``/``cosf``: reduce x by the
 nearest multiple q of pi/2, with pi/2 split in three parts so that the first

@@ -19,12 +19,10 @@ update in place once the loop is built into one kernel
 (``devices.use_cpu_loop_kernels``): each step copied the whole recording, so
 that loop had to stay kernel by kernel (slow) and took most of the gradient's
 time. Here every loop writes at most one packed buffer per step, every loop
-can be one kernel, and the gradient of the paper scenario's RMS took 0.022 /
-0.681 / 2.717 s at batch 4 / 256 / 1024 against 0.053 / 1.033 / 4.154 s with
-``jax.checkpoint`` and the loop kernels (``benchmarks/gradients.py``, the
-commit before and after). The price is one more recomputation of each step
-inside the backward walk (about a third of the transpose's arithmetic,
-``benchmarks/gradient_hlo.py``), which makes this scheme the slower one
+can be one kernel, which makes the gradient faster than ``jax.checkpoint``'s with
+the loop kernels at every batch size measured (``benchmarks/gradients.py``). The
+price is one more recomputation of each step inside the backward walk (about a third of the transpose's arithmetic,
+``benchmarks/dev/gradient_hlo.py``), which makes this scheme the slower one
 where the loops run kernel by kernel (``rollout.reverse_mode``).
 
 ``ring`` names the part of the carry that a step changes in one slot only (the

@@ -75,14 +75,13 @@ CPU_FUSION_KEY = "xla_cpu_use_multi_output_fusion"
 
 # Two more of XLA's CPU compiler options, both off by default, set in XLA_FLAGS:
 # - 512-bit vectors where the host has AVX-512 (XLA emits 256-bit ones unless
-#   told): the forward 0.85x the time with it alone (benchmarks/codegen_flags.py,
-#   batch 128, this project's 2-core AVX-512 machine).
+#   told): the forward takes less time with it (benchmarks/dev/codegen_flags.py).
 # - copy insertion by region analysis: without it XLA copied every loop-carried
 #   value of the gradient's recording loop (adjoint) once per step, ring buffer
 #   included (about 50 KB a step at batch 128), because that loop reads the carry
 #   into its packed row with no data dependence on the step that overwrites it.
 #   Region analysis proves the order and drops the copies, the same values bit
-#   for bit: the gradient 0.88x the time with it alone, 0.81x with both.
+#   for bit, and the gradient takes less time (benchmarks/dev/codegen_flags.py).
 # XLA aborts the process on an XLA_FLAGS entry it does not parse, and a name in
 # its binary is not proof that it parses (xla_cpu_disable_loop_unrolling is
 # there and aborts), so the flags go in by default only on the jaxlib series
@@ -174,8 +173,8 @@ def use_cpu_multi_output_fusion() -> bool:
 # threshold is instead compiled into one function (XLA's
 # SmallWhileLoopHoistingPass), unless it holds an op that form cannot emit,
 # such as a scatter; at XLA's default threshold none of our loops qualifies
-# (tests/test_devices.py). The forward runs about 1.5x as fast this way
-# (benchmarks/tricks.py measures it on the main paths; docs/performance.md). But the
+# (tests/test_devices.py). The forward runs faster this way (benchmarks/tricks.py
+# measures it on the main paths; docs/performance.md). But the
 # one-function form is slow for a loop that stacks several per-step outputs:
 # XLA fuses their writes into multi-output fusions that it does not update in
 # place there, so every step copies the whole stack (simulate saving every step,
@@ -252,6 +251,6 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     )
     os.makedirs(path, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", path)
-    # Our compiles take 1-10 s; cache anything that took over a quarter second.
+    # Cache anything that took over a quarter second: our programs' compiles take far longer.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.25)
     return path

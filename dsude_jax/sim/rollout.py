@@ -30,7 +30,7 @@ from jax.sharding import PartitionSpec as P
 
 from ..model import noise as noise_mod
 from ..model.actuator import delay_init, delay_read, delay_slot, delay_steps, delay_write, torque_rate
-from ..model.controllers import CONTROLLERS, DSUDEGains, Measurement
+from ..model.controllers import DSUDEGains, Measurement, resolve
 from ..model.plant import PlantState, body_rates_dot, euler_rates
 from ..model.references import with_derivatives
 from ..validation import DSUDEInputError
@@ -315,7 +315,7 @@ def _build(static: Static, recorded: bool = False, forward_only: bool = False) -
     ``forward_only``: the step is differentiated in forward mode only (``lyapunov``;
     see ``actuator.delay_read``).
     """
-    tab, ctrl = TABLEAUS[static.integrator], CONTROLLERS[static.controller]
+    tab, ctrl = TABLEAUS[static.integrator], resolve(static.controller)
     # Stage times t + c h take few distinct values (RK4: 0, h/2, h); the
     # disturbance torque is evaluated once per step at each (see at_offsets).
     offsets = sorted(set(tab.c))
@@ -445,11 +445,11 @@ class Options(NamedTuple):
     reverse: how reverse mode goes through the time scan: "adjoint" (``adjoint.scan``),
       "checkpoint" (``jax.checkpoint`` on each chunk) or "auto": "adjoint" where the process
       asked for XLA's CPU loop kernels (``runtime.configure(loop_kernels=True)``; set
-      "adjoint" yourself if you put them in XLA_FLAGS by hand), where every loop is one kernel (the gradient
-      of benchmarks/gradients.py at batch 256: 0.68 s against 1.03 s with "checkpoint",
-      whose residual recording must stay kernel by kernel: ``actuator.delay_write``);
-      "checkpoint" otherwise (1.04 s against 1.44 s with the kernels off), and on other
-      backends, where the adjoint was not measured.
+      "adjoint" yourself if you put them in XLA_FLAGS by hand), where every loop is one
+      kernel and the adjoint is the faster scheme ("checkpoint"'s residual recording must
+      stay kernel by kernel: ``actuator.delay_write``); "checkpoint" otherwise, where the
+      adjoint's extra recomputation makes it the slower one, and on other backends, where
+      the adjoint was not measured (``benchmarks/gradients.py`` times both).
     cpu_chunk: samples per sequential chunk on a CPU device (0: none); accelerators
       take the whole batch. On a CPU the scan's working set for a few hundred samples
       stays in cache (benchmarks/throughput.py).
@@ -567,7 +567,7 @@ def simulate(sc: Scenario, gains: DSUDEGains, controller: str = "dsude", devices
       sc: the scenario (``paper_scenario()`` or your own).
       gains: ``DSUDEGains``; each field a scalar, (3,) or (B, 3).
       controller: a name in ``CONTROLLERS``: "dsude", "rdsude", "bsude" (gains: DSUDEGains)
-        or "pid" (gains: PIDGains).
+        or "pid" (gains: PIDGains), or a ``Controller`` (``model.controllers``).
       devices: where a batch runs, sharded along its leading axis (default: all
         devices JAX sees, every process's under ``jax.distributed``; a list of one
         device to keep it on one).

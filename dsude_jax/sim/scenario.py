@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..model.actuator import ActuatorParams, ring_slots
-from ..model.controllers import CONTROLLERS, ControllerParams, DSUDEGains
+from ..model.controllers import CONTROLLERS, ControllerParams, DSUDEGains, controller_name, resolve
 from ..model.noise import NoiseParams, seed_key, seed_key_host
 from ..model.plant import Disturbance, PlantParams
 from ..model.references import DEG, PaperReference, _static
@@ -208,8 +208,7 @@ def _steps(name: str, t: float, dt: float) -> int:
 
 
 def _check_static(sc: Scenario, controller: str) -> None:
-    if controller not in CONTROLLERS:
-        raise DSUDEInputError(f"controller: unknown {controller!r}; choose one of {sorted(CONTROLLERS)}")
+    resolve(controller)
     for field, allowed in _CHOICES.items():
         if getattr(sc, field) not in allowed:
             raise DSUDEInputError(f"Scenario.{field}: unknown {getattr(sc, field)!r}; choose one of {allowed}")
@@ -247,9 +246,12 @@ def _leaves_with_names(prefix: str, tree):
 def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepared:
     """Check everything, split static config from traced parameters, find the batch axis.
 
-    ``gains`` is the controller's gains type (``CONTROLLERS[controller].gains_cls``).
+    ``gains`` is the controller's gains type (``CONTROLLERS[controller].gains_cls``);
+    ``controller`` a name in ``CONTROLLERS`` or a ``Controller``.
     """
     want = _check_call(sc, gains, controller)
+    # One static configuration, and one compilation, for a registered controller by name or object.
+    controller = next((k for k, c in CONTROLLERS.items() if c is controller), controller)
     dt, T = float(sc.dt), float(sc.T)
     n_steps = _steps("Scenario.T", T, dt)
     if n_steps % sc.save_every:
@@ -276,10 +278,11 @@ def _check_call(sc: Scenario, gains, controller: str) -> type:
     if not isinstance(sc, Scenario):
         raise DSUDEInputError(f"scenario: expected a dsude_jax.Scenario, got {type(sc).__name__}")
     _check_static(sc, controller)
-    want = CONTROLLERS[controller].gains_cls
+    want = resolve(controller).gains_cls
     if not isinstance(gains, want):
         raise DSUDEInputError(
-            f"gains: controller {controller!r} takes dsude_jax.{want.__name__}, got {type(gains).__name__}"
+            f"gains: controller {controller_name(controller)!r} takes dsude_jax.{want.__name__}, "
+            f"got {type(gains).__name__}"
         )
     return want
 
@@ -486,7 +489,7 @@ def loop_rate(controller, gains, Ta_nom, Ta) -> np.ndarray | None:
     controller's linear error dynamics (``Controller.rates``, docs/model.md section 5)
     with its nominal Ta_nom, and the plant actuator's pole 1 / Ta. ``controller``: a name
     in CONTROLLERS or a Controller. None for a controller without a linear rate analysis."""
-    rates = (CONTROLLERS[controller] if isinstance(controller, str) else controller).rates
+    rates = resolve(controller).rates
     if rates is None:
         return None
     rate = rates(type(gains)(*(np.asarray(x) for x in gains)), np.asarray(Ta_nom))
@@ -533,10 +536,10 @@ def recommended_dt(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -
     """
     prep = prepare(sc.replace(dt_check="off", dt=_NICE[-1]), gains, controller)
     rate = batch_loop_rate(prep.params, controller)
-    if rate is None and not CONTROLLERS[controller].has_rates:
+    if rate is None and not resolve(controller).has_rates:
         raise DSUDEInputError(
-            f"recommended_dt: controller {controller!r} has no linear rate analysis; choose dt yourself "
-            "(halve it until the metrics stop changing)"
+            f"recommended_dt: controller {controller_name(controller)!r} has no linear rate analysis; "
+            "choose dt yourself (halve it until the metrics stop changing)"
         )
     if rate is None:
         raise DSUDEInputError("recommended_dt: needs concrete gains and time constants, not traced values")

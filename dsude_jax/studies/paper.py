@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..model.controllers import DSUDEGains
-from ..sim.rollout import evaluate, simulate
+from ..model.references import PaperReference
+from ..sim.rollout import evaluate, rms, simulate
 from ..sim.scenario import paper_scenario, recommended_dt
 
 TABLE2_TS = (0.001, 0.01, 0.03, 0.05)
@@ -23,6 +24,37 @@ def table2(sc=None):
     dt = recommended_dt(sc, g)
     out = simulate(sc.replace(dt=dt), g)
     return np.degrees(np.asarray(out.metrics.rms)), out, dt
+
+
+# What Table 2's figure depends on that the paper does not state: the RMS window [s] and the
+# reference's time origin (here the yaw sinusoid's start, Fig. 3's 8 s) [s].
+TABLE2_WINDOWS = ((14.0, 16.0), (12.0, 16.0), (13.0, 15.0), (15.0, 17.0))
+TABLE2_SWITCHES = (7.5, 8.5)
+
+
+def table2_sensitivity(sc=None, runs=None) -> list[dict]:
+    """Table 2 against the paper's under other readings of its setup: per RMS window (from
+    Table 2's own runs) and per yaw start time (runs of their own, 14-16 s), the 12 values'
+    relative difference to the paper's: ``setting``, ``rel`` (4, 3) and ``mean_abs`` (the
+    mean of |rel| per channel, (3,), and over all 12). ``runs``: ``table2(sc)``'s result, if
+    already computed."""
+    sc = sc or paper_scenario()
+    _, out, dt = runs or table2(sc)
+    rows = []
+
+    def row(setting, values):
+        rel = np.asarray(values) / TABLE2_PAPER - 1.0
+        rows.append(dict(setting=setting, rel=rel, mean_abs=np.abs(rel).mean(0), mean_abs_all=np.abs(rel).mean()))
+
+    for t0, t1 in TABLE2_WINDOWS:
+        row(f"RMS over {t0:g}-{t1:g} s", np.degrees(np.asarray(rms(out, t0, t1))))
+    ts = np.array(TABLE2_TS)[:, None]
+    g = DSUDEGains.table1()._replace(Ts2=ts, Ts3=ts)
+    for s in TABLE2_SWITCHES:
+        ref = PaperReference(psi_switch=s)
+        m = evaluate(sc.replace(dt=dt, reference=ref), g)
+        row(f"yaw sinusoid from {s:g} s (14-16 s)", np.degrees(np.asarray(m.rms)))
+    return rows
 
 
 # Facts, not verdicts: what cannot be checked here, and why.

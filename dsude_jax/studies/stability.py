@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..model.controllers import CONTROLLERS, Controller, ControllerParams, DSUDEGains, Measurement
+from ..model.controllers import CONTROLLERS, Controller, ControllerParams, DSUDEGains, Measurement, resolve
 from ..model.references import RefSample
 from ..sim.metrics import OK, Status
 from ..validation import DSUDEInputError, channels
@@ -75,12 +75,7 @@ def loop_state_names(controller="dsude") -> tuple[str, ...]:
     return ("x1", "x2", "xi") + tuple(ctrl.loop_states or ctrl.state_cls._fields)
 
 
-def _controller(controller) -> Controller:
-    if isinstance(controller, Controller):
-        return controller
-    if controller not in CONTROLLERS:
-        raise DSUDEInputError(f"controller: unknown {controller!r}; choose one of {sorted(CONTROLLERS)}")
-    return CONTROLLERS[controller]
+_controller = resolve
 
 
 def _channel_rhs(ctrl: Controller, z, z_delayed, gains, Ta, Ta_plant, J_ratio):

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ..model.controllers import CONTROLLERS, DSUDEGains, PIDGains
+from ..model.controllers import DSUDEGains, PIDGains, resolve
 from ..model.plant import Disturbance
 from ..sim.arrays import pad_rows
 from ..sim.metrics import OK, Metrics
@@ -277,11 +277,9 @@ class Tuner:
     options: Any = None  # rollout.Options of every simulation (default Options())
 
     def __post_init__(self):
-        if self.controller not in CONTROLLERS:
-            raise DSUDEInputError(f"controller: unknown {self.controller!r}; choose one of {sorted(CONTROLLERS)}")
-        cls = CONTROLLERS[self.controller].gains_cls
+        cls = resolve(self.controller).gains_cls
         if self.constraint is None:
-            self.constraint = Constraint55() if CONTROLLERS[self.controller].has_55 else LogGains(cls)
+            self.constraint = Constraint55() if resolve(self.controller).has_55 else LogGains(cls)
         if self.constraint.gains_cls is not cls:
             raise DSUDEInputError(f"constraint: {type(self.constraint).__name__} does not map to {cls.__name__}")
         if self.optimizer not in OPTIMIZERS:
@@ -319,7 +317,7 @@ class Tuner:
         r_hi = float(np.max(J_nom / J))
         corner = tuple(float(x) for x in self.corner) if self.corner else (Ta_hi, td_hi, r_hi)
         self._corner = corner + (1.0,) * (3 - len(corner))
-        ctrl = CONTROLLERS[self.controller]
+        ctrl = resolve(self.controller)
         self._linearized = ctrl.has_rates
         if self._linearized and sc.xi_source != "measured":
             raise DSUDEInputError(

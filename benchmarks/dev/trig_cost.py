@@ -8,7 +8,7 @@ alternately for --seconds per batch size and prints medians and their ratio.
 Alternating in one process is what makes a 10% difference visible on a noisy
 shared CPU. Also times sin + cos of a large array both ways.
 
-    python benchmarks/trig_cost.py [--batches 1 4 16 32 64 256] [--seconds 10] [--gradient]
+    python benchmarks/dev/trig_cost.py [--batches 1 4 16 32 64 256] [--seconds 10] [--gradient]
 """
 
 import argparse

@@ -7,7 +7,7 @@ off, loop kernels on), then times the two alternately for --seconds and prints
 medians and compile times. --rounds repeats the settings in turn, so that a
 drift of the machine shows up as a spread rather than as a difference.
 
-    python benchmarks/codegen_flags.py [--batch 128] [--seconds 15] [--rounds 2]
+    python benchmarks/dev/codegen_flags.py [--batch 128] [--seconds 15] [--rounds 2]
 """
 
 import argparse
@@ -18,7 +18,8 @@ import statistics
 import subprocess
 import sys
 
-from child_env import child_env
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))  # child_env
+from child_env import child_env  # noqa: E402
 
 CHILD = r"""
 import json, statistics, sys, time, warnings

@@ -10,7 +10,7 @@ state; medians over --rounds blocks. tuning/tune.py runs with
 OPENBLAS_NUM_THREADS=1 (set here too): the linear checks' eigenvalues run
 while the simulation does.
 
-    python benchmarks/tune_step.py [--steps 5] [--rounds 5]
+    python benchmarks/dev/tune_step.py [--steps 5] [--rounds 5]
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import sys
 import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
 
 
 def main():

@@ -9,7 +9,7 @@ periods x 128 keys: the simulator's stream (``noise.normals``: five Threefry
 blocks, Box-Muller, with XLA's sin and cos as below batch 32 and with
 ``trig.sincos`` as from 32 on) beside ``jax.random.normal(fold_in(key, m), (3, 3))``.
 
-    python benchmarks/noise_cost.py [--batch 4096]
+    python benchmarks/dev/noise_cost.py [--batch 4096]
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import sys
 import time
 import warnings
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
 
 
 def main() -> None:

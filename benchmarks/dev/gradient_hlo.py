@@ -10,7 +10,7 @@ elements, the fusions and the dynamic-update-slices (one per stacked residual)
 per step. Timings on a shared CPU drift by +-5%; these counts do not, so a
 change to the gradient can be judged by them before it is timed.
 
-    python benchmarks/gradient_hlo.py [--batch 128] [--reverse adjoint|checkpoint]
+    python benchmarks/dev/gradient_hlo.py [--batch 128] [--reverse adjoint|checkpoint]
 
 The count is an estimate of work, not of time: it leaves out memory traffic
 and weighs a division like an addition.

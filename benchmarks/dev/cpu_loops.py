@@ -12,7 +12,7 @@ after its first call and the ratio off / on:
   at batch 64: a loop that stacks one packed row per saved step (see
   rollout.simulate and actuator.delay_write).
 
-    python benchmarks/cpu_loops.py [--repeats 5]
+    python benchmarks/dev/cpu_loops.py [--repeats 5]
 """
 
 import argparse
