@@ -252,6 +252,31 @@ def main_job_brief(d: dict) -> str:
     )
 
 
+def unconfigured(d: dict) -> str:
+    rows, batches = d["rows"], [str(b) for b in d["batches"]]
+    names = {
+        "none": "import dsude_jax only",
+        "cli": "runtime.configure(**runtime.CLI)",
+        "host_devices": "host_devices alone",
+        "loop_kernels": "loop_kernels alone",
+        "cpu_flags": "cpu_flags alone",
+    }
+    base = rows["none"]
+
+    def cell(r, b, key="one call", ref=None):
+        ref = ref if ref is not None else base[b]["one call"]
+        return f"{r[b][key]:.0f} ({r[b][key] / ref:.2f}x)"
+
+    out = [[names[k], rows[k]["devices"]] + [cell(rows[k], b) for b in batches] for k in names if k in rows]
+    for part, n in (("halves", 2), ("quarters", 4)):
+        out.append([f"import only, the batch in {n} calls in flight", base["devices"]] + [
+            cell(base, b, part) for b in batches
+        ])  # fmt: skip
+    head = ["process settings", "devices"] + [f"batch {b}: eval/s (vs import only)" for b in batches]
+    note = f"Paper scenario, metrics only, float32; each row a fresh process, median of {d['repeats']} calls."
+    return f"{_origin(d)} {note}\n\n{_table(head, out)}"
+
+
 RENDER = {
     "throughput": throughput,
     "throughput_brief": throughput_brief,
@@ -263,6 +288,7 @@ RENDER = {
     "trajectory_verdict": trajectory_verdict,
     "main_job": main_job,
     "main_job_brief": main_job_brief,
+    "unconfigured": unconfigured,
 }
 SOURCE = {
     "throughput_brief": "throughput",

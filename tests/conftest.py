@@ -19,8 +19,11 @@ dj.runtime.configure(cpu_flags=True, compilation_cache=True)
 @pytest.fixture(autouse=True)
 def _quiet_dt_warning():
     # Tests that care about DtWarning assert it explicitly with pytest.warns.
+    # The suite runs without host devices on purpose (see above); the warning about that
+    # is tested on its own (test_devices.py).
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", dj.DtWarning)
+        warnings.simplefilter("ignore", dj.devices.PerformanceWarning)
         yield
 
 

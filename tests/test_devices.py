@@ -303,3 +303,25 @@ def test_import_changes_nothing_about_the_process(tmp_path):
     assert out["before"] == out["after"] == [None, None] and out["started"] == 0
     assert out["done"]["cpu_fusion"] and out["done"]["loop_kernels"] and out["done"]["compilation_cache"]
     assert "xla_force_host_platform_device_count" in out["flags"] and out["devices"] == os.cpu_count()
+
+
+def test_a_large_unconfigured_cpu_batch_warns_once_with_the_line_to_add(monkeypatch):
+    """Host devices and loop kernels are process flags the engine cannot set for a user who did
+    not call runtime.configure: a large CPU batch without them warns, once, naming the line."""
+    import warnings
+
+    import jax
+
+    from dsude_jax.sim import devices as d
+
+    one = [jax.devices("cpu")[0]]
+    monkeypatch.setattr(d, "_warned_unconfigured", False)
+    monkeypatch.setattr(d.os, "cpu_count", lambda: 2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", d.PerformanceWarning)
+        d.warn_if_unconfigured(d.SLOW_BATCH - 1, one)  # small: silent
+    with pytest.warns(d.PerformanceWarning, match=r"dsude_jax\.runtime\.configure\(\*\*dsude_jax\.runtime\.CLI\)"):
+        d.warn_if_unconfigured(d.SLOW_BATCH, one)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", d.PerformanceWarning)
+        d.warn_if_unconfigured(4 * d.SLOW_BATCH, one)  # once per process

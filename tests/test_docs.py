@@ -33,4 +33,5 @@ def test_report_renders_each_result_with_its_provenance():
         d = json.loads(path.read_text())
         text = report.RENDER[path.stem](d)
         assert d["command"] in text and d["date"] in text and d["machine"] in text, path.name
-        assert text.count("\n|") >= 2, path.name  # a header and at least one row
+        # a table (a header and at least one row), or a command's report verbatim (main_job)
+        assert text.count("\n|") >= 2 or text.count("\n    ") >= 5, path.name

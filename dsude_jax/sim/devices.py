@@ -206,6 +206,39 @@ def use_cpu_loop_kernels() -> bool:
 _loop_kernels = False  # what the last use_cpu_loop_kernels call put in effect
 
 
+class PerformanceWarning(UserWarning):
+    """A call runs several times slower than it would with the tools' process settings."""
+
+
+# A batch at least this large on the CPU, without the tools' process settings, gets one warning.
+SLOW_BATCH = 256
+_warned_unconfigured = False
+
+
+def warn_if_unconfigured(batch: int, devices) -> None:
+    """Once per process: a large CPU batch run with one device of several cores, or without
+    the CPU compiler options (``use_cpu_multi_output_fusion``), takes several times as long
+    as with ``runtime.configure(**runtime.CLI)``
+    (benchmarks/unconfigured.py). Those settings are process flags that XLA reads once, at
+    start-up, so the engine cannot take them itself: the warning gives the line to add."""
+    global _warned_unconfigured
+    if _warned_unconfigured or batch < SLOW_BATCH or devices[0].platform != "cpu":
+        return
+    one_core = len(devices) == 1 and (os.cpu_count() or 1) > 1
+    if not (one_core or CPU_FUSION_KEY not in os.environ.get("XLA_FLAGS", "")):
+        return
+    _warned_unconfigured = True
+    import warnings
+
+    warnings.warn(
+        f"dsude_jax: a batch of {batch} on the CPU without the tools' process settings runs several times "
+        "slower; put `dsude_jax.runtime.configure(**dsude_jax.runtime.CLI)` at the top of the script or "
+        "notebook, before anything runs JAX (docs/performance.md)",
+        PerformanceWarning,
+        stacklevel=4,
+    )
+
+
 def loop_kernels_configured() -> bool:
     """Whether this process asked for the CPU loop kernels (``use_cpu_loop_kernels``) and got them."""
     return _loop_kernels

@@ -36,7 +36,7 @@ from ..model.references import with_derivatives
 from ..validation import DSUDEInputError
 from . import adjoint
 from .arrays import Packer, pad_rows
-from .devices import loop_kernels_configured
+from .devices import loop_kernels_configured, warn_if_unconfigured
 from .integrators import TABLEAUS
 from .metrics import DIVERGED, LEFT_DOMAIN, OK, Metrics, acc_command, acc_error, acc_init, finalize
 from .scenario import Scenario, SimParams, Static, prepare
@@ -530,6 +530,7 @@ def _placed(sc: Scenario, gains, controller: str, devices, options: Options):
     if prep.batch is None:
         return prep, None, None, None, prep.params
     devices = jax.devices() if devices is None else list(devices)
+    warn_if_unconfigured(prep.batch, devices)
     mesh = batch_mesh(devices)
     padded, chunk = batch_layout(prep.batch, devices, options.cpu_chunk)
     return prep, mesh, padded, chunk, _pad_and_place(prep, padded, mesh)
