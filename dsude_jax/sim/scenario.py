@@ -126,6 +126,15 @@ class Scenario:
     def replace(self, **kw) -> Scenario:
         return dataclasses.replace(self, **kw)
 
+    def nominal(self) -> tuple:
+        """The controller's nominal model (J_nom, Ta_nom, td_nom), the plant's where not set."""
+        pick = lambda v, plant: plant if v is None else v  # noqa: E731
+        return pick(self.J_nom, self.J), pick(self.Ta_nom, self.Ta), pick(self.td_nom, self.td)
+
+    def disturbance(self) -> Disturbance:
+        """``tau_d`` as a ``Disturbance`` (a plain torque is its constant part)."""
+        return self.tau_d if isinstance(self.tau_d, Disturbance) else Disturbance(self.tau_d, 0.0, 0.0, 0.0)
+
 
 def paper_scenario(**overrides) -> Scenario:
     """The paper's Section 4 scenario (docs/model.md section 4); any field can be overridden.
@@ -290,13 +299,12 @@ def _check_call(sc: Scenario, gains, controller: str) -> type:
 def _raw_params(sc: Scenario, gains) -> SimParams:
     """The traced parameters as the user gave them (the controller's nominal model
     defaulting to the plant), plain tuples and lists of numbers made arrays."""
-    nom = lambda v, plant: plant if v is None else v  # noqa: E731
-    tau_d = sc.tau_d if isinstance(sc.tau_d, Disturbance) else Disturbance(sc.tau_d, 0.0, 0.0, 0.0)
+    J_nom, Ta_nom, td_nom = sc.nominal()
     raw = SimParams(
-        plant=PlantParams(J=sc.J, tau_d=tau_d),
+        plant=PlantParams(J=sc.J, tau_d=sc.disturbance()),
         act=ActuatorParams(Ta=sc.Ta, td=sc.td, d_a=sc.d_a, u_limit=sc.u_limit, rate_limit=sc.rate_limit),
-        ctrl=ControllerParams(gains=gains, J=nom(sc.J_nom, sc.J), Ta=nom(sc.Ta_nom, sc.Ta)),
-        td_nom=nom(sc.td_nom, sc.td),
+        ctrl=ControllerParams(gains=gains, J=J_nom, Ta=Ta_nom),
+        td_nom=td_nom,
         Theta0=sc.Theta0,
         omega0=sc.omega0,
         reference=sc.reference,

@@ -165,8 +165,8 @@ def hover_loop(sc, g, controller: str = "dsude"):
     if td.size != 1:
         raise DSUDEInputError(f"Scenario.td: the linear verdicts need one td for all channels, got {td.tolist()}")
     J = np.asarray(sc.J, np.float64)
-    J_nom = J if sc.J_nom is None else np.asarray(sc.J_nom, np.float64)
-    Ta_nom = sc.Ta if sc.Ta_nom is None else sc.Ta_nom
+    J_nom, Ta_nom, _ = sc.nominal()
+    J_nom = np.asarray(J_nom, np.float64)
     A0, A1 = loop_matrices(g, Ta_nom, sc.Ta, J_nom / J, controller)
     return A0, A1, float(td[0])
 
@@ -511,7 +511,7 @@ def _simulated_cells(sc, g: DSUDEGains, controller, max_halvings: int, progress)
 
     cells = g.k1.shape[0]
     sim, rms, dts, groups = np.full(cells, Status.UNRESOLVED), np.full((cells, 3), np.inf), np.full(cells, sc.dt), []
-    Ta_nom = sc.Ta if sc.Ta_nom is None else sc.Ta_nom
+    _, Ta_nom, _ = sc.nominal()
     # A controller without its own rate analysis (BSUDE) shares DSUDE's gains and loops.
     ctrl = _controller(controller)
     ctrl = ctrl if ctrl.has_rates else CONTROLLERS["dsude"]

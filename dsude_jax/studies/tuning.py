@@ -35,7 +35,6 @@ import numpy as np
 import optax
 
 from ..model.controllers import DSUDEGains, PIDGains, resolve
-from ..model.plant import Disturbance
 from ..sim.arrays import pad_rows
 from ..sim.metrics import OK, Metrics
 from ..sim.rollout import Options, batch_layout, evaluate
@@ -192,7 +191,7 @@ def tuning_members(sc: Scenario, pop: Population, K: int, seed: int = 0, extra=N
             raise DSUDEInputError(f"tuning_members: extra members need the fields {sorted(draws)}, got {sorted(more)}")
         draws = {f: np.concatenate([v, np.asarray(more[f], np.float64)]) for f, v in draws.items()}
         keys = np.concatenate([keys, np.asarray(more_keys, keys.dtype)])
-    tau_d = sc.tau_d if isinstance(sc.tau_d, Disturbance) else Disturbance(sc.tau_d, 0.0, 0.0, 0.0)
+    tau_d = sc.disturbance()
     nominal = {}
     for f, v in draws.items():
         x = getattr(tau_d, f.split(".", 1)[1]) if f.startswith("tau_d.") else getattr(sc, f)
@@ -304,9 +303,10 @@ class Tuner:
         sc = self.scenario
         first = lambda x: np.asarray(x, np.float64)[0] if np.ndim(x) == 2 else np.asarray(x, np.float64)  # noqa: E731
         # The controller's nominal model is shared by every member; member 0 is the nominal airframe.
-        self._Ta_nom = np.asarray(channels(first(sc.Ta if sc.Ta_nom is None else sc.Ta_nom), "Ta"), np.float64)
+        J_nom, Ta_nom, _ = sc.nominal()
+        self._Ta_nom = np.asarray(channels(first(Ta_nom), "Ta"), np.float64)
         J = np.asarray(channels(sc.J, "J"), np.float64)
-        J_nom = np.asarray(channels(first(sc.J if sc.J_nom is None else sc.J_nom), "J"), np.float64)
+        J_nom = np.asarray(channels(first(J_nom), "J"), np.float64)
         self._plant0 = (
             np.asarray(channels(first(sc.Ta), "Ta"), np.float64),
             J_nom / (J[0] if J.ndim == 2 else J),

@@ -422,14 +422,15 @@ def _hashable(sc: Scenario) -> Scenario:
 
 def apply(sc: Scenario, draws: dict, noise_key: np.ndarray) -> Scenario:
     """The batch of airframes: the plant takes the draws, the controller keeps ``sc``'s nominal model."""
-    tau_d = sc.tau_d if isinstance(sc.tau_d, Disturbance) else Disturbance(sc.tau_d, 0.0, 0.0, 0.0)
+    tau_d = sc.disturbance()
     n = noise_key.shape[0]
     parts = {p: draws.get(f"tau_d.{p}", np.broadcast_to(channels(getattr(tau_d, p), p), (n, 3))) for p in _TAU_D_PARTS}
     fields = {k: v for k, v in draws.items() if not k.startswith("tau_d.")}
+    J_nom, Ta_nom, td_nom = sc.nominal()
     return sc.replace(
-        J_nom=sc.J if sc.J_nom is None else sc.J_nom,
-        Ta_nom=sc.Ta if sc.Ta_nom is None else sc.Ta_nom,
-        td_nom=sc.td if sc.td_nom is None else sc.td_nom,
+        J_nom=J_nom,
+        Ta_nom=Ta_nom,
+        td_nom=td_nom,
         tau_d=Disturbance(**parts),
         noise_seed=noise_key,
         **fields,
