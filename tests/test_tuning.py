@@ -288,12 +288,17 @@ def _tampered_checkpoints_are_refused(tmp_path, s, tn, kw, starts):
     meta = json.loads(arrays["meta"].tobytes().decode())
     ran = tmp_path / "ran"
     evil = tmp_path / "evil.npz"
-    evil.write_bytes(pickle.dumps(eval, protocol=2))  # any pickle: np.load must not unpickle it
+
+    class Opens:  # unpickled, it would create the file ``ran``
+        def __reduce__(self):
+            return (open, (str(ran), "w"))
+
+    evil.write_bytes(pickle.dumps(Opens()))
     first = next(k for k in arrays if k.startswith("state.grad."))
     asked = arrays["state.search.asked_z"].copy()
     asked[0, 0, 0] += 1e-3
     cases = {
-        str(evil): "not a tune.py checkpoint",
+        str(evil): "not a tune.py checkpoint .it holds pickled objects, which are never loaded.",
         write("shape.npz", **{first: np.zeros((7, 3), arrays[first].dtype)}): "has shape",
         write("cma.npz", **{"state.search.asked_z": asked}): "does not replay",
         write("version.npz", meta=np.frombuffer(json.dumps({**meta, "version": 99}).encode(), np.uint8)): "version 99",

@@ -52,7 +52,8 @@ def load(path: str, like, method):
             arrays = {k: f[k] for k in f.files}
         meta = json.loads(arrays.pop("meta").tobytes().decode())
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError) as e:
-        raise DSUDEInputError(f"{path}: not a tune.py checkpoint ({_why(e)})") from None
+        why = "it holds pickled objects, which are never loaded" if "pickle" in str(e) else _why(e)
+        raise DSUDEInputError(f"{path}: not a tune.py checkpoint ({why})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise DSUDEInputError(f"{path}: not a tune.py checkpoint (no {FORMAT!r} header)")
     if meta.get("version") != VERSION:
