@@ -88,17 +88,16 @@ def _kind(s) -> str:
     raise TypeError(f"not a tuning state: {type(s).__name__}")
 
 
-def _put_leaves(tree, arrays: dict, name: str) -> int:
-    leaves = jax.tree_util.tree_leaves(tree)
-    for i, x in enumerate(leaves):
+def _put_leaves(tree, arrays: dict, name: str) -> None:
+    for i, x in enumerate(jax.tree_util.tree_leaves(tree)):
         arrays[f"{name}.{i}"] = np.asarray(x)
-    return len(leaves)
 
 
 def _encode(s, arrays: dict, name: str) -> dict:
     kind = _kind(s)
     if kind == "gradient":
-        return {"kind": kind, "starts": len(s.lr_scale), "leaves": _put_leaves(s._replace(at_z=None), arrays, name)}
+        _put_leaves(s._replace(at_z=None), arrays, name)
+        return {"kind": kind, "starts": len(s.lr_scale)}
     if kind == "hybrid":
         grad = None if s.grad is None else _encode(s.grad, arrays, name + ".grad")
         return {"kind": kind, "step": s.step, "search": _encode(s.search, arrays, name + ".search"), "grad": grad}

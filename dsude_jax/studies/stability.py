@@ -71,11 +71,8 @@ def conditions_55(g: DSUDEGains) -> Conditions55:
 def loop_state_names(controller="dsude") -> tuple[str, ...]:
     """One channel's linear-loop state: plant x1, x2, actuator xi = tau / J_nom, then the
     controller's ``loop_states`` (DSUDE: I1, x2d, I2, xid, I3; RDSUDE without I3)."""
-    ctrl = _controller(controller)
+    ctrl = resolve(controller)
     return ("x1", "x2", "xi") + tuple(ctrl.loop_states or ctrl.state_cls._fields)
-
-
-_controller = resolve
 
 
 def _channel_rhs(ctrl: Controller, z, z_delayed, gains, Ta, Ta_plant, J_ratio):
@@ -140,7 +137,7 @@ def loop_matrices(g, Ta=0.05, Ta_plant=None, J_ratio=1.0, controller: str = "dsu
     differentiated (n = len(loop_state_names(controller))). ``hover_loop`` takes all
     of these from a Scenario."""
     Ta_plant = Ta if Ta_plant is None else Ta_plant
-    ctrl = _controller(controller)
+    ctrl = resolve(controller)
     with jax.enable_x64(True):
         flat, (Ta_f, Tp_f, r_f), shape = _flat_channels(g, ("Ta", Ta), ("Ta_plant", Ta_plant), ("J_ratio", J_ratio))
         A0, A1 = loop_jacobians(
@@ -469,7 +466,7 @@ def _check_map_args(x_name, y_name, x_range, y_range, n, max_halvings, controlle
         raise DSUDEInputError(f"region_map: n must be an integer >= 2, got {n!r}")
     if not isinstance(max_halvings, int) or max_halvings < 0:
         raise DSUDEInputError(f"region_map: max_halvings must be an integer >= 0, got {max_halvings!r}")
-    if _controller(controller).gains_cls is not DSUDEGains:
+    if resolve(controller).gains_cls is not DSUDEGains:
         raise DSUDEInputError(f"region_map: maps planes of DSUDEGains; controller {controller!r} takes other gains")
 
 
@@ -513,7 +510,7 @@ def _simulated_cells(sc, g: DSUDEGains, controller, max_halvings: int, progress)
     sim, rms, dts, groups = np.full(cells, Status.UNRESOLVED), np.full((cells, 3), np.inf), np.full(cells, sc.dt), []
     _, Ta_nom, _ = sc.nominal()
     # A controller without its own rate analysis (BSUDE) shares DSUDE's gains and loops.
-    ctrl = _controller(controller)
+    ctrl = resolve(controller)
     ctrl = ctrl if ctrl.has_rates else CONTROLLERS["dsude"]
     rate = loop_rate(ctrl, g, channels(Ta_nom, "Scenario.Ta"), channels(sc.Ta, "Scenario.Ta"))
     # the first k with dt / 2^k <= the stiffness limit; halving keeps td, T and the windows on the grid
