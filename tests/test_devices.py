@@ -44,98 +44,32 @@ def test_second_process_hits_the_cache(tmp_path):
     assert _run(tmp_path) >= 1
 
 
-# A script's start: imports, benchmarks/dev/ (argv[1]) on the path; then, after
-# whatever must come before JAX starts, a short scenario, 8 gain sets, the
-# jitted metrics and the gradient of the summed RMS. Each program compiles once
-# (the cache is off): the numbers come from the compiled objects whose HLO is read.
-SCRIPT_HEAD = textwrap.dedent(
+# The three CPU options in fresh processes (the cache off, so that every program compiles and
+# the numbers come from the compiled objects whose HLO is read): a short scenario, 8 gain sets,
+# the jitted metrics, the gradient of the summed RMS, simulate and its gradient (argv[2] names
+# the programs to build). One process with every option on, and one with each option off in
+# turn, the other two on: each option is judged against the same "all on" process.
+OPTIONS_SCRIPT = textwrap.dedent(
     """
     import json, os, re, sys, warnings
     import jax, jax.numpy as jnp, numpy as np
     import dsude_jax as dj
-    dj.runtime.configure(cpu_flags=True, compilation_cache=True)
+    done = dj.runtime.configure(cpu_flags=True, loop_kernels=True, compilation_cache=True)
     sys.path.insert(0, sys.argv[1])
     from gradient_hlo import _computations, loops
     warnings.simplefilter("ignore", dj.DtWarning)
-    """
-)
-SCRIPT_SETUP = textwrap.dedent(
-    """
+    build = sys.argv[2].split(",")
     sc = dj.paper_scenario(T=1.0, rms_window=(0.5, 1.0), peak_after=0.5)
     rng = np.random.default_rng(0)
     g = dj.DSUDEGains(*(jnp.asarray(v * np.exp(rng.uniform(-0.2, 0.2, (8, 3))), jnp.float32)
                         for v in dj.DSUDEGains.table1()))
-    fwd = jax.jit(lambda g: dj.evaluate(sc, g)).lower(g).compile()
-    grad = jax.jit(jax.grad(lambda g: jnp.sum(dj.evaluate(sc, g).rms))).lower(g).compile()
-    """
-)
-
-FUSION_SCRIPT = (
-    SCRIPT_HEAD
-    + SCRIPT_SETUP
-    + textwrap.dedent(
-        """
-    ops = sum(sum(v for k, v in c.items() if not k.startswith("#"))
-              for _, c in loops(grad.as_text(), 1000))
-    m = fwd(g)
-    print("OUT", json.dumps(dict(
-        on=dj.devices.use_cpu_multi_output_fusion(), flags=os.environ.get("XLA_FLAGS", ""), ops=ops,
-        rms=np.asarray(m.rms).tolist(), peak=np.asarray(m.peak).tolist(),
-        grad=np.concatenate([np.ravel(x) for x in grad(g)]).tolist())))
-    """
+    programs = dict(
+        fwd=lambda g: dj.evaluate(sc, g),
+        grad=jax.grad(lambda g: jnp.sum(dj.evaluate(sc, g).rms)),
+        sim=lambda g: dj.simulate(sc, g).Theta,
+        sim_grad=jax.grad(lambda g: jnp.sum(dj.rms(dj.simulate(sc, g), 0.5, 1.0))),
     )
-)
-
-
-def _script_run(script: str, *args: str, **env_vars: str) -> dict:
-    """Run ``script`` in a fresh process (benchmarks/dev/ importable, cache off, XLA_FLAGS
-    left to dsude_jax) and return the JSON it prints after "OUT"."""
-    env = dict(os.environ, DSUDE_JAX_CACHE="0", **env_vars)
-    env.pop("XLA_FLAGS", None)
-    bench = str(Path(__file__).resolve().parents[1] / "benchmarks" / "dev")
-    res = subprocess.run(
-        [sys.executable, "-c", script, bench, *args], capture_output=True, text=True, env=env, timeout=300
-    )
-    assert res.returncode == 0, res.stderr[-2000:]
-    return json.loads(res.stdout.split("OUT", 1)[1])
-
-
-def _fusion_run(opt_out: bool):
-    return _script_run(FUSION_SCRIPT, **({"DSUDE_JAX_CPU_FUSION": "0"} if opt_out else {}))
-
-
-def test_cpu_multi_output_fusion_same_numbers_less_arithmetic():
-    on, off = _fusion_run(opt_out=False), _fusion_run(opt_out=True)
-    assert on["on"] and "xla_cpu_use_multi_output_fusion" in on["flags"]
-    assert not off["on"] and "xla_cpu_use_multi_output_fusion" not in off["flags"]
-    # XLA takes the option: the gradient's scan bodies do clearly less work
-    # (3.6x less at the paper scenario, batch 128: benchmarks/dev/gradient_hlo.py).
-    assert on["ops"] < 0.8 * off["ops"], (on["ops"], off["ops"])
-    # Fusion regroups float32 arithmetic, nothing else.
-    for key in ("rms", "peak", "grad"):
-        np.testing.assert_allclose(on[key], off[key], rtol=1e-4, atol=1e-9, err_msg=key)
-
-
-LOOPS_SCRIPT = textwrap.dedent(
-    """
-    import json, os, re, sys, warnings
-    import jax, jax.numpy as jnp, numpy as np
-    import dsude_jax as dj
-    dj.runtime.configure(cpu_flags=True, compilation_cache=True)
-    sys.path.insert(0, sys.argv[1])
-    from gradient_hlo import _computations
-    warnings.simplefilter("ignore", dj.DtWarning)
-    on = dj.use_cpu_loop_kernels()
-    sc = dj.paper_scenario(T=1.0, rms_window=(0.5, 1.0), peak_after=0.5)
-    rng = np.random.default_rng(0)
-    g = dj.DSUDEGains(*(jnp.asarray(v * np.exp(rng.uniform(-0.2, 0.2, (B, 3))), jnp.float32)
-                        for B in [int(sys.argv[2])] for v in dj.DSUDEGains.table1()))
-    # each program compiled once (the cache is off); its numbers come from the same compiled object
-    compiled = lambda f: jax.jit(f).lower(g).compile()  # noqa: E731
-    fwd = compiled(lambda g: dj.evaluate(sc, g))
-    grad = compiled(jax.grad(lambda g: jnp.sum(dj.evaluate(sc, g).rms)))
-    sim = compiled(lambda g: dj.simulate(sc, g).Theta)
-    sim_grad = compiled(jax.grad(lambda g: jnp.sum(dj.rms(dj.simulate(sc, g), 0.5, 1.0))))
+    compiled = {k: jax.jit(programs[k]).lower(g).compile() for k in build}
 
     def reach(comps, name, follow):
         seen, todo = set(), [name]
@@ -162,87 +96,94 @@ LOOPS_SCRIPT = textwrap.dedent(
         n = sum(" call(" in line and 'xla_cpu_small_call="true"' in line for lines in comps.values() for line in lines)
         return n, stacker in hoisted, len(set(bodies) - hoisted), len(set(bodies))
 
-    m, theta = fwd(g), sim(g)
-    print("OUT", json.dumps(dict(
-        on=on, flags=os.environ.get("XLA_FLAGS", ""), reverse=dj.sim.rollout.reverse_mode(),
-        forward=kernels(fwd), gradient=kernels(grad), simulate=kernels(sim), sim_grad=kernels(sim_grad),
-        rms=np.asarray(m.rms).tolist(), peak=np.asarray(m.peak).tolist(),
-        theta=np.asarray(theta[:, ::10]).tolist(),
-        grad=np.concatenate([np.ravel(x) for x in grad(g)]).tolist())))
+    def copies(f):
+        # copies of arrays (not of loop counters) made inside a loop body, once per iteration
+        comps = _computations(f.as_text())
+        bodies = {m for lines in comps.values() for line in lines for m in re.findall(r"body=%([\\w.\\-]+)", line)}
+        return sum(" copy(" in line and not re.search(r"= [a-z0-9]+\\[\\] copy", line)
+                   for b in bodies for line in comps[b])
+
+    grad = compiled["grad"]
+    out = dict(
+        fusion=done["cpu_fusion"], loops=done["loop_kernels"], codegen=done["cpu_codegen"],
+        flags=os.environ.get("XLA_FLAGS", ""),
+        reverse=dj.sim.rollout.reverse_mode(), kernels={k: kernels(f) for k, f in compiled.items()},
+        ops=sum(sum(v for k, v in c.items() if not k.startswith("#")) for _, c in loops(grad.as_text(), 1000)),
+        copies=copies(grad), grad=np.concatenate([np.ravel(x) for x in grad(g)]).tolist())
+    m = compiled["fwd"](g)
+    out.update(rms=np.asarray(m.rms).tolist(), peak=np.asarray(m.peak).tolist())
+    if "sim" in compiled:
+        out["theta"] = np.asarray(compiled["sim"](g)[:, ::10]).tolist()
+    print("OUT", json.dumps(out))
     """
 )
 
 
-def _loops_run(setting: str, batch: int):
-    return _script_run(LOOPS_SCRIPT, str(batch), DSUDE_JAX_CPU_LOOPS=setting)
+def _options_run(build: str, **env_vars: str) -> dict:
+    """OPTIONS_SCRIPT in a fresh process (benchmarks/dev/ importable, cache off, XLA_FLAGS left to
+    dsude_jax), building the programs named in ``build``; the JSON it prints after "OUT"."""
+    env = dict(os.environ, DSUDE_JAX_CACHE="0", **env_vars)
+    env.pop("XLA_FLAGS", None)
+    bench = str(Path(__file__).resolve().parents[1] / "benchmarks" / "dev")
+    res = subprocess.run(
+        [sys.executable, "-c", OPTIONS_SCRIPT, bench, build], capture_output=True, text=True, env=env, timeout=300
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    return json.loads(res.stdout.split("OUT", 1)[1])
 
 
-def test_cpu_loop_kernels_only_where_they_pay_and_same_numbers():
-    """With the option every loop but simulate's recording one is one kernel; without it none
-    is; the numbers are the same."""
-    on, off = _loops_run("1", 16), _loops_run("0", 16)
-    assert on["on"] and "xla_cpu_small_while_loop_byte_threshold" in on["flags"]
+def _same_numbers(a: dict, b: dict, keys, what: str):
+    """The option regroups float32 arithmetic, nothing else: the gradient's tiny entries are judged
+    against its largest."""
+    for key in keys:
+        atol = 1e-5 * np.max(np.abs(b[key])) if key == "grad" else 1e-9
+        np.testing.assert_allclose(a[key], b[key], rtol=1e-4, atol=atol, err_msg=f"{what}: {key}")
+
+
+def test_cpu_options_each_takes_effect_where_it_pays_with_the_same_numbers():
+    """Multi-output fusion: less arithmetic in the gradient. Loop kernels: every loop of the
+    forward, the gradient and simulate is one kernel, but not simulate's reverse-mode recording.
+    Code-generation flags: fewer copies in the gradient's loops. Each: the same numbers."""
+    from dsude_jax.sim.devices import CPU_CODEGEN_FLAGS, CPU_CODEGEN_JAXLIB, jaxlib_series
+
+    on = _options_run("fwd,grad,sim,sim_grad")
+    assert on["fusion"] and "xla_cpu_use_multi_output_fusion" in on["flags"]
+    assert on["loops"] and "xla_cpu_small_while_loop_byte_threshold" in on["flags"]
+
+    fusion_off = _options_run("fwd,grad", DSUDE_JAX_CPU_FUSION="0")
+    assert not fusion_off["fusion"] and "xla_cpu_use_multi_output_fusion" not in fusion_off["flags"]
+    # XLA takes the option: the gradient's scan bodies do clearly less work
+    # (benchmarks/dev/gradient_hlo.py counts it at the paper scenario).
+    assert on["ops"] < 0.8 * fusion_off["ops"], (on["ops"], fusion_off["ops"])
+    _same_numbers(on, fusion_off, ("rms", "peak", "grad"), "fusion")
+
+    loops_off = _options_run("fwd,grad,sim", DSUDE_JAX_CPU_LOOPS="0")
     assert on["reverse"] == "adjoint"  # rollout.reverse_mode
     # XLA takes the option: every loop of the forward, of the gradient and of
     # simulate becomes one kernel (each writes at most one packed buffer per
     # step, see adjoint and rollout.simulate)...
-    assert on["forward"][0] >= 1 and on["forward"][2] == 0
-    assert on["gradient"][0] >= 3 and on["gradient"][2] == 0
-    assert on["simulate"][0] >= 1 and on["simulate"][2] == 0
+    k = on["kernels"]
+    assert k["fwd"][0] >= 1 and k["fwd"][2] == 0
+    assert k["grad"][0] >= 3 and k["grad"][2] == 0
+    assert k["sim"][0] >= 1 and k["sim"][2] == 0
     # ...but not reverse mode's residual recording through simulate, where that
     # form is slow (actuator.delay_write).
-    assert not on["sim_grad"][1]
-    assert not off["on"] and "xla_cpu_small_while_loop_byte_threshold" not in off["flags"]
-    assert off["forward"][0] == off["gradient"][0] == off["simulate"][0] == 0
-    assert off["reverse"] == "checkpoint"
-    for key in ("rms", "peak", "theta", "grad"):
-        # float32 regrouped: the gradient's tiny entries are judged against its largest
-        atol = 1e-5 * np.max(np.abs(off[key])) if key == "grad" else 1e-9
-        np.testing.assert_allclose(on[key], off[key], rtol=1e-4, atol=atol, err_msg=key)
-
-
-CODEGEN_SCRIPT = (
-    SCRIPT_HEAD
-    + "dj.use_cpu_loop_kernels()\n"
-    + SCRIPT_SETUP
-    + textwrap.dedent(
-        """
-    comps = _computations(grad.as_text())
-    bodies = {m for lines in comps.values() for line in lines for m in re.findall(r"body=%([\\w.\\-]+)", line)}
-    # copies of arrays (not of loop counters) made inside a loop body, once per iteration
-    copies = sum(" copy(" in line and not re.search(r"= [a-z0-9]+\\[\\] copy", line)
-                 for b in bodies for line in comps[b])
-    m = fwd(g)
-    print("OUT", json.dumps(dict(
-        codegen=dj.devices.use_cpu_codegen_flags(), flags=os.environ.get("XLA_FLAGS", ""), copies=copies,
-        rms=np.asarray(m.rms).tolist(), peak=np.asarray(m.peak).tolist(),
-        grad=np.concatenate([np.ravel(x) for x in grad(g)]).tolist())))
-    """
-    )
-)
-
-
-def _codegen_run(opt_out: bool):
-    return _script_run(CODEGEN_SCRIPT, **({"DSUDE_JAX_CPU_CODEGEN": "0"} if opt_out else {}))
-
-
-def test_cpu_codegen_flags_same_numbers_fewer_copies():
-    from dsude_jax.sim.devices import CPU_CODEGEN_FLAGS, CPU_CODEGEN_JAXLIB, jaxlib_series
+    assert not k["sim_grad"][1]
+    assert not loops_off["loops"] and "xla_cpu_small_while_loop_byte_threshold" not in loops_off["flags"]
+    assert all(v[0] == 0 for v in loops_off["kernels"].values())
+    assert loops_off["reverse"] == "checkpoint"
+    _same_numbers(on, loops_off, ("rms", "peak", "theta", "grad"), "loop kernels")
 
     if jaxlib_series() not in CPU_CODEGEN_JAXLIB:
-        pytest.skip(f"jaxlib {jaxlib_series()}: the flags are off outside CPU_CODEGEN_JAXLIB")
-    on, off = _codegen_run(opt_out=False), _codegen_run(opt_out=True)
-    assert off["codegen"] == [] and not any(k in off["flags"] for k in CPU_CODEGEN_FLAGS)
+        pytest.skip(f"jaxlib {jaxlib_series()}: the code-generation flags are off outside CPU_CODEGEN_JAXLIB")
+    codegen_off = _options_run("fwd,grad", DSUDE_JAX_CPU_CODEGEN="0")
+    assert codegen_off["codegen"] == [] and not any(k in codegen_off["flags"] for k in CPU_CODEGEN_FLAGS)
     region = "xla_cpu_copy_insertion_use_region_analysis"
     assert region in on["codegen"] and f"--{region}=true" in on["flags"]
     # XLA takes it: the gradient's recording loop no longer copies its carry every
-    # step (array copies in the loop bodies at this size: 29 without, 19 with, the
-    # recording loop's 10 gone; devices.CPU_CODEGEN_FLAGS).
-    assert on["copies"] <= off["copies"] - 8, (on["copies"], off["copies"])
-    # 512-bit vectors regroup float32 arithmetic, nothing else.
-    for key in ("rms", "peak", "grad"):
-        atol = 1e-5 * np.max(np.abs(off[key])) if key == "grad" else 1e-9
-        np.testing.assert_allclose(on[key], off[key], rtol=1e-4, atol=atol, err_msg=key)
+    # step (devices.CPU_CODEGEN_FLAGS).
+    assert on["copies"] <= codegen_off["copies"] - 8, (on["copies"], codegen_off["copies"])
+    _same_numbers(on, codegen_off, ("rms", "peak", "grad"), "code generation")
 
 
 def test_cpu_codegen_flags_keep_the_users_value():
