@@ -40,10 +40,13 @@ def loss(g, options=None):
     return jnp.sum(m.rms * np.array([1.0, 2.0, 3.0]))  # weights make channels distinguishable
 
 
-@pytest.mark.parametrize("reverse", ["adjoint", "checkpoint"], indirect=True)
-def test_gradient_matches_central_differences(reverse):
-    grad = jax.grad(lambda g: loss(g, reverse))(G0)
-    flat = np.concatenate([np.asarray(x) for x in grad])
+def test_gradient_matches_central_differences_in_both_reverse_schemes():
+    """adjoint.scan and the jax.checkpoint scan against central differences, and against each
+    other to float64's rounding (DSUDEState, which RDSUDE shares; BSUDE and PID below)."""
+    grads = {}
+    for mode in ("adjoint", "checkpoint"):
+        grad = jax.grad(lambda g, o=dj.Options(reverse=mode): loss(g, o))(G0)
+        grads[mode] = np.concatenate([np.asarray(x) for x in grad])
     fd = []
     for f, name in enumerate(dj.DSUDEGains._fields):
         for c in range(3):
@@ -54,9 +57,13 @@ def test_gradient_matches_central_differences(reverse):
             dn[c] -= h
             fd.append((float(loss(G0._replace(**{name: up}))) - float(loss(G0._replace(**{name: dn})))) / (2 * h))
     fd = np.array(fd)
-    assert np.all(np.isfinite(flat))
-    assert np.max(np.abs(flat)) > 1e-6  # the loss depends on the gains
-    np.testing.assert_allclose(flat, fd, rtol=2e-5, atol=1e-7 * np.max(np.abs(fd)))
+    for mode, flat in grads.items():
+        assert np.all(np.isfinite(flat)), mode
+        assert np.max(np.abs(flat)) > 1e-6  # the loss depends on the gains
+        np.testing.assert_allclose(flat, fd, rtol=2e-5, atol=1e-7 * np.max(np.abs(fd)), err_msg=mode)
+    np.testing.assert_allclose(
+        grads["adjoint"], grads["checkpoint"], rtol=1e-10, atol=1e-12 * np.max(np.abs(grads["checkpoint"]))
+    )
 
 
 @pytest.mark.parametrize("reverse", ["adjoint", "checkpoint"], indirect=True)
@@ -77,7 +84,7 @@ def test_gradient_finite_for_diverging_sample(reverse):
         assert np.all(np.isfinite(np.asarray(x)))
 
 
-# jax.checkpoint is plain JAX here; it agrees with adjoint.scan (test_both_reverse_schemes_agree_...).
+# jax.checkpoint is plain JAX here; it agrees with adjoint.scan (the central-difference test above).
 @pytest.mark.parametrize("reverse", ["adjoint"], indirect=True)
 def test_gradient_in_scenario_fields_with_noise_matches_central_differences(reverse):
     """Batched gains, unbatched inertia / actuator lag / sinusoid amplitude, noise on, nominal-model xi:
@@ -113,11 +120,11 @@ def test_gradient_in_scenario_fields_with_noise_matches_central_differences(reve
             np.testing.assert_allclose(got, fd, rtol=5e-5, err_msg=f"{name}[{c}]")
 
 
-@pytest.mark.parametrize("controller", ["dsude", "bsude", "pid"])
+@pytest.mark.parametrize("controller", ["bsude", "pid"])
 def test_both_reverse_schemes_agree_for_every_controller(controller):
     """adjoint.scan and the jax.checkpoint scan give the same gradient (float64), whatever the
-    controller's state (DSUDEState, which RDSUDE shares, BSUDEState, PIDState); a batch of two
-    with the gains scaled apart."""
+    controller's state (BSUDEState, PIDState; DSUDEState in the central-difference test); a
+    batch of two with the gains scaled apart."""
     sc = SC.replace(T=1.0, rms_window=(0.5, 1.0), peak_after=0.5)
     g = dj.PIDGains.default() if controller == "pid" else dj.DSUDEGains.table1()
     g = type(g)(*(np.broadcast_to(np.asarray(v, float), (2, 3)) * np.array([[1.0], [1.1]]) for v in g))
