@@ -78,12 +78,16 @@ for path in mc_report.plots(res, summary, tmp):
         "md",
         """## Which uncertainty hurts? The same population without sensor noise
 
-Dropping one sampler leaves every other draw unchanged (each sampler has its own key), so this
-isolates the effect of sensor noise on the same airframes.""",
+Setting the sensor noise to zero leaves every other draw unchanged (each sampler has its own key),
+so this isolates the effect of sensor noise on the same airframes. Its sampler is kept, at zero
+std, rather than dropped: the batch then has the same fields, and the programs compiled above run
+again instead of compiling anew (the results are the same bit for bit as without the sampler).""",
     ),
     (
         "code",
-        """quiet = U.Population(tuple(c for c in pop.components if not isinstance(c, U.SensorNoise)))
+        """quiet = U.Population(
+    tuple(U.SensorNoise(Theta=0.0, omega=0.0) if isinstance(c, U.SensorNoise) else c for c in pop.components)
+)
 res_q = mc.run(sc, configs, quiet, N, seed=0)
 summary_q = mc.summarize(res_q, peak_limit_deg=20.0)
 print(mc_report.format_table(summary_q))
