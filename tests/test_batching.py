@@ -23,7 +23,8 @@ def test_vmap_equals_loop_with_per_sample_td_and_Ta():
     gains = [base, base._replace(k1=3.0, Ts2=0.02), base._replace(Tf2=0.1, k3=2.0), base._replace(Ts3=0.005)]
     tds = [0.0, 0.02, 0.04, 0.06]
     Tas = [0.05, 0.03, 0.08, 0.05]
-    sc = dj.paper_scenario(dtype="float64", **SHORT)
+    # one ring-buffer length for all (the batch needs 12 steps of 5 ms), so the one-at-a-time runs share a program
+    sc = dj.paper_scenario(dtype="float64", max_delay_steps=16, **SHORT)
     batch = dj.evaluate(sc.replace(td=np.array(tds)[:, None], Ta=np.array(Tas)[:, None]), _stack(gains))
     assert batch.rms.shape == (4, 3) and batch.status.shape == (4,)
     for i, (g, td, Ta) in enumerate(zip(gains, tds, Tas)):
@@ -40,7 +41,7 @@ def test_batch_of_16_equals_one_at_a_time():
     gains = [base._replace(k1=base.k1 * s, Ts2=base.Ts2 / s) for s in rng.uniform(0.7, 1.3, 16)]
     tds = rng.choice([0.0, 0.02, 0.04], 16)
     for xi_source in ("measured", "model"):
-        sc = dj.paper_scenario(dtype="float64", xi_source=xi_source, **SHORT)
+        sc = dj.paper_scenario(dtype="float64", xi_source=xi_source, max_delay_steps=16, **SHORT)  # as above
         batched = sc.replace(td=tds[:, None])
         m = dj.evaluate(batched, _stack(gains))
         for i, g in enumerate(gains):
@@ -94,6 +95,7 @@ def test_scan_equals_python_loop_of_steps():
     p = prep.params
     inv = invariants(p)
     carry = init(p, inv)
+    step = jax.jit(step)  # one program for the step, called from Python (not one per operation)
     for n in range(prep.static.n_steps):
         carry, _ = step(p, inv, carry, jnp.int32(n))
     out = dj.simulate(sc, dj.DSUDEGains.table1())

@@ -45,7 +45,8 @@ def test_gradient_matches_central_differences_in_both_reverse_schemes():
     other to float64's rounding (DSUDEState, which RDSUDE shares; BSUDE and PID below)."""
     grads = {}
     for mode in ("adjoint", "checkpoint"):
-        grad = jax.grad(lambda g, o=dj.Options(reverse=mode): loss(g, o))(G0)
+        opts = dj.Options(reverse=mode)
+        grad = jax.grad(lambda g, o=opts: loss(g, o))(G0)
         grads[mode] = np.concatenate([np.asarray(x) for x in grad])
     fd = []
     for f, name in enumerate(dj.DSUDEGains._fields):
