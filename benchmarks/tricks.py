@@ -135,7 +135,6 @@ def run_child(setting: str, args) -> dict:
     extra = {"DSUDE_JAX_CPU_FUSION": "0"} if setting == "cpu_fusion" else {}
     env = child_env(codegen="off" if setting == "codegen" else "on", **extra)
     env.pop("DSUDE_JAX_CACHE")  # compile times are not measured here; reuse the cache
-    env["OPENBLAS_NUM_THREADS"] = "1"  # as tuning/tune.py runs
     r = subprocess.run(
         [sys.executable, "-c", CHILD, setting, str(args.mc_n), str(args.repeats)],
         env=env,

@@ -21,7 +21,11 @@ a library user picks what they want. Each setting is one function in
   ``DSUDE_JAX_CPU_CODEGEN=0`` still opt out;
 - ``compilation_cache``: JAX's persistent compilation cache, True for the
   default folder (``~/.cache/dsude_jax/xla`` or ``$DSUDE_JAX_CACHE``) or a
-  path (``devices.enable_compilation_cache``).
+  path (``devices.enable_compilation_cache``);
+- ``blas_threads``: at most that many threads for numpy's BLAS, which the
+  tuner's host-side eigenvalues use while XLA simulates; a count set in the
+  environment wins (``devices.limit_blas_threads``). Unlike the XLA settings
+  it takes effect whenever it is called.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ from __future__ import annotations
 from .sim import devices
 
 # What the command-line tools, notebooks and benchmarks ask for.
-CLI = dict(host_devices=True, loop_kernels=True, cpu_flags=True, compilation_cache=True)
+CLI = dict(host_devices=True, loop_kernels=True, cpu_flags=True, compilation_cache=True, blas_threads=1)
 
 
 def configure(
@@ -38,6 +42,7 @@ def configure(
     loop_kernels: bool = False,
     cpu_flags: bool = False,
     compilation_cache: bool | str = False,
+    blas_threads: int | None = None,
 ) -> dict:
     """Apply the chosen process settings; returns what is in effect for each one asked for.
 
@@ -55,4 +60,6 @@ def configure(
         done["compilation_cache"] = devices.enable_compilation_cache(
             None if compilation_cache is True else str(compilation_cache)
         )
+    if blas_threads:
+        done["blas_threads"] = devices.limit_blas_threads(int(blas_threads))
     return done

@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import dsude_jax as dj
+
 pytestmark = pytest.mark.slow  # subprocesses and compilations: outside the fast subset
 
 SCRIPT = textwrap.dedent(
@@ -231,19 +233,31 @@ def test_import_changes_nothing_about_the_process(tmp_path):
         import dsude_jax as dj
         after = (os.environ.get("XLA_FLAGS"), jax.config.jax_compilation_cache_dir)
         started = jb.get_backend.cache_info().currsize
+        import threadpoolctl
+        blas = lambda: sorted({i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"})
+        blas_before = blas()
         done = dj.runtime.configure(**dj.runtime.CLI)
         print("OUT", json.dumps(dict(before=before, after=after, started=started, done=done,
-                                     flags=os.environ.get("XLA_FLAGS", ""), devices=jax.device_count())))
+                                     flags=os.environ.get("XLA_FLAGS", ""), devices=jax.device_count(),
+                                     blas=[blas_before, blas()])))
         """
     )
     env = dict(os.environ, DSUDE_JAX_CACHE=str(tmp_path))
-    env.pop("XLA_FLAGS", None)
+    for k in ("XLA_FLAGS", *dj.devices.BLAS_ENV):
+        env.pop(k, None)
     res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=120)
     assert res.returncode == 0, res.stderr[-2000:]
     out = json.loads(res.stdout.split("OUT", 1)[1])
     assert out["before"] == out["after"] == [None, None] and out["started"] == 0
     assert out["done"]["cpu_fusion"] and out["done"]["loop_kernels"] and out["done"]["compilation_cache"]
     assert "xla_force_host_platform_device_count" in out["flags"] and out["devices"] == os.cpu_count()
+    # numpy's BLAS (loaded before configure ran) on one thread: the call, not an environment variable
+    assert out["done"]["blas_threads"] == 1 and out["blas"][1] == [1], out["blas"]
+
+
+def test_a_blas_thread_count_the_user_set_wins(monkeypatch):
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "4")
+    assert dj.devices.limit_blas_threads(1) is None
 
 
 def test_a_large_unconfigured_cpu_batch_warns_once_with_the_line_to_add(monkeypatch):

@@ -6,9 +6,9 @@ gradient its own, combined on the host. Timed in this process on the paper
 preset (the nominal airframe and 31 of the population, dt 5 ms, 16 s): the
 gradient step (4 starts) and the CMA-ES step (16 candidates), each with all
 devices and with one, alternating blocks of --steps steps from the same
-state; medians over --rounds blocks. tuning/tune.py runs with
-OPENBLAS_NUM_THREADS=1 (set here too): the linear checks' eigenvalues run
-while the simulation does.
+state; medians over --rounds blocks. Process settings as tune.py's
+(runtime.CLI), numpy's BLAS on one thread included: the linear checks'
+eigenvalues run while the simulation does.
 
     python benchmarks/dev/tune_step.py [--steps 5] [--rounds 5]
 """
@@ -23,7 +23,6 @@ import statistics
 import sys
 import time
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
 
 

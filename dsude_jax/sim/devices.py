@@ -206,6 +206,24 @@ def use_cpu_loop_kernels() -> bool:
 _loop_kernels = False  # what the last use_cpu_loop_kernels call put in effect
 
 
+# The tuner's linear checks (numpy eigenvalues, on the host) run while XLA simulates
+# (studies.tuning.Tuner.step), and OpenBLAS's own threads then spin against XLA's
+# (benchmarks/dev/tune_step.py). numpy has loaded OpenBLAS by the time a program can ask, so
+# an environment variable set then comes too late: threadpoolctl sets the loaded library's.
+BLAS_ENV = ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS")
+
+
+def limit_blas_threads(n: int = 1) -> int | None:
+    """Let numpy's BLAS use at most ``n`` threads in this process, unless the user set a count
+    in the environment (``BLAS_ENV``: theirs wins). Returns the limit set, or None."""
+    if any(os.environ.get(k) for k in BLAS_ENV):
+        return None
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=int(n), user_api="blas")
+    return int(n)
+
+
 class PerformanceWarning(UserWarning):
     """A call runs several times slower than it would with the tools' process settings."""
 
