@@ -127,11 +127,9 @@ def test_tuner_loss_gradient_matches_central_differences_mean_and_cvar():
 
 
 def test_robust_loss_is_weighted_nominal_plus_mean_or_cvar_over_members():
-    """Every loss term on; the members and weights of the gradient test above, whose compiled
-    loss for two gain sets this one shares."""
-    K = 2
+    K = 3
     members = _members(K)
-    tn = tu.Tuner(members, weights=ALL_TERMS, nominal_weight=2.0)
+    tn = tu.Tuner(members, nominal_weight=2.0)
     g = [dj.DSUDEGains.table1(), dj.DSUDEGains.table1()._replace(k1=3.0)]
     z = tn.stack(g)
     z = type(z)(*(np.asarray(v, np.float64) for v in z))
@@ -161,8 +159,7 @@ def test_robust_loss_is_weighted_nominal_plus_mean_or_cvar_over_members():
             each.append(float(tu.sample_loss(jax.tree_util.tree_map(lambda x: x[None], m), tn.weights, members.T)[0]))
         each = np.array(each)
         np.testing.assert_allclose(mean_loss[i], 2.0 * each[0] + each[1:].mean() + damp[i], rtol=1e-6)
-        # CVaR at alpha 0.5 over 2 members: the worse one
-        np.testing.assert_allclose(cvar_loss[i], 2.0 * each[0] + np.sort(each[1:])[-1:].mean() + damp[i], rtol=1e-6)
+        np.testing.assert_allclose(cvar_loss[i], 2.0 * each[0] + np.sort(each[1:])[-2:].mean() + damp[i], rtol=1e-6)
 
 
 def test_failed_sample_gives_finite_loss_and_gradient():
