@@ -19,6 +19,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from dsude_jax import stability as st  # noqa: E402
+from dsude_jax.cli import stability_plots  # noqa: E402
 
 
 def main():
@@ -65,7 +66,7 @@ def main():
             row.append(f"{zname}: {int(sel.sum()):5d}, {conv:5d}")
         print(f"    [{lo:5.2f}, {hi:5.2f}): " + "; ".join(row))
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    m.plot().savefig(args.out, dpi=90)
+    stability_plots.regions(m).savefig(args.out, dpi=90)
     print(f"wrote {args.out}")
 
 

@@ -43,7 +43,7 @@ def main(argv=None) -> int:
     from dsude_jax import stability as st
 
     t = time.perf_counter()
-    m = st.region_map("Ts2", (1e-4, 1.0), "Tf1", (1e-3, 1.0), n=args.n, trajectory=True)
+    m = st.region_map("Ts2", (1e-4, 1.0), "Tf1", (1e-3, 1.0), n=args.n, simulation=st.MapSimulation(trajectory=True))
     wall = time.perf_counter() - t
     simulated = m.sim != dj.Status.UNRESOLVED
     lam = m.lyapunov

@@ -27,6 +27,7 @@ paper's 30 deg manoeuvre, which only the simulation answers. See `dsude_jax/stud
 
 import dsude_jax as dj
 from dsude_jax import stability as st
+from dsude_jax.cli import stability_plots
 
 dj.runtime.configure(cpu_flags=True, compilation_cache=True)  # XLA CPU options, compilation cache
 
@@ -69,12 +70,13 @@ converge from M to 2M collocation nodes.""",
     ),
     (
         "code",
-        """m = st.region_map("Ts2", (1e-4, 1.0), "Tf1", (1e-3, 1.0), n=N, max_halvings=MAX_HALVINGS)
+        """m = st.region_map("Ts2", (1e-4, 1.0), "Tf1", (1e-3, 1.0), n=N,
+                   simulation=st.MapSimulation(max_halvings=MAX_HALVINGS))
 for k, v in m.summary().items():
     print(f"{k}: {v}")
 for grp in m.sim_groups:
     print(f"dt = {grp['dt'] * 1e3:g} ms: {grp['cells']} cells, {grp['seconds']:.1f} s")
-fig = m.plot()""",
+fig = stability_plots.regions(m)""",
     ),
     (
         "md",

@@ -172,7 +172,9 @@ def test_region_map_small_grid():
     )
     bound = 1.0 / np.maximum(linear.fastest_rate(gg, 0.05), 1 / 0.05).max(-1)  # RK4: DT_RATE 1
     assert np.all(m.dt <= bound) and np.all((m.dt == sc.dt) | (2 * m.dt > bound))
-    fig = m.plot()  # smoke: the figure draws
+    from dsude_jax.cli import stability_plots
+
+    fig = stability_plots.regions(m)  # smoke: the figure draws
     assert len(fig.axes) == 4
     with pytest.raises(dj.DSUDEInputError, match="unknown gain 'Ta'"):
         st.region_map("Ta", (0.01, 0.1), "Tf1", (0.1, 1.0), n=4)
@@ -181,8 +183,8 @@ def test_region_map_small_grid():
 def test_region_map_flags_collocation_that_has_not_converged():
     """With too few nodes (M = 2) the rightmost root moves when M doubles: those cells are
     flagged and carry the 2M value; with M = 8 none in the same plane is flagged."""
-    kw = dict(n=5, simulate=False)
-    coarse = st.region_map("Ts2", (1e-3, 0.9), "Tf1", (1e-2, 1.0), M=2, **kw)
+    kw = dict(n=5, simulation=st.MapSimulation(run=False))
+    coarse = st.region_map("Ts2", (1e-3, 0.9), "Tf1", (1e-2, 1.0), collocation=st.Collocation(M=2), **kw)
     fine = st.region_map("Ts2", (1e-3, 0.9), "Tf1", (1e-2, 1.0), **kw)
     assert coarse.unconverged.any() and not fine.unconverged.any()
     i, j = np.argwhere(coarse.unconverged)[0]

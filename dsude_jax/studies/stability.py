@@ -390,67 +390,17 @@ class RegionMap(NamedTuple):
             "resolved points": int(resolved.sum()),
         }
 
-    def plot(self, marks: dict | None = None, rms: bool = True):
-        """2 x 2 figure: one panel per verdict, (55)'s boundaries drawn on each."""
-        import matplotlib.pyplot as plt
-        from matplotlib.colors import ListedColormap
 
-        if marks is None:
-            # Table 3 differs from Table 1 in more than two gains: only its (x, y) is marked.
-            marks = {"Table 1": DSUDEGains.table1(), "Table 3 (x, y only)": DSUDEGains.table3()}
-        fig, axes = plt.subplots(2, 2, figsize=(10, 8.5), sharex=True, sharey=True)
-        X, Y = np.meshgrid(self.x, self.y)
-        good, bad, grey = "#8fd19e", "#f4a3a3", "#d9d9d9"
-        panels = [
-            ("paper (55)", np.where(self.holds55, 0, 1), [good, bad], ["holds", "fails"]),
-            ("linear about hover, no delay", np.where(self.alpha0 < 0, 0, 1), [good, bad], ["Hurwitz", "unstable"]),
-            (
-                f"linear about hover, td = {self.td:g} s",
-                np.where(self.unconverged, 2, np.where(self.alpha_td < 0, 0, 1)),
-                [good, bad, grey],
-                ["stable", "unstable", "not converged"],
-            ),
-            (
-                "nonlinear simulation",
-                np.select(
-                    [self.sim == OK, self.sim == Status.OSCILLATING, self.sim == Status.UNRESOLVED], [0, 1, 3], 2
-                ),
-                [good, "#f7d58b", bad, grey],
-                ["converged", "oscillating", "diverged", "unresolved"],
-            ),
-        ]
-        for ax, (title, z, colors, labels) in zip(axes.flat, panels):
-            ax.pcolormesh(X, Y, z, cmap=ListedColormap(colors), vmin=-0.5, vmax=len(colors) - 0.5, shading="auto")
-            for m, style in ((self.margins.c4, "-"), (self.margins.c5, "--")):
-                mm = np.min(m, axis=-1)
-                if mm.min() < 0 < mm.max():
-                    ax.contour(X, Y, mm, levels=[0.0], colors="k", linestyles=style, linewidths=1.2)
-            ax.set_title(title)
-            handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in colors]
-            ax.legend(handles, labels, fontsize=7, loc="lower right")
-            for name, gm in marks.items():
-                xv, yv = float(np.ravel(getattr(gm, self.x_name))[0]), float(np.ravel(getattr(gm, self.y_name))[0])
-                if self.x.min() <= xv <= self.x.max() and self.y.min() <= yv <= self.y.max():
-                    ax.plot(xv, yv, "k*", ms=10)
-                    ax.annotate(name, (xv, yv), textcoords="offset points", xytext=(5, 5), fontsize=8)
-            if self.log:
-                ax.set_xscale("log")
-                ax.set_yscale("log")
-        if rms:
-            r = np.where(self.sim == OK, np.degrees(np.max(self.rms, axis=-1)), np.nan)
-            if np.isfinite(r).any():
-                cs = axes[1, 1].contour(X, Y, r, levels=6, colors="k", linewidths=0.6, alpha=0.7)
-                axes[1, 1].clabel(cs, fmt="%.2f deg", fontsize=6)
-        for ax in axes[1]:
-            ax.set_xlabel(self.x_name)
-        for ax in axes[:, 0]:
-            ax.set_ylabel(self.y_name)
-        fig.suptitle(
-            "Stability regions; solid: Tf1 + 1/k1 = Ts2, dashed: 1/Ts3 = 2 (1/Tf2 + k2); contours: 14-16 s RMS",
-            fontsize=10,
-        )
-        fig.tight_layout()
-        return fig
+def _cell_exponents(sc, g: DSUDEGains, controller, sim: np.ndarray, dts: np.ndarray) -> np.ndarray:
+    """The exponent along the run of every simulated cell, at the dt it was simulated at: one
+    batch per dt (nan where the run failed or the cell was not simulated)."""
+    lam = np.full(sim.shape, np.nan)
+    for dt in np.unique(dts[sim != Status.UNRESOLVED]):
+        sel = (dts == dt) & (sim != Status.UNRESOLVED)
+        cells = DSUDEGains(*(v[sel] for v in g))
+        l_, s_ = trajectory_exponent(sc.replace(dt=float(dt), dt_check="off"), cells, controller)
+        lam[sel] = np.where(s_ == OK, l_, np.nan)
+    return lam
 
 
 def _check_map_args(x_name, y_name, x_range, y_range, n, max_halvings, controller) -> None:
@@ -553,6 +503,28 @@ def trajectory_exponent(sc, g, controller: str = "dsude", t0: float | None = Non
     return lam, status
 
 
+class Collocation(NamedTuple):
+    """The delay-aware verdict of a region map: the rightmost root by ``M`` collocation nodes;
+    where |alpha| < ``band`` [1/s] it is recomputed with 2M, and cells whose two values differ
+    by more than ``tol`` (1 + |alpha|) are flagged ``unconverged`` (they keep the 2M value)."""
+
+    M: int = 8
+    band: float = 0.5
+    tol: float = 1e-3
+
+
+class MapSimulation(NamedTuple):
+    """The simulated verdict of a region map: ``run`` it at all; cells too stiff for the
+    scenario's dt (``recommended_dt``'s bound) are simulated at dt / 2^k, the first k that
+    resolves them, k <= ``max_halvings`` (one batch, and one compilation, per k; the rest
+    ``Status.UNRESOLVED``); ``trajectory``: also the largest Lyapunov exponent along the run of
+    every simulated cell, at its dt (``trajectory_exponent``; nan where the run failed)."""
+
+    run: bool = True
+    max_halvings: int = 8
+    trajectory: bool = False
+
+
 def region_map(
     x_name: str,
     x_range,
@@ -563,32 +535,24 @@ def region_map(
     n: int = 128,
     log: bool = True,
     controller: str = "dsude",
-    M: int = 8,
-    simulate: bool = True,
-    max_halvings: int = 8,
-    converge_band: float = 0.5,
-    converge_tol: float = 1e-3,
+    collocation: Collocation | None = None,
+    simulation: MapSimulation | None = None,
     progress=None,
-    trajectory: bool = False,
 ) -> RegionMap:
-    """Evaluate all four verdicts on an n x n grid over two gains (any of DSUDEGains' fields).
+    """Evaluate all four verdicts on an n x n grid over two gains (any of DSUDEGains' fields),
+    log-spaced (``log``) or linear.
 
     ``base`` gives the other gains (default Table 1), ``scenario`` the plant,
     actuator (its Ta, td) and the run for the simulated verdict (default the
     paper's); the linear verdicts take the plant from it and the controller's
-    nominal model (``hover_loop``). The delay-aware root uses M collocation nodes;
-    where |alpha| < ``converge_band`` [1/s] it is recomputed with 2M and cells whose
-    two values differ by more than ``converge_tol`` (1 + |alpha|) are flagged
-    ``unconverged``. Cells whose fastest mode is too stiff for the scenario's dt
-    (``recommended_dt``'s bound) are simulated at dt / 2^k, the first that resolves
-    them, k <= ``max_halvings``: one batch, and one compilation, per k. The rest
-    are ``Status.UNRESOLVED``. ``progress(dt, cells)`` is called before each batch. ``trajectory``: also
-    the largest Lyapunov exponent along the run of every simulated cell, at its dt
-    (``trajectory_exponent``; nan where the run failed or was not simulated).
+    nominal model (``hover_loop``). ``collocation``: how the delay-aware root is
+    computed and checked (default ``Collocation()``); ``simulation``: the simulated
+    verdict (default ``MapSimulation()``). ``progress(dt, cells)`` is called before each simulated batch.
     """
     from ..sim.scenario import paper_scenario
 
-    _check_map_args(x_name, y_name, x_range, y_range, n, max_halvings, controller)
+    col, simu = collocation or Collocation(), simulation or MapSimulation()
+    _check_map_args(x_name, y_name, x_range, y_range, n, simu.max_halvings, controller)
     sc = scenario or paper_scenario()
     if np.ndim(sc.Ta) > 1 or np.ndim(sc.J) > 1:
         raise DSUDEInputError("region_map: needs an unbatched scenario (one airframe)")
@@ -606,30 +570,24 @@ def region_map(
 
     t0 = time.perf_counter()
     if td > 0:
-        alpha_td, unconverged = _delay_aware_roots(A0, A1, td, M, converge_band, converge_tol)
+        alpha_td, unconverged = _delay_aware_roots(A0, A1, td, col.M, col.band, col.tol)
     else:
         alpha_td, unconverged = alpha0, np.zeros(alpha0.shape, bool)
     secs["delay-aware"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    if simulate:
-        sim, dts, rms, groups = _simulated_cells(sc, g, controller, max_halvings, progress)
+    if simu.run:
+        sim, dts, rms, groups = _simulated_cells(sc, g, controller, simu.max_halvings, progress)
     else:
         sim, dts, groups = np.full(n * n, Status.UNRESOLVED), np.full(n * n, sc.dt), []
         rms = np.full((n * n, 3), np.inf)
     secs["simulation"] = time.perf_counter() - t0
 
     lam = None
-    if trajectory and simulate:
+    if simu.trajectory and simu.run:
         t0 = time.perf_counter()
-        lam = np.full(n * n, np.nan)
-        for dt in np.unique(dts[sim != Status.UNRESOLVED]):
-            sel = (dts == dt) & (sim != Status.UNRESOLVED)
-            l_, s_ = trajectory_exponent(sc.replace(dt=float(dt), dt_check="off"), DSUDEGains(*(v[sel] for v in g)),
-                                         controller)  # fmt: skip
-            lam[sel] = np.where(s_ == OK, l_, np.nan)
+        lam = _cell_exponents(sc, g, controller, sim, dts).reshape(n, n)
         secs["trajectory"] = time.perf_counter() - t0
-        lam = lam.reshape(n, n)
 
     shape = (n, n)
     return RegionMap(
