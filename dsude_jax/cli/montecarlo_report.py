@@ -53,15 +53,33 @@ def plots(results: dict, summary: dict, out: str, max_params: int = 9) -> list[s
     import matplotlib
 
     matplotlib.use("Agg")
+    files = [_cdf_figure(results, summary, os.path.join(out, "cdf.png"))]
+    cols = param_columns(results)
+    chosen = _influential(summary, cols, max_params)
+    if chosen:
+        files.append(_failure_figure(summary, chosen, os.path.join(out, "failure_vs_param.png")))
+    if len(chosen) >= 2:
+        files.append(_worst_figure(results, summary, cols, chosen[:2], os.path.join(out, "worst_cases.png")))
+    return files
+
+
+def _save(fig, path: str) -> str:
     import matplotlib.pyplot as plt
 
-    names = list(summary["configs"])
-    files = []
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def _cdf_figure(results: dict, summary: dict, path: str) -> str:
+    """The RMS and peak CDFs, one panel per channel, one curve per configuration (OK runs)."""
+    import matplotlib.pyplot as plt
+
     fig, axes = plt.subplots(2, 3, figsize=(12, 6.5), constrained_layout=True)
     for row, (field, label) in enumerate((("rms", "RMS 14-16 s [deg]"), ("peak", "peak |error| after 5 s [deg]"))):
         for c, ch in enumerate(CHANNELS):
             ax = axes[row, c]
-            for name in names:
+            for name in summary["configs"]:
                 ok = results[f"{name}/status"] == OK
                 x = np.sort(np.degrees(results[f"{name}/{field}"][ok, c]))
                 if x.size:
@@ -72,70 +90,68 @@ def plots(results: dict, summary: dict, out: str, max_params: int = 9) -> list[s
             ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=8)
     fig.suptitle(f"{summary['n']} sampled airframes (curves end below 1 by the failure rate)")
-    files.append(os.path.join(out, "cdf.png"))
-    fig.savefig(files[-1], dpi=90)
-    plt.close(fig)
+    return _save(fig, path)
 
-    cols = param_columns(results)
+
+def _influential(summary: dict, cols: dict, max_params: int) -> list[str]:
+    """The parameters whose bins' failure rates spread most (then the largest rank correlation
+    with the RMS), over every configuration."""
+    names = list(summary["configs"])
     sens = lambda m, c: summary["configs"][m]["sensitivity"].get(c, {})  # noqa: E731
     influence = {c: max(sens(m, c).get("spread", 0.0) for m in names) for c in cols}
     corr = {c: max(abs(sens(m, c).get("rank_corr_rms") or 0.0) for m in names) for c in cols}
-    chosen = sorted(cols, key=lambda c: (-influence[c], -corr[c]))[:max_params]
-    if chosen:
-        ncol = 3
-        nrow = -(-len(chosen) // ncol)
-        fig, axes = plt.subplots(nrow, ncol, figsize=(12, 3.0 * nrow), constrained_layout=True, squeeze=False)
-        for ax, c in zip(axes.flat, chosen):
-            ax2 = ax.twinx()
-            for j, name in enumerate(names):
-                bins = summary["configs"][name]["sensitivity"][c]["bins"]
-                mid = np.array([0.5 * (b["low"] + b["high"]) for b in bins])
-                rate = np.array([b["rate"] for b in bins]) * 100
-                lo = rate - np.array([b["wilson95"][0] for b in bins]) * 100
-                hi = np.array([b["wilson95"][1] for b in bins]) * 100 - rate
-                ax.errorbar(
-                    mid,
-                    rate,
-                    yerr=[np.maximum(lo, 0), np.maximum(hi, 0)],
-                    marker="o",
-                    ms=3,
-                    capsize=2,
-                    color=f"C{j}",
-                    label=name,
-                )
-                med = [b["median_rms_deg"] if b["median_rms_deg"] is not None else np.nan for b in bins]
-                ax2.plot(mid, med, ls=":", color=f"C{j}")
-            ax.set_xlabel(c)
-            ax.set_ylabel("failure rate [%] (o)")
-            ax2.set_ylabel("median summed RMS [deg] (:)")
-            ax.grid(alpha=0.3)
-        for ax in list(axes.flat)[len(chosen) :]:
-            ax.axis("off")
-        axes.flat[0].legend(fontsize=8)
-        files.append(os.path.join(out, "failure_vs_param.png"))
-        fig.savefig(files[-1], dpi=90)
-        plt.close(fig)
+    return sorted(cols, key=lambda c: (-influence[c], -corr[c]))[:max_params]
 
-        if len(chosen) >= 2:
-            a, b = chosen[0], chosen[1]
-            fig, axes = plt.subplots(
-                1, len(names), figsize=(4.2 * len(names), 3.8), constrained_layout=True, squeeze=False
-            )
-            for ax, name in zip(axes[0], names):
-                bad = failed(results, name, summary.get("peak_limit_deg"))
-                ax.scatter(cols[a][~bad], cols[b][~bad], s=2, c="0.75", label="ok", rasterized=True)
-                ax.scatter(cols[a][bad], cols[b][bad], s=8, c="C3", marker="x", label="failed")
-                idx = {int(i): p for p, i in enumerate(results["index"])}
-                w = [idx[r["index"]] for r in summary["configs"][name]["worst"]]
-                ax.scatter(cols[a][w], cols[b][w], s=40, facecolors="none", edgecolors="k", label="worst 10")
-                ax.set_xlabel(a)
-                ax.set_ylabel(b)
-                ax.set_title(name)
-            axes[0, 0].legend(fontsize=8, loc="best")
-            files.append(os.path.join(out, "worst_cases.png"))
-            fig.savefig(files[-1], dpi=90)
-            plt.close(fig)
-    return files
+
+def _failure_figure(summary: dict, chosen: list[str], path: str) -> str:
+    """Per chosen parameter: the failure rate per bin with its Wilson interval, and the median RMS."""
+    import matplotlib.pyplot as plt
+
+    ncol = 3
+    nrow = -(-len(chosen) // ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(12, 3.0 * nrow), constrained_layout=True, squeeze=False)
+    for ax, c in zip(axes.flat, chosen):
+        ax2 = ax.twinx()
+        for j, name in enumerate(summary["configs"]):
+            bins = summary["configs"][name]["sensitivity"][c]["bins"]
+            mid = np.array([0.5 * (b["low"] + b["high"]) for b in bins])
+            rate = np.array([b["rate"] for b in bins]) * 100
+            lo = rate - np.array([b["wilson95"][0] for b in bins]) * 100
+            hi = np.array([b["wilson95"][1] for b in bins]) * 100 - rate
+            yerr = [np.maximum(lo, 0), np.maximum(hi, 0)]
+            ax.errorbar(mid, rate, yerr=yerr, marker="o", ms=3, capsize=2, color=f"C{j}", label=name)
+            med = [b["median_rms_deg"] if b["median_rms_deg"] is not None else np.nan for b in bins]
+            ax2.plot(mid, med, ls=":", color=f"C{j}")
+        ax.set_xlabel(c)
+        ax.set_ylabel("failure rate [%] (o)")
+        ax2.set_ylabel("median summed RMS [deg] (:)")
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(chosen) :]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=8)
+    return _save(fig, path)
+
+
+def _worst_figure(results: dict, summary: dict, cols: dict, pair: list[str], path: str) -> str:
+    """The airframes in the plane of the two most influential parameters, per configuration:
+    OK, failed, and the worst ten circled."""
+    import matplotlib.pyplot as plt
+
+    a, b = pair
+    names = list(summary["configs"])
+    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.8), constrained_layout=True, squeeze=False)
+    idx = {int(i): p for p, i in enumerate(results["index"])}
+    for ax, name in zip(axes[0], names):
+        bad = failed(results, name, summary.get("peak_limit_deg"))
+        ax.scatter(cols[a][~bad], cols[b][~bad], s=2, c="0.75", label="ok", rasterized=True)
+        ax.scatter(cols[a][bad], cols[b][bad], s=8, c="C3", marker="x", label="failed")
+        w = [idx[r["index"]] for r in summary["configs"][name]["worst"]]
+        ax.scatter(cols[a][w], cols[b][w], s=40, facecolors="none", edgecolors="k", label="worst 10")
+        ax.set_xlabel(a)
+        ax.set_ylabel(b)
+        ax.set_title(name)
+    axes[0, 0].legend(fontsize=8, loc="best")
+    return _save(fig, path)
 
 
 def write_summary(summary: dict, out: str) -> str:
