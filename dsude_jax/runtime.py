@@ -61,5 +61,5 @@ def configure(
             None if compilation_cache is True else str(compilation_cache)
         )
     if blas_threads:
-        done["blas_threads"] = devices.limit_blas_threads(int(blas_threads))
+        done["blas_threads"] = devices.limit_blas_threads(blas_threads)
     return done

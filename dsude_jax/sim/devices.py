@@ -220,8 +220,9 @@ def limit_blas_threads(n: int = 1) -> int | None:
         return None
     from threadpoolctl import threadpool_limits
 
-    threadpool_limits(limits=int(n), user_api="blas")
-    return int(n)
+    n = int(n)
+    threadpool_limits(limits=n, user_api="blas")
+    return n
 
 
 class PerformanceWarning(UserWarning):
