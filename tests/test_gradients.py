@@ -7,14 +7,6 @@ import pytest
 
 import dsude_jax as dj
 
-
-# Both reverse-mode schemes (rollout.reverse_mode): the suite runs without CPU
-# loop kernels, where "auto" would pick the checkpoint one only.
-@pytest.fixture
-def reverse(request):
-    return dj.Options(reverse=request.param)
-
-
 SC = dj.paper_scenario(
     dtype="float64", T=3.0, rms_window=(2.0, 3.0), peak_after=1.0, reference=dj.PaperReference(psi_switch=1.5)
 )
@@ -67,29 +59,11 @@ def test_gradient_matches_central_differences_in_both_reverse_schemes():
     )
 
 
-@pytest.mark.parametrize("reverse", ["adjoint", "checkpoint"], indirect=True)
-def test_gradient_finite_for_diverging_sample(reverse):
-    """A batch with one sample that leaves the domain: finite gradients for every sample."""
-    # td = 0.3 s tips the airframe over at 1.9 s, before the RMS window (2-3 s): its sse stays 0
-    sc = SC.replace(td=np.array([[0.04], [0.3]]))
-    g = dj.DSUDEGains.table1()
-
-    def batch_loss(g):
-        m = dj.evaluate(sc, g, options=reverse)
-        return jnp.sum(jnp.where(m.ok[:, None], m.rms, 0.0))
-
-    m = dj.evaluate(sc, g)
-    assert list(np.asarray(m.status)) == [dj.OK, dj.LEFT_DOMAIN]
-    grads = jax.grad(batch_loss)(g)
-    for x in grads:
-        assert np.all(np.isfinite(np.asarray(x)))
-
-
-# jax.checkpoint is plain JAX here; it agrees with adjoint.scan (the central-difference test above).
-@pytest.mark.parametrize("reverse", ["adjoint"], indirect=True)
-def test_gradient_in_scenario_fields_with_noise_matches_central_differences(reverse):
+def test_gradient_in_scenario_fields_with_noise_matches_central_differences():
     """Batched gains, unbatched inertia / actuator lag / sinusoid amplitude, noise on, nominal-model xi:
-    the custom reverse mode (adjoint.scan) sums each shared field's gradient over the batch."""
+    the custom reverse mode (adjoint.scan) sums each shared field's gradient over the batch
+    (jax.checkpoint's scan is plain JAX; it agrees with adjoint.scan in the tests above)."""
+    reverse = dj.Options(reverse="adjoint")
     sc0 = SC.replace(
         T=2.0,
         rms_window=(1.0, 2.0),
@@ -122,23 +96,28 @@ def test_gradient_in_scenario_fields_with_noise_matches_central_differences(reve
 
 
 @pytest.mark.parametrize("controller", ["bsude", "pid"])
-def test_both_reverse_schemes_agree_for_every_controller(controller):
+def test_both_reverse_schemes_agree_for_every_controller_and_a_diverging_sample(controller):
     """adjoint.scan and the jax.checkpoint scan give the same gradient (float64), whatever the
-    controller's state (BSUDEState, PIDState; DSUDEState in the central-difference test); a
-    batch of two with the gains scaled apart."""
-    sc = SC.replace(T=1.0, rms_window=(0.5, 1.0), peak_after=0.5)
+    controller's state (BSUDEState, PIDState; DSUDEState in the central-difference test), on a
+    batch of two with the gains scaled apart, one of which leaves the domain: every gradient
+    finite, the healthy sample's not zero."""
+    # td = 0.3 s tips the airframe over before the RMS window (2-3 s): its sse stays 0
+    sc = SC.replace(td=np.array([[0.04], [0.3]]))
     g = dj.PIDGains.default() if controller == "pid" else dj.DSUDEGains.table1()
     g = type(g)(*(np.broadcast_to(np.asarray(v, float), (2, 3)) * np.array([[1.0], [1.1]]) for v in g))
+    assert list(np.asarray(dj.evaluate(sc, g, controller).status)) == [dj.OK, dj.LEFT_DOMAIN]
     grads = {}
     for mode in ("adjoint", "checkpoint"):
         opts = dj.Options(reverse=mode)
 
         def total(g, opts=opts):
-            return jnp.sum(dj.evaluate(sc, g, controller, options=opts).rms)
+            m = dj.evaluate(sc, g, controller, options=opts)
+            return jnp.sum(jnp.where(m.ok[:, None], m.rms, 0.0))
 
         gr = jax.grad(total)(g)
-        grads[mode] = np.concatenate([np.ravel(x) for x in gr])
-    assert np.max(np.abs(grads["checkpoint"])) > 0
+        grads[mode] = np.stack([np.asarray(x) for x in gr])  # (field, sample, channel)
+        assert np.all(np.isfinite(grads[mode])), mode
+    assert np.max(np.abs(grads["checkpoint"][:, 0])) > 0
     np.testing.assert_allclose(
         grads["adjoint"], grads["checkpoint"], rtol=1e-10, atol=1e-12 * np.max(np.abs(grads["checkpoint"]))
     )
