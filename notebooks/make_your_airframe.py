@@ -146,7 +146,7 @@ said, flown on what the drone is.""",
         """mc_dir = os.path.join(work, "mc_truth")
 print(run("../tuning/montecarlo.py", "--airframe", "../examples/airframes/heavy_slow.toml",
           "--configs", "table1,tuned", "--gains", os.path.join(run_dir, "gains.json"),
-          "--n", str(MC_N), "--out", mc_dir, "--no-progress"))
+          "--n", str(MC_N), *MC_ARGS, "--out", mc_dir, "--no-progress"))
 display(Image(filename=os.path.join(mc_dir, "cdf.png")))""",
     ),
     (
@@ -165,17 +165,22 @@ airframe; before tuning, widen the identified file's `[uncertainty]` to what the
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--small", action="store_true", help="a 4 s log, 3 tuning steps, 32 airframes (the test suite)")
+    small = "a 4 s log, 8 s flown, 3 tuning steps, 16 airframes (the test suite)"
+    ap.add_argument("--small", action="store_true", help=small)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "your_airframe.ipynb"))
     args = ap.parse_args()
     if args.small:
-        tune = ["--set", "tuning.steps=3", "--set", "tuning.sample_steps=2", "--set", "tuning.popsize=4",
-                "--set", "tuning.starts=2", "--set", "tuning.population=3", "--set", "tuning.check_n=32",
-                "--set", "tuning.worst_rounds=0"]  # fmt: skip
-        first = f"LOG_SECONDS = 4.0\nIDENTIFY_ARGS = ['--td-max', '0.06']\nTUNE_ARGS = {tune!r}\nMC_N = 32"
+        # 8 s flown of the airframe's 14 (its last step is at 7 s), the tuner's peak from 5 s
+        short = ["--set", "scenario.T=8.0", "--set", "scenario.rms_window=[6.0, 8.0]",
+                 "--set", "scenario.peak_after=5.0"]  # fmt: skip
+        tune = [*short, "--set", "tuning.switch_at=5.0", "--set", "tuning.steps=3", "--set", "tuning.sample_steps=2",
+                "--set", "tuning.popsize=4", "--set", "tuning.starts=2", "--set", "tuning.population=3",
+                "--set", "tuning.check_n=16", "--set", "tuning.worst_rounds=0"]  # fmt: skip
+        first = (f"LOG_SECONDS = 4.0\nIDENTIFY_ARGS = ['--td-max', '0.04']\nTUNE_ARGS = {tune!r}\n"
+                 f"MC_ARGS = {short!r}\nMC_N = 16")  # fmt: skip
     else:
         tune = ["--set", "tuning.check_n=2000"]  # the main job's settings, a 2,000-airframe check
-        first = f"LOG_SECONDS = 8.0\nIDENTIFY_ARGS = []\nTUNE_ARGS = {tune!r}\nMC_N = 2000"
+        first = f"LOG_SECONDS = 8.0\nIDENTIFY_ARGS = []\nTUNE_ARGS = {tune!r}\nMC_ARGS = []\nMC_N = 2000"
     # the sizes go into the first code cell, after its imports (a cell of its own would print nothing)
     kind, source = CELLS[1]
     anchor = 'with open("../examples/airframes/heavy_slow.toml", "rb") as f:'

@@ -57,7 +57,7 @@ def fit_250hz(tmp_path_factory):
     d = tmp_path_factory.mktemp("logs")
     write_log_csv(d / "flight.csv", _log(4e-3, 6.0))
     out = d / "fitted.toml"
-    stdout = _identify_cli(d / "flight.csv", "--out", out, "--td-max", "0.08", "--name", "fitted")
+    stdout = _identify_cli(d / "flight.csv", "--out", out, "--td-max", "0.05", "--name", "fitted")
     return _fit_json(out), out, stdout
 
 
@@ -101,7 +101,7 @@ def test_cli_on_a_100hz_log_without_rates(tmp_path):
     path = tmp_path / "slow.csv"
     write_log_csv(path, _log(1e-2, 8.0, seed=3, sine=False), rates=False, reference=False)
     out = tmp_path / "quad.toml"
-    _identify_cli(path, "--out", out, "--td-max", "0.1", "--no-sinusoid")
+    _identify_cli(path, "--out", out, "--td-max", "0.06", "--no-sinusoid")
     fit = _fit_json(out)
     assert fit["dt"] == 5e-3 and (tmp_path / "quad_fit.png").stat().st_size > 10_000
     af = airframes.load(out)
@@ -117,7 +117,7 @@ def test_ulog_hover_says_what_it_does_not_determine(tmp_path):
     log = flightlog.read(ULOG)
     assert log.normalised and log.span[1] - log.span[0] > 10
     out = tmp_path / "sitl.toml"
-    _identify_cli(ULOG, "--J", 0.03, 0.03, 0.05, "--td-max", "0.06", "--out", out)
+    _identify_cli(ULOG, "--J", 0.03, 0.03, 0.05, "--td-max", "0.03", "--out", out)
     fit = _fit_json(out)
     assert {"Ta", "td", "torque_scale_phi", "torque_scale_psi"} <= set(fit["undetermined"])
     tables = tomllib.loads(out.read_text())

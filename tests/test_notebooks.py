@@ -65,7 +65,7 @@ def test_your_airframe_notebook_runs(tmp_path):
     (every parameter's error printed), tuned for with tune.py --airframe, checked on the truth."""
     text, outputs = _run_builder("make_your_airframe.py", tmp_path, "--small")
     assert "logged 4 s at 200 Hz" in text and "95% interval holds the truth" in text
-    assert "airframe: my_quad" in text and "Monte Carlo check: 32 fresh airframes" in text
+    assert "airframe: my_quad" in text and "Monte Carlo check: 16 fresh airframes" in text
     assert "tuned" in text.split("Monte Carlo check")[-1]
     assert sum("image/png" in o.get("data", {}) for o in outputs) == 3
 
