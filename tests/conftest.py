@@ -1,19 +1,29 @@
-"""Numerical checks run in float64 where they say so; accidental rank promotion raises."""
+"""Tests run as users do (JAX's default, x64 off) unless they check numbers in float64 and say
+so (the x64 marker); accidental rank promotion raises."""
+
+import warnings
 
 import jax
+import pytest
 
-jax.config.update("jax_enable_x64", True)
+import dsude_jax as dj
+
 jax.config.update("jax_numpy_rank_promotion", "raise")
-
-import warnings  # noqa: E402
-
-import pytest  # noqa: E402
-
-import dsude_jax as dj  # noqa: E402
 
 # The suite runs with the XLA CPU options and the compilation cache the tools use
 # (importing dsude_jax sets nothing); the subprocess tests configure their own.
 dj.runtime.configure(cpu_flags=True, compilation_cache=True)
+
+
+@pytest.fixture(autouse=True)
+def _precision(request):
+    """jax_enable_x64 for a test marked x64 (module-scoped fixtures of such modules set it
+    themselves), the users' default for the rest."""
+    if request.node.get_closest_marker("x64") is None:
+        yield
+    else:
+        with jax.enable_x64(True):
+            yield
 
 
 @pytest.fixture(autouse=True)

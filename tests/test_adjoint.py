@@ -41,10 +41,10 @@ def loss(run, p, x0):
     return jnp.sum(x**2) + jnp.sum(ring * ring[::-1]) + jnp.sum(peak) + 1e-3 * count
 
 
-@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+@pytest.mark.parametrize("dtype", [jnp.float32, pytest.param(jnp.float64, marks=pytest.mark.x64)])
 @pytest.mark.parametrize("chunk", [1, 6, 60])
 def test_values_and_gradients_match_plain_scan(dtype, chunk):
-    # conftest enables x64; Python scalars are weakly typed, so float32 stays float32
+    # Python scalars are weakly typed, so float32 stays float32 under x64 too
     p = dict(a=jnp.array([0.7, 1.3], dtype), b=jnp.array(0.9, dtype), k=jnp.array(3, jnp.int32))
     x0 = jnp.array([0.5, -0.2], dtype)
     ours = lambda p, c: adjoint.scan(step, p, c, 60, chunk, RING)
@@ -66,6 +66,7 @@ def test_values_and_gradients_match_plain_scan(dtype, chunk):
         np.testing.assert_allclose(gb[k], gr[k], rtol=tol, atol=tol)
 
 
+@pytest.mark.x64  # a float64 array among the inputs
 @pytest.mark.parametrize("row", [jnp.float32, jnp.float64])
 def test_packer_round_trip_is_exact(row):
     arrays = [

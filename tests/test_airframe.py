@@ -141,6 +141,7 @@ def _manoeuvre(t, w):
 
 
 @pytest.mark.parametrize("uneven", [False, True])
+@pytest.mark.x64
 def test_tabulated_reference_follows_a_smooth_manoeuvre_and_its_rate(uneven):
     """The CSV manoeuvre is a C2 spline: on samples of sines every 20 ms (or jittered by up to
     4 ms, resampled) its angle and rate between the samples match the functions, away from the
@@ -159,6 +160,7 @@ def test_tabulated_reference_follows_a_smooth_manoeuvre_and_its_rate(uneven):
     assert ref.breakpoints() == () and math.isclose(ref.t_end, 6.0)
 
 
+@pytest.mark.x64
 def test_light_delay_manoeuvre_is_the_committed_csv():
     """light_delay's reference is its CSV (make_light_manoeuvre.py wrote it), in radians."""
     af = A.load(os.path.join(EXAMPLES, "light_delay.toml"))

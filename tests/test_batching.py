@@ -3,10 +3,13 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import dsude_jax as dj
 from dsude_jax.sim import rollout
 from dsude_jax.sim.scenario import prepare
+
+pytestmark = pytest.mark.x64  # float64 checks throughout
 
 SHORT = dict(T=2.0, rms_window=(1.0, 2.0), peak_after=0.5, reference=dj.PaperReference(psi_switch=1.0))
 

@@ -17,6 +17,7 @@ G = dj.DSUDEGains.table1()
 J = np.array([0.1025, 0.0859, 0.115])
 
 
+@pytest.mark.x64
 def test_reference_derivatives_are_exact():
     ref = dj.PaperReference()
     t = 3.7
@@ -27,6 +28,7 @@ def test_reference_derivatives_are_exact():
     np.testing.assert_allclose(r.x1d_dddot[1], -amp * w**3 * np.cos(w * t), rtol=1e-12)
 
 
+@pytest.mark.x64
 def test_bsude_jvp_derivatives_match_finite_differences_along_the_model_flow():
     """Integrate the model the controller believes (Theta' = omega + f1_hat, omega' = xi + f2_hat,
     I1' = s1, I2' = s2) with a smooth xi(t); along it, d/dt of x2z and xiz by central differences
@@ -59,6 +61,7 @@ def test_bsude_jvp_derivatives_match_finite_differences_along_the_model_flow():
         np.testing.assert_allclose(xiz_dot, (xiz_p - xiz_m) / (2 * h), rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.x64
 def test_bsude_converges_in_dt_and_tracks():
     sc = dj.paper_scenario(dtype="float64")
     coarse = dj.evaluate(sc, G, "bsude")
@@ -93,6 +96,7 @@ def _pid_linear_roll(g: PIDGains, Jx: float, Ta: float, r: float, t: np.ndarray)
     return np.array([(scipy.linalg.expm(M * ti) @ z0)[0] for ti in t])
 
 
+@pytest.mark.x64
 def test_pid_on_a_linear_plant_matches_the_hand_solved_response():
     g = PIDGains.hand_placed()
     r = 0.1
@@ -109,6 +113,7 @@ def test_pid_on_a_linear_plant_matches_the_hand_solved_response():
     assert abs(expected[-1] - r) < 1e-3  # integral action: no steady-state error
 
 
+@pytest.mark.x64
 def test_pid_anti_windup_limits_the_overshoot():
     """With the command saturated at 0.2 N m, back-calculation keeps the integrator from
     winding up: less overshoot than the same PID with Kaw = 0."""

@@ -17,6 +17,8 @@ from reference_solver import Loop, paper_reference
 import dsude_jax as dj
 from dsude_jax.sim.integrators import TABLEAUS
 
+pytestmark = pytest.mark.x64  # float64 checks throughout
+
 T, SWITCH = 1.0, 0.5
 
 

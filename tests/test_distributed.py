@@ -107,6 +107,7 @@ EVALUATE = textwrap.dedent(
 )
 
 
+@pytest.mark.x64
 def test_evaluate_on_a_two_process_mesh_equals_one_process():
     """dj.evaluate over a mesh spanning two processes: every process gets the whole result."""
     port = _free_port()

@@ -7,6 +7,8 @@ import pytest
 
 import dsude_jax as dj
 
+pytestmark = pytest.mark.x64  # float64 checks throughout
+
 SC = dj.paper_scenario(
     dtype="float64", T=3.0, rms_window=(2.0, 3.0), peak_after=1.0, reference=dj.PaperReference(psi_switch=1.5)
 )

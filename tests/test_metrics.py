@@ -1,8 +1,11 @@
 """Metrics and per-sample status: a diverging sample is reported, never NaN, never contagious."""
 
 import numpy as np
+import pytest
 
 import dsude_jax as dj
+
+pytestmark = pytest.mark.x64  # float64 checks throughout
 
 SC = dj.paper_scenario(dtype="float64")
 

@@ -190,6 +190,7 @@ TWO_DEVICES = textwrap.dedent(
 )
 
 
+@pytest.mark.x64
 def test_device_count_does_not_change_results():
     kw = dict(SHORT, dtype="float64")
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")

@@ -11,6 +11,7 @@ G = dj.DSUDEGains.table1()
 
 
 @pytest.mark.slow
+@pytest.mark.x64
 def test_saturation_and_slew_limit_against_adaptive_solver():
     """Both limits bind (Table 1 commands up to 0.62 / 0.44 / 15.7 N m). At the kinks
     RK4 drops to low order, so this is held to the core accuracy bar (0.5%) at the
@@ -113,6 +114,7 @@ def test_threefry_reference_matches_random123_known_answers():
     assert _threefry2x32((0x13198A2E, 0x03707344), (0x243F6A88, 0x85A308D3)) == (0xC4923A9C, 0x483DF7A0)
 
 
+@pytest.mark.x64
 def test_noise_stream_is_threefry_blocks_through_box_muller():
     """noise.normals against the same stream built here independently (float64)."""
     from dsude_jax.model import noise
@@ -142,6 +144,7 @@ def test_host_seed_key_equals_jax_key_data():
     np.testing.assert_array_equal(noise.seed_key_host(seeds), np.asarray(noise.seed_key(seeds)))
 
 
+@pytest.mark.x64
 def test_noise_stream_moments_tails_and_correlations():
     """400 keys x 500 periods x 9 components (1.8M normals), float32 as in the simulator."""
     import jax

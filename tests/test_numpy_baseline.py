@@ -8,6 +8,8 @@ import pytest
 
 import dsude_jax as dj
 
+pytestmark = pytest.mark.x64  # float64 checks throughout
+
 T, WINDOW = 3.0, (1.0, 3.0)
 
 

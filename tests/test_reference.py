@@ -74,7 +74,7 @@ def test_stored_reference_is_the_solvers_for_these_cases():
 
 
 @pytest.mark.parametrize("name", list(CASES))
-@pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.parametrize("dtype", ["float32", pytest.param("float64", marks=pytest.mark.x64)])
 def test_against_adaptive_solver(name, dtype, monkeypatch):
     """Against the solver's metrics stored by make_reference.py (test_stored_reference_is_the_solvers_for_these_cases
     holds them to the solver and the cases; the tests below integrate the solver in the run)."""
@@ -102,6 +102,7 @@ def test_against_adaptive_solver(name, dtype, monkeypatch):
         np.testing.assert_allclose(m.peak, peak_ref, rtol=TOL, err_msg=f"{name} peak after 5 s")
 
 
+@pytest.mark.x64
 def test_disturbance_by_angle_addition_equals_its_formula():
     """at_offsets(phasor(t), rotations(dt_k)) = tau_d(t + dt_k), also late in a run (large arguments)."""
     d = dj.Disturbance(*(jnp.asarray(v, jnp.float64) for v in ((0.02, -0.01, 0.03), (0.04, 0.05, 0.03),
@@ -132,6 +133,7 @@ def test_sinusoidal_disturbance_against_adaptive_solver(monkeypatch):
         np.testing.assert_allclose(m.peak, peak_ref, rtol=TOL, err_msg="peak after 5 s")
 
 
+@pytest.mark.x64
 def test_actuator_disturbance_against_adaptive_solver():
     """A constant actuator disturbance d_a, eq. (5): the UDE rejects it, so the 14-16 s metrics
     hardly see it; the first 5 s do. float64, the error trajectory against the solver's."""
@@ -160,6 +162,7 @@ def test_sanity_anchor():
 
 
 @pytest.mark.slow
+@pytest.mark.x64
 def test_fleet_tuned_gains_against_adaptive_solver():
     """The main job's gains (docs/tuned_gains_fleet.json): the report's nominal RMS, peak and
     overshoot, checked by the independent solver (float64, the paper scenario at 1 ms)."""

@@ -16,7 +16,7 @@ import pytest
 
 import dsude_jax as dj
 
-pytestmark = pytest.mark.slow  # subprocesses and compilations: outside the fast subset
+pytestmark = [pytest.mark.slow, pytest.mark.x64]  # subprocesses and compilations: outside the fast subset
 
 SCRIPT = textwrap.dedent(
     """

@@ -28,9 +28,9 @@ def test_conditions_55_hand_checked():
     assert list(c.holds) == [True, False, False]
 
 
+@pytest.mark.x64
 def test_loop1_characteristic_polynomial_is_eq21():
     """Loop 1 alone (x2 = x2d: ideal inner loop) via jacfwd of the controller code equals (21)."""
-    jax.config.update("jax_enable_x64", True)
     g = dj.DSUDEGains(k1=2.0, Tf1=0.5, Ts2=0.01, k2=1.0, Tf2=0.2, Ts3=0.01, k3=1.0, Tfa=0.05)
 
     def loop1(z):  # z = (x1, I1, x2d)
@@ -87,6 +87,7 @@ def test_delay_aware_root_converges_with_collocation_nodes():
 
 
 @pytest.mark.parametrize("td, grows", [(0.09, False), (0.105, True)])
+@pytest.mark.x64
 def test_delay_boundary_matches_nonlinear_simulation(td, grows):
     """Linear critical td for Table 1 lies in (0.095, 0.1) s; a small-signal nonlinear run agrees on each side."""
     alpha = st.spectral_abscissa(G1, 0.05, td=td)[0]
@@ -111,10 +112,10 @@ def _small_signal_rate(sc, controller, windows=((4.0, 7.0), (12.0, 15.0))):
 SMALL = dict(reference=dj.Step(value=(0.01, 0.0, 0.0)), tau_d=0.0, dtype="float64")
 
 
+@pytest.mark.x64
 def test_rdsude_loop_is_linearized_from_its_own_update():
     """Fig. 4's case (Ta = 0.1, td = 0.04): RDSUDE's loop has a lightly damped pair near
     -0.29 +- 7.95j (DSUDE's rightmost is -0.98); a small-signal simulation decays at that rate."""
-    jax.config.update("jax_enable_x64", True)
     assert st.loop_state_names("rdsude") == ("x1", "x2", "xi", "I1", "x2d", "I2", "xid")
     A0, A1 = st.loop_matrices(G1, 0.1, controller="rdsude")
     roots = st.loop_roots(A0, A1, 0.04)[0]
@@ -133,12 +134,12 @@ def test_rdsude_loop_is_linearized_from_its_own_update():
 
 
 @pytest.mark.parametrize("Ta, td, grows", [(0.1, 0.06, False), (0.08, 0.07, True)])
+@pytest.mark.x64
 def test_mismatched_airframe_linearization_matches_simulation(Ta, td, grows):
     """Plant Ta and J differ from the controller's nominal (Ta_nom = 0.05, J_nom = 1.5 J): the
     loop about hover takes each from its side (hover_loop), and its rightmost root is the
     small-signal simulation's growth rate. With the nominal model on both sides the loop would
     look well damped (rightmost -0.96)."""
-    jax.config.update("jax_enable_x64", True)
     sc = dj.paper_scenario(Ta=Ta, td=td, **SMALL)
     sc = sc.replace(Ta_nom=0.05, J_nom=1.5 * np.asarray(sc.J))
     A0, A1, td_ = st.hover_loop(sc, G1)
@@ -194,6 +195,7 @@ def test_region_map_flags_collocation_that_has_not_converged():
     assert coarse.summary()["delay-aware not converged in M (M vs 2M)"] == int(coarse.unconverged.sum())
 
 
+@pytest.mark.x64
 def test_trajectory_exponent_at_hover_is_the_rightmost_root():
     """A constant reference held from rest: the loop stays at its equilibrium, where the
     tangent dynamics are the linear loop's, so the exponent is the rightmost delay-aware root
@@ -210,6 +212,7 @@ def test_trajectory_exponent_at_hover_is_the_rightmost_root():
         assert int(status) == dj.OK and abs(float(lam) - want) < tol, (td, float(lam), want)
 
 
+@pytest.mark.x64
 def test_trajectory_exponent_batched_equals_one_by_one():
     """Per gain set in a batch (chunked, the last chunk padded) as alone; the paper's manoeuvre."""
     sc = dj.paper_scenario(T=4.0, rms_window=(3.0, 4.0), peak_after=1.0, dtype="float64")

@@ -27,6 +27,7 @@ def test_float32_within_one_ulp_of_float64(R):
     np.testing.assert_allclose(np.asarray(sincos(tiny)[0]), np.sin(tiny.astype(np.float64)), rtol=2 * ULP1)
 
 
+@pytest.mark.x64
 def test_exact_derivative_and_float64_passthrough():
     x = jnp.linspace(-7.0, 7.0, 101, dtype=jnp.float32)
     ds = jax.vmap(jax.grad(lambda x: sincos(x)[0]))(x)
@@ -34,7 +35,7 @@ def test_exact_derivative_and_float64_passthrough():
     s, c = sincos(x)
     np.testing.assert_array_equal(np.asarray(ds), np.asarray(c))
     np.testing.assert_array_equal(np.asarray(dc), np.asarray(-s))
-    x64 = jnp.linspace(-7.0, 7.0, 11, dtype=jnp.float64)  # conftest enables x64
+    x64 = jnp.linspace(-7.0, 7.0, 11, dtype=jnp.float64)
     s64, c64 = sincos(x64)
     assert s64.dtype == jnp.float64
     np.testing.assert_array_equal(np.asarray(s64), np.asarray(jnp.sin(x64)))

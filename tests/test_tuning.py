@@ -20,6 +20,7 @@ SMALL = dict(T=3.0, rms_window=(2.0, 3.0), peak_after=1.0, reference=dj.PaperRef
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 
 
+@pytest.mark.x64
 def test_parameterization_satisfies_55_and_round_trips():
     rng = np.random.default_rng(0)
     c = tu.Constraint55(margin=0.05)
@@ -76,6 +77,7 @@ def _directional_check(tn, z, n_dir=2, h=1e-5, rtol=2e-4):
         np.testing.assert_allclose(float(g @ d), fd, rtol=rtol, atol=1e-7)
 
 
+@pytest.mark.x64
 def test_new_metrics_gradients_match_central_differences():
     """Overshoot and the command's total variation are differentiable through the rollout."""
     sc = dj.paper_scenario(dtype="float64", **SMALL)
@@ -113,6 +115,7 @@ def test_damping_hinge_value_and_gradient():
         np.testing.assert_allclose(np.sum(d0 * E0, (-2, -1)) + np.sum(d1 * E1, (-2, -1)), fd, rtol=1e-4)
 
 
+@pytest.mark.x64
 def test_tuner_loss_gradient_matches_central_differences_mean_and_cvar():
     """Every loss term on, the robust loss over the nominal airframe and 2 noisy members:
     mean and CVaR, through the host-side aggregation of per-sample gradients."""
@@ -126,6 +129,7 @@ def test_tuner_loss_gradient_matches_central_differences_mean_and_cvar():
     _directional_check(tn, z)
 
 
+@pytest.mark.x64
 def test_robust_loss_is_weighted_nominal_plus_mean_or_cvar_over_members():
     K = 3
     members = _members(K)
@@ -162,6 +166,7 @@ def test_robust_loss_is_weighted_nominal_plus_mean_or_cvar_over_members():
         np.testing.assert_allclose(cvar_loss[i], 2.0 * each[0] + np.sort(each[1:])[-2:].mean() + damp[i], rtol=1e-6)
 
 
+@pytest.mark.x64
 def test_failed_sample_gives_finite_loss_and_gradient():
     """A member that tips over costs ``fail`` with a zero, finite gradient: the gain set's loss
     and gradient are its healthy member's plus that."""

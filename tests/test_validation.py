@@ -100,14 +100,9 @@ def test_coarse_dt_warns_or_raises():
 
 
 def test_float64_needs_x64():
-    import jax
-
-    jax.config.update("jax_enable_x64", False)
-    try:
-        with pytest.raises(dj.DSUDEInputError, match="jax_enable_x64"):
-            dj.evaluate(SC.replace(dtype="float64"), G)
-    finally:
-        jax.config.update("jax_enable_x64", True)
+    """As a user runs it (x64 off): a float64 scenario is refused in one line."""
+    with pytest.raises(dj.DSUDEInputError, match="jax_enable_x64"):
+        dj.evaluate(SC.replace(dtype="float64"), G)
 
 
 def test_bad_options_raise_before_compiling():

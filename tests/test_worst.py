@@ -2,6 +2,7 @@
 
 import json
 
+import jax
 import numpy as np
 import pytest
 
@@ -61,10 +62,12 @@ def short_problem():
     """Table 3's gains (the least damped loop) on the default population, 2 s runs in float64
     (for the central differences; the search runs in float32 as well, its gradient within
     0.3 % of float64's on this problem)."""
-    sc = dj.paper_scenario(**SHORT, dtype="float64")
-    return W.Problem(sc, dj.DSUDEGains.table3(), U.default_population(), "dsude", name="table3")
+    with jax.enable_x64(True):  # module-scoped: set up before the tests' x64 marker applies
+        sc = dj.paper_scenario(**SHORT, dtype="float64")
+        return W.Problem(sc, dj.DSUDEGains.table3(), U.default_population(), "dsude", name="table3")
 
 
+@pytest.mark.x64
 def test_score_gradient_matches_central_differences(short_problem):
     """d score / d u through the simulator (the search's direction) against central differences,
     on a few coordinates of four starts (float64)."""
@@ -82,6 +85,7 @@ def test_score_gradient_matches_central_differences(short_problem):
         np.testing.assert_allclose(g[:, j], fd, rtol=1e-4, atol=1e-5 * np.abs(g).max(), err_msg=f"coordinate {j}")
 
 
+@pytest.mark.x64
 def test_gradient_search_climbs_and_beats_its_starts(short_problem):
     """Rounds raise the worst score above the start draws' own; td moves up its grid (a longer
     dead time is worse for this loop); the counts add up."""
@@ -96,6 +100,7 @@ def test_gradient_search_climbs_and_beats_its_starts(short_problem):
     json.dumps(worst)  # plain data
 
 
+@pytest.mark.x64
 def test_baselines_count_their_simulations(short_problem):
     p = short_problem
     r = W.random_search(p, batch=4, seed=0, rounds=2, budget_s=None)
