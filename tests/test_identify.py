@@ -61,6 +61,7 @@ def fit_250hz(tmp_path_factory):
     return _fit_json(out), out, stdout
 
 
+@pytest.mark.slow
 def test_recovers_every_parameter_of_a_pid_flown_log(fit_250hz):
     """250 Hz log, fit at dt = 1 ms (it divides the log period and the 5 ms td grid). The
     recovered errors: J and Ta within 2 %, td exact on its grid, constant torques within
@@ -83,6 +84,7 @@ def test_recovers_every_parameter_of_a_pid_flown_log(fit_250hz):
     assert "J_phi" in stdout and "wrote" in stdout
 
 
+@pytest.mark.slow
 def test_airframe_file_from_the_fit_loads_with_its_ranges(fit_250hz):
     """The written airframe: the estimates as the nominal model (td on the grid), ranges that
     hold the truth, and it loads as tune.py --airframe reads it."""
@@ -95,6 +97,7 @@ def test_airframe_file_from_the_fit_loads_with_its_ranges(fit_250hz):
     assert "does not determine" not in text and "fitted" in text and "[disturbance]" in text
 
 
+@pytest.mark.slow
 def test_cli_on_a_100hz_log_without_rates(tmp_path):
     """The command end to end on a 100 Hz log with angles only (rates from their slope), fit
     at dt = 5 ms: exit 0, the airframe file, its fit.json and plot; J within 3 %, td exact."""
@@ -109,6 +112,7 @@ def test_cli_on_a_100hz_log_without_rates(tmp_path):
     np.testing.assert_allclose(np.asarray(af.scenario.J), TRUTH["J"], rtol=0.03)
 
 
+@pytest.mark.slow
 def test_ulog_hover_says_what_it_does_not_determine(tmp_path):
     """pyulog's SITL sample (PX4, BSD-3; tests/data): a hover with almost no excitation and
     normalised commands. The fit must not hand back confident numbers: the dead time, the

@@ -190,6 +190,7 @@ TWO_DEVICES = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 @pytest.mark.x64
 def test_device_count_does_not_change_results():
     kw = dict(SHORT, dtype="float64")
