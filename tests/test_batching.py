@@ -9,8 +9,6 @@ import dsude_jax as dj
 from dsude_jax.sim import rollout
 from dsude_jax.sim.scenario import prepare
 
-pytestmark = pytest.mark.x64  # float64 checks throughout
-
 SHORT = dict(T=2.0, rms_window=(1.0, 2.0), peak_after=0.5, reference=dj.PaperReference(psi_switch=1.0))
 
 
@@ -20,6 +18,7 @@ def _stack(items):
     )
 
 
+@pytest.mark.x64
 def test_vmap_equals_loop_with_per_sample_td_and_Ta():
     """One batch, each sample with its own gains, dead time (0 to 0.06 s) and Ta."""
     base = dj.DSUDEGains.table1()
@@ -36,6 +35,7 @@ def test_vmap_equals_loop_with_per_sample_td_and_Ta():
             np.testing.assert_allclose(getattr(batch, field)[i], getattr(one, field), rtol=1e-12, atol=1e-15)
 
 
+@pytest.mark.x64
 def test_batch_of_16_equals_one_at_a_time():
     """A batch of 16 (gains and per-sample td) gives each sample's own numbers, with the
     nominal actuator model's extra state (xi_source="model") too."""
@@ -53,6 +53,7 @@ def test_batch_of_16_equals_one_at_a_time():
                 np.testing.assert_allclose(getattr(m, field)[i], getattr(one, field), rtol=1e-12, atol=1e-15)
 
 
+@pytest.mark.x64
 def test_per_channel_td():
     """Different td per channel in one airframe: each channel reads its own offset, so its
     torque stays exactly zero (the command history before t = 0) until t = td, then moves."""
@@ -64,6 +65,7 @@ def test_per_channel_td():
         assert abs(first - (td + sc.dt)) < 1e-9, (c, first, td)
 
 
+@pytest.mark.x64
 def test_per_sample_sinusoids_equal_one_at_a_time():
     """A batch with per-sample sinusoidal torques gives each sample's own numbers."""
     sc = dj.paper_scenario(dtype="float64", **SHORT)
@@ -80,6 +82,7 @@ def test_per_sample_sinusoids_equal_one_at_a_time():
         np.testing.assert_allclose(m.peak[i], mi.peak, rtol=1e-12)
 
 
+@pytest.mark.x64
 def test_jit_equals_no_jit():
     sc = dj.paper_scenario(dtype="float64", T=0.2, rms_window=(0.1, 0.2), peak_after=0.1)
     prep = prepare(sc, dj.DSUDEGains.table1())
@@ -90,6 +93,7 @@ def test_jit_equals_no_jit():
         np.testing.assert_allclose(a, b, rtol=1e-12)
 
 
+@pytest.mark.x64
 def test_scan_equals_python_loop_of_steps():
     """The scanned step equals calling the same step function in a Python loop."""
     sc = dj.paper_scenario(dtype="float64", T=0.1, rms_window=(0.05, 0.1), peak_after=0.05)

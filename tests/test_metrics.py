@@ -5,11 +5,10 @@ import pytest
 
 import dsude_jax as dj
 
-pytestmark = pytest.mark.x64  # float64 checks throughout
-
 SC = dj.paper_scenario(dtype="float64")
 
 
+@pytest.mark.x64
 def test_trajectory_rms_equals_scan_metrics():
     out = dj.simulate(SC, dj.DSUDEGains.table1())
     np.testing.assert_allclose(dj.rms(out, 14.0, 16.0), out.metrics.rms, rtol=1e-10)
@@ -21,6 +20,7 @@ def test_trajectory_rms_equals_scan_metrics():
     assert out.t.shape == (int(round(SC.T / SC.dt)) + 1,) and out.t[-1] == SC.T
 
 
+@pytest.mark.x64
 def test_save_every_decimates_consistently():
     full = dj.simulate(SC.replace(T=2.0, rms_window=(1.0, 2.0), peak_after=1.0), dj.DSUDEGains.table1())
     dec = dj.simulate(SC.replace(T=2.0, rms_window=(1.0, 2.0), peak_after=1.0, save_every=8), dj.DSUDEGains.table1())
@@ -28,6 +28,7 @@ def test_save_every_decimates_consistently():
     np.testing.assert_allclose(dec.metrics.rms, full.metrics.rms, rtol=1e-12)
 
 
+@pytest.mark.x64
 def test_diverging_sample_is_flagged_and_isolated():
     """td = 0.2 s tips the airframe over; its neighbours in the batch are unaffected."""
     g = dj.DSUDEGains.table1()
@@ -44,12 +45,14 @@ def test_diverging_sample_is_flagged_and_isolated():
     assert "1 left domain" in m.summary()
 
 
+@pytest.mark.x64
 def test_diverged_status_on_state_bound():
     """A blow-up below the domain limit (tiny state_bound) is DIVERGED, with its time."""
     m = dj.evaluate(SC.replace(state_bound=1.0), dj.DSUDEGains.table1())
     assert int(m.status) == dj.DIVERGED and 0.0 < float(m.t_fail) < 20.0
 
 
+@pytest.mark.x64
 def test_float32_matches_float64():
     g = dj.DSUDEGains.table1()
     m32 = dj.evaluate(SC.replace(dtype="float32"), g)
@@ -59,6 +62,7 @@ def test_float32_matches_float64():
     np.testing.assert_allclose(m32.peak, m64.peak, rtol=5e-3)
 
 
+@pytest.mark.x64
 def test_ude_estimates_track_lumped_disturbances():
     """Fig. 7: the UDE estimation errors are small next to the disturbances they estimate."""
     out = dj.simulate(SC, dj.DSUDEGains.table1())
@@ -72,6 +76,7 @@ def test_ude_estimates_track_lumped_disturbances():
     assert abs(np.mean(f2) - 0.02 / 0.0859) < 0.05 * 0.02 / 0.0859
 
 
+@pytest.mark.x64
 def test_custom_and_builtin_references():
     """A user reference via FromFunction (derivative by jvp) equals the built-in Sinusoid."""
     import jax.numpy as jnp
@@ -99,6 +104,7 @@ def test_diverged_test_catches_nan_inf_and_large():
         assert bool(_diverged({"a": np.array([bad, 0.0, 0.0]), "b": np.zeros(3)}, 10.0)), bad
 
 
+@pytest.mark.x64
 def test_overshoot_and_rate_from_the_trajectory_and_optional():
     """overshoot: the largest |e| after e first changes sign (whole run where e(0) = 0); rate: the
     command's total variation. transient=False leaves both out (None), the rest unchanged."""

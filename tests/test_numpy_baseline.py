@@ -8,8 +8,6 @@ import pytest
 
 import dsude_jax as dj
 
-pytestmark = pytest.mark.x64  # float64 checks throughout
-
 T, WINDOW = 3.0, (1.0, 3.0)
 
 
@@ -26,12 +24,14 @@ def _dsude_jax(g, dt):
     return np.asarray(dj.evaluate(sc, dj.DSUDEGains(**g)).rms)
 
 
+@pytest.mark.x64
 def test_stage_scheme_is_dsude_jax():
     g = _gains()
     rms = numpy_baseline.run(g, 4, T=T, dt=5e-3, window=WINDOW, dtype=np.float64)
     np.testing.assert_allclose(rms, _dsude_jax(g, 5e-3), rtol=1e-9)
 
 
+@pytest.mark.x64
 def test_plain_scheme_first_order_to_the_same_limit():
     g = _gains()
     limit = _dsude_jax(g, 1e-3)  # the stage-exact scheme here is ~1e-7 from its dt -> 0 limit
