@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-from reference_solver import Loop
 
 import dsude_jax as dj
 
@@ -10,23 +9,33 @@ J = (0.1025, 0.0859, 0.115)
 G = dj.DSUDEGains.table1()
 
 
-@pytest.mark.slow
+U_LIMIT, RATE_LIMIT = [0.5, 0.35, 3.0], 30.0
+# stored by make_reference.py (its integrate's specification)
+SOLVER_RUNS = {
+    "torque_and_slew_limits": dict(
+        gains={k: np.asarray(v, float).tolist() for k, v in G._asdict().items()},
+        loop=dict(J=list(J), Ta=0.05, td=0.04, tau_d=[0.05, 0.02, 0.01], u_limit=U_LIMIT, rate_limit=RATE_LIMIT),
+        solve=dict(rtol=1e-9, atol=1e-11),
+        report=["metrics"],
+    )
+}
+
+
 @pytest.mark.x64
 def test_saturation_and_slew_limit_against_adaptive_solver():
     """Both limits bind (Table 1 commands up to 0.62 / 0.44 / 15.7 N m). At the kinks
     RK4 drops to low order, so this is held to the core accuracy bar (0.5%) at the
     default dt; measured: RMS 1e-4, peaks 1.6e-3 relative at 5 ms."""
-    u_limit, rate_limit = np.array([0.5, 0.35, 3.0]), 30.0
-    g = {k: np.asarray(v, float) for k, v in G._asdict().items()}
-    loop = Loop(g, J=J, Ta=0.05, td=0.04, tau_d=(0.05, 0.02, 0.01), u_limit=u_limit, rate_limit=rate_limit)
-    rms_ref, peak_ref = loop.solve(rtol=1e-9, atol=1e-11).metrics()
+    import make_reference as mr
+
+    ref = mr.stored_run("torque_and_slew_limits")
     unlimited = dj.evaluate(dj.paper_scenario(dtype="float64"), G)
-    m = dj.evaluate(dj.paper_scenario(dtype="float64", u_limit=u_limit, rate_limit=rate_limit), G)
+    m = dj.evaluate(dj.paper_scenario(dtype="float64", u_limit=U_LIMIT, rate_limit=RATE_LIMIT), G)
     assert int(m.status) == dj.OK
     # The limits change the answer (peaks +14%, +5%, +45%), and the simulator follows.
-    assert np.all(np.abs(peak_ref / np.asarray(unlimited.peak) - 1) > 0.03)
-    np.testing.assert_allclose(m.rms, rms_ref, rtol=5e-3)
-    np.testing.assert_allclose(m.peak, peak_ref, rtol=5e-3)
+    assert np.all(np.abs(ref["peak"] / np.asarray(unlimited.peak) - 1) > 0.03)
+    np.testing.assert_allclose(m.rms, ref["rms"], rtol=5e-3)
+    np.testing.assert_allclose(m.peak, ref["peak"], rtol=5e-3)
 
 
 def test_saturated_command_never_exceeds_the_limit():

@@ -4,9 +4,11 @@ Bar from the core issue: within 0.5% on the 14-16 s RMS and on the peak |error|
 after 5 s, at the default dt (Table 3 at the dt the simulator recommends).
 The measured agreement is ~1e-5, so the assertions use 0.1% to catch regressions
 well before they reach the bar.
-The five 20 s CASES compare with the solver's metrics stored by make_reference.py;
-the other checks integrate the solver in the run.
+The five 20 s CASES and the SOLVER_RUNS compare with the solver's results stored by
+make_reference.py (a test refuses them when the solver or a case changed).
 """
+
+import os
 
 import jax.numpy as jnp
 import numpy as np
@@ -46,6 +48,34 @@ CASES = {
 }
 
 
+def _plain(gains) -> dict:
+    return {k: np.asarray(v, float).tolist() for k, v in gains._asdict().items()}
+
+
+SIN = dict(const=[0.02, -0.01, 0.03], amp=[0.04, 0.05, 0.03], freq=[0.3, 1.7, 0.9], phase=[0.5, 2.0, 4.0])
+D_A = [0.03, -0.02, 0.015]  # [N m]
+PAPER_LOOP = dict(J=list(J), Ta=0.05, td=0.04, tau_d=list(TAU_D))
+FLEET_GAINS = dj.DSUDEGains.load(os.path.join(os.path.dirname(__file__), "..", "docs", "tuned_gains_fleet.json"))
+# The solver runs stored by make_reference.py beyond CASES: name -> what is integrated
+# (make_reference.integrate's specification).
+SOLVER_RUNS = {
+    "sinusoidal_torque": dict(
+        gains=_plain(dj.DSUDEGains.table1()), loop={**PAPER_LOOP, "tau_d": SIN}, solve=dict(rtol=1e-9, atol=1e-11),
+        report=["metrics"],
+    ),
+    **{
+        name: dict(
+            gains=_plain(GAINS_A), loop=dict(J=list(J), Ta=0.08, td=0.02, tau_d=list(TAU_D), d_a=d_a),
+            solve=dict(T=5.0, rtol=1e-10, atol=1e-12), report=["error"], t=[0.0, 5.0, 1001],
+        )
+        for name, d_a in (("actuator_disturbance", D_A), ("actuator_disturbance_off", 0.0))
+    },
+    "fleet_tuned_gains": dict(
+        gains=_plain(FLEET_GAINS), loop=PAPER_LOOP, solve=dict(rtol=1e-9, atol=1e-11), report=["metrics", "overshoot"]
+    ),
+}  # fmt: skip
+
+
 def method(name: str) -> str:
     # Table 3's 1 ms filters make the loop stiff: DOP853 needed 32,000 steps; the implicit
     # Radau gives the same metrics to 7 digits in a quarter of the time.
@@ -71,6 +101,9 @@ def test_stored_reference_is_the_solvers_for_these_cases():
     assert sorted(data["cases"]) == sorted(CASES), "CASES changed: run python tests/make_reference.py"
     for name in CASES:
         assert data["cases"][name]["spec"] == mr.spec(name), f"{name} changed: run python tests/make_reference.py"
+    assert sorted(data["runs"]) == sorted(mr.runs()), "the solver runs changed: run python tests/make_reference.py"
+    for name in data["runs"]:
+        mr.stored_run(name)
 
 
 @pytest.mark.parametrize("name", list(CASES))
@@ -114,39 +147,35 @@ def test_disturbance_by_angle_addition_equals_its_formula():
         np.testing.assert_allclose(d.at_offsets(d.phasor(jnp.asarray(t)), rot), want, rtol=0, atol=1e-13)
 
 
-@pytest.mark.slow
 def test_sinusoidal_disturbance_against_adaptive_solver(monkeypatch):
     """A per-channel sinusoidal torque (what the Monte Carlo population samples) at float32:
     the rollout evaluates it once per step and reaches the stage times by angle addition."""
-    const, amp, freq, phase = (0.02, -0.01, 0.03), (0.04, 0.05, 0.03), (0.3, 1.7, 0.9), (0.5, 2.0, 4.0)
-    sc = dj.paper_scenario(tau_d=dj.Disturbance(const, amp, freq, phase))
-    c, a, f, ph = (np.asarray(v) for v in (const, amp, freq, phase))
-    tau_d = lambda t: c + a * np.sin(2 * np.pi * f * t + ph)  # noqa: E731
-    g = {k: np.asarray(v, float) for k, v in dj.DSUDEGains.table1()._asdict().items()}
-    loop = Loop(g, J=J, Ta=0.05, td=0.04, tau_d=tau_d)
-    rms_ref, peak_ref = loop.solve(rtol=1e-9, atol=1e-11).metrics()
+    import make_reference as mr
+
+    ref = mr.stored_run("sinusoidal_torque")
+    sc = dj.paper_scenario(tau_d=dj.Disturbance(*(SIN[k] for k in ("const", "amp", "freq", "phase"))))
     for fast_from in (None, 0):  # XLA's sin and cos, then trig.sincos (see test_against_adaptive_solver)
         if fast_from is not None:
             monkeypatch.setattr(dj.sim.scenario, "FAST_TRIG_FROM", fast_from)
         m = dj.evaluate(sc, dj.DSUDEGains.table1())
-        np.testing.assert_allclose(m.rms, rms_ref, rtol=TOL, err_msg="RMS 14-16 s")
-        np.testing.assert_allclose(m.peak, peak_ref, rtol=TOL, err_msg="peak after 5 s")
+        np.testing.assert_allclose(m.rms, ref["rms"], rtol=TOL, err_msg="RMS 14-16 s")
+        np.testing.assert_allclose(m.peak, ref["peak"], rtol=TOL, err_msg="peak after 5 s")
 
 
 @pytest.mark.x64
 def test_actuator_disturbance_against_adaptive_solver():
     """A constant actuator disturbance d_a, eq. (5): the UDE rejects it, so the 14-16 s metrics
     hardly see it; the first 5 s do. float64, the error trajectory against the solver's."""
-    d_a = (0.03, -0.02, 0.015)  # [N m]
-    kw = dict(Ta=0.08, td=0.02)
-    sc = dj.paper_scenario(d_a=d_a, dtype="float64", T=5.0, rms_window=(4.0, 5.0), peak_after=1.0, **kw)
+    import make_reference as mr
+
+    sc = dj.paper_scenario(d_a=D_A, dtype="float64", T=5.0, rms_window=(4.0, 5.0), peak_after=1.0, Ta=0.08, td=0.02)
     out = dj.simulate(sc, GAINS_A)
     t, e = np.asarray(out.t), np.asarray(out.error)
-    g = {k: np.asarray(v, float) for k, v in GAINS_A._asdict().items()}
-    ref = [Loop(g, J=J, tau_d=TAU_D, d_a=d, **kw).solve(T=5.0, rtol=1e-10, atol=1e-12).error(t) for d in (d_a, 0.0)]
-    effect = np.abs(ref[0] - ref[1]).max(axis=0)
+    np.testing.assert_allclose(t, np.linspace(*SOLVER_RUNS["actuator_disturbance"]["t"]), atol=1e-12)
+    ref, off = (mr.stored_run(name)["error"] for name in ("actuator_disturbance", "actuator_disturbance_off"))
+    effect = np.abs(ref - off).max(axis=0)
     assert np.all(effect > 3e-4), effect  # d_a moves the error by ~0.05 deg
-    np.testing.assert_allclose(e, ref[0], rtol=0, atol=1e-3 * effect.min())
+    np.testing.assert_allclose(e, ref, rtol=0, atol=1e-3 * effect.min())
 
 
 def test_sanity_anchor():
@@ -161,26 +190,15 @@ def test_sanity_anchor():
     np.testing.assert_allclose(np.degrees(m.peak), [1.654, 0.5007, 1.2055], atol=1e-3)
 
 
-@pytest.mark.slow
 @pytest.mark.x64
 def test_fleet_tuned_gains_against_adaptive_solver():
     """The main job's gains (docs/tuned_gains_fleet.json): the report's nominal RMS, peak and
     overshoot, checked by the independent solver (float64, the paper scenario at 1 ms)."""
-    import os
+    import make_reference as mr
 
-    g = dj.DSUDEGains.load(os.path.join(os.path.dirname(__file__), "..", "docs", "tuned_gains_fleet.json"))
-    loop = Loop({k: np.asarray(v, float) for k, v in g._asdict().items()}, J=J, Ta=0.05, td=0.04, tau_d=TAU_D)
-    loop.solve(rtol=1e-9, atol=1e-11)
-    rms_ref, peak_ref = loop.metrics()
-    t = np.linspace(0.0, 20.0, 20 * 4000 + 1)
-    e = loop.error(t)
-    over = []
-    for c in range(3):  # the largest |e| after e first changes sign (whole run where e(0) = 0)
-        s0 = np.sign(e[0, c]) if abs(e[0, c]) > 1e-9 else 0.0
-        k = 0 if s0 == 0 else int(np.argmax(e[:, c] * s0 < 0))
-        over.append(np.abs(e[k:, c]).max())
-    m = dj.evaluate(dj.paper_scenario(dtype="float64", dt=1e-3), g)
+    ref = mr.stored_run("fleet_tuned_gains")
+    m = dj.evaluate(dj.paper_scenario(dtype="float64", dt=1e-3), FLEET_GAINS)
     assert int(m.status) == dj.OK
-    np.testing.assert_allclose(m.rms, rms_ref, rtol=TOL, err_msg="RMS 14-16 s")
-    np.testing.assert_allclose(m.peak, peak_ref, rtol=TOL, err_msg="peak after 5 s")
-    np.testing.assert_allclose(m.overshoot, over, rtol=TOL, err_msg="overshoot")
+    np.testing.assert_allclose(m.rms, ref["rms"], rtol=TOL, err_msg="RMS 14-16 s")
+    np.testing.assert_allclose(m.peak, ref["peak"], rtol=TOL, err_msg="peak after 5 s")
+    np.testing.assert_allclose(m.overshoot, ref["overshoot"], rtol=TOL, err_msg="overshoot")
