@@ -142,15 +142,34 @@ def _same_numbers(a: dict, b: dict, keys, what: str):
         np.testing.assert_allclose(a[key], b[key], rtol=1e-4, atol=atol, err_msg=f"{what}: {key}")
 
 
+def _this_process() -> dict:
+    """OPTIONS_SCRIPT's forward and gradient numbers, computed here (the suite's XLA flags)."""
+    import jax
+    import jax.numpy as jnp
+
+    sc = dj.paper_scenario(T=1.0, rms_window=(0.5, 1.0), peak_after=0.5)
+    rng = np.random.default_rng(0)
+    g = dj.DSUDEGains(*(jnp.asarray(v * np.exp(rng.uniform(-0.2, 0.2, (8, 3))), jnp.float32)
+                        for v in dj.DSUDEGains.table1()))  # fmt: skip
+    m = dj.evaluate(sc, g)
+    grad = jax.grad(lambda g: jnp.sum(dj.evaluate(sc, g).rms))(g)
+    return dict(rms=np.asarray(m.rms).tolist(), peak=np.asarray(m.peak).tolist(),
+                grad=np.concatenate([np.ravel(x) for x in grad]).tolist())  # fmt: skip
+
+
 def test_cpu_options_each_takes_effect_where_it_pays_with_the_same_numbers():
     """Multi-output fusion: less arithmetic in the gradient. Loop kernels: every loop of the
     forward, the gradient and simulate is one kernel, but not simulate's reverse-mode recording.
-    Code-generation flags: fewer copies in the gradient's loops. Each: the same numbers."""
+    Code-generation flags: fewer copies in the gradient's loops. Each: the same numbers. And
+    the same numbers as this process's, whose XLA flags (conftest: XLA's legacy CPU emitters,
+    no loop kernels) are what the rest of the suite checks the simulator with."""
     from dsude_jax.sim.devices import CPU_CODEGEN_FLAGS, CPU_CODEGEN_JAXLIB, jaxlib_series
 
     on = _options_run("fwd,grad,sim,sim_grad")
     assert on["fusion"] and "xla_cpu_use_multi_output_fusion" in on["flags"]
     assert on["loops"] and "xla_cpu_small_while_loop_byte_threshold" in on["flags"]
+    assert "xla_cpu_use_fusion_emitters" not in on["flags"]  # the users' emitters
+    _same_numbers(_this_process(), on, ("rms", "peak", "grad"), "the suite's XLA flags")
 
     fusion_off = _options_run("fwd,grad", DSUDE_JAX_CPU_FUSION="0")
     assert not fusion_off["fusion"] and "xla_cpu_use_multi_output_fusion" not in fusion_off["flags"]

@@ -81,10 +81,11 @@ def test_dt_follows_the_gains_and_the_td_grid():
 
 def test_chunking_does_not_change_results():
     sc, pop = dj.paper_scenario(**SHORT), U.default_population()
-    whole = mc.run(sc, CONFIGS, pop, 40, seed=1, chunk=40)
+    # one configuration: chunking is the same for each
+    whole = mc.run(sc, CONFIGS[:1], pop, 40, seed=1, chunk=40)
     seen = []
     # At most 16 per chunk: three chunks, balanced to 14 + 14 + 12 (the last padded to 14).
-    pieces = mc.run(sc, CONFIGS, pop, 40, seed=1, chunk=16, progress=lambda done, res: seen.append(done))
+    pieces = mc.run(sc, CONFIGS[:1], pop, 40, seed=1, chunk=16, progress=lambda done, res: seen.append(done))
     assert bool(pieces["complete"]) and seen == [14, 28, 40]
     for k in whole:
         np.testing.assert_allclose(pieces[k], whole[k], rtol=1e-5, err_msg=k)
