@@ -26,6 +26,13 @@ if jaxlib_series() in CPU_CODEGEN_JAXLIB and "xla_cpu_use_fusion_emitters" not i
 dj.runtime.configure(cpu_flags=True, compilation_cache=True)
 
 
+def host_devices_env(n: int) -> dict:
+    """This process's environment, its XLA flags included, with ``n`` host CPU devices: for a
+    subprocess whose numbers are compared with this process's."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    return dict(os.environ, XLA_FLAGS=f"{flags} --xla_force_host_platform_device_count={n}".strip())
+
+
 @pytest.fixture(autouse=True)
 def _precision(request):
     """jax_enable_x64 for a test marked x64 (module-scoped fixtures of such modules set it

@@ -15,13 +15,14 @@ import textwrap
 
 import numpy as np
 import pytest
+from conftest import host_devices_env
 
 import dsude_jax as dj
 
 pytestmark = pytest.mark.slow  # subprocesses and compilations: outside the fast subset
 
 ROOT = os.path.join(os.path.dirname(__file__), "..")
-ONE_DEVICE = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+ONE_DEVICE = host_devices_env(1)
 TIMEOUT = 240
 
 
@@ -75,7 +76,7 @@ def test_two_process_montecarlo_equals_one_process(tmp_path):
     res = subprocess.run(
         [sys.executable, "tuning/montecarlo.py", *MC_ARGS, "--out", single],
         cwd=ROOT,
-        env=dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2"),
+        env=host_devices_env(2),
         capture_output=True,
         text=True,
         timeout=TIMEOUT,

@@ -11,6 +11,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import host_devices_env
 
 import dsude_jax as dj
 from dsude_jax import montecarlo as mc
@@ -178,7 +179,6 @@ def test_wilson_interval_on_known_counts():
 TWO_DEVICES = textwrap.dedent(
     """
     import os, sys, json
-    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
     import jax
     jax.config.update("jax_enable_x64", True)
     import numpy as np, dsude_jax as dj
@@ -195,7 +195,7 @@ TWO_DEVICES = textwrap.dedent(
 @pytest.mark.x64
 def test_device_count_does_not_change_results():
     kw = dict(SHORT, dtype="float64")
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = host_devices_env(2)
     out = subprocess.run(
         [sys.executable, "-c", TWO_DEVICES, json.dumps(kw)], capture_output=True, text=True, env=env, timeout=300
     )

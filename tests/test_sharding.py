@@ -6,13 +6,13 @@ hosts under jax.distributed) and is compared with this process's one device.
 """
 
 import json
-import os
 import subprocess
 import sys
 import textwrap
 
 import numpy as np
 import pytest
+from conftest import host_devices_env
 
 import dsude_jax as dj
 
@@ -21,7 +21,6 @@ pytestmark = [pytest.mark.slow, pytest.mark.x64]  # subprocesses and compilation
 SCRIPT = textwrap.dedent(
     """
     import os, sys, json, re
-    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
     import jax
     jax.config.update("jax_enable_x64", True)
     import numpy as np, dsude_jax as dj
@@ -57,7 +56,7 @@ KW = dict(T=3.0, rms_window=(2.0, 3.0), peak_after=1.0, dtype="float64")
 
 
 def test_two_devices_equal_one_and_no_collectives():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = host_devices_env(2)
     res = subprocess.run(
         [sys.executable, "-c", SCRIPT, json.dumps(KW)], capture_output=True, text=True, env=env, timeout=300
     )
@@ -93,7 +92,6 @@ def test_cpu_chunking_equals_one_pass():
 TUNER_SCRIPT = textwrap.dedent(
     """
     import os, sys, json, re
-    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
     import jax
     jax.config.update("jax_enable_x64", True)
     import numpy as np, dsude_jax as dj
@@ -127,7 +125,7 @@ def test_tuner_shards_its_starts_without_collectives():
     programs must hold no collective (a summed loss's all-reduce hung XLA CPU, and so did
     an eager op on sharded outputs: hence Tuner._dispatch / _collect, which pad on one
     device and cut on the host), and the steps match one device's."""
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = host_devices_env(2)
     res = subprocess.run(
         [sys.executable, "-c", TUNER_SCRIPT, json.dumps(KW)], capture_output=True, text=True, env=env, timeout=300
     )
