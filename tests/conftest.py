@@ -13,11 +13,10 @@ from dsude_jax.sim.devices import CPU_CODEGEN_JAXLIB, jaxlib_series
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 # XLA's legacy CPU emitters: the same arithmetic as its default fusion emitters up to float32
-# regrouping, and quicker to compile, which is most of this suite's time (slower to run, so
-# not for the tools).
-# The users' emitters stay checked: the notebooks and the CPU-options processes run without it
-# (test_devices holds their numbers to this process's). Only on the jaxlib series whose flags
-# devices.py checks (XLA aborts on a flag it does not know).
+# regrouping, and quicker to compile, which is most of this suite's time (slower to run, so not
+# for the tools). The users' emitters stay checked: the notebooks, the identify runs and the
+# CPU-options processes run without it (test_devices holds their numbers to this process's).
+# Only on the jaxlib series whose flags devices.py checks (XLA aborts on a flag it does not know).
 if jaxlib_series() in CPU_CODEGEN_JAXLIB and "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_cpu_use_fusion_emitters=false".strip()
 

@@ -1,10 +1,10 @@
 """Writes tests/data/reference_metrics.json: the independent solver's results for the
-cases of test_reference.CASES and for the solver runs of RUNS (`python tests/make_reference.py`,
-about 4 minutes).
+cases of test_reference.CASES and for the solver runs the test modules list in SOLVER_RUNS
+(`python tests/make_reference.py`, about 4 minutes).
 
 The suite compares the simulator against this file instead of integrating the solver in
-every run; the file records the solver's source hash and each case's specification (for
-RUNS, the specification is what is integrated), and the suite refuses a file that no longer
+every run; the file records the solver's source hash and each case's specification (for a
+solver run, the specification is what is integrated), and the suite refuses a file that no longer
 matches them.
 """
 
