@@ -4,6 +4,7 @@ python notebooks/make_your_airframe.py [--small]
 """
 
 import argparse
+import json
 import os
 
 from _build import build_and_run
@@ -176,12 +177,13 @@ def main():
         tune = [*short, "--set", "tuning.switch_at=5.0", "--set", "tuning.steps=3", "--set", "tuning.sample_steps=2",
                 "--set", "tuning.popsize=4", "--set", "tuning.starts=2", "--set", "tuning.population=3",
                 "--set", "tuning.check_n=16", "--set", "tuning.worst_rounds=0"]  # fmt: skip
-        first = (f"LOG_SECONDS = 4.0\nIDENTIFY_ARGS = ['--td-max', '0.04']\nTUNE_ARGS = {tune!r}\n"
-                 f"MC_ARGS = {short!r}\nMC_N = 16")  # fmt: skip
+        first = (f'LOG_SECONDS = 4.0\nIDENTIFY_ARGS = ["--td-max", "0.04"]\nTUNE_ARGS = {json.dumps(tune)}\n'
+                 f"MC_ARGS = {json.dumps(short)}\nMC_N = 16")  # fmt: skip
     else:
         tune = ["--set", "tuning.check_n=2000"]  # the main job's settings, a 2,000-airframe check
-        first = f"LOG_SECONDS = 8.0\nIDENTIFY_ARGS = []\nTUNE_ARGS = {tune!r}\nMC_ARGS = []\nMC_N = 2000"
-    # the sizes go into the first code cell, after its imports (a cell of its own would print nothing)
+        first = f"LOG_SECONDS = 8.0\nIDENTIFY_ARGS = []\nTUNE_ARGS = {json.dumps(tune)}\nMC_ARGS = []\nMC_N = 2000"
+    # the sizes go into the first code cell, after its imports (a cell of its own would print
+    # nothing); lists as JSON, in the double quotes ruff format keeps
     kind, source = CELLS[1]
     anchor = 'with open("../examples/airframes/heavy_slow.toml", "rb") as f:'
     source = source.replace(anchor, first + "\n\n" + anchor, 1)
