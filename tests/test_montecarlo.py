@@ -1,4 +1,4 @@
-"""Monte Carlo: samplers, reproducibility under chunking / devices / resume, failures, statistics, CLI."""
+"""Monte Carlo: samplers, reproducibility under chunking and resume (devices: test_sharding), statistics, CLI."""
 
 import json
 import math
@@ -6,12 +6,10 @@ import os
 import signal
 import subprocess
 import sys
-import textwrap
 import time
 
 import numpy as np
 import pytest
-from conftest import host_devices_env
 
 import dsude_jax as dj
 from dsude_jax import montecarlo as mc
@@ -176,36 +174,6 @@ def test_wilson_interval_on_known_counts():
     assert math.isclose(lo, 1.765e-4, rel_tol=2e-3) and math.isclose(hi, 5.643e-3, rel_tol=1e-3)
 
 
-TWO_DEVICES = textwrap.dedent(
-    """
-    import os, sys, json
-    import jax
-    jax.config.update("jax_enable_x64", True)
-    import numpy as np, dsude_jax as dj
-    from dsude_jax import montecarlo as mc, uncertainty as U
-    assert jax.device_count() == 2
-    sc = dj.paper_scenario(**json.loads(sys.argv[1]))
-    res = mc.run(sc, [mc.Config("table1", dj.DSUDEGains.table1())], U.default_population(), 21, seed=4, chunk=7)
-    print(json.dumps({k: np.asarray(v).tolist() for k, v in res.items() if k.startswith("table1/")}))
-    """
-)
-
-
-@pytest.mark.slow
-@pytest.mark.x64
-def test_device_count_does_not_change_results():
-    kw = dict(SHORT, dtype="float64")
-    env = host_devices_env(2)
-    out = subprocess.run(
-        [sys.executable, "-c", TWO_DEVICES, json.dumps(kw)], capture_output=True, text=True, env=env, timeout=300
-    )
-    assert out.returncode == 0, out.stderr[-3000:]
-    two = json.loads(out.stdout.strip().splitlines()[-1])
-    one = mc.run(dj.paper_scenario(**kw), CONFIGS[:1], U.default_population(), 21, seed=4, chunk=21)
-    for k, v in two.items():
-        np.testing.assert_allclose(np.asarray(v), one[k], rtol=1e-10, err_msg=k)
-
-
 def _cli(*args, **kw):
     return subprocess.run(
         [sys.executable, os.path.join(ROOT, "tuning", "montecarlo.py"), *args],
@@ -246,46 +214,55 @@ def test_cli_bad_config_exits_2_as_a_command(tmp_path):
 
 
 @pytest.mark.slow
-def test_cli_outputs_and_gains_file(tmp_path):
+def test_cli_ctrl_c_keeps_chunks_resumes_and_writes_its_outputs(tmp_path, capsys, monkeypatch):
+    """The command's main in this process (a real SIGINT; the notebook tests run montecarlo.py
+    as a command): Ctrl-C keeps the finished chunks (exit 130), --resume completes the run,
+    which then writes the step-size check, the summary and the plots for table1 and the
+    gains file's configuration."""
+    import threading
+
+    from dsude_jax.cli import montecarlo as cli
+
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")  # the command's BLAS limit would outlive it here
     gains = tmp_path / "g.json"
     dj.DSUDEGains.table1()._replace(k1=2.5).save(gains)
     out = tmp_path / "run"
-    res = _cli("--n", "24", "--chunk", "12", "--configs", "table1", "--gains", str(gains), *SHORT_SET,
-               "--step-check", "4", "--out", str(out), "--no-progress")  # fmt: skip
-    assert res.returncode == 0, res.stderr[-3000:]
+    args = ["--n", "1280", "--chunk", "32", "--configs", "table1", "--gains", str(gains), *SHORT_SET,
+            "--step-check", "4", "--out", str(out), "--no-progress"]  # fmt: skip
+
+    def ctrl_c_after_the_second_chunk():
+        deadline = time.time() + 240
+        while not done.is_set() and time.time() < deadline:
+            if (out / "chunks" / "000001.npz").exists():
+                os.kill(os.getpid(), signal.SIGINT)
+                return
+            time.sleep(0.05)
+
+    done = threading.Event()
+    watcher = threading.Thread(target=ctrl_c_after_the_second_chunk, daemon=True)
+    watcher.start()
+    try:
+        rc = cli.main(args)
+    finally:
+        done.set()
+        watcher.join()
+    err = capsys.readouterr().err
+    assert rc == 130, err[-2000:]
+    assert "interrupted" in err
     s = json.loads((out / "summary.json").read_text())
-    assert set(s["configs"]) == {"table1", "tuned"} and s["n"] == 24 and s["complete"]
+    assert not s["complete"] and 0 < s["n"] < 1280 and s["n"] % 32 == 0
+    n_done = len(list((out / "chunks").glob("*.npz")))
+    assert n_done == s["n"] // 32
+    rc = cli.main([*args, "--resume"])
+    stdout, err = capsys.readouterr()
+    assert rc == 0, err[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["complete"] and s["n"] == 1280 and len(list((out / "chunks").glob("*.npz"))) == 40 > n_done
+    assert set(s["configs"]) == {"table1", "tuned"}
     assert set(s["step_check"]) == {"table1", "tuned"} and s["step_check"]["table1"]["n_compared"] == 4
-    assert "step-size check" in res.stdout and "step-size check" in (out / "summary.txt").read_text()
+    assert "step-size check" in stdout and "step-size check" in (out / "summary.txt").read_text()
     for name in s["configs"]:
         assert s["configs"][name]["metrics"]["rms_deg"]["p95"][1] > 0
     for f in ("results.npz", "summary.txt", "cdf.png", "failure_vs_param.png", "worst_cases.png"):
         assert (out / f).exists(), f
-    assert "table1" in res.stdout and "tuned" in res.stdout
-
-
-@pytest.mark.slow
-def test_cli_ctrl_c_keeps_chunks_and_resumes(tmp_path):
-    out = tmp_path / "run"
-    args = ["--n", "8000", "--chunk", "64", "--configs", "table1", *SHORT_SET, "--out", str(out), "--no-progress"]
-    proc = subprocess.Popen(
-        [sys.executable, os.path.join(ROOT, "tuning", "montecarlo.py"), *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    deadline = time.time() + 240
-    while not list((out / "chunks").glob("000001.npz")) and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=240)
-    assert proc.returncode == 130, err[-2000:]
-    assert "interrupted" in err
-    s = json.loads((out / "summary.json").read_text())
-    assert not s["complete"] and 0 < s["n"] < 8000 and s["n"] % 64 == 0
-    n_done = len(list((out / "chunks").glob("*.npz")))
-    assert n_done == s["n"] // 64
-    res = _cli(*args, "--resume")
-    assert res.returncode == 0, res.stderr[-2000:]
-    s = json.loads((out / "summary.json").read_text())
-    assert s["complete"] and s["n"] == 8000 and len(list((out / "chunks").glob("*.npz"))) == 125 > n_done
+    assert "table1" in stdout and "tuned" in stdout

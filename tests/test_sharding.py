@@ -15,6 +15,8 @@ import pytest
 from conftest import host_devices_env
 
 import dsude_jax as dj
+from dsude_jax import montecarlo as mc
+from dsude_jax import uncertainty as U
 
 pytestmark = [pytest.mark.slow, pytest.mark.x64]  # subprocesses and compilations: outside the fast subset
 
@@ -26,7 +28,7 @@ SCRIPT = textwrap.dedent(
     import numpy as np, dsude_jax as dj
     # the cache: each program's AOT compile (for its HLO) and its jitted call compile once
     dj.runtime.configure(compilation_cache=True)
-    from dsude_jax import uncertainty as U
+    from dsude_jax import montecarlo as mc, uncertainty as U
     from dsude_jax.sim import rollout
     assert jax.device_count() == 2
     sc, g = dj.paper_scenario(**json.loads(sys.argv[1])), dj.DSUDEGains.table1()
@@ -48,14 +50,19 @@ SCRIPT = textwrap.dedent(
     mesh = rollout.batch_mesh()
     x = jax.device_put(np.arange(4.0), jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch")))
     control = count(jax.jit(lambda v: v.sum()).lower(x).compile().as_text())[0]
+    # a Monte Carlo run in chunks of 7, each split over the two devices
+    res = mc.run(sc, [mc.Config("table1", g)], U.default_population(), 21, seed=4, chunk=7)
     print(json.dumps({"rms": np.asarray(m.rms).tolist(), "status": np.asarray(m.status).tolist(),
-                      "host": isinstance(m.rms, np.ndarray), "programs": programs, "control": control}))
+                      "host": isinstance(m.rms, np.ndarray), "programs": programs, "control": control,
+                      "mc": {k: np.asarray(v).tolist() for k, v in res.items() if k.startswith("table1/")}}))
     """
 )
 KW = dict(T=3.0, rms_window=(2.0, 3.0), peak_after=1.0, dtype="float64")
 
 
 def test_two_devices_equal_one_and_no_collectives():
+    """evaluate on two host devices equals one device's, and so does a Monte Carlo run whose
+    chunks (7 airframes) are split over them (one device here: one chunk of 21)."""
     env = host_devices_env(2)
     res = subprocess.run(
         [sys.executable, "-c", SCRIPT, json.dumps(KW)], capture_output=True, text=True, env=env, timeout=300
@@ -74,6 +81,11 @@ def test_two_devices_equal_one_and_no_collectives():
     rms_one = np.asarray(one.rms)
     ok = np.isfinite(rms_one)
     np.testing.assert_allclose(np.array(two["rms"])[ok], rms_one[ok], rtol=1e-12)
+    res = mc.run(dj.paper_scenario(**KW), [mc.Config("table1", dj.DSUDEGains.table1())], U.default_population(), 21,
+                 seed=4, chunk=21)  # fmt: skip
+    assert set(two["mc"]) == {k for k in res if k.startswith("table1/")}
+    for k, v in two["mc"].items():
+        np.testing.assert_allclose(np.asarray(v), res[k], rtol=1e-10, err_msg=k)
 
 
 def test_cpu_chunking_equals_one_pass():

@@ -422,20 +422,42 @@ SHORT_TOML = (
 )
 
 
-@pytest.mark.slow
-def test_ctrl_c_then_resume_on_an_own_airframe_with_baseline_gains(tmp_path):
-    """The main job end to end on a small problem (one run, two processes), on an airframe file
-    with [airframe] alone and baseline gains (--airframe, --gains). Ctrl-C stops it after the
-    step in progress (exit 130, gains written, no Monte Carlo check); --resume finishes it and
-    writes the run folder. The report is the simulator's about the file's airframe; the targets
-    compare with the baseline; the Monte Carlo check (Table 3 left out, not its airframe) drew
-    16 airframes around the file's nominal model (its J +- 20 %, Ta x [0.6, 1.4])."""
-    import re
+def _sigint_when(path, done, timeout=240.0):
+    """A thread that sends this process SIGINT, as Ctrl-C does, once ``path`` exists (never if
+    ``done`` is set first)."""
     import signal
+    import threading
     import time
 
-    from dsude_jax import airframe as A
+    def watch():
+        deadline = time.time() + timeout
+        while not done.is_set() and time.time() < deadline:
+            if path.exists():
+                os.kill(os.getpid(), signal.SIGINT)
+                return
+            time.sleep(0.05)
 
+    thread = threading.Thread(target=watch, daemon=True)
+    thread.start()
+    return thread
+
+
+@pytest.mark.slow
+def test_ctrl_c_then_resume_on_an_own_airframe_with_baseline_gains(tmp_path, capsys, monkeypatch):
+    """The main job end to end on a small problem, on an airframe file with [airframe] alone and
+    baseline gains (--airframe, --gains), in this process (the command's main, a real SIGINT; the
+    notebook test runs tune.py as a command). Ctrl-C stops it after the step in progress (exit
+    130, gains written, no Monte Carlo check); --resume finishes it and writes the run folder.
+    The report is the simulator's about the file's airframe; the targets compare with the
+    baseline; the Monte Carlo check (Table 3 left out, not its airframe) drew 16 airframes
+    around the file's nominal model (its J +- 20 %, Ta x [0.6, 1.4])."""
+    import re
+    import threading
+
+    from dsude_jax import airframe as A
+    from dsude_jax.cli import tune as cli
+
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")  # the job's BLAS limit would outlive it here
     af = tmp_path / "mine.toml"
     af.write_text("[airframe]\nJ = [0.2, 0.17, 0.23]\nTa = 0.08\ntd = 0.03\ntau_d = [0.02, 0.0, 0.0]\n")
     gains = tmp_path / "flown.json"
@@ -444,26 +466,22 @@ def test_ctrl_c_then_resume_on_an_own_airframe_with_baseline_gains(tmp_path):
     cfg.write_text(SHORT_TOML.replace("steps = 3\n", "steps = 100000\n"))
     out = tmp_path / "run"
     args = ["--config", str(cfg), "--airframe", str(af), "--gains", str(gains), "--out", str(out)]
-    proc = subprocess.Popen(
-        [sys.executable, os.path.join(ROOT, "tuning", "tune.py"), *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    deadline = time.time() + 240
-    while not (out / "history.csv").exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.5)
-    assert (out / "history.csv").exists(), proc.communicate()[1][-2000:]
-    proc.send_signal(signal.SIGINT)
-    stdout, err = proc.communicate(timeout=240)
-    assert proc.returncode == 130, err[-2000:]
+    done = threading.Event()
+    watcher = _sigint_when(out / "history.csv", done)
+    try:
+        rc = cli.main(args)
+    finally:
+        done.set()
+        watcher.join()
+    stdout, err = capsys.readouterr()
+    assert rc == 130, err[-2000:]
     assert "interrupted" in err and "Monte Carlo check: skipped" in stdout
     assert re.search(r"tuning \(hybrid\):.*step", err)  # the progress bar
     assert st.conditions_55(dj.DSUDEGains.load(out / "gains.json")).holds.all()
     steps_done = len((out / "history.csv").read_text().strip().splitlines()) - 1
     cfg.write_text(cfg.read_text().replace("steps = 100000", f"steps = {steps_done + 2}"))
-    res = _cli(*args, "--no-progress", "--resume")
-    assert res.returncode == 0, res.stderr[-3000:]
+    rc = cli.main([*args, "--no-progress", "--resume"])
+    assert rc == 0, capsys.readouterr().err[-3000:]
     assert len((out / "history.csv").read_text().strip().splitlines()) - 1 == steps_done + 2
     for f in ("gains.json", "report.txt", "report.json", "loss.png", "response.png", "margins.png"):
         assert (out / f).exists(), f
