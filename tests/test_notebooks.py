@@ -12,11 +12,13 @@ pytestmark = pytest.mark.slow  # subprocesses and compilations: outside the fast
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 
 
-def _run_builder(script, tmp_path, *args):
+def _run_builder(script, tmp_path, *args, suite_flags=False):
     """The builder in a process without the suite's XLA_FLAGS (conftest's CPU options): the
-    notebook's cells and the commands they run set their own, as a user's would."""
+    notebook's cells and the commands they run set their own, as a user's would. With
+    ``suite_flags``, they keep the suite's (XLA's legacy CPU emitters), for a notebook whose
+    checks are its numbers, which test_devices holds equal under both."""
     out = tmp_path / "nb.ipynb"
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env = {k: v for k, v in os.environ.items() if suite_flags or k != "XLA_FLAGS"}
     res = subprocess.run(
         [sys.executable, os.path.join(ROOT, "notebooks", script), *args, "--out", str(out)],
         capture_output=True,
@@ -50,7 +52,7 @@ def test_reproduce_paper_notebook_runs_and_prints_the_verdicts_of_the_docs(tmp_p
     Its verdicts, each computed from numbers, must be docs/paper_claims.md's: a change in the
     model that flips one fails here (and the page must be updated). CMUDE's comparison is
     printed as not checked, not as a verdict."""
-    text, outputs = _run_builder("make_reproduce_paper.py", tmp_path)
+    text, outputs = _run_builder("make_reproduce_paper.py", tmp_path, suite_flags=True)
     assert "Table 2" in text and sum("image/png" in o.get("data", {}) for o in outputs) == 5
     verdicts = [line.split("]")[0].strip(" [") for line in text.splitlines() if line.startswith("  [")]
     page = open(os.path.join(ROOT, "docs", "paper_claims.md")).read()
