@@ -20,9 +20,10 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 if jaxlib_series() in CPU_CODEGEN_JAXLIB and "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_cpu_use_fusion_emitters=false".strip()
 
-# The suite runs with the XLA CPU options and the compilation cache the tools use
-# (importing dsude_jax sets nothing); the subprocess tests configure their own.
-dj.runtime.configure(cpu_flags=True, compilation_cache=True)
+# The suite runs with the XLA CPU options, the compilation cache and the one BLAS thread the
+# tools use (importing dsude_jax sets nothing; two workers share the cores, and a second BLAS
+# thread only spins against the other); the subprocess tests configure their own.
+dj.runtime.configure(cpu_flags=True, compilation_cache=True, blas_threads=1)
 
 
 def host_devices_env(n: int) -> dict:

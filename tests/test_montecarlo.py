@@ -39,6 +39,15 @@ def test_samplers_respect_their_ranges_and_seeds():
     d2, key2 = U.sample_batch(pop, sc, seed=3, index=np.arange(10, 20))
     np.testing.assert_array_equal(d2["J"], d["J"][10:20])
     np.testing.assert_array_equal(key2, key[10:20])
+    # sample_batch pads the batch to a few sizes (one compiled sampler for many): the same
+    # values as the sampler's program at exactly this batch
+    from dsude_jax.studies import uncertainty as UU
+
+    exact, key_exact = UU._draw(pop, UU._hashable(sc), UU.sample_keys(3, np.arange(10, 20)))
+    for field, v in exact.items():
+        v = np.asarray(v, np.float64)
+        np.testing.assert_array_equal(d2[field], np.round(v, 9) if field == "td" else v, err_msg=field)
+    np.testing.assert_array_equal(key2, np.asarray(key_exact))
     d3, _ = U.sample_batch(pop, sc, seed=4, index=np.arange(10))
     assert not np.any(d3["J"] == d["J"][:10])
     # Dropping or reordering components does not change what the others draw.
@@ -214,7 +223,7 @@ def test_cli_bad_config_exits_2_as_a_command(tmp_path):
 
 
 @pytest.mark.slow
-def test_cli_ctrl_c_keeps_chunks_resumes_and_writes_its_outputs(tmp_path, capsys, monkeypatch):
+def test_cli_ctrl_c_keeps_chunks_resumes_and_writes_its_outputs(tmp_path, capsys):
     """The command's main in this process (a real SIGINT; the notebook tests run montecarlo.py
     as a command): Ctrl-C keeps the finished chunks (exit 130), --resume completes the run,
     which then writes the step-size check, the summary and the plots for table1 and the
@@ -223,7 +232,6 @@ def test_cli_ctrl_c_keeps_chunks_resumes_and_writes_its_outputs(tmp_path, capsys
 
     from dsude_jax.cli import montecarlo as cli
 
-    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")  # the command's BLAS limit would outlive it here
     gains = tmp_path / "g.json"
     dj.DSUDEGains.table1()._replace(k1=2.5).save(gains)
     out = tmp_path / "run"

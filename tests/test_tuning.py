@@ -443,7 +443,7 @@ def _sigint_when(path, done, timeout=240.0):
 
 
 @pytest.mark.slow
-def test_ctrl_c_then_resume_on_an_own_airframe_with_baseline_gains(tmp_path, capsys, monkeypatch):
+def test_ctrl_c_then_resume_on_an_own_airframe_with_baseline_gains(tmp_path, capsys):
     """The main job end to end on a small problem, on an airframe file with [airframe] alone and
     baseline gains (--airframe, --gains), in this process (the command's main, a real SIGINT; the
     notebook test runs tune.py as a command). Ctrl-C stops it after the step in progress (exit
@@ -457,7 +457,6 @@ def test_ctrl_c_then_resume_on_an_own_airframe_with_baseline_gains(tmp_path, cap
     from dsude_jax import airframe as A
     from dsude_jax.cli import tune as cli
 
-    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")  # the job's BLAS limit would outlive it here
     af = tmp_path / "mine.toml"
     af.write_text("[airframe]\nJ = [0.2, 0.17, 0.23]\nTa = 0.08\ntd = 0.03\ntau_d = [0.02, 0.0, 0.0]\n")
     gains = tmp_path / "flown.json"

@@ -403,15 +403,30 @@ def _draw(pop: Population, sc: Scenario, keys):
     return jax.vmap(one)(keys)
 
 
+# The sampler's program is costly to compile next to what it computes (every draw inlines
+# its own Threefry rounds), so batches are padded to a few sizes: one program serves the tune
+# job's members, its Monte Carlo check and its worst-case search alike. A sample's draw
+# depends on its key alone, so the padding changes no value.
+DRAW_MIN_BATCH = 64
+
+
+def _draw_batch(n: int) -> int:
+    """The padded batch for n draws: DRAW_MIN_BATCH, or the power of two at or above n."""
+    return max(DRAW_MIN_BATCH, 1 << max(n - 1, 0).bit_length())
+
+
 def sample_batch(pop: Population, sc: Scenario, seed: int, index: np.ndarray) -> tuple[dict, np.ndarray]:
     """Draws for global sample indices ``index``: ({field: (n, 3) float64}, noise key data (n, 2))."""
+    index = np.asarray(index).reshape(-1)
+    n = index.shape[0]
+    padded = np.concatenate([index, np.zeros(_draw_batch(n) - n, index.dtype)])
     # this process's own CPU device: under jax.distributed, jax.devices()[0] may be another's
     with jax.default_device(jax.local_devices(backend="cpu")[0]):
-        draws, noise = _draw(pop, _hashable(sc), sample_keys(seed, index))
-    out = {k: np.asarray(v, np.float64) for k, v in draws.items()}
+        draws, noise = _draw(pop, _hashable(sc), sample_keys(seed, padded))
+    out = {k: np.asarray(v, np.float64)[:n] for k, v in draws.items()}
     if "td" in out:  # float32 draws: put them back on the grid exactly
         out["td"] = np.round(out["td"], 9)
-    return out, np.asarray(noise)
+    return out, np.asarray(noise)[:n]
 
 
 def _hashable(sc: Scenario) -> Scenario:
