@@ -84,7 +84,8 @@ def test_per_sample_sinusoids_equal_one_at_a_time():
 
 @pytest.mark.x64
 def test_jit_equals_no_jit():
-    sc = dj.paper_scenario(dtype="float64", T=0.2, rms_window=(0.1, 0.2), peak_after=0.1)
+    # 60 steps: past the 40 ms dead time (op by op, each step costs thousands of dispatches)
+    sc = dj.paper_scenario(dtype="float64", T=0.06, rms_window=(0.03, 0.06), peak_after=0.03)
     prep = prepare(sc, dj.DSUDEGains.table1())
     jitted = dj.evaluate(sc, dj.DSUDEGains.table1())
     with jax.disable_jit():
