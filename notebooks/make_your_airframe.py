@@ -166,7 +166,7 @@ airframe; before tuning, widen the identified file's `[uncertainty]` to what the
 
 def main():
     ap = argparse.ArgumentParser()
-    small = "a 4 s log, 8 s flown, 3 tuning steps, 16 airframes (the test suite)"
+    small = "a 4 s log fit at its 5 ms step, 8 s flown, 3 tuning steps, 16 airframes (the test suite)"
     ap.add_argument("--small", action="store_true", help=small)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "your_airframe.ipynb"))
     args = ap.parse_args()
@@ -177,8 +177,9 @@ def main():
         tune = [*short, "--set", "tuning.switch_at=5.0", "--set", "tuning.steps=3", "--set", "tuning.sample_steps=2",
                 "--set", "tuning.popsize=4", "--set", "tuning.starts=2", "--set", "tuning.population=3",
                 "--set", "tuning.check_n=16", "--set", "tuning.worst_rounds=0"]  # fmt: skip
-        first = (f'LOG_SECONDS = 4.0\nIDENTIFY_ARGS = ["--td-max", "0.04"]\nTUNE_ARGS = {json.dumps(tune)}\n'
-                 f"MC_ARGS = {json.dumps(short)}\nMC_N = 16")  # fmt: skip
+        # the fit at the log's own 5 ms step (the later --dt wins)
+        first = (f'LOG_SECONDS = 4.0\nIDENTIFY_ARGS = ["--td-max", "0.04", "--dt", "0.005"]\n'
+                 f"TUNE_ARGS = {json.dumps(tune)}\nMC_ARGS = {json.dumps(short)}\nMC_N = 16")  # fmt: skip
     else:
         tune = ["--set", "tuning.check_n=2000"]  # the main job's settings, a 2,000-airframe check
         first = f"LOG_SECONDS = 8.0\nIDENTIFY_ARGS = []\nTUNE_ARGS = {json.dumps(tune)}\nMC_ARGS = []\nMC_N = 2000"

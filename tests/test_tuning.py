@@ -237,41 +237,41 @@ def test_other_controllers_tune_through_the_same_machinery(controller):
         assert np.all(np.isinf(g.u_max)) and np.all(np.asarray(g.Kp_att) > 0)
 
 
-@pytest.mark.parametrize("method", ["random", "hybrid"])
-def test_resume_continues_the_same_trajectory(method, tmp_path):
+def test_resume_continues_the_same_trajectory(tmp_path):
     """Every method, checkpointed mid-run and resumed, ends bit for bit where the straight run does.
     Hybrid is checkpointed in its CMA phase and again in its gradient phase, so it covers the
-    states of "cma" (the sampler's) and "adam" (the Tuner's) as well."""
+    states of "cma" (the sampler's) and "adam" (the Tuner's) as well. One Tuner for both: the
+    methods differ in their state, not in the programs they run."""
     tn = tu.Tuner(_members(1, dtype="float32"))
-    kw = {} if method == "adam" else dict(popsize=4, seed=5)
-    if method == "hybrid":
-        kw.update(sample_steps=2, keep=2)
     starts = [dj.DSUDEGains.table1(), dj.DSUDEGains.table1()._replace(Tf2=0.3)]
+    for method in ("random", "hybrid"):
+        kw = dict(popsize=4, seed=5)
+        if method == "hybrid":
+            kw.update(sample_steps=2, keep=2)
 
-    def run(n, s=None):
-        m = tu.make_method(method, tn, **kw)
-        s = s if s is not None else m.init(starts)
-        for _ in range(n):
-            s, _ = m.step(s)
-        return s
+        def run(n, s=None, method=method, kw=kw):
+            m = tu.make_method(method, tn, **kw)
+            s = s if s is not None else m.init(starts)
+            for _ in range(n):
+                s, _ = m.step(s)
+            return s
 
-    straight = run(4)
-    s = run(1)
-    for k in (1, 2):
-        path = str(tmp_path / f"ck{k}.npz")
-        checkpoint.save(path, s)
-        m = tu.make_method(method, tn, **kw)
-        s = checkpoint.load(path, m.init(starts), m)
-        s = run(2 if k == 1 else 1, s)
-    assert s.step == straight.step == 4
-    np.testing.assert_array_equal(np.asarray(s.best_loss), np.asarray(straight.best_loss))
-    for a, b in zip(jax.tree_util.tree_leaves(straight.best_z), jax.tree_util.tree_leaves(s.best_z)):
+        straight = run(4)
+        s = run(1)
+        for k in (1, 2):
+            path = str(tmp_path / f"{method}{k}.npz")
+            checkpoint.save(path, s)
+            m = tu.make_method(method, tn, **kw)
+            s = checkpoint.load(path, m.init(starts), m)
+            s = run(2 if k == 1 else 1, s)
+        assert s.step == straight.step == 4, method
+        np.testing.assert_array_equal(np.asarray(s.best_loss), np.asarray(straight.best_loss), err_msg=method)
+        for a, b in zip(jax.tree_util.tree_leaves(straight.best_z), jax.tree_util.tree_leaves(s.best_z)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=method)
+    np.testing.assert_array_equal(straight.search.sampler.mean, s.search.sampler.mean)
+    for a, b in zip(jax.tree_util.tree_leaves(straight.grad.z), jax.tree_util.tree_leaves(s.grad.z)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    if method == "hybrid":
-        np.testing.assert_array_equal(straight.search.sampler.mean, s.search.sampler.mean)
-        for a, b in zip(jax.tree_util.tree_leaves(straight.grad.z), jax.tree_util.tree_leaves(s.grad.z)):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-        _tampered_checkpoints_are_refused(tmp_path, s, tn, kw, starts)
+    _tampered_checkpoints_are_refused(tmp_path, s, tn, kw, starts)
 
 
 def _tampered_checkpoints_are_refused(tmp_path, s, tn, kw, starts):
