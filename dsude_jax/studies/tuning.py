@@ -585,9 +585,10 @@ class Tuner:
         z_new = optax.apply_updates(s.z, updates)
         per_new, m_new, g_new, ok = self.score(z_new, grad=True)
         at_new = (per_new, m_new, g_new)
-        keep = lambda a, b: jnp.where(ok.reshape((-1,) + (1,) * (np.ndim(a) - 1)), a, b)  # noqa: E731
-        z = jax.tree_util.tree_map(keep, z_new, s.z)
-        at_z = jax.tree_util.tree_map(lambda a, b: np.asarray(keep(a, b)), at_new, s.at_z)
+        mask = lambda a: ok.reshape((-1,) + (1,) * (np.ndim(a) - 1))  # noqa: E731
+        z = jax.tree_util.tree_map(lambda a, b: jnp.where(mask(a), a, b), z_new, s.z)
+        # on the host, in the precision _collect gives: a resumed run recomputes at_z so
+        at_z = jax.tree_util.tree_map(lambda a, b: np.where(mask(a), np.asarray(a), np.asarray(b)), at_new, s.at_z)
         per_new = np.where(ok, np.asarray(per_new), np.asarray(per))
         lr_scale = np.where(ok, np.minimum(s.lr_scale * 1.1, 1.0), s.lr_scale * 0.5)
         better = per_new < s.best_loss
