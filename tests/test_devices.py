@@ -161,14 +161,15 @@ def test_cpu_options_each_takes_effect_where_it_pays_with_the_same_numbers():
     """Multi-output fusion: less arithmetic in the gradient. Loop kernels: every loop of the
     forward, the gradient and simulate is one kernel, but not simulate's reverse-mode recording.
     Code-generation flags: fewer copies in the gradient's loops. Each: the same numbers. And
-    the same numbers as this process's, whose XLA flags (conftest: XLA's legacy CPU emitters,
-    no loop kernels) are what the rest of the suite checks the simulator with."""
+    the same numbers as this process's, whose XLA flags (conftest: XLA's legacy CPU emitters at
+    its lowest optimisation, no loop kernels) are what the rest of the suite checks the simulator with."""
     from dsude_jax.sim.devices import CPU_CODEGEN_FLAGS, CPU_CODEGEN_JAXLIB, jaxlib_series
 
     on = _options_run("fwd,grad,sim,sim_grad")
     assert on["fusion"] and "xla_cpu_use_multi_output_fusion" in on["flags"]
     assert on["loops"] and "xla_cpu_small_while_loop_byte_threshold" in on["flags"]
-    assert "xla_cpu_use_fusion_emitters" not in on["flags"]  # the users' emitters
+    assert "xla_cpu_use_fusion_emitters" not in on["flags"]  # the users' emitters...
+    assert "xla_backend_optimization_level" not in on["flags"]  # ...at XLA's full optimisation
     _same_numbers(_this_process(), on, ("rms", "peak", "grad"), "the suite's XLA flags")
 
     fusion_off = _options_run("fwd,grad", DSUDE_JAX_CPU_FUSION="0")

@@ -15,7 +15,7 @@ ROOT = os.path.join(os.path.dirname(__file__), "..")
 def _run_builder(script, tmp_path, *args, suite_flags=False):
     """The builder in a process without the suite's XLA_FLAGS (conftest's CPU options): the
     notebook's cells and the commands they run set their own, as a user's would. With
-    ``suite_flags``, they keep the suite's (XLA's legacy CPU emitters), for a notebook whose
+    ``suite_flags``, they keep the suite's (conftest.SUITE_XLA_FLAGS), for a notebook whose
     checks are its numbers, which test_devices holds equal under both."""
     out = tmp_path / "nb.ipynb"
     env = {k: v for k, v in os.environ.items() if suite_flags or k != "XLA_FLAGS"}
