@@ -1,7 +1,11 @@
 """Tests run as users do (JAX's default, x64 off) unless they check numbers in float64 and say
 so (the x64 marker); accidental rank promotion raises."""
 
+import contextlib
 import os
+import signal
+import threading
+import time
 import warnings
 
 import jax
@@ -37,6 +41,29 @@ def host_devices_env(n: int) -> dict:
     subprocess whose numbers are compared with this process's."""
     flags = os.environ.get("XLA_FLAGS", "")
     return dict(os.environ, XLA_FLAGS=f"{flags} --xla_force_host_platform_device_count={n}".strip())
+
+
+@contextlib.contextmanager
+def ctrl_c_when(path, timeout: float = 240.0):
+    """While the block runs (a command's main, in this process), send this process SIGINT, as
+    Ctrl-C does, once ``path`` exists."""
+    done = threading.Event()
+
+    def watch():
+        deadline = time.time() + timeout
+        while not done.is_set() and time.time() < deadline:
+            if path.exists():
+                os.kill(os.getpid(), signal.SIGINT)
+                return
+            time.sleep(0.05)
+
+    thread = threading.Thread(target=watch, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        thread.join()
 
 
 @pytest.fixture(autouse=True)

@@ -3,13 +3,12 @@
 import json
 import math
 import os
-import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
+from conftest import ctrl_c_when
 
 import dsude_jax as dj
 from dsude_jax import montecarlo as mc
@@ -228,8 +227,6 @@ def test_cli_ctrl_c_keeps_chunks_resumes_and_writes_its_outputs(tmp_path, capsys
     as a command): Ctrl-C keeps the finished chunks (exit 130), --resume completes the run,
     which then writes the step-size check, the summary and the plots for table1 and the
     gains file's configuration."""
-    import threading
-
     from dsude_jax.cli import montecarlo as cli
 
     gains = tmp_path / "g.json"
@@ -238,22 +235,8 @@ def test_cli_ctrl_c_keeps_chunks_resumes_and_writes_its_outputs(tmp_path, capsys
     args = ["--n", "1280", "--chunk", "32", "--configs", "table1", "--gains", str(gains), *SHORT_SET,
             "--step-check", "4", "--out", str(out), "--no-progress"]  # fmt: skip
 
-    def ctrl_c_after_the_second_chunk():
-        deadline = time.time() + 240
-        while not done.is_set() and time.time() < deadline:
-            if (out / "chunks" / "000001.npz").exists():
-                os.kill(os.getpid(), signal.SIGINT)
-                return
-            time.sleep(0.05)
-
-    done = threading.Event()
-    watcher = threading.Thread(target=ctrl_c_after_the_second_chunk, daemon=True)
-    watcher.start()
-    try:
+    with ctrl_c_when(out / "chunks" / "000001.npz"):  # after the second chunk
         rc = cli.main(args)
-    finally:
-        done.set()
-        watcher.join()
     err = capsys.readouterr().err
     assert rc == 130, err[-2000:]
     assert "interrupted" in err

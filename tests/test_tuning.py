@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import ctrl_c_when
 
 import dsude_jax as dj
 from dsude_jax import stability as st
@@ -422,26 +423,6 @@ SHORT_TOML = (
 )
 
 
-def _sigint_when(path, done, timeout=240.0):
-    """A thread that sends this process SIGINT, as Ctrl-C does, once ``path`` exists (never if
-    ``done`` is set first)."""
-    import signal
-    import threading
-    import time
-
-    def watch():
-        deadline = time.time() + timeout
-        while not done.is_set() and time.time() < deadline:
-            if path.exists():
-                os.kill(os.getpid(), signal.SIGINT)
-                return
-            time.sleep(0.05)
-
-    thread = threading.Thread(target=watch, daemon=True)
-    thread.start()
-    return thread
-
-
 @pytest.mark.slow
 def test_ctrl_c_then_resume_on_an_own_airframe_with_baseline_gains(tmp_path, capsys):
     """The main job end to end on a small problem, on an airframe file with [airframe] alone and
@@ -452,7 +433,6 @@ def test_ctrl_c_then_resume_on_an_own_airframe_with_baseline_gains(tmp_path, cap
     baseline; the Monte Carlo check (Table 3 left out, not its airframe) drew 16 airframes
     around the file's nominal model (its J +- 20 %, Ta x [0.6, 1.4])."""
     import re
-    import threading
 
     from dsude_jax import airframe as A
     from dsude_jax.cli import tune as cli
@@ -465,13 +445,8 @@ def test_ctrl_c_then_resume_on_an_own_airframe_with_baseline_gains(tmp_path, cap
     cfg.write_text(SHORT_TOML.replace("steps = 3\n", "steps = 100000\n"))
     out = tmp_path / "run"
     args = ["--config", str(cfg), "--airframe", str(af), "--gains", str(gains), "--out", str(out)]
-    done = threading.Event()
-    watcher = _sigint_when(out / "history.csv", done)
-    try:
+    with ctrl_c_when(out / "history.csv"):
         rc = cli.main(args)
-    finally:
-        done.set()
-        watcher.join()
     stdout, err = capsys.readouterr()
     assert rc == 130, err[-2000:]
     assert "interrupted" in err and "Monte Carlo check: skipped" in stdout
