@@ -40,9 +40,7 @@ def test_samplers_respect_their_ranges_and_seeds():
     np.testing.assert_array_equal(key2, key[10:20])
     # sample_batch pads the batch to a few sizes (one compiled sampler for many): the same
     # values as the sampler's program at exactly this batch
-    from dsude_jax.studies import uncertainty as UU
-
-    exact, key_exact = UU._draw(pop, UU._hashable(sc), UU.sample_keys(3, np.arange(10, 20)))
+    exact, key_exact = U._draw(pop, U._hashable(sc), U.sample_keys(3, np.arange(10, 20)))
     for field, v in exact.items():
         v = np.asarray(v, np.float64)
         np.testing.assert_array_equal(d2[field], np.round(v, 9) if field == "td" else v, err_msg=field)
