@@ -109,6 +109,27 @@ def test_baselines_count_their_simulations(short_problem):
     assert c.forward == 8 and len(c.worst(1)) == 1
 
 
+def test_every_record_replays_from_its_params_and_noise_key():
+    """Each method, with failures (and so the gradient search's restarts) forced by a low limit:
+    every airframe a search records, simulated again from its reported params and noise key
+    alone, reaches its reported peak (float32: the same program shape, regrouped)."""
+    sc = dj.paper_scenario(**SHORT)
+    p = W.Problem(sc, dj.DSUDEGains.table1(), U.default_population(), "rdsude", limit_deg=8.0, name="rdsude")
+    found = {
+        "gradient": W.gradient_search(p, starts=4, seed=0, rounds=3, budget_s=None),
+        "random": W.random_search(p, batch=4, seed=0, rounds=2, budget_s=None),
+        "cma": W.cma_search(p, batch=4, seed=0, rounds=3, budget_s=None),
+    }
+    assert found["gradient"].summary()["failing_simulations"] >= 2  # restarts happened
+    for name, f in found.items():
+        records = f.worst(10**6)
+        assert len(records) >= 8 and any(a["failed"] for a in records), name
+        peak, status = p.replay(records)
+        assert np.all(status == dj.OK), name
+        np.testing.assert_allclose(peak, [a["peak_deg"] for a in records], rtol=2e-5, atol=2e-5, err_msg=name)
+        np.testing.assert_array_equal(peak.max(axis=1) > 8.0, [a["failed"] for a in records], err_msg=name)
+
+
 @pytest.mark.parametrize(
     "args, match",
     [

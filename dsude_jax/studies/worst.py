@@ -217,12 +217,14 @@ class Found:
             self.forward += n
         else:
             self.gradient += n
-        self.u.append(np.asarray(u, np.float64))
-        self.td_index.append(np.zeros(n, int) if td_index is None else np.asarray(td_index))
-        self.score.append(np.asarray(score, np.float64))
-        self.peak_deg.append(np.asarray(peak_deg, np.float64))
-        self.failed.append(np.asarray(failed, bool))
-        self.noise.append(np.asarray(noise))
+        # Copies: a search goes on to overwrite its arrays in place (a restarted start gets a
+        # fresh draw), and np.asarray would keep a view of what the record must not follow.
+        self.u.append(np.array(u, np.float64))
+        self.td_index.append(np.zeros(n, int) if td_index is None else np.array(td_index))
+        self.score.append(np.array(score, np.float64))
+        self.peak_deg.append(np.array(peak_deg, np.float64))
+        self.failed.append(np.array(failed, bool))
+        self.noise.append(np.array(noise))
         self.seconds = time.perf_counter() - self.start
         if self.first_failure is None and np.any(failed):
             self.first_failure = dict(forward=self.forward, gradient=self.gradient, seconds=self.seconds)
@@ -319,6 +321,17 @@ class Problem:
         draws, noise = sample_batch(self.pop, self.nominal, seed, np.asarray(index))
         u, idx = self.support.point(draws)
         return u, (np.zeros(len(u), int) if idx is None else idx), np.array(noise)
+
+    def replay(self, airframes: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+        """Simulate again airframes as a search reports them (``Found.worst``'s dicts, worst.json's
+        "airframes"), from their ``params`` and ``noise_key`` alone: (peak [deg] (n, 3), status (n,)).
+        A record replays when this is its ``peak_deg``."""
+        if not airframes:
+            return np.zeros((0, 3)), np.zeros(0, int)
+        fields = {k: np.asarray([a["params"][k] for a in airframes], np.float64) for k in airframes[0]["params"]}
+        noise = np.asarray([a["noise_key"] for a in airframes], np.uint32)
+        m = evaluate(apply(self.scenario, fields, noise), self.gains, self.controller)
+        return self._peak(m).astype(np.float64), np.asarray(m.status)
 
     def _peak(self, m) -> np.ndarray:
         return np.degrees(np.asarray(m.peak))
