@@ -155,7 +155,7 @@ def tuners(d: dict) -> str:
 
 def worst_case(d: dict) -> str:
     head = ["gains", "method", "falsification rate", "simulations to first failure", "seconds to it",
-            "worst peak found [deg], median", "largest"]  # fmt: skip
+            "simulations run", "seconds run", "worst peak found [deg], median", "largest"]  # fmt: skip
     names = {"often": "RDSUDE, Table 1 (often)", "rarely": "tuned, td to 70 ms (rarely)", "tuned": "tuned"}
     out = []
     for case, rows in d["table"].items():
@@ -169,14 +169,18 @@ def worst_case(d: dict) -> str:
                     f"{round(r['falsification_rate'] * d['seeds'])} of {d['seeds']}",
                     "-" if n is None else f"{n:.0f}",
                     "-" if sec is None else f"{sec:.1f}",
+                    f"{r['sims_median']:.0f}",
+                    f"{r['seconds_median']:.0f}",
                     _peak(r["worst_peak_deg_median"]),
                     _peak(r["worst_peak_deg_max"]),
                 ]
             )
     note = (
-        f"{d['budget_s']:g} s of wall time per method, gains and seed (programs compiled first), {d['seeds']} seeds; "
-        f"gradient: {d['starts']} starts in a batch; random and CMA-ES: batches of {d['batch']}. Simulations count "
-        "forward and gradient runs alike (medians over the seeds that found a failure)."
+        f"combined: {d['sims']} simulations per gains and seed; the others {d['budget_s']:g} s of wall time "
+        f"(programs compiled first); {d['seeds']} seeds; gradient: {d['starts']} starts in a batch; random, "
+        f"CMA-ES and the combined search's screen and CMA-ES: batches of {d['batch']}. Simulations count forward "
+        "and gradient runs alike (to the first failure: medians over the seeds that found one; run: medians "
+        "over all seeds)."
     )
     return f"{_origin(d)} {note}\n\n{_table(head, out)}"
 

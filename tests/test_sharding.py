@@ -120,7 +120,7 @@ TUNER_SCRIPT = textwrap.dedent(
         if n == 2:  # the programs as Tuner runs them, on the starts padded to 4
             S_pad = tn._pad(3)
             padded = type(s.z)(*(np.concatenate([np.asarray(v), np.asarray(v)[-1:]]) for v in s.z))
-            hlo = [f.lower(padded).compile().as_text() for f in tn._program(S_pad)]
+            hlo = [f.lower(padded).compile().as_text() for f in tn._program(S_pad)[:2]]
             hlo.append(tn._mats.lower(padded).compile().as_text())
             collectives = sum(len(re.findall(pattern, h)) for h in hlo)
             sharded = len(tn._dispatch(s.z, grad=True)[0][2].k1.sharding.device_set)

@@ -131,6 +131,42 @@ def test_tuner_loss_gradient_matches_central_differences_mean_and_cvar():
 
 
 @pytest.mark.x64
+def test_guard_adds_each_airframes_hinge_and_its_gradient():
+    """The robust loop's adversarial airframes (``Guard``): each adds weight x max(0, closeness -
+    margin) to the loss, closeness as the worst-case search scores the airframe's own run; an
+    inactive (padding) row adds nothing, even where it diverges; the gradient through the
+    hinge matches central differences; an airframe that diverges makes the gains inadmissible."""
+    from dsude_jax.studies import worst as W
+
+    members = _members(1)
+    sc = dj.paper_scenario(dtype="float64", dt=5e-3, noise_period=5e-3, **SMALL)
+    draws, keys = U.sample_batch(U.default_population(), sc, 4, np.arange(3))
+    draws = {k: np.array(v) for k, v in draws.items()}
+    draws["td"] = np.array([[0.06] * 3, [0.03] * 3, [0.3] * 3])  # the third, unlimited, leaves the domain
+    draws["u_limit"][2], draws["rate_limit"][2] = 1e3, 1e5
+    guarded = U.apply(sc.replace(max_delay_steps=80), draws, keys)
+    limit, margin, weight = np.radians(20.0), 0.02, 3.0
+    plain = tu.Tuner(members)
+    tn = tu.Tuner(members, guard=tu.Guard(guarded, limit, margin, weight, active=np.array([True, True, False])))
+    g = [dj.DSUDEGains.table1(), dj.DSUDEGains.table1()._replace(k1=3.0)]
+    z = type(tn.stack(g))(*(np.asarray(v, np.float64) for v in tn.stack(g)))
+    loss, _ = tn.loss(z)
+    base, _ = plain.loss(z)
+    c = tn.guard_closeness(z)
+    gz = dj.DSUDEGains(*(np.asarray(v, np.float64) for v in tn.constraint.gains(type(z)(*map(jnp.asarray, z)))))
+    for i in range(2):
+        m = dj.evaluate(guarded, dj.DSUDEGains(*(v[i] for v in gz)))
+        own = np.asarray(W.closeness(m, "peak", limit))
+        np.testing.assert_allclose(c[i, :2], own[:2], rtol=1e-9)
+        assert own[2] == W.FAILED_SCORE and own[0] > margin
+        np.testing.assert_allclose(loss[i] - base[i], weight * np.maximum(own[:2] - margin, 0).sum(), rtol=1e-9)
+    _directional_check(tn, type(z)(*(v[:1] for v in z)))
+    assert np.all(tn.loss(z)[1].status == dj.OK)
+    loose = tu.Tuner(members, guard=tu.Guard(guarded, limit, margin, weight))  # the diverging one counts
+    assert not np.any(loose.loss(z)[1].status == dj.OK)
+
+
+@pytest.mark.x64
 def test_robust_loss_is_weighted_nominal_plus_mean_or_cvar_over_members():
     K = 3
     members = _members(K)
@@ -419,7 +455,9 @@ def test_bad_config_exits_2_as_a_command(tmp_path):
 SHORT_TOML = (
     "[scenario]\nT = 3.0\nrms_window = [2.0, 3.0]\npeak_after = 1.0\ndt = 5e-3\n"
     "[tuning]\nsteps = 3\nsample_steps = 2\npopsize = 4\nstarts = 2\npopulation = 3\nswitch_at = 1.5\n"
-    "check_n = 16\nworst_rounds = 1\nworst_starts = 2\n"
+    "check_n = 16\nworst_sims = 32\nworst_batch = 8\nworst_starts = 2\n"
+    "falsify_sims = 16\nadversarial_rounds = 2\nadversarial_members = 2\nadversarial_steps = 2\n"
+    "adversarial_margin = 0.1\n"
 )
 
 
@@ -454,6 +492,12 @@ def test_ctrl_c_then_resume_on_an_own_airframe_with_baseline_gains(tmp_path, cap
     assert st.conditions_55(dj.DSUDEGains.load(out / "gains.json")).holds.all()
     steps_done = len((out / "history.csv").read_text().strip().splitlines()) - 1
     cfg.write_text(cfg.read_text().replace("steps = 100000", f"steps = {steps_done + 2}"))
+    # resumed, and stopped again once the robust loop's first round is written
+    with ctrl_c_when(out / "robust.json"):
+        rc = cli.main([*args, "--no-progress", "--resume"])
+    assert rc == 130, capsys.readouterr().err[-3000:]
+    first = json.loads((out / "robust.json").read_text())
+    assert len(first["rounds"]) == 1 and "robust round in progress is dropped" in capsys.readouterr().err
     rc = cli.main([*args, "--no-progress", "--resume"])
     assert rc == 0, capsys.readouterr().err[-3000:]
     assert len((out / "history.csv").read_text().strip().splitlines()) - 1 == steps_done + 2
@@ -480,10 +524,43 @@ def test_ctrl_c_then_resume_on_an_own_airframe_with_baseline_gains(tmp_path, cap
     ratio = J / np.array([0.2, 0.17, 0.23])
     assert 0.8 <= ratio.min() and ratio.max() <= 1.2 and 0.048 <= Ta.min() and Ta.max() <= 0.112
     assert set(rep["lyapunov"]) == set(rep["nominal"]) and rep["lyapunov"]["Table 1"] < 0
-    w = rep["worst"]["tuned"]  # the worst-case search's row: 2 starts, 1 round (test_worst re-simulates its finds)
-    assert set(rep["worst"]) == set(rep["mc"]) and w["simulations"] == {"forward": 6, "gradient": 2}
+    w = rep["worst"]["tuned"]  # the combined search's row: 8 corners, 16 CMA-ES, 1 gradient round of 2 x (1 + 3)
+    assert set(rep["worst"]) == set(rep["mc"]) and w["simulations"] == {"forward": 30, "gradient": 2}
+    assert [s["simulations"] for s in w["stages"]] == [8, 16, 8]
     assert w["failed"] == (max(w["peak_deg"]) > 20.0) and 0.8 <= w["params"]["J"][0] / 0.2 <= 1.2
+    _replays(cfg, af, rep, g, dj.DSUDEGains.load(gains), first)
     text = (out / "report.txt").read_text()
     assert "Monte Carlo check: 16 fresh airframes" in text and "targets for the tuned gains" in text
-    assert "airframe: mine" in text and "worst airframe found" in text
-    assert "no failure found by the worst-case search" in text
+    assert "airframe: mine" in text and "worst airframe found" in text and "robust loop" in text
+    assert "no failure found by the worst-case search: combined search, 32 simulations" in text
+    verified = json.loads((out / "gains.json").read_text())["verified"]
+    assert verified["monte_carlo"]["airframes"] == 16 and verified["worst_case"]["worst"]["params"] == w["params"]
+
+
+def _replays(cfg, af, rep, tuned, baseline, first):
+    """What the job reports replays: every worst-case row's airframe and the failures it keeps,
+    simulated again by themselves with their gains, reach the reported peaks; the robust loop's
+    adversarial airframes (its file's, one round kept across the Ctrl-C) give the report's row."""
+    from dsude_jax.cli import tune_job
+    from dsude_jax.cli.common import merge_config
+    from dsude_jax.cli.tune import PRESETS
+    from dsude_jax.studies import worst as W
+
+    c = merge_config(PRESETS["paper"], str(cfg), [], "")
+    jb = tune_job.job(c, tune_job.airframe_from(c, str(af)))
+    robust = json.loads((cfg.parent / "run" / "robust.json").read_text())
+    assert robust["rounds"][0] == first["rounds"][0] and len(robust["rounds"]) == 2
+    assert robust["added"][: len(first["added"])] == first["added"] and rep["robust"]["rounds"] == robust["rounds"]
+    gains = {"tuned": tuned, "baseline": baseline, "Table 1": dj.DSUDEGains.table1()}
+    for name, row in rep["worst"].items():
+        if name not in gains:  # a slowed baseline: the report's own design
+            continue
+        p = W.Problem(tune_job.mc_scenario(jb), gains[name], jb.pop, "dsude", "peak", 20.0, name)
+        records = [row, *row["failures"]]
+        peak, status = p.replay(records)
+        assert np.all(status == dj.OK), name
+        np.testing.assert_allclose(peak, [a["peak_deg"] for a in records], rtol=2e-5, atol=2e-5, err_msg=name)
+    p = W.Problem(tune_job.mc_scenario(jb), tuned, jb.pop, "dsude", "peak", 20.0, "tuned")
+    peak, _ = p.replay(robust["added"])
+    assert rep["adversarial_check"]["n"] == len(robust["added"]) >= 1
+    np.testing.assert_allclose(rep["adversarial_check"]["worst_peak_deg"], peak.max(), rtol=1e-6)

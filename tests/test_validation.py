@@ -81,6 +81,22 @@ def test_gains_file_that_is_not_a_gains_json(tmp_path):
         dj.DSUDEGains.load(bad)
 
 
+def test_gains_file_keeps_what_verified_it(tmp_path):
+    """A tune job's gains.json carries a "verified" block beside the gains: load reads the gains
+    exactly, the block stays in the file, and any other extra key is still refused."""
+    import json
+
+    path = tmp_path / "g.json"
+    g = dj.DSUDEGains.table1()._replace(k1=2.5)
+    g.save(path, verified={"monte_carlo": {"airframes": 10, "failures": 0}})
+    back = dj.DSUDEGains.load(path)
+    assert all(np.array_equal(a, b) for a, b in zip(back, g.per_channel()))
+    assert json.loads(path.read_text())["verified"]["monte_carlo"]["failures"] == 0
+    path.write_text(json.dumps({**json.loads(path.read_text()), "note": "x"}))
+    with pytest.raises(dj.DSUDEInputError, match=r"unknown fields \['note'\]"):
+        dj.DSUDEGains.load(path)
+
+
 def test_wrong_types():
     with pytest.raises(dj.DSUDEInputError, match="gains: controller .dsude. takes dsude_jax.DSUDEGains"):
         dj.evaluate(SC, {"k1": 1.0})

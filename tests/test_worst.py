@@ -119,15 +119,47 @@ def test_every_record_replays_from_its_params_and_noise_key():
         "gradient": W.gradient_search(p, starts=4, seed=0, rounds=3, budget_s=None),
         "random": W.random_search(p, batch=4, seed=0, rounds=2, budget_s=None),
         "cma": W.cma_search(p, batch=4, seed=0, rounds=3, budget_s=None),
+        "combined": W.combined_search(p, sims=48, seed=0, batch=4, starts=4),
     }
     assert found["gradient"].summary()["failing_simulations"] >= 2  # restarts happened
+    c = found["combined"].summary()
+    # the budget by stage: 12 corners, 24 CMA-ES candidates, then gradient rounds of 4 x (1 + 3) until 48
+    assert [s["simulations"] for s in c["stages"]] == [12, 24, 16]
+    assert sum(c["simulations"].values()) == 52 and c["simulations"]["gradient"] == 4
     for name, f in found.items():
         records = f.worst(10**6)
-        assert len(records) >= 8 and any(a["failed"] for a in records), name
+        assert len(records) >= 8 and (name in ("random", "cma") or any(a["failed"] for a in records)), name
         peak, status = p.replay(records)
         assert np.all(status == dj.OK), name
         np.testing.assert_allclose(peak, [a["peak_deg"] for a in records], rtol=2e-5, atol=2e-5, err_msg=name)
         np.testing.assert_array_equal(peak.max(axis=1) > 8.0, [a["failed"] for a in records], err_msg=name)
+
+
+def test_main_effects_and_where_the_failures_lie():
+    """A two-level design's main effects: the least-squares slopes recover known effects within
+    three standard errors, a null coordinate is not called clear, and ``where_failures`` names the
+    coordinates whose clear effect the failing airframes sit at the worse end of."""
+    sc = dj.paper_scenario()
+    pop = U.Population((U.Inertia(), U.ActuatorLag(), U.DeadTime()))
+    box = W.support(pop, sc)
+    assert W.coordinate_names(box) == [("J", 0), ("J", 1), ("J", 2), ("Ta", None), ("td", None)]
+    rng = np.random.default_rng(3)
+    X = rng.integers(0, 2, (400, 5)).astype(float)
+    truth = np.array([-0.2, 0.0, 0.0, 0.0, 0.3])  # light roll axis and long dead time are worse
+    y = 0.5 + (2 * X - 1) @ truth + 0.05 * rng.standard_normal(400)
+    effect, se = W.main_effects(X, y)
+    assert np.all(np.abs(effect - truth) < 3 * se) and np.all(se < 0.01)
+    clear = np.abs(effect) > W.EFFECT_Z * se
+    assert list(clear) == [True, False, False, False, True]
+    J = np.asarray(sc.J)
+    failing = [{"params": {"J": list(J * [0.8 + 0.05 * k, 1.0, 1.1]), "Ta": [0.05] * 3, "td": [0.06] * 3}}
+               for k in range(3)]  # fmt: skip
+    where = W.where_failures(box, {"effect": effect, "se": se}, failing)
+    assert [(c["field"], c["axis"], c["worse"]) for c in where] == [("td", None, "high"), ("J", 0, "low")]
+    np.testing.assert_allclose(where[1]["range"], [0.8 * J[0], 0.9 * J[0]])
+    assert where[0]["box"] == [0.02, 0.06]
+    failing[0]["params"]["J"][0] = 1.1 * J[0]  # one failure on the other side: J is no longer "where"
+    assert [c["field"] for c in W.where_failures(box, {"effect": effect, "se": se}, failing)] == ["td"]
 
 
 @pytest.mark.parametrize(

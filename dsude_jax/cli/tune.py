@@ -63,9 +63,13 @@ Config file (TOML), every key optional:
                of Table 3's, hinge weight 10), alpha_max, damping_min,
                corner_damping_min, delay_factor (admissibility: dsude_jax.studies.tuning.Tuner),
                check_n (0: no Monte Carlo check), check_seed, check_peak_limit_deg,
-               worst_rounds (0: no worst-case search), worst_starts (dsude_jax.studies.worst),
-               adversarial_rounds (0: none; each adds adversarial_members of the worst airframes
-               found to the members and takes adversarial_steps gradient steps)
+               worst_sims (the report's worst-case search per gain set, in simulations; 0: none),
+               worst_batch, worst_starts (dsude_jax.studies.worst.combined_search),
+               adversarial_rounds (the robust loop's round cap, 0: off), adversarial_members
+               (airframes added per round), adversarial_steps (gradient steps per round),
+               adversarial_margin (the closeness to failing they are held to: 0.75, a 15 deg
+               peak against the 20 deg limit), adversarial_weight (the hinge's), falsify_sims
+               (each round's search)
 """
 
 from __future__ import annotations
@@ -138,11 +142,18 @@ TUNING = {
     "check_n": 10000,
     "check_seed": 0,
     "check_peak_limit_deg": 20.0,
-    "worst_rounds": 10,
+    # the report's worst-case search per gain set (studies.worst.combined_search), in simulations
+    "worst_sims": 4096,
+    "worst_batch": 64,
     "worst_starts": 16,
-    "adversarial_rounds": 0,
-    "adversarial_members": 4,
-    "adversarial_steps": 20,
+    # the robust loop: rounds of falsify (a combined search of falsify_sims), add the airframes
+    # above the margin as adversarial members (hinged at the margin), adversarial_steps steps
+    "adversarial_rounds": 4,
+    "adversarial_members": 8,
+    "adversarial_steps": 60,
+    "adversarial_margin": 0.75,
+    "adversarial_weight": 20.0,
+    "falsify_sims": 2048,
 }
 PRESETS = {
     # The fleet: nominal airframe + 31 of the default population, tuned at 5 ms (the
@@ -183,11 +194,13 @@ def load_config(args) -> dict:
         ("seed", 0),
         ("check_n", 0),
         ("check_seed", 0),
-        ("worst_rounds", 0),
+        ("worst_sims", 0),
+        ("worst_batch", 2),
         ("worst_starts", 1),
         ("adversarial_rounds", 0),
         ("adversarial_members", 1),
         ("adversarial_steps", 1),
+        ("falsify_sims", 1),
     ):
         if not isinstance(t[name], int) or isinstance(t[name], bool) or t[name] < lo:
             raise ConfigError(f"tuning.{name}: must be an integer >= {lo}, got {t[name]!r}")
@@ -211,6 +224,7 @@ def load_config(args) -> dict:
         "delay_factor",
         "check_peak_limit_deg",
         "clip",
+        "adversarial_weight",
     ):
         v = t[name]
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0 or v == float("inf"):
@@ -230,6 +244,14 @@ def load_config(args) -> dict:
         raise ConfigError(f"tuning.switch_at: must be a number >= 0 [s], got {v!r}")
     if not 0 <= t["margin"] < 1:
         raise ConfigError(f"tuning.margin: allowed range [0, 1), got {t['margin']!r}")
+    v = t["adversarial_margin"]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= 1:
+        raise ConfigError(f"tuning.adversarial_margin: allowed range (0, 1] (closeness to failing), got {v!r}")
+    for name in ("worst_sims", "falsify_sims"):
+        if 0 < t[name] < t["worst_batch"]:
+            raise ConfigError(
+                f"tuning.{name}: 0 or at least tuning.worst_batch = {t['worst_batch']} simulations, got {t[name]}"
+            )
     # Checked here, not when the Tuner is built: that comes after the reference runs compile.
     from ..studies.tuning import METHODS, OPTIMIZERS
 

@@ -32,6 +32,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import sys
 import time
 from typing import NamedTuple
 
@@ -46,7 +47,7 @@ from ..studies import checkpoint
 from ..studies import montecarlo as mc
 from ..studies import stability as st
 from ..studies import tuning as tu
-from ..studies.uncertainty import Population, population_from_config
+from ..studies.uncertainty import Population, apply, population_from_config
 from ..validation import DSUDEInputError
 from . import common
 from .common import AIRFRAME_KEYS, stop_on_sigint
@@ -56,6 +57,7 @@ DELAY_GRID_STEP = 5e-3  # [s] simulated delay margin: the td grid (a multiple of
 DELAY_GRID_MAX = 0.3  # [s]
 STABLE_DESIGN_TRIES = 8  # slowed baselines whose nominal run reference_gains tries, least slowed first
 MC_DT = 5e-3  # [s] the Monte Carlo check's dt (montecarlo.resolve_dt refines it where gains need)
+FAILURES_KEPT = 10  # failing airframes a worst-case row keeps (the report.json's "failures")
 
 
 class Job(NamedTuple):
@@ -102,10 +104,11 @@ def scenario_from(cfg: dict) -> Scenario:
 
 
 def build_tuner(
-    cfg: dict, sc: Scenario, pop: Population, cap=None, rms_reference="Table 3", extra=None
+    cfg: dict, sc: Scenario, pop: Population, cap=None, rms_reference="Table 3", extra=None, guard=None
 ) -> tuple[tu.Tuner, object]:
     """The Tuner and the method of a resolved configuration (``job``; shared by the job and
-    benchmarks/tuners.py); ``extra``: adversarial members (``tuning.tuning_members``).
+    benchmarks/tuners.py); ``extra``: more members (``tuning.tuning_members``); ``guard``: the
+    robust loop's adversarial airframes (``tuning.Guard``).
 
     ``cap``: per-channel caps on the peak after the switch [deg] (peak_cap_factor). With
     nominal_rms_cap_factor > 0 (DSUDE gains), the nominal airframe's RMS is capped at that
@@ -135,6 +138,7 @@ def build_tuner(
         constraint=tu.Constraint55(**by("Constraint55")) if has_55 else None,
         weights=w,
         corner=corner_of(sc, pop, t) if t["population"] else None,
+        guard=guard,
         **by("Tuner"),
     )
     method, kw = t["method"], by("HybridSearch")
@@ -262,39 +266,67 @@ def mc_check(cfg: dict, jb: Job, named: dict, controller: str, progress: bool, o
     return out
 
 
-def worst_rows(cfg: dict, jb: Job, named: dict, controller: str, progress: bool) -> dict:
-    """Per gain set, the worst airframe the gradient search finds in the population's support
-    (``studies.worst``: ``worst_starts`` starts from the check seed's draws, ``worst_rounds``
-    rounds, the Monte Carlo check's scenario and failure limit): its parameters, peak [deg],
-    whether it fails, and the simulations it took. Rounds, not seconds: the same report on
-    every machine."""
-    from tqdm import tqdm
-
+def worst_search(cfg: dict, jb: Job, g, controller: str, seed: int, sims: int, name: str, **kw):
+    """The combined worst-case search (``studies.worst.combined_search``) for gains ``g`` on the
+    job's population, at the Monte Carlo check's scenario and failure limit: (problem, found)."""
     from ..studies import worst as W
 
     t = cfg["tuning"]
-    rounds, starts = int(t["worst_rounds"]), int(t["worst_starts"])
-    sc = mc_scenario(jb)
-    bar = tqdm(total=rounds * len(named), disable=not progress, desc="worst-case search", unit="round")
-    out = {}
+    p = W.Problem(mc_scenario(jb), g, jb.pop, controller, "peak", float(t["check_peak_limit_deg"]), name)
+    f = W.combined_search(p, sims=sims, seed=seed, batch=int(t["worst_batch"]), starts=int(t["worst_starts"]), **kw)
+    return p, f
+
+
+def worst_rows(cfg: dict, jb: Job, named: dict, controller: str, progress: bool, tuned: str = "tuned") -> dict:
+    """Per gain set, the worst airframe the combined search finds in the population's support
+    (``worst_sims`` simulations, seed ``check_seed``: the Monte Carlo check's draws for its
+    noise keys, a seed the robust loop did not search with): its parameters, peak [deg], whether
+    it fails, the simulations by stage, the failing airframes found. The tuned gains get the
+    whole budget; a reference gain set's search ends at its first failure (its verdict).
+    Simulations, not seconds: the same report on every machine."""
+    from tqdm import tqdm
+
+    t = cfg["tuning"]
+    sims = int(t["worst_sims"])
+    bar = tqdm(total=sims * len(named), disable=not progress, desc="worst-case search", unit="sim")
+    out, base = {}, 0
     for name, g in named.items():
-        p = W.Problem(sc, g, jb.pop, controller, "peak", float(t["check_peak_limit_deg"]), name)
-        f = W.gradient_search(
-            p, starts=starts, seed=int(t["check_seed"]), rounds=rounds, budget_s=None, progress=lambda _: bar.update(1)
+
+        def on(f, base=base):
+            bar.update(base + f.simulations - bar.n)
+
+        p, f = worst_search(
+            cfg, jb, g, controller, int(t["check_seed"]), sims, name, progress=on, stop_at_failure=name != tuned
         )
-        w, s = f.worst(1)[0], f.summary()
-        out[name] = dict(
-            peak_deg=w["peak_deg"],
-            failed=w["failed"],
-            diverged=w["diverged"],
-            params=w["params"],
-            noise_key=w["noise_key"],
-            simulations=s["simulations"],
-            failing=s["failing_simulations"],
-            dt=float(p.scenario.dt),
-        )
+        base += sims
+        out[name] = _search_row(p, f)
+    bar.update(bar.total - bar.n)
     bar.close()
     return out
+
+
+def _search_row(p, f) -> dict:
+    """What the report keeps of a search: the worst airframe (replayable: its params and noise
+    key), the failures found (up to ``FAILURES_KEPT``) and where in the box they lie, the
+    simulations by stage."""
+    from ..studies import worst as W
+
+    w, s = f.worst(1)[0], f.summary()
+    failing = [a for a in f.worst(FAILURES_KEPT) if a["failed"]]
+    return dict(
+        peak_deg=w["peak_deg"],
+        score=w["score"],
+        failed=w["failed"],
+        diverged=w["diverged"],
+        params=w["params"],
+        noise_key=w["noise_key"],
+        simulations=s["simulations"],
+        stages=s.get("stages", []),
+        failing=s["failing_simulations"],
+        failures=failing,
+        where=W.where_failures(p.support, f.effects, failing),
+        dt=float(p.scenario.dt),
+    )
 
 
 def mc_scenario(jb: Job) -> Scenario:
@@ -312,35 +344,107 @@ def mc_scenario(jb: Job) -> Scenario:
     return jb.sc.replace(dt=dt, noise_period=period)
 
 
+MC_TARGET = "0 failures in the Monte Carlo check"
+SEARCH_TARGET = "no failure found by the worst-case search"
+ADVERSARIAL_TARGET = "no failure on the robust loop's adversarial airframes"
+FAILURE_TARGETS = (MC_TARGET, SEARCH_TARGET, ADVERSARIAL_TARGET)  # a failure found: the job warns
+
+
+def search_line(w: dict, seed: int) -> str:
+    """The worst-case search as the report names it: method, simulations by stage, seed."""
+    sims = w["simulations"]["forward"] + w["simulations"]["gradient"]
+    stages = " + ".join(f"{s['simulations']} {s['stage']}" for s in w["stages"])
+    return f"combined search, {sims} simulations ({stages}), seed {seed}"
+
+
 def targets(rep: dict, tuned: str = "tuned") -> list[tuple[str, bool, str]]:
     """The targets for the tuned gains, each (name, met, numbers), against the report's
     references: ``rep["baseline"]`` (fleet median RMS, overshoot) and ``rep["nominal_reference"]``
-    (nominal RMS); on the paper's airframe Table 1 and Table 3."""
+    (nominal RMS); on the paper's airframe Table 1 and Table 3. A target about failures names
+    the check that backs it (airframes, search, budget, seed)."""
     n, lin, dm, m = rep["nominal"], rep["linear"], rep["delay"], rep.get("mc") or {}
     b, nr, x = rep["baseline"], rep["nominal_reference"], tuned
     f = lambda a: "/".join(f"{v:.3g}" for v in a)  # noqa: E731
     rows = []
     if m:
+        r = m[x]
         rows.append(
-            ("0 failures in the Monte Carlo check", m[x]["failures"] == 0, f"{m[x]['failures']} of {m[x]['n']}")
+            (
+                MC_TARGET,
+                r["failures"] == 0,
+                f"{r['failures']} of {r['n']} fresh airframes (seed "
+                f"{rep['check_seed']}; Wilson 95% upper bound {100 * r['wilson95'][1]:.2f}%)",
+            )
         )
-        if m[x]["rms_p50"] and b in m and m[b]["rms_p50"]:
-            ok = all(a <= 0.5 * c for a, c in zip(m[x]["rms_p50"], m[b]["rms_p50"]))
-            rows.append((f"median RMS <= half of {b}'s", ok, f"{f(m[x]['rms_p50'])} vs {f(m[b]['rms_p50'])}"))
+        if r["rms_p50"] and b in m and m[b]["rms_p50"]:
+            ok = all(a <= 0.5 * c for a, c in zip(r["rms_p50"], m[b]["rms_p50"]))
+            rows.append((f"median RMS <= half of {b}'s", ok, f"{f(r['rms_p50'])} vs {f(m[b]['rms_p50'])}"))
     if x in rep.get("worst", {}):
         w = rep["worst"][x]
-        peak = "diverged" if w["diverged"] else f"peak {max(w['peak_deg']):.2f} deg"
-        rows.append(("no failure found by the worst-case search", not w["failed"], peak))
+        peak = "diverged" if w["diverged"] else f"worst peak {max(w['peak_deg']):.2f} deg"
+        found = f"{len(w['failures'])} failing airframes kept, " if w["failed"] else ""
+        rows.append((SEARCH_TARGET, not w["failed"], f"{search_line(w, rep['check_seed'])}: {found}{peak}"))
+        mg = rep["margin"]
+        rows.append(
+            (
+                f"worst airframe found within the margin (closeness <= {mg:g}, peak <= "
+                f"{mg * rep['peak_limit_deg']:g} deg)",
+                w["score"] <= mg,
+                f"closeness {min(w['score'], 999):.3f}",
+            )
+        )
+    a = rep.get("adversarial_check")
+    if a:
+        rows.append(
+            (
+                ADVERSARIAL_TARGET,
+                a["failing"] == 0,
+                f"{a['failing']} of {a['n']} fail; worst peak "
+                + ("diverged" if a["worst_peak_deg"] is None else f"{a['worst_peak_deg']:.2f} deg"),
+            )
+        )
     ok = all(a < c for a, c in zip(n[x]["rms"], n[nr]["rms"]))
     rows.append((f"nominal RMS below {nr}'s", ok, f"{f(n[x]['rms'])} vs {f(n[nr]['rms'])}"))
     ok = all(a <= c for a, c in zip(n[x]["overshoot"], n[b]["overshoot"]))
     rows.append((f"overshoot <= {b}'s", ok, f"{f(n[x]['overshoot'])} vs {f(n[b]['overshoot'])}"))
     if x in lin:
-        td = rep["td"]
+        td, k, zmin = rep["td"], rep["delay_factor"], rep["damping_min"]
         d = min(lin[x]["delay_margin_linear"], dm[x]["delay_margin_sim"])
-        rows.append(("delay margin >= 1.5 x td", d >= 1.5 * td - 1e-9, f"{d * 1e3:.0f} ms vs {1.5 * td * 1e3:.0f} ms"))
-        rows.append(("least damping ratio >= 0.3", lin[x]["zeta"] >= 0.3, f"{lin[x]['zeta']:.3f}"))
+        rows.append((f"delay margin >= {k:g} x td", d >= k * td - 1e-9, f"{d * 1e3:.0f} ms vs {k * td * 1e3:.0f} ms"))
+        rows.append((f"least damping ratio >= {zmin:g}", lin[x]["zeta"] >= zmin, f"{lin[x]['zeta']:.3f}"))
     return rows
+
+
+def verified_block(rep: dict, tuned: str = "tuned") -> dict:
+    """What gains.json says the tuned gains were checked against: the Monte Carlo check (failures,
+    Wilson 95 %), the worst airframe the search found (replayable: params and noise key) and its
+    budget, the robust loop's adversarial airframes, and whether no failure was found."""
+    out = dict(failures_found=any(not ok for name, ok, _ in rep["targets"] if name in FAILURE_TARGETS))
+    m = (rep.get("mc") or {}).get(tuned)
+    if m:
+        out["monte_carlo"] = dict(
+            airframes=m["n"],
+            failures=m["failures"],
+            wilson95=m["wilson95"],
+            seed=rep["check_seed"],
+            dt=m["dt"],
+            peak_limit_deg=rep["peak_limit_deg"],
+        )
+    w = rep.get("worst", {}).get(tuned)
+    if w:
+        out["worst_case"] = dict(
+            search=search_line(w, rep["check_seed"]),
+            simulations=w["simulations"],
+            stages=w["stages"],
+            seed=rep["check_seed"],
+            dt=w["dt"],
+            failing_simulations=w["failing"],
+            worst=dict(params=w["params"], noise_key=w["noise_key"], peak_deg=w["peak_deg"], failed=w["failed"]),
+        )
+    if rep.get("adversarial_check"):
+        out["adversarial"] = rep["adversarial_check"]
+    out["targets"] = [dict(target=name, met=ok, numbers=nums) for name, ok, nums in rep["targets"]]
+    return out
 
 
 def format_report(rep: dict) -> str:
@@ -392,41 +496,106 @@ def format_report(rep: dict) -> str:
             lines.append(f"{k:>{w}s} | {r['dt'] * 1e3:4.1f}ms | {fr:>24s} | {p50:>23s} | {p95:>23s}")
     elif rep.get("mc_note"):
         lines += ["", rep["mc_note"]]
+    if rep.get("robust"):
+        lines += _robust_lines(rep["robust"], rep["peak_limit_deg"])
     if rep.get("worst"):
-        ws, J0 = rep["worst_search"], np.asarray(rep["J_nominal"])
-        lines += ["", f"worst airframe found (gradient search in the population's support, {ws['starts']} starts "
-                  f"x {ws['rounds']} rounds per gain set); angles in degrees"]  # fmt: skip
-        lines.append(
-            f"{'gains':>{w}s} | {'peak after ' + format(rep['peak_after'], 'g') + ' s (r, p, y)':>23s} | "
-            f"{'':6s} | {'td':>5s} | {'Ta':>5s} | {'J / nominal (r, p, y)':>21s} | simulations"
-        )
-        for k in (k for k in names if k in rep["worst"]):
-            r = rep["worst"][k]
-            p = r["params"]
-            peak = "diverged" if r["diverged"] else f3(r["peak_deg"])
-            td = f"{p['td'][0] * 1e3:3.0f}ms" if "td" in p else "-"
-            Ta = f"{p['Ta'][0] * 1e3:3.0f}ms" if "Ta" in p else "-"
-            J = " ".join(f"{v:6.3f}" for v in np.asarray(p["J"]) / J0) if "J" in p else "-"
-            sims = f"{r['simulations']['forward']} + {r['simulations']['gradient']} grad"
-            lines.append(
-                f"{k:>{w}s} | {peak:>23s} | {'FAILS' if r['failed'] else 'passes':6s} | {td:>5s} | {Ta:>5s} | "
-                f"{J:>21s} | {sims}"
-            )
-    if rep.get("adversarial"):
-        lines += ["", "adversarial members (the worst airframes found for the gains so far, added between rounds)"]
-        for r in rep["adversarial"]:
-            peaks = ", ".join(
-                "diverged" if any(x is None for x in a["peak_deg"]) else f"{max(a['peak_deg']):.1f}" for a in r["added"]
-            )
-            lines.append(
-                f"  round {r['round']}: +{len(r['added'])} (peaks {peaks} deg), {r['members']} members, "
-                f"loss on them {r['loss_before']:.4f} -> {r['loss_after']:.4f}"
-            )
+        lines += _worst_lines(rep, w, f3)
     if "targets" in rep:
         lines += ["", "targets for the tuned gains"]
         lines += [f"  [{'met' if ok else 'NOT MET'}] {name}: {nums}" for name, ok, nums in rep["targets"]]
     lines += ["", rep["tuning_line"]]
     return "\n".join(lines)
+
+
+def adversarial_check(cfg: dict, jb: Job, g, controller: str, airframes: list[dict]) -> dict:
+    """The robust loop's adversarial airframes simulated again with gains ``g``, from their params
+    and noise keys (``worst.Problem.replay``): how many fail, the worst peak [deg] (None: one diverged)."""
+    from ..studies import worst as W
+
+    t = cfg["tuning"]
+    p = W.Problem(mc_scenario(jb), g, jb.pop, controller, "peak", float(t["check_peak_limit_deg"]), "tuned")
+    peak, status = p.replay(airframes)
+    bad = (status != OK) | (peak.max(axis=1) > float(t["check_peak_limit_deg"]))
+    worst = None if np.any(status != OK) else float(peak.max())
+    return dict(n=len(airframes), failing=int(bad.sum()), worst_peak_deg=worst)
+
+
+def _worst_lines(rep: dict, w: int, f3) -> list[str]:
+    """The report's worst-case table, and where the tuned gains' failures lie."""
+    names = [k for k in rep["nominal"] if k in rep["worst"]]
+    J0 = np.asarray(rep["J_nominal"])
+    lines = [
+        "",
+        f"worst airframe found (combined search in the population's support: corner screen, CMA-ES, "
+        f"gradient; seed {rep['check_seed']}; the tuned gains get the whole budget, the others stop at their "
+        "first failure); angles in degrees",
+    ]
+    lines.append(
+        f"{'gains':>{w}s} | {'peak after ' + format(rep['peak_after'], 'g') + ' s (r, p, y)':>23s} | "
+        f"{'':6s} | {'td':>5s} | {'Ta':>5s} | {'J / nominal (r, p, y)':>21s} | simulations"
+    )
+    for k in names:
+        r = rep["worst"][k]
+        p = r["params"]
+        peak = "diverged" if r["diverged"] else f3(r["peak_deg"])
+        td = f"{p['td'][0] * 1e3:3.0f}ms" if "td" in p else "-"
+        Ta = f"{p['Ta'][0] * 1e3:3.0f}ms" if "Ta" in p else "-"
+        J = " ".join(f"{v:6.3f}" for v in np.asarray(p["J"]) / J0) if "J" in p else "-"
+        sims = r["simulations"]["forward"] + r["simulations"]["gradient"]
+        lines.append(
+            f"{k:>{w}s} | {peak:>23s} | {'FAILS' if r['failed'] else 'passes':6s} | {td:>5s} | {Ta:>5s} | "
+            f"{J:>21s} | {sims}"
+        )
+    tuned = rep["worst"].get("tuned")
+    if tuned and tuned["failed"]:
+        lines += [
+            "",
+            f"where the tuned gains fail: {tuned['failing']} failing simulations in the search; "
+            f"{len(tuned['failures'])} distinct airframes kept in report.json (worst.tuned.failures)",
+        ]
+        for c in tuned["where"]:
+            axis = "" if c["axis"] is None else f"[{'rpy'[c['axis']]}]"
+            lines.append(
+                f"  {c['field']}{axis} at its {c['worse']} end: the failures span "
+                f"{c['range'][0]:.4g}..{c['range'][1]:.4g} of the population's "
+                f"{c['box'][0]:.4g}..{c['box'][1]:.4g} (main effect {c['z']:+.1f} standard errors)"
+            )
+        if rep.get("robust") and not rep["robust"]["rounds"][-1]["converged"]:
+            lines.append(
+                f"  the robust loop ended at its cap of {rep['robust']['cap']} rounds without clearing "
+                "the margin: this part of the population defeats the gains it tried; narrow the "
+                "population there or change the hardware"
+            )
+    return lines
+
+
+def _robust_lines(robust: dict, limit_deg: float) -> list[str]:
+    """The robust loop's rounds as the report lists them."""
+    mg = robust["margin"]
+    lines = [
+        "",
+        f"robust loop (each round: a combined search; the airframes above closeness {mg:g}, a "
+        f"{mg * limit_deg:g} deg peak, held to it by a hinge; gradient steps; cap {robust['cap']} rounds)",
+    ]
+    for r in robust["rounds"]:
+        w = r["worst"]
+        peak = "diverged" if any(x is None for x in w["peak_deg"]) else f"{max(w['peak_deg']):.1f} deg"
+        sims = r["search"]["simulations"]
+        head = f"  round {r['round']}: search ({sims['forward'] + sims['gradient']} simulations) worst {peak}"
+        if r["converged"]:
+            lines.append(f"{head}, closeness {w['score']:.3f}: within the margin, done")
+            continue
+        lines.append(
+            f"{head}: +{len(r['added'])} airframes ({r['guarded']} held), closeness on them "
+            f"{r['closeness_before']:.3f} -> {r['closeness_after']:.3f}, loss {r['loss_before']:.4f} -> "
+            f"{r['loss_after']:.4f}"
+        )
+    if not robust["rounds"][-1]["converged"]:
+        lines.append(
+            f"  stopped at the cap of {robust['cap']} rounds; the worst-case search below checks the "
+            "gains that came out"
+        )
+    return lines
 
 
 def engineer_report(
@@ -437,8 +606,10 @@ def engineer_report(
     progress: bool,
     check: bool,
     mc_out: str | None = None,
+    adversarial: list | None = None,
 ) -> dict:
-    """The report of gain sets ``named`` (the references and the tuned ones) on the job's airframe."""
+    """The report of gain sets ``named`` (the references and the tuned ones) on the job's airframe;
+    ``adversarial``: the robust loop's airframes, simulated again with the tuned gains."""
     t = cfg["tuning"]
     controller = t["controller"]
     switch_at = float(t["switch_at"])
@@ -454,6 +625,10 @@ def engineer_report(
         J_nominal=[float(x) for x in np.broadcast_to(np.asarray(sc.J, np.float64), (3,))],
         peak_after=float(sc.peak_after),
         check_seed=int(t["check_seed"]),
+        peak_limit_deg=float(t["check_peak_limit_deg"]),
+        margin=float(t["adversarial_margin"]),
+        delay_factor=float(t["delay_factor"]),
+        damping_min=float(t["damping_min"]),
         baseline=refs.baseline,
         nominal_reference=refs.nominal_reference,
     )
@@ -469,10 +644,11 @@ def engineer_report(
         rep["mc"] = mc_check(cfg, jb, checked, controller, progress, out=mc_out)
     elif int(t["check_n"]) > 0:
         rep["mc_note"] = "Monte Carlo check: skipped (interrupted; rerun with --resume)"
-    if check and int(t["worst_rounds"]) > 0:
+    if check and int(t["worst_sims"]) > 0:
         checked = {k: g for k, g in named.items() if k not in refs.unchecked}
         rep["worst"] = worst_rows(cfg, jb, checked, controller, progress)
-        rep["worst_search"] = dict(starts=int(t["worst_starts"]), rounds=int(t["worst_rounds"]))
+    if check and adversarial and "tuned" in named:
+        rep["adversarial_check"] = adversarial_check(cfg, jb, named["tuned"], controller, adversarial)
     if "tuned" in named:
         rep["targets"] = targets(rep)
     return rep
@@ -578,69 +754,122 @@ def _failed_checks(tuner: tu.Tuner, g, row: dict) -> list[str]:
 # ---------------------------------------------------------------- the job
 
 
-def adversarial_rounds(cfg: dict, jb: Job, refs: Refs, g, progress: bool):
-    """After the tuning: ``adversarial_rounds`` rounds of (the worst-case search on the best gains
-    so far, ``adversarial_members`` of the worst airframes it found added to the members,
-    ``adversarial_steps`` gradient steps from those gains on the members so grown).
+def _guard(scenario: Scenario, airframes: list[dict], capacity: int, t: dict) -> tu.Guard:
+    """The adversarial airframes (``Found.worst``'s dicts) as the Tuner's ``Guard``: their params
+    and noise keys in one batch at the search's ``scenario``, padded to ``capacity`` rows by
+    inactive copies of the first (one program for every round)."""
+    rows = airframes + [airframes[0]] * (capacity - len(airframes))
+    fields = {k: np.asarray([a["params"][k] for a in rows], np.float64) for k in rows[0]["params"]}
+    noise = np.asarray([a["noise_key"] for a in rows], np.uint32)
+    return tu.Guard(
+        apply(scenario, fields, noise),
+        limit=float(np.radians(t["check_peak_limit_deg"])),
+        margin=float(t["adversarial_margin"]),
+        weight=float(t["adversarial_weight"]),
+        active=np.arange(capacity) < len(airframes),
+    )
 
-    The search runs on the Monte Carlo check's scenario with seeds the check's worst-case
-    row does not use (check_seed + 1 + round). Returns (gains, one dict per round, whether
-    Ctrl-C stopped it); an interrupted round keeps the gains before it."""
-    from ..studies import worst as W
+
+def _brief(a: dict) -> dict:
+    """An airframe record's line in the report: peaks, score, td, Ta, J."""
+    p = a["params"]
+    return dict(
+        peak_deg=a["peak_deg"],
+        score=a["score"],
+        failed=a["failed"],
+        td=p["td"][0] if "td" in p else None,
+        Ta=p["Ta"][0] if "Ta" in p else None,
+        J=p.get("J"),
+    )
+
+
+def robust_rounds(cfg: dict, jb: Job, refs: Refs, g, progress: bool, out: str, resume: bool):
+    """The robust loop after the tuning (systune's for real parameter uncertainty, on the nonlinear
+    loop): up to ``adversarial_rounds`` rounds of
+
+    1. falsify: the combined search (``falsify_sims`` simulations, seed check_seed + 1 + round:
+       never the report's) on the gains so far; if no airframe scores above
+       ``adversarial_margin`` the loop has converged and ends;
+    2. the ``adversarial_members`` highest-scoring distinct airframes above the margin join the
+       adversarial set (all rounds' together), held to the margin by a hinge (``tuning.Guard``);
+    3. ``adversarial_steps`` gradient steps from the gains so far on the members and that set.
+
+    Each finished round is written to ``out``/robust.json (the set, the rounds, the gains: plain
+    JSON), which ``resume`` continues from; Ctrl-C drops the round in progress. Returns (gains,
+    rounds, the adversarial set, whether Ctrl-C stopped it)."""
+    from tqdm import tqdm
 
     t = cfg["tuning"]
-    has_55 = CONTROLLERS[t["controller"]].has_55
+    R, M = int(t["adversarial_rounds"]), int(t["adversarial_members"])
+    margin, controller = float(t["adversarial_margin"]), t["controller"]
+    has_55 = CONTROLLERS[controller].has_55
     rms_reference = refs.nominal[refs.nominal_reference] if has_55 else None
     cfg_adv = {**cfg, "tuning": {**t, "method": "adam", "steps": int(t["adversarial_steps"])}}
+    path = os.path.join(out, "robust.json")
     added, rounds = [], []
-    sc_mc = mc_scenario(jb)
-    with stop_on_sigint("tune.py: interrupted; the adversarial round in progress is dropped") as stop:
-        for r in range(int(t["adversarial_rounds"])):
-            p = W.Problem(sc_mc, g, jb.pop, t["controller"], "peak", float(t["check_peak_limit_deg"]), "tuned")
-            found = W.gradient_search(
-                p, starts=int(t["worst_starts"]), seed=int(t["check_seed"]) + 1 + r, rounds=int(t["worst_rounds"]),
-                budget_s=None, should_stop=lambda: bool(stop),
-            )  # fmt: skip
-            worst = found.worst(int(t["adversarial_members"]))
-            if stop or not worst:
-                break
-            added += worst
-            extra = (
-                {f: np.asarray([w["params"][f] for w in added]) for f in added[0]["params"]},
-                np.asarray([w["noise_key"] for w in added], np.uint32),
+    if resume and os.path.exists(path):
+        with open(path) as f:
+            saved = json.load(f)
+        added, rounds = saved["added"], saved["rounds"]
+        g = type(g)(**{k: np.asarray(v, np.float64) for k, v in saved["gains"].items()})
+    with stop_on_sigint("tune.py: interrupted; the robust round in progress is dropped (--resume repeats it)") as stop:
+        while len(rounds) < R and not (rounds and rounds[-1]["converged"]) and not stop:
+            r = len(rounds) + 1
+            sims = int(t["falsify_sims"])
+            bar = tqdm(total=sims, disable=not progress, desc=f"robust round {r}: falsify", unit="sim")
+            p, found = worst_search(
+                cfg,
+                jb,
+                g,
+                controller,
+                int(t["check_seed"]) + r,
+                sims,
+                "tuned",
+                progress=lambda f, bar=bar: bar.update(f.simulations - bar.n),
+                should_stop=lambda: bool(stop),
             )
-            tuner, method = build_tuner(cfg_adv, jb.sc, jb.pop, refs.cap, rms_reference, extra=extra)
-            state = method.init([g])
-            _, before = method.best(state)
-            from tqdm import tqdm
-
-            bar = tqdm(total=int(t["adversarial_steps"]), disable=not progress, desc=f"adversarial round {r + 1}")
-            for _ in range(int(t["adversarial_steps"])):
-                if stop:
-                    break
-                state, _ = method.step(state)
-                bar.update(1)
             bar.close()
             if stop:
                 break
-            g_new, after = method.best(state)
-            rounds.append(
-                dict(
-                    round=r + 1,
-                    added=[
-                        dict(
-                            peak_deg=w["peak_deg"], failed=w["failed"], td=w["params"]["td"][0], Ta=w["params"]["Ta"][0]
-                        )
-                        for w in worst
-                    ],  # fmt: skip
-                    members=tuner.K,
-                    loss_before=float(before),
-                    loss_after=float(after),
+            worst = found.worst(M)
+            over = [a for a in worst if a["score"] > margin]
+            row = dict(round=r, search=found.summary(), worst=_brief(worst[0]), converged=not over, added=[])
+            if over:
+                added += over
+                guard = _guard(p.scenario, added, R * M, t)
+                tuner, method = build_tuner(cfg_adv, jb.sc, jb.pop, refs.cap, rms_reference, guard=guard)
+                state = method.init([g])
+                _, loss_before = method.best(state)
+                before = tuner.guard_closeness(tuner.stack([g]))[0, : len(added)]
+                bar = tqdm(
+                    total=int(t["adversarial_steps"]), disable=not progress, desc=f"robust round {r}: tune", unit="step"
                 )
-            )
-            if np.isfinite(after):
-                g = g_new
-    return g, rounds, bool(stop)
+                while state.step < int(t["adversarial_steps"]) and not stop:
+                    state, _ = method.step(state)
+                    bar.set_postfix(loss=f"{method.best(state)[1]:.4f}")
+                    bar.update(1)
+                bar.close()
+                if stop:
+                    added = added[: len(added) - len(over)]
+                    break
+                g_new, loss_after = method.best(state)
+                if np.isfinite(loss_after):
+                    g = g_new
+                after = tuner.guard_closeness(tuner.stack([g]))[0, : len(added)]
+                row.update(
+                    added=[_brief(a) for a in over],
+                    guarded=len(added),
+                    members=tuner.K,
+                    loss_before=float(loss_before),
+                    loss_after=float(loss_after),
+                    closeness_before=float(before.max()),
+                    closeness_after=float(after.max()),
+                )
+            rounds.append(row)
+            with open(path, "w") as f:
+                gains = {k: [float(x) for x in v] for k, v in g.per_channel()._asdict().items()}
+                json.dump(_jsonable(dict(added=added, rounds=rounds, gains=gains)), f)
+    return g, rounds, added, bool(stop)
 
 
 def _check_writable(out: str) -> None:
@@ -712,6 +941,8 @@ def run_tuning(
     state = method.init(starts)
     ckpt, hist_path = os.path.join(out, "checkpoint.npz"), os.path.join(out, "history.csv")
     history = []
+    if not resume and os.path.exists(os.path.join(out, "robust.json")):
+        os.remove(os.path.join(out, "robust.json"))  # a new run's robust loop starts from its own gains
     if resume:
         if not os.path.exists(ckpt):
             raise DSUDEInputError(f"--resume: no checkpoint at {ckpt}")
@@ -726,15 +957,21 @@ def run_tuning(
     _write_history(hist_path, history)
     wall = time.perf_counter() - t_start
     g_best, loss_best = method.best(state)
-    adversarial = []
-    if not interrupted and int(t["adversarial_rounds"]) > 0 and t["population"]:
-        g_best, adversarial, stop_adv = adversarial_rounds(cfg, jb, refs, g_best, progress)
-        interrupted = stop_adv
-    g_best.save(os.path.join(out, "gains.json"))
+    rounds, added = [], []
+    robust = int(t["adversarial_rounds"]) > 0 and bool(t["population"]) and int(t["falsify_sims"]) > 0
+    if not interrupted and robust:
+        g_best, rounds, added, interrupted = robust_rounds(cfg, jb, refs, g_best, progress, out, resume)
+    gains_path = os.path.join(out, "gains.json")
+    g_best.save(gains_path)
     named = {**refs.named, "tuned": g_best}
-    rep = engineer_report(cfg, jb, named, refs, progress, check=not interrupted, mc_out=os.path.join(out, "mc_check"))
-    if adversarial:
-        rep["adversarial"] = adversarial
+    rep = engineer_report(
+        cfg, jb, named, refs, progress, check=not interrupted, mc_out=os.path.join(out, "mc_check"), adversarial=added
+    )
+    if rounds:
+        rep["robust"] = dict(rounds=rounds, margin=float(t["adversarial_margin"]), cap=int(t["adversarial_rounds"]))
+    if "targets" in rep:
+        rep["verified"] = verified_block(rep)
+        g_best.save(gains_path, verified=rep["verified"])
     members = tuner.K
     rep["tuning_line"] = (
         f"tuning: {t['method']}, {state.step} steps, {members} airframe{'s' if members > 1 else ''} "
@@ -747,6 +984,13 @@ def run_tuning(
     with open(os.path.join(out, "report.json"), "w") as f:
         json.dump(_jsonable(rep), f, indent=1)
     print(text)
+    failing = [name for name, ok, _ in rep.get("targets", []) if not ok and name in FAILURE_TARGETS]
+    if failing:
+        print(
+            f"tune.py: warning: the tuned gains FAIL where our own checks looked ({'; '.join(failing)}); "
+            f"report.txt says which airframes and where",
+            file=sys.stderr,
+        )
     written = _plots(out, sc, history, named, rep, t["controller"])
     print(
         f"wrote {out}/gains.json, report.txt, report.json, history.csv, checkpoint.npz, "

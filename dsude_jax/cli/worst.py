@@ -1,17 +1,21 @@
 """worst.py: the worst airframe of the population for given gains, found by search.
 
 Searches the population's support (every sampled parameter inside its bounds, td
-on its grid) for the airframe whose run comes closest to failing, by projected
-gradient ascent through the simulator from many starts at once
-(dsude_jax.studies.worst); random sampling and CMA-ES on the same objective are
-there to compare (--method). A run fails when its peak |error| after peak_after
-exceeds the limit (the Monte Carlo run's peak_limit_deg, 20 deg), or it diverges.
+on its grid) for the airframe whose run comes closest to failing. The default,
+--method combined, is the tune job's verifier (dsude_jax.studies.worst.combined_search):
+--sims simulations spent on a screen of the box's corners, CMA-ES from the corner
+it points to, and gradient ascent through the simulator from the best airframes
+found; the same search on every machine. Gradient ascent alone, random sampling
+and CMA-ES alone run for --budget seconds instead (--method). A run fails when its
+peak |error| after peak_after exceeds the limit (the Monte Carlo run's
+peak_limit_deg, 20 deg), or it diverges.
 
 Examples:
-  worst.py --config rdsude --budget 60                  # RDSUDE, Table 1, the paper's population
+  worst.py --config rdsude                              # RDSUDE, Table 1, the paper's population
   worst.py --gains runs/tune/gains.json --out runs/worst  # tuned gains ("tuned")
   worst.py --airframe examples/airframes/heavy_slow.toml --gains runs/heavy/gains.json
   worst.py --config table1 --measure rms --limit-deg 1  # the RMS over rms_window against 1 deg
+  worst.py --gains runs/tune/gains.json --method cma --budget 50   # CMA-ES alone, 50 s
 
 Configurations (--config) are named as montecarlo.py --configs names them: table1,
 table3, rdsude, bsude, pid, tuned (DSUDE with --gains), or CONTROLLER:GAINS.
@@ -20,9 +24,11 @@ table3, rdsude, bsude, pid, tuned (DSUDE with --gains), or CONTROLLER:GAINS.
 Writes --out/worst.json: the airframes found, worst first, each {"params": {...}
 (the Monte Carlo results' param/* fields), "peak_deg": [r, p, y], "score",
 "failed", "noise_key": the sensor noise's key data, to simulate it again; a
-diverged run's peak is null}, and the simulations it took (forward and gradient
-apart; the first failure's counts). Exit codes: 0 done (failure found or not),
-2 bad input, 130 interrupted (what was found so far is written).
+diverged run's peak is null}, the simulations it took (forward and gradient
+apart, by stage for the combined search; the first failure's counts) and, where
+it found failures, "where": the coordinates the failures lie at the worse end of.
+Exit codes: 0 done (failure found or not), 2 bad input, 130 interrupted (what was
+found so far is written).
 """
 
 from __future__ import annotations
@@ -35,15 +41,16 @@ import sys
 
 from .common import ConfigError, add_airframe_argument, check_keys, merge_config, stop_on_sigint
 
-METHODS = ("gradient", "random", "cma")
+METHODS = ("combined", "gradient", "random", "cma")
 PRESETS = {
     "paper": {
         "scenario": {},
         "population": {},
         "search": {
-            "method": "gradient",
-            "starts": 16,  # gradient: starts in one batch
-            "batch": 64,  # random, cma: runs per batch
+            "method": "combined",
+            "sims": 4096,  # combined: simulations in all
+            "starts": 16,  # gradient (and combined's gradient stage): starts in one batch
+            "batch": 64,  # random, cma (and combined's screen and CMA-ES): runs per batch
             "learning_rate": 0.05,
             "measure": "peak",
             "limit_deg": 20.0,  # the Monte Carlo run's peak_limit_deg
@@ -66,8 +73,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--preset", choices=sorted(PRESETS), default="paper", help="starting settings (default paper)")
     ap.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override one setting, repeatable")
     add_airframe_argument(ap)
-    ap.add_argument("--method", choices=METHODS, help="search (default gradient)")
-    ap.add_argument("--budget", type=float, metavar="SECONDS", help="wall time of the search (default 60)")
+    ap.add_argument("--method", choices=METHODS, help="search (default combined)")
+    ap.add_argument("--sims", type=int, metavar="N", help="combined: simulations in all (default 4096)")
+    ap.add_argument("--budget", type=float, metavar="SECONDS", help="the other methods' wall time (default 60)")
     ap.add_argument("--starts", type=int, help="gradient search: starts in one batch (default 16)")
     ap.add_argument("--measure", choices=("peak", "rms"), help="what is pushed towards its limit (default peak)")
     ap.add_argument("--limit-deg", type=float, help="the peak (or RMS) that fails [deg] (default 20)")
@@ -81,7 +89,7 @@ def load_config(args) -> dict:
     cfg = merge_config(PRESETS[args.preset], None, args.set, "search.starts=32")
     s = cfg["search"]
     for flag, key in (("method", "method"), ("budget", "budget"), ("starts", "starts"), ("measure", "measure"),
-                      ("limit_deg", "limit_deg"), ("seed", "seed")):  # fmt: skip
+                      ("limit_deg", "limit_deg"), ("seed", "seed"), ("sims", "sims")):  # fmt: skip
         if getattr(args, flag) is not None:
             s[key] = getattr(args, flag)
     from .montecarlo import SCENARIO_KEYS
@@ -92,9 +100,11 @@ def load_config(args) -> dict:
         raise ConfigError(f"search.method: one of {list(METHODS)}, got {s['method']!r}")
     if s["measure"] not in ("peak", "rms"):
         raise ConfigError(f"search.measure: 'peak' or 'rms', got {s['measure']!r}")
-    for name, lo in (("starts", 1), ("batch", 2), ("seed", 0), ("keep", 1)):
+    for name, lo in (("starts", 1), ("batch", 2), ("seed", 0), ("keep", 1), ("sims", 1)):
         if not isinstance(s[name], int) or isinstance(s[name], bool) or s[name] < lo:
             raise ConfigError(f"search.{name}: must be an integer >= {lo}, got {s[name]!r}")
+    if s["method"] == "combined" and s["sims"] < s["batch"]:
+        raise ConfigError(f"--sims: at least search.batch = {s['batch']} simulations, got {s['sims']}")
     for name in ("learning_rate", "limit_deg", "budget"):
         v = s[name]
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
@@ -145,26 +155,32 @@ def run_job(problem, config, af, cfg: dict, out: str, progress: bool) -> int:
     from dsude_jax.studies import worst as W
 
     s = cfg["search"]
-    bar = tqdm(total=round(s["budget"]), disable=not progress, desc=f"worst case ({s['method']})", unit="s")
+    combined = s["method"] == "combined"
+    total, unit = (s["sims"], "sim") if combined else (round(s["budget"]), "s")
+    bar = tqdm(total=total, disable=not progress, desc=f"worst case ({s['method']})", unit=unit)
 
     def on_progress(found):
-        bar.n = min(round(found.seconds), bar.total)
+        bar.n = min(found.simulations if combined else round(found.seconds), bar.total)
         failed = int(sum(int(f.sum()) for f in found.failed))
         bar.set_postfix(sims=found.simulations, failed=failed, worst=f"{max(x.max() for x in found.score):.3f}",
                         refresh=False)  # fmt: skip
         bar.refresh()
 
     message = "worst.py: interrupted; finishing this round, then writing what was found (Ctrl-C again to abort)"
-    kw = dict(seed=s["seed"], budget_s=s["budget"], progress=on_progress)
+    kw = dict(seed=s["seed"], progress=on_progress)
     try:
         with stop_on_sigint(message) as stop:
             kw["should_stop"] = lambda: bool(stop)
-            if s["method"] == "gradient":
+            if combined:
+                found = W.combined_search(problem, sims=s["sims"], batch=s["batch"], starts=s["starts"],
+                                          learning_rate=s["learning_rate"], **kw)  # fmt: skip
+            elif s["method"] == "gradient":
+                kw["budget_s"] = s["budget"]
                 found = W.gradient_search(problem, starts=s["starts"], learning_rate=s["learning_rate"], **kw)
             elif s["method"] == "random":
-                found = W.random_search(problem, batch=s["batch"], **kw)
+                found = W.random_search(problem, batch=s["batch"], budget_s=s["budget"], **kw)
             else:
-                found = W.cma_search(problem, batch=s["batch"], **kw)
+                found = W.cma_search(problem, batch=s["batch"], budget_s=s["budget"], **kw)
     finally:
         bar.close()
     report = {
@@ -177,12 +193,14 @@ def run_job(problem, config, af, cfg: dict, out: str, progress: bool) -> int:
         "measure": s["measure"],
         "limit_deg": s["limit_deg"],
         "seed": s["seed"],
-        "budget_s": s["budget"],
+        **({"sims": s["sims"]} if combined else {"budget_s": s["budget"]}),
         "dt": problem.scenario.dt,
         "interrupted": bool(stop),
         **found.summary(),
         "airframes": found.worst(s["keep"]),
     }
+    failing = [a for a in report["airframes"] if a["failed"]]
+    report["where"] = W.where_failures(problem.support, found.effects, failing)
     with open(os.path.join(out, "worst.json"), "w") as f:
         json.dump(report, f, indent=1)
         f.write("\n")
@@ -194,9 +212,12 @@ def run_job(problem, config, af, cfg: dict, out: str, progress: bool) -> int:
 def format_report(rep: dict) -> str:
     """The search's outcome as a few lines: counts, the worst airframe's peak and its main parameters."""
     sims = rep["simulations"]
+    stages = (
+        " (" + " + ".join(f"{s['simulations']} {s['stage']}" for s in rep["stages"]) + ")" if "stages" in rep else ""
+    )
     lines = [
         f"{rep['config']} ({rep['controller']}): {rep['method']} search, {rep['seconds']:.0f} s, "
-        f"{sims['forward']} forward + {sims['gradient']} gradient simulations, "
+        f"{sims['forward']} forward + {sims['gradient']} gradient simulations{stages}, "
         f"{rep['failing_simulations']} failing",
     ]
     ff = rep["first_failure"]
@@ -216,6 +237,12 @@ def format_report(rep: dict) -> str:
             + ("" if rep["measure"] == "peak" else "; measure rms")
             + "): "
             + ", ".join(show)
+        )
+    for c in rep.get("where", []):
+        axis = "" if c["axis"] is None else f"[{'rpy'[c['axis']]}]"
+        lines.append(
+            f"failures at the {c['worse']} end of {c['field']}{axis}: {c['range'][0]:.4g}..{c['range'][1]:.4g} "
+            f"of {c['box'][0]:.4g}..{c['box'][1]:.4g}"
         )
     return "\n".join(lines)
 

@@ -74,9 +74,11 @@ class DSUDEGains(NamedTuple):
         """Every field as a float64 numpy array of shape (3,) or (B, 3); bad shapes name the field."""
         return _per_channel(self)
 
-    def save(self, path: str | os.PathLike) -> None:
-        """Write ``{"k1": [roll, pitch, yaw], ...}``; unbatched gains only."""
-        _save(self, path)
+    def save(self, path: str | os.PathLike, verified: dict | None = None) -> None:
+        """Write ``{"k1": [roll, pitch, yaw], ...}``; unbatched gains only. ``verified``: what the
+        gains were checked against (plain data, the tune job's), kept under that key; ``load``
+        reads the gains alone."""
+        _save(self, path, verified)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> DSUDEGains:
@@ -88,12 +90,18 @@ def _per_channel(g):
     return type(g)(*(np.asarray(channels(v, f"gains.{n}"), np.float64) for n, v in zip(g._fields, g)))
 
 
-def _save(g, path) -> None:
+METADATA = ("verified",)  # keys of a gains file that are not gains: read by whoever wants them
+
+
+def _save(g, path, verified: dict | None = None) -> None:
     g = g.per_channel()
     if np.ndim(g[0]) != 1:
         raise ValueError(f"{type(g).__name__}.save: batched gains; save one set (shape (3,) per field)")
+    d = {k: [float(x) for x in v] for k, v in g._asdict().items()}
+    if verified is not None:
+        d["verified"] = verified
     with open(path, "w") as f:
-        json.dump({k: [float(x) for x in v] for k, v in g._asdict().items()}, f, indent=2)
+        json.dump(d, f, indent=2)
 
 
 def _load(cls, path):
@@ -110,7 +118,7 @@ def _load(cls, path):
     if not isinstance(d, dict):
         raise DSUDEInputError(f"{path}: not a gains JSON; expected an object with fields {', '.join(fields)}")
     missing = [k for k in fields if k not in d]
-    extra = [k for k in d if k not in fields]
+    extra = [k for k in d if k not in fields and k not in METADATA]
     if missing or extra:
         raise DSUDEInputError(
             f"{path}: missing fields {missing}, unknown fields {extra}; expected exactly {', '.join(fields)} "
@@ -382,8 +390,8 @@ class PIDGains(NamedTuple):
     def per_channel(self) -> PIDGains:
         return _per_channel(self)
 
-    def save(self, path: str | os.PathLike) -> None:
-        _save(self, path)
+    def save(self, path: str | os.PathLike, verified: dict | None = None) -> None:
+        _save(self, path, verified)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> PIDGains:

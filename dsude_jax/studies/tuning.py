@@ -12,6 +12,9 @@
   rate), and a damping floor on the delay-aware loop's dominant modes.
 - ``tuning_members``: the nominal airframe and K airframes of an
   ``uncertainty.Population`` (sensor noise included), each gain set's members.
+- ``Guard``: airframes held to a margin of closeness to failing by a hinge (the
+  robust loop's adversarial members, found by ``studies.worst``), in a program of
+  their own at the worst-case search's scenario.
 - ``Tuner``: the problem (loss over the members, gradient, admissibility:
   every run OK and the nominal one not oscillating, delay-aware stable and
   damped on the nominal airframe and at the worst corner (slowest actuator,
@@ -201,6 +204,25 @@ def tuning_members(sc: Scenario, pop: Population, K: int, seed: int = 0, extra=N
     return apply(sc.replace(max_delay_steps=max_delay_steps(pop, sc, sc.dt)), merged, keys)
 
 
+class Guard(NamedTuple):
+    """Airframes the gains are held to a margin on: the robust loop's adversarial members (the
+    worst airframes a search found, ``studies.worst``), run as that search runs them.
+
+    Each airframe's closeness to failing (``worst.closeness``: the peak |error| after the
+    scenario's peak_after over ``limit``, channels combined) adds
+    ``weight * max(0, closeness - margin)`` to a gain set's loss: a hinge, so that an airframe
+    already inside the margin costs nothing and the typical airframe is not traded for it, as
+    it would be in the members' mean. A gain set on which one of them diverges is not
+    admissible. ``active`` (A,) marks the airframes in use; the others pad the batch to a
+    fixed size, so that the rounds of a robust loop share one program."""
+
+    scenario: Scenario  # A airframes in one batch (``uncertainty.apply``) at the search's dt, T, peak_after
+    limit: float  # the peak that fails [rad]
+    margin: float = 0.75
+    weight: float = 20.0
+    active: Any = None  # (A,) bool; None: all
+
+
 def _members(sc: Scenario) -> int:
     """The number of airframes in a (possibly batched) scenario: 1 if unbatched."""
     return max((np.shape(x)[0] for x in jax.tree_util.tree_leaves(sc) if np.ndim(x) == 2), default=1)
@@ -231,8 +253,9 @@ class Tuner:
     (member 0 the nominal airframe). A gain set's loss is
     ``nominal_weight * loss_0 + aggregate(loss_1..K)`` (the mean, or with
     ``risk="cvar"`` the mean of the worst 1 - cvar_alpha share) plus the damping
-    term; on one airframe, that airframe's loss plus the damping term. A gain
-    set is admissible when every member's run is OK and the nominal one converged
+    term; on one airframe, that airframe's loss plus the damping term; with a
+    ``guard``, plus its airframes' hinges at the margin (``Guard``). A gain
+    set is admissible when every member's (and guard airframe's) run is OK and the nominal one converged
     (``simulated_ok``: no oscillation above ``oscillation_tol`` after peak_after) and, for
     controllers with a rate analysis (DSUDE, RDSUDE), the delay-aware linear loop
     about hover (the plant of member 0, the controller with its nominal model)
@@ -274,6 +297,7 @@ class Tuner:
     nominal_weight: float = 1.0  # weight of member 0 (the nominal airframe) in a batch of members
     devices: Any = None  # default: every local device
     options: Any = None  # rollout.Options of every simulation (default Options())
+    guard: Guard | None = None  # airframes held to a margin (the robust loop's), in a program of their own
 
     def __post_init__(self):
         cls = resolve(self.controller).gains_cls
@@ -299,6 +323,7 @@ class Tuner:
         self.tx = optax.chain(optax.clip_by_global_norm(self.clip), getattr(optax, self.optimizer)(lr))
         self._devices = list(self.devices or jax.local_devices())
         self.K = _members(self.scenario)
+        self.A = 0 if self.guard is None else _members(self.guard.scenario)
         self._programs = {}
         sc = self.scenario
         first = lambda x: np.asarray(x, np.float64)[0] if np.ndim(x) == 2 else np.asarray(x, np.float64)  # noqa: E731
@@ -371,8 +396,44 @@ class Tuner:
                 (grads,) = pull(jnp.ones_like(per))
                 return per, m, grads
 
-            self._programs[S_pad] = (jax.jit(at), jax.jit(per_sample))
+            self._programs[S_pad] = (jax.jit(at), jax.jit(per_sample), self._guard_program(S_pad))
         return self._programs[S_pad]
+
+    def _guard_program(self, S_pad: int):
+        """The jitted hinge of every (gain set, guard airframe) pair (``Guard``) and its vjp; None without a guard."""
+        if self.guard is None:
+            return None
+        from .worst import closeness
+
+        gd, A = self.guard, self.A
+        extra = self._guard_batch(S_pad) - S_pad * A  # padded on the host, as _pad does the members' batch
+        sc = jax.tree_util.tree_map(
+            lambda x: pad_rows(np.tile(x, (S_pad,) + (1,) * (np.ndim(x) - 1)), extra) if np.ndim(x) == 2 else x,
+            gd.scenario,
+        )
+        active = np.tile(np.ones(A, bool) if gd.active is None else np.asarray(gd.active, bool), S_pad)
+        active = np.concatenate([active, np.zeros(extra, bool)])
+
+        def hinge(zrep):
+            m = evaluate(sc, self.constraint.gains(zrep), self.controller, self._devices, self.options)
+            c = closeness(m, "peak", gd.limit)
+            return jnp.where(active, gd.weight * jnp.maximum(c - gd.margin, 0.0), 0.0), (c, m.status)
+
+        def at(zrep):
+            h, pull, aux = jax.vjp(hinge, zrep, has_aux=True)
+            (grads,) = pull(jnp.ones_like(h))
+            return h, aux, grads
+
+        return jax.jit(at), jax.jit(hinge)
+
+    def _guard_batch(self, S_pad: int) -> int:
+        """The guard program's batch for S_pad gain sets: S_pad x A, padded to the devices' layout."""
+        return batch_layout(S_pad * self.A, self._devices, (self.options or Options()).cpu_chunk)[0]
+
+    def _guard_rows(self, zp, S_pad: int):
+        """Each of the S_pad gain sets of zp once per guard airframe, padded to ``_guard_batch``."""
+        extra = self._guard_batch(S_pad) - S_pad * self.A
+        return type(zp)(*(pad_rows(np.repeat(np.asarray(v), self.A, axis=0), extra) for v in zp))
 
     def _pad(self, S: int) -> int:
         """Gain sets padded so that the batch divides the devices and fills the CPU chunks
@@ -397,9 +458,13 @@ class Tuner:
         if self._mats is not None:
             zj = type(z)(*(jnp.asarray(v) for v in zp))
             mats = (zj, [np.asarray(a, np.float64) for a in self._mats(zj)])
-        at, fwd = self._program(S_pad)
+        at, fwd, guard = self._program(S_pad)
         out = at(zrep) if grad else fwd(zrep)
-        return out, mats, S
+        held = None
+        if guard is not None:
+            zg = self._guard_rows(zp, S_pad)
+            held = (guard[0] if grad else guard[1])(zg), S_pad
+        return out, mats, S, held
 
     def _damping(self, mats, grad: bool):
         """The damping term (S_pad,) from the loop matrices, and its gradient in z (``stability.damping_hinge``)."""
@@ -443,7 +508,7 @@ class Tuner:
         over the members but ``peak``: the nominal member's (member 0, no random inputs), whose
         run ``simulated_ok`` judges for oscillation as ``stability.simulate_verdict`` judges a
         scenario's."""
-        out, mats, S = pending
+        out, mats, S, held = pending
         K = self.K
         damp = self._damping(mats, len(out) == 3) if mats is not None else None
         per, m = np.asarray(out[0], np.float64), out[1]
@@ -462,7 +527,35 @@ class Tuner:
             loss = loss + np.asarray(damp[0], np.float64)[:S]
             if grads is not None:
                 grads = type(grads)(*(a + np.asarray(b)[:S] for a, b in zip(grads, damp[1])))
+        if held is not None:
+            loss, worst, grads = self._add_guard(held, S, loss, worst, grads)
         return loss, worst, grads
+
+    def _add_guard(self, held, S: int, loss, worst, grads):
+        """The guard's hinges summed into each gain set's loss and gradient; a gain set on which
+        a guard airframe failed gets that status (so ``simulated_ok`` refuses it)."""
+        A = self.A
+        out, S_pad = held
+        n = S_pad * A
+        by = lambda x: np.asarray(x)[:n].reshape((S_pad, A) + np.shape(x)[1:])[:S]  # noqa: E731
+        h, (_, status) = out[0], out[1]
+        loss = loss + by(h).astype(np.float64).sum(axis=1)
+        active = np.ones(A, bool) if self.guard.active is None else np.asarray(self.guard.active, bool)
+        status = np.where(active[None], by(status), OK).max(axis=1)
+        worst = worst._replace(status=np.maximum(np.asarray(worst.status), status))
+        if len(out) == 3:
+            # a failed airframe's hinge is constant: its gradient row is 0 (non-finite rows too)
+            g = [np.nan_to_num(by(v), nan=0.0, posinf=0.0, neginf=0.0).sum(axis=1) for v in out[2]]
+            grads = type(grads)(*(a + b for a, b in zip(grads, g)))
+        return loss, worst, grads
+
+    def guard_closeness(self, z) -> np.ndarray:
+        """(S, A) each guard airframe's closeness to failing for the S gain sets in z (``Guard``)."""
+        S = np.shape(z[0])[0]
+        S_pad = self._pad(S)
+        zp = type(z)(*(pad_rows(np.asarray(v), S_pad - S) for v in z))
+        _, (c, _) = self._program(S_pad)[2][1](self._guard_rows(zp, S_pad))
+        return np.asarray(c, np.float64)[: S_pad * self.A].reshape(S_pad, self.A)[:S]
 
     def score(self, z, grad: bool = False):
         """(loss (S,), worst metrics, gradient in z or None, admissible (S,)) of S gain sets in

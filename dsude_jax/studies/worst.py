@@ -1,9 +1,9 @@
-"""The worst airframe of a population, found by search: falsification with gradients.
+"""The worst airframe of a population, found by search: falsification.
 
 Random sampling (``montecarlo``) says how often a gain set fails; it says nothing
 about the part of the population's support it did not draw. This module searches
 the support for the airframe closest to failing, as falsification tools for
-Simulink models do (Breach, S-TaLiRo), with the simulator's gradients:
+Simulink models do (Breach, S-TaLiRo), with the simulator's gradients among others:
 
 - ``support(pop, sc)``: the population's support as a box. Every continuous field a
   sampler draws becomes coordinates u in [0, 1] (one per axis, or one for the three
@@ -17,18 +17,25 @@ Simulink models do (Breach, S-TaLiRo), with the simulator's gradients:
   limit the user names; channels combined by a log-sum-exp (temperature ``TEMP``),
   so that the gradient shares between channels close to each other (the peak
   over time enters by its subgradient, the step where it is reached); a run that
-  diverges or leaves the domain scores ``FAILED_SCORE``. A value above 1 fails,
-  and a start that has failed stops there.
+  diverges or leaves the domain scores ``FAILED_SCORE``. A value above 1 fails.
+- ``combined_search``, the verifier the tune job runs: a budget of simulations
+  spent on a corner screen (random two-level corners of the box and each
+  coordinate's main effect, ``corner_screen``, ``main_effects``), CMA-ES from the
+  corner the screen points to, and gradient ascent from the best airframes found
+  that have not failed yet. ``where_failures`` says in which part of the box the
+  failures it finds lie.
 - ``gradient_search``: many starts in one batch (drawn from the population, each with
   its own noise seed, held), Adam ascent on u projected back into the box, and
   after every gradient step a move of td to the neighbouring grid point where that
-  scores higher (two forward runs per start).
-- ``random_search`` and ``cma_search``: the baselines at equal wall time (plain
-  sampling, as the Monte Carlo check does; CMA-ES on the same box, td rounded to
-  its grid), for ``benchmarks/worst_case.py``.
+  scores higher (two forward runs per start); a start that fails restarts from the
+  next draw.
+- ``random_search`` and ``cma_search``: plain sampling (as the Monte Carlo check
+  does) and CMA-ES from the box's centre (td rounded to its grid), the baselines of
+  ``benchmarks/worst_case.py``.
 
-Every search returns a ``Found``: every airframe it simulated with its score, the
-simulations counted (forward and gradient apart), and the first failure's count.
+Every search returns a ``Found``: every airframe it simulated with its score (copies:
+each record replays, ``Problem.replay``), the simulations counted (forward and
+gradient apart, by stage where it has stages), and the first failure's count.
 """
 
 from __future__ import annotations
@@ -37,6 +44,7 @@ import dataclasses
 import math
 import time
 from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -187,9 +195,11 @@ def support(pop: Population, sc: Scenario) -> Support:
 def closeness(m, measure: str, limit: float) -> jax.Array:
     """How close each run is to failing (B,): above 1 fails (see the module docstring).
     ``limit`` [rad]: the peak (or RMS) that fails."""
-    x = (m.peak if measure == "peak" else m.rms) / limit
+    ok = m.status == OK
+    # a failed run's metrics are inf: masked before any arithmetic, so that its gradient is 0, not NaN
+    x = jnp.where(ok[:, None], m.peak if measure == "peak" else m.rms, 0.0) / limit
     score = TEMP * jax.nn.logsumexp(x / TEMP, axis=-1)
-    bad = (m.status != OK) | ~jnp.isfinite(score)
+    bad = ~ok | ~jnp.isfinite(score)
     return jnp.where(bad, FAILED_SCORE, score)
 
 
@@ -210,6 +220,8 @@ class Found:
     first_failure: dict | None = None  # {"forward", "gradient", "seconds"} when the first failure came
     seconds: float = 0.0
     start: float = dataclasses.field(default_factory=time.perf_counter)
+    stages: list = dataclasses.field(default_factory=list)  # [(name, simulations)] of a staged search
+    effects: dict | None = None  # a corner screen's main effects {"effect", "se"} (``main_effects``)
 
     def add(self, u, td_index, noise, score, peak_deg, failed, kind: str) -> None:
         n = len(score)
@@ -233,30 +245,53 @@ class Found:
     def simulations(self) -> int:
         return self.forward + self.gradient
 
+    def _all(self) -> dict:
+        cat = lambda x: np.concatenate(x)  # noqa: E731
+        return dict(
+            u=cat(self.u),
+            td=cat(self.td_index),
+            score=cat(self.score),
+            peak=cat(self.peak_deg),
+            failed=cat(self.failed),
+            noise=cat(self.noise),
+        )
+
+    def _distinct(self, a: dict, n: int, below: float = math.inf) -> np.ndarray:
+        """Indices of the n highest-scoring distinct airframes of ``a`` (``_all``) scoring <= below:
+        each differs from every one kept before it in some box coordinate or in td."""
+        u, td = a["u"], a["td"]
+        keep = []
+        for i in np.argsort(-a["score"], kind="stable"):
+            if len(keep) == n:
+                break
+            if a["score"][i] <= below and all(np.abs(u[i] - u[j]).max() > 1e-6 or td[i] != td[j] for j in keep):
+                keep.append(i)
+        return np.asarray(keep, int)
+
+    def top(self, n: int, below: float = math.inf):
+        """(u, td index, noise key) of the n highest-scoring distinct airframes scoring <= below
+        (None if there is none): starts for a search that continues from this one's best."""
+        if not self.score:
+            return None
+        a = self._all()
+        keep = self._distinct(a, n, below)
+        return None if keep.size == 0 else (a["u"][keep], a["td"][keep], a["noise"][keep])
+
     def worst(self, n: int = 10) -> list[dict]:
         """The n highest-scoring distinct airframes, worst first, as plain data."""
         if not self.score:
             return []
-        score = np.concatenate(self.score)
-        u, td = np.concatenate(self.u), np.concatenate(self.td_index)
-        peak, bad = np.concatenate(self.peak_deg), np.concatenate(self.failed)
-        noise = np.concatenate(self.noise)
-        order, keep = np.argsort(-score, kind="stable"), []
-        for i in order:
-            if all(np.abs(u[i] - u[j]).max() > 1e-6 or td[i] != td[j] for j in keep):
-                keep.append(i)
-            if len(keep) == n:
-                break
-        keep = np.asarray(keep, int)
-        params = self.support.params(u[keep], td[keep] if self.support.td_grid is not None else None)
+        a = self._all()
+        keep = self._distinct(a, n)
+        params = self.support.params(a["u"][keep], a["td"][keep] if self.support.td_grid is not None else None)
         return [
             {
                 "params": p,
-                "peak_deg": [float(x) if np.isfinite(x) else None for x in peak[i]],
-                "score": float(score[i]),
-                "failed": bool(bad[i]),
-                "diverged": bool(score[i] >= FAILED_SCORE),
-                "noise_key": [int(x) for x in noise[i]],
+                "peak_deg": [float(x) if np.isfinite(x) else None for x in a["peak"][i]],
+                "score": float(a["score"][i]),
+                "failed": bool(a["failed"][i]),
+                "diverged": bool(a["score"][i] >= FAILED_SCORE),
+                "noise_key": [int(x) for x in a["noise"][i]],
             }
             for p, i in zip(params, keep)
         ]
@@ -268,6 +303,7 @@ class Found:
             first_failure=self.first_failure,
             worst_score=float(max((s.max() for s in self.score if s.size), default=float("nan"))),
             seconds=self.seconds,
+            **({"stages": [dict(stage=k, simulations=n) for k, n in self.stages]} if self.stages else {}),
         )
 
 
@@ -349,49 +385,46 @@ class Problem:
         return s, np.where(np.isfinite(g), g, 0.0)
 
 
-def _check_budget(name: str, budget_s, rounds) -> None:
-    if budget_s is None and rounds is None:
-        raise DSUDEInputError(f"{name}: give budget_s or rounds")
+def _check_budget(name: str, budget_s, rounds, sims=None) -> None:
+    if budget_s is None and rounds is None and sims is None:
+        raise DSUDEInputError(f"{name}: give budget_s, rounds or sims")
 
 
-def _rounds(found: Found, budget_s, rounds, should_stop, progress):
-    """A search's rounds: until ``budget_s`` seconds, ``rounds`` rounds or ``should_stop()``;
-    ``progress(found)`` after each."""
+class _Limits(NamedTuple):
+    """When a search's rounds end: after ``budget_s`` seconds, ``rounds`` rounds or ``sims``
+    simulations in all (whichever comes first), or when ``should_stop()``; ``progress(found)``
+    after each round."""
+
+    budget_s: float | None = None
+    rounds: int | None = None
+    sims: int | None = None
+    should_stop: Callable[[], bool] | None = None
+    progress: Callable[[Found], None] | None = None
+
+
+def _rounds(found: Found, lim: _Limits):
+    """A search's rounds (``_Limits``). A round starts only while the simulation budget is not
+    spent, so a budget in simulations ends every machine's search at the same round."""
     done = 0
-    while not (should_stop is not None and should_stop()) and (budget_s is None or found.seconds < budget_s):
-        if rounds is not None and done >= rounds:
+    while not (lim.should_stop is not None and lim.should_stop()):
+        if lim.budget_s is not None and found.seconds >= lim.budget_s:
+            return
+        if (lim.rounds is not None and done >= lim.rounds) or (lim.sims is not None and found.simulations >= lim.sims):
             return
         yield done
         done += 1
-        if progress is not None:
-            progress(found)
+        if lim.progress is not None:
+            lim.progress(found)
 
 
-def gradient_search(
-    problem: Problem,
-    starts: int = 16,
-    seed: int = 0,
-    budget_s: float | None = 60.0,
-    rounds: int | None = None,
-    learning_rate: float = 0.05,
-    progress: Callable[[Found], None] | None = None,
-    should_stop: Callable[[], bool] | None = None,
-) -> Found:
-    """Projected gradient ascent from ``starts`` population draws (indices 0, 1, ... of
-    ``seed``: the Monte Carlo run's first airframes), each start's noise seed held. A round:
-    one gradient of every start's score, an Adam step in u (per start, clipped to the box),
-    then td to the neighbouring grid point where that scores higher (forward runs at
-    td - 1, td, td + 1 grid steps). A start whose airframe fails is recorded and restarts
-    from the next population draw. Runs for ``budget_s`` seconds or ``rounds`` rounds
-    (whichever ends first; one of them is needed)."""
-    _check_budget("gradient_search", budget_s, rounds)
-    found = Found(problem.support)
-    u, idx, noise = problem.draws(seed, np.arange(starts))
-    drawn = starts
+def _ascend(problem: Problem, found: Found, start, refill, learning_rate: float, lim: _Limits) -> None:
+    """Projected gradient ascent from the points ``start`` (u, td index, noise key); a start
+    whose airframe fails is recorded and replaced by ``refill(n)``'s next n points."""
+    u, idx, noise = (np.array(a) for a in start)
     n_grid = 1 if problem.support.td_grid is None else len(problem.support.td_grid)
     b1, b2, eps = 0.9, 0.999, 1e-8  # Adam (Kingma and Ba), kept per start so that a restart resets it
-    m, v, t = np.zeros_like(u), np.zeros_like(u), np.zeros(starts)
-    for _ in _rounds(found, budget_s, rounds, should_stop, progress):
+    m, v, t = np.zeros_like(u), np.zeros_like(u), np.zeros(len(u))
+    for _ in _rounds(found, lim):
         s, g = problem.value_and_grad(u, idx, noise, found)
         live = s <= 1.0
         t = t + 1
@@ -409,11 +442,47 @@ def gradient_search(
             idx = best_idx
             live &= best <= 1.0
         dead = np.flatnonzero(~live)
-        if dead.size:  # failed: recorded in found; these starts begin again from fresh draws
-            u_new, idx_new, noise_new = problem.draws(seed, np.arange(drawn, drawn + dead.size))
-            drawn += dead.size
+        if dead.size:  # failed: recorded in found; these starts begin again from refill's points
+            u_new, idx_new, noise_new = refill(dead.size)
             u[dead], idx[dead], noise[dead] = u_new, idx_new, noise_new
             m[dead], v[dead], t[dead] = 0.0, 0.0, 0.0
+
+
+def _population_refill(problem: Problem, seed: int, drawn: int):
+    """refill(n) for ``_ascend``: the population draws of ``seed`` from index ``drawn`` on."""
+    count = [drawn]
+
+    def refill(n):
+        out = problem.draws(seed, np.arange(count[0], count[0] + n))
+        count[0] += n
+        return out
+
+    return refill
+
+
+def gradient_search(
+    problem: Problem,
+    starts: int = 16,
+    seed: int = 0,
+    budget_s: float | None = 60.0,
+    rounds: int | None = None,
+    learning_rate: float = 0.05,
+    progress: Callable[[Found], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    sims: int | None = None,
+) -> Found:
+    """Projected gradient ascent from ``starts`` population draws (indices 0, 1, ... of
+    ``seed``: the Monte Carlo run's first airframes), each start's noise seed held. A round:
+    one gradient of every start's score, an Adam step in u (per start, clipped to the box),
+    then td to the neighbouring grid point where that scores higher (forward runs at
+    td - 1, td, td + 1 grid steps). A start whose airframe fails is recorded and restarts
+    from the next population draw. Runs for ``budget_s`` seconds, ``rounds`` rounds or
+    ``sims`` simulations (whichever ends first; one of them is needed)."""
+    _check_budget("gradient_search", budget_s, rounds, sims)
+    found = Found(problem.support)
+    start = problem.draws(seed, np.arange(starts))
+    lim = _Limits(budget_s, rounds, sims, should_stop, progress)
+    _ascend(problem, found, start, _population_refill(problem, seed, starts), learning_rate, lim)
     return found
 
 
@@ -425,14 +494,44 @@ def random_search(
     rounds: int | None = None,
     progress: Callable[[Found], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
+    sims: int | None = None,
 ) -> Found:
     """Plain sampling: batches of fresh population draws (what the Monte Carlo check does)."""
-    _check_budget("random_search", budget_s, rounds)
+    _check_budget("random_search", budget_s, rounds, sims)
     found = Found(problem.support)
-    for done in _rounds(found, budget_s, rounds, should_stop, progress):
+    for done in _rounds(found, _Limits(budget_s, rounds, sims, should_stop, progress)):
         u, idx, noise = problem.draws(seed, np.arange(done * batch, (done + 1) * batch))
         problem.forward(u, idx, noise, found)
     return found
+
+
+def _dimension(problem: Problem) -> int:
+    """The search space's dimension: the box's coordinates and, where td is sampled, its grid."""
+    return problem.support.size + (0 if problem.support.td_grid is None else 1)
+
+
+def _split(problem: Problem, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points x (B, dimension) in [0, 1] -> box coordinates u and td grid indices (td rounded to its grid)."""
+    k, grid = problem.support.size, problem.support.td_grid
+    idx = np.zeros(len(x), int) if grid is None else np.rint(x[:, k] * (len(grid) - 1)).astype(int)
+    return x[:, :k], idx
+
+
+def _cma(problem: Problem, found: Found, x0, sigma0: float, noise, seed: int, lim: _Limits) -> None:
+    """CMA-ES (the ``cma`` library) in [0, 1]^dimension from x0, a generation per round of
+    len(noise) candidates, candidate i with noise key ``noise[i]``; maximises the score."""
+    import cma
+
+    from .tuning import _Randn
+
+    batch = len(noise)
+    opts = {"bounds": [0.0, 1.0], "popsize": batch, "randn": _Randn(seed + 1), "seed": np.nan, "verbose": -9}
+    es = cma.CMAEvolutionStrategy(np.asarray(x0, np.float64), sigma0, opts)
+    for _ in _rounds(found, lim):
+        x = np.clip(np.asarray(es.ask()), 0.0, 1.0)
+        u, idx = _split(problem, x)
+        s = problem.forward(u, idx, noise, found)
+        es.tell(list(x), list(-s))
 
 
 def cma_search(
@@ -444,27 +543,162 @@ def cma_search(
     sigma0: float = 0.25,
     progress: Callable[[Found], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
+    sims: int | None = None,
 ) -> Found:
     """CMA-ES (the ``cma`` library) on the same box, td a coordinate rounded to its grid, the
     population size ``batch``; started at the box's centre; candidate i of every generation
     runs with the noise seed of population draw i (held, as the gradient search holds its)."""
-    import cma
-
-    _check_budget("cma_search", budget_s, rounds)
-    found = Found(problem.support)
-    k = problem.support.size
-    grid = problem.support.td_grid
-    dim = k + (0 if grid is None else 1)
-    if dim < 2:
+    _check_budget("cma_search", budget_s, rounds, sims)
+    if _dimension(problem) < 2:
         raise DSUDEInputError("cma_search: the population's support needs two coordinates or more")
+    found = Found(problem.support)
     _, _, noise = problem.draws(seed, np.arange(batch))
-    es = cma.CMAEvolutionStrategy(
-        np.full(dim, 0.5), sigma0, {"bounds": [0.0, 1.0], "popsize": batch, "seed": seed + 1, "verbose": -9}
-    )
-    for _ in _rounds(found, budget_s, rounds, should_stop, progress):
-        x = np.clip(np.asarray(es.ask()), 0.0, 1.0)
-        u = x[:, :k]
-        idx = np.zeros(batch, int) if grid is None else np.rint(x[:, k] * (len(grid) - 1)).astype(int)
-        s = problem.forward(u, idx, noise, found)
-        es.tell(list(x), list(-s))
+    lim = _Limits(budget_s, rounds, sims, should_stop, progress)
+    _cma(problem, found, np.full(_dimension(problem), 0.5), sigma0, noise, seed, lim)
     return found
+
+
+def corner_screen(problem: Problem, found: Found, n: int, batch: int, seed: int, lim: _Limits):
+    """``n`` random corners of the box (every coordinate, td included, at one of its two ends, each
+    end with probability 1/2: a two-level random design), in batches of ``batch``, corner i with
+    population draw i's noise key. Returns the design (n', dimension) in {0, 1} and the scores
+    (n',) of the corners run (n' < n where ``lim`` ended it first)."""
+    rng = np.random.default_rng(seed)
+    X = rng.integers(0, 2, (n, _dimension(problem))).astype(np.float64)
+    scores = []
+    for r in _rounds(found, lim._replace(rounds=-(-n // batch))):
+        x = X[r * batch : (r + 1) * batch]
+        u, idx = _split(problem, x)
+        _, _, noise = problem.draws(seed, np.arange(r * batch, r * batch + len(x)))
+        scores.append(problem.forward(u, idx, noise, found))
+    s = np.concatenate(scores) if scores else np.zeros(0)
+    return X[: len(s)], s
+
+
+def main_effects(X: np.ndarray, score: np.ndarray, cap: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+    """Each coordinate's main effect on the score from a two-level design (``corner_screen``):
+    the least-squares slope of min(score, cap) on the coded level 2 x - 1 (half the mean change
+    from the low end to the high), and its standard error. ``cap``: a diverged run (scored
+    ``FAILED_SCORE``) counts as a clear failure, not as a thousand of them."""
+    n, d = X.shape
+    if n <= d + 1:
+        return np.zeros(d), np.full(d, np.inf)
+    A = np.concatenate([np.ones((n, 1)), 2.0 * X - 1.0], axis=1)
+    y = np.minimum(score, cap)
+    coef, *_ = np.linalg.lstsq(A, y, rcond=None)
+    resid = y - A @ coef
+    cov = np.linalg.pinv(A.T @ A) * float(resid @ resid) / (n - d - 1)
+    return coef[1:], np.sqrt(np.maximum(np.diag(cov)[1:], 0.0))
+
+
+# Combined search: the shares of its simulation budget that go to the corner screen and to
+# CMA-ES; the rest is gradient ascent from the best airframes found.
+SCREEN_SHARE, CMA_SHARE = 0.25, 0.5
+EFFECT_Z = 2.0  # a main effect this many standard errors from zero sets its coordinate's end
+
+
+def combined_search(
+    problem: Problem,
+    sims: int = 4096,
+    seed: int = 0,
+    batch: int = 64,
+    starts: int = 16,
+    learning_rate: float = 0.05,
+    sigma0: float = 0.2,
+    progress: Callable[[Found], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    stop_at_failure: bool = False,
+) -> Found:
+    """The verifier: a budget of ``sims`` simulations in three stages, one record of all.
+
+    1. Corner screen (``SCREEN_SHARE``): random corners of the box (``corner_screen``), and
+       each coordinate's main effect on the score (``main_effects``). Worst airframes sit at
+       corners of a few coordinates (dead time, lag, inertia, limits) that the gradient at a
+       typical draw does not point to; a two-level design finds them without 2^dimension runs.
+    2. CMA-ES (``CMA_SHARE``) from the corner the screen points to: the coordinates whose main
+       effect is clear (``EFFECT_Z`` standard errors) at their worse end, the others at the
+       centre; global, it reaches the far corners and mixes the coordinates.
+    3. Gradient ascent (the rest) from the ``starts`` highest-scoring airframes found that have
+       not failed yet: local, it climbs the near-failures over the limit.
+
+    Every stage's noise keys are population draws of ``seed``; the stages' simulations are in
+    ``found.stages``. The budget counts simulations (forward and gradient alike), so the same
+    search ends at the same round on every machine. ``stop_at_failure``: end at the round that
+    finds the first failure (for a verdict alone: the gains fail)."""
+    if not (isinstance(sims, int) and sims >= batch):
+        raise DSUDEInputError(f"combined_search: sims must be an integer >= batch = {batch}, got {sims!r}")
+    found = Found(problem.support)
+
+    def stop() -> bool:
+        return (should_stop is not None and should_stop()) or (stop_at_failure and found.first_failure is not None)
+
+    lim = _Limits(should_stop=stop, progress=progress)
+    n_screen = max(1, round(SCREEN_SHARE * sims / batch)) * batch
+    X, s = corner_screen(problem, found, n_screen, batch, seed, lim._replace(sims=n_screen))
+    found.stages.append(("corner screen", found.simulations))
+    effect, se = main_effects(X, s)
+    clear = np.abs(effect) > EFFECT_Z * se
+    x0 = np.where(clear, (effect > 0).astype(np.float64), 0.5)
+    found.effects = dict(effect=effect, se=se)
+    if _dimension(problem) >= 2:
+        _, _, noise = problem.draws(seed, np.arange(batch))
+        _cma(problem, found, x0, sigma0, noise, seed, lim._replace(sims=n_screen + round(CMA_SHARE * sims)))
+        found.stages.append(("CMA-ES", found.simulations - sum(n for _, n in found.stages)))
+    # one program shape whatever was found: short of ``starts`` near-failures, population draws
+    refill = _population_refill(problem, seed, batch)
+    start = found.top(starts, below=1.0)
+    n_top = 0 if start is None else len(start[0])
+    if n_top < starts:
+        more = refill(starts - n_top)
+        start = more if start is None else tuple(np.concatenate([a, b]) for a, b in zip(start, more))
+    _ascend(problem, found, start, refill, learning_rate, lim._replace(sims=sims))
+    found.stages.append(("gradient", found.simulations - sum(n for _, n in found.stages)))
+    return found
+
+
+def coordinate_names(support: Support) -> list[tuple[str, int | None]]:
+    """The search space's coordinates in order, as (field, axis): axis None for a coordinate shared
+    by the three axes; the last is ("td", None) where td is sampled."""
+    out = []
+    for c in support.coords:
+        out += [(c.field, None)] if c.shared else [(c.field, i) for i in range(3)]
+    return out + ([("td", None)] if support.td_grid is not None else [])
+
+
+def where_failures(support: Support, effects: dict | None, failing: list[dict]) -> list[dict]:
+    """The part of the box where the failing airframes (``Found.worst``'s dicts) lie, by the corner
+    screen's main effects (``combined_search``'s ``found.effects``): for each coordinate whose
+    effect is clear (``EFFECT_Z`` standard errors), largest first, the range the failures span
+    in it, where that range lies in the worse half of the coordinate's span. Each
+    {"field", "axis" (None: all three), "worse" ("low" or "high"), "range": [min, max],
+    "box": [lo, hi], "z": effect / standard error}; [] without effects or failures."""
+    if not failing or effects is None:
+        return []
+    effect, se = np.asarray(effects["effect"]), np.asarray(effects["se"])
+    z = np.where(se > 0, effect / np.where(se > 0, se, 1.0), 0.0)
+    spans = []
+    for c in support.coords:
+        spans += [(c.lo[i], c.hi[i], c.log) for i in ((0,) if c.shared else range(3))]
+    if support.td_grid is not None:
+        spans.append((support.td_grid[0], support.td_grid[-1], False))
+    out = []
+    for j in np.argsort(-np.abs(z), kind="stable"):
+        if abs(z[j]) <= EFFECT_Z:
+            break
+        field, axis = coordinate_names(support)[j]
+        lo, hi, log = spans[j]
+        v = np.asarray([a["params"][field][axis or 0] for a in failing], np.float64)
+        mid = math.sqrt(lo * hi) if log else 0.5 * (lo + hi)
+        worse = "high" if z[j] > 0 else "low"
+        if hi > lo and (v.min() >= mid if worse == "high" else v.max() <= mid):
+            out.append(
+                dict(
+                    field=field,
+                    axis=axis,
+                    worse=worse,
+                    range=[float(v.min()), float(v.max())],
+                    box=[float(lo), float(hi)],
+                    z=float(z[j]),
+                )
+            )
+    return out
