@@ -176,7 +176,8 @@ def main():
                  "--set", "scenario.peak_after=5.0"]  # fmt: skip
         tune = [*short, "--set", "tuning.switch_at=5.0", "--set", "tuning.steps=3", "--set", "tuning.sample_steps=2",
                 "--set", "tuning.popsize=4", "--set", "tuning.starts=2", "--set", "tuning.population=3",
-                "--set", "tuning.check_n=16", "--set", "tuning.worst_rounds=0"]  # fmt: skip
+                "--set", "tuning.check_n=16", "--set", "tuning.worst_sims=0",
+                "--set", "tuning.adversarial_rounds=0"]  # fmt: skip
         # the fit at the log's own 5 ms step (the later --dt wins)
         first = (f'LOG_SECONDS = 4.0\nIDENTIFY_ARGS = ["--td-max", "0.04", "--dt", "0.005"]\n'
                  f"TUNE_ARGS = {json.dumps(tune)}\nMC_ARGS = {json.dumps(short)}\nMC_N = 16")  # fmt: skip

@@ -457,7 +457,7 @@ SHORT_TOML = (
     "[tuning]\nsteps = 3\nsample_steps = 2\npopsize = 4\nstarts = 2\npopulation = 3\nswitch_at = 1.5\n"
     "check_n = 16\nworst_sims = 32\nworst_batch = 8\nworst_starts = 2\n"
     "falsify_sims = 16\nadversarial_rounds = 2\nadversarial_members = 2\nadversarial_steps = 2\n"
-    "adversarial_margin = 0.1\n"
+    "adversarial_margin = 0.1\nadversarial_sample_steps = 1\n"
 )
 
 
@@ -558,8 +558,10 @@ def _replays(cfg, af, rep, tuned, baseline, first):
         p = W.Problem(tune_job.mc_scenario(jb), gains[name], jb.pop, "dsude", "peak", 20.0, name)
         records = [row, *row["failures"]]
         peak, status = p.replay(records)
-        assert np.all(status == dj.OK), name
-        np.testing.assert_allclose(peak, [a["peak_deg"] for a in records], rtol=2e-5, atol=2e-5, err_msg=name)
+        diverged = np.array([a["diverged"] for a in records])
+        np.testing.assert_array_equal(status != dj.OK, diverged, err_msg=name)
+        reported = np.array([a["peak_deg"] for a in records if not a["diverged"]], np.float64).reshape(-1, 3)
+        np.testing.assert_allclose(peak[~diverged], reported, rtol=2e-5, atol=2e-5, err_msg=name)
     p = W.Problem(tune_job.mc_scenario(jb), tuned, jb.pop, "dsude", "peak", 20.0, "tuned")
     peak, _ = p.replay(robust["added"])
     assert rep["adversarial_check"]["n"] == len(robust["added"]) >= 1

@@ -16,15 +16,25 @@ run's dt refuses is not accepted. The method (tuning.method) is CMA-ES
 followed by gradient steps from its best points ("hybrid"), or "adam",
 "cma", "random" alone. Preset nominal tunes for the nominal airframe only.
 
+Then the robust loop (tuning.adversarial_rounds, 6 at most): a worst-case
+search of the population's support (dsude_jax.studies.worst.combined_search)
+on the gains; the airframes it finds above the margin (closeness 0.75, a
+15 deg peak against the 20 deg limit) join the members, held to the margin by
+a hinge; more gradient steps; until a search finds nothing above the margin.
+
 The report puts Table 1, Table 3, the baseline (--gains: the gains flown today)
 and the tuned gains side by side: nominal RMS, overshoot and peak after the
 switch; slowest mode and least damping ratio of the delay-aware loop; delay
-margins (linear and simulated); and a Monte Carlo check on 10,000 fresh
+margins (linear and simulated); a Monte Carlo check on 10,000 fresh
 airframes of the population (failures with a Wilson interval, median and p95
-RMS), then the targets, met or not, against the baseline (without --gains:
-Table 1, and Table 3 for the nominal RMS on the paper's airframe). Where the
-baseline does not pass the tuner's checks on the airframe, the report says so
-and the search starts from the least slowed version of it that does.
+RMS); the worst airframe a search of 4096 simulations finds (a seed the robust
+loop did not use), and where the failures lie if it finds any; then the
+targets, met or not, against the baseline (without --gains: Table 1, and
+Table 3 for the nominal RMS on the paper's airframe), each target about
+failures naming the check behind it. A failure found by any check is NOT MET
+and a warning on stderr. Where the baseline does not pass the tuner's checks
+on the airframe, the report says so and the search starts from the least
+slowed version of it that does.
 
 Examples:
   tune.py --preset paper                     # the fleet, the whole response
@@ -34,11 +44,13 @@ Examples:
   tune.py --config my.toml --set tuning.population=63
   tune.py --preset paper --out runs/a --resume   # continue an interrupted run
 
-Outputs in --out: gains.json (dsude_jax.DSUDEGains.load reads it), report.txt,
-report.json, history.csv, loss.png, response.png, margins.png,
-checkpoint.npz. Ctrl-C stops cleanly after the step in progress and writes
-them with the best gains so far (the Monte Carlo check is skipped). Exit codes:
-0 done, 2 bad configuration or input, 130 interrupted.
+Outputs in --out: gains.json (dsude_jax.DSUDEGains.load reads it; its
+"verified" block says what checked them), report.txt, report.json,
+history.csv, loss.png, response.png, margins.png, checkpoint.npz, robust.json
+(the robust loop's rounds and airframes). Ctrl-C stops cleanly after the step
+in progress (in the robust loop: drops the round in progress) and writes them
+with the best gains so far (the checks are skipped); --resume continues. Exit
+codes: 0 done, 2 bad configuration or input, 130 interrupted.
 
 Config file (TOML), every key optional:
   [scenario]   J, Ta, td, tau_d: the airframe's nominal model (its relative
@@ -66,9 +78,11 @@ Config file (TOML), every key optional:
                worst_sims (the report's worst-case search per gain set, in simulations; 0: none),
                worst_batch, worst_starts (dsude_jax.studies.worst.combined_search),
                adversarial_rounds (the robust loop's round cap, 0: off), adversarial_members
-               (airframes added per round), adversarial_steps (gradient steps per round),
+               (airframes added per round), adversarial_sample_steps (CMA-ES steps per round,
+               0: none), adversarial_steps (gradient steps after them),
                adversarial_margin (the closeness to failing they are held to: 0.75, a 15 deg
-               peak against the 20 deg limit), adversarial_weight (the hinge's), falsify_sims
+               peak against the 20 deg limit), adversarial_buffer (the hinge holds the airframes
+               found this far inside the margin), adversarial_weight (the hinge's), falsify_sims
                (each round's search)
 """
 
@@ -148,12 +162,14 @@ TUNING = {
     "worst_starts": 16,
     # the robust loop: rounds of falsify (a combined search of falsify_sims), add the airframes
     # above the margin as adversarial members (hinged at the margin), adversarial_steps steps
-    "adversarial_rounds": 4,
+    "adversarial_rounds": 6,
     "adversarial_members": 8,
+    "adversarial_sample_steps": 0,
     "adversarial_steps": 60,
     "adversarial_margin": 0.75,
+    "adversarial_buffer": 0.1,
     "adversarial_weight": 20.0,
-    "falsify_sims": 2048,
+    "falsify_sims": 4096,
 }
 PRESETS = {
     # The fleet: nominal airframe + 31 of the default population, tuned at 5 ms (the
@@ -200,6 +216,7 @@ def load_config(args) -> dict:
         ("adversarial_rounds", 0),
         ("adversarial_members", 1),
         ("adversarial_steps", 1),
+        ("adversarial_sample_steps", 0),
         ("falsify_sims", 1),
     ):
         if not isinstance(t[name], int) or isinstance(t[name], bool) or t[name] < lo:
@@ -225,6 +242,7 @@ def load_config(args) -> dict:
         "check_peak_limit_deg",
         "clip",
         "adversarial_weight",
+        "adversarial_buffer",
     ):
         v = t[name]
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0 or v == float("inf"):
@@ -247,6 +265,9 @@ def load_config(args) -> dict:
     v = t["adversarial_margin"]
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= 1:
         raise ConfigError(f"tuning.adversarial_margin: allowed range (0, 1] (closeness to failing), got {v!r}")
+    if not t["adversarial_buffer"] < v:
+        raise ConfigError(f"tuning.adversarial_buffer: must be below tuning.adversarial_margin = {v:g}, "
+                          f"got {t['adversarial_buffer']!r}")  # fmt: skip
     for name in ("worst_sims", "falsify_sims"):
         if 0 < t[name] < t["worst_batch"]:
             raise ConfigError(

@@ -133,6 +133,8 @@ def build_tuner(
     by = lambda cls: {f: t[key] for key, (c, f) in FIELDS.items() if c == cls}  # noqa: E731
     w = tu.LossWeights(**dict(by("LossWeights"), channels=tuple(float(x) for x in t["rms_weights"])))
     w = w._replace(peak_cap=cap, nominal_rms_cap=rms_cap)
+    if guard is not None:  # an inadmissible candidate ranks below every admissible one, hinges and all
+        w = w._replace(fail=w.fail + guard.weight * guard.cap * guard.size)
     tuner = tu.Tuner(
         sc_tune.replace(dt_check="off"),
         constraint=tu.Constraint55(**by("Constraint55")) if has_55 else None,
@@ -390,7 +392,7 @@ def targets(rep: dict, tuned: str = "tuned") -> list[tuple[str, bool, str]]:
                 f"worst airframe found within the margin (closeness <= {mg:g}, peak <= "
                 f"{mg * rep['peak_limit_deg']:g} deg)",
                 w["score"] <= mg,
-                f"closeness {min(w['score'], 999):.3f}",
+                "diverged" if w["diverged"] else f"closeness {w['score']:.3f}",
             )
         )
     a = rep.get("adversarial_check")
@@ -560,6 +562,14 @@ def _worst_lines(rep: dict, w: int, f3) -> list[str]:
                 f"{c['range'][0]:.4g}..{c['range'][1]:.4g} of the population's "
                 f"{c['box'][0]:.4g}..{c['box'][1]:.4g} (main effect {c['z']:+.1f} standard errors)"
             )
+        ev = rep.get("slowing")
+        if ev:
+            lines.append(
+                f"  slowed {ev['scale']:.2f}x (gains / {ev['scale']:.2f}, time constants x {ev['scale']:.2f}), the "
+                f"tuned gains fly the {ev['n']} airframes kept (worst peak {ev['worst_peak_deg']:.1f} deg)"
+                + (f" but break the tuner's checks: {'; '.join(ev['breaks'])}" if ev["breaks"] else
+                   " and pass the tuner's linear checks: more robust rounds (tuning.adversarial_rounds) may reach them")
+            )  # fmt: skip
         if rep.get("robust") and not rep["robust"]["rounds"][-1]["converged"]:
             lines.append(
                 f"  the robust loop ended at its cap of {rep['robust']['cap']} rounds without clearing "
@@ -571,11 +581,14 @@ def _worst_lines(rep: dict, w: int, f3) -> list[str]:
 
 def _robust_lines(robust: dict, limit_deg: float) -> list[str]:
     """The robust loop's rounds as the report lists them."""
-    mg = robust["margin"]
+    from ..studies.worst import FAILED_SCORE as FAILED
+
+    a = robust["aim"]
     lines = [
         "",
-        f"robust loop (each round: a combined search; the airframes above closeness {mg:g}, a "
-        f"{mg * limit_deg:g} deg peak, held to it by a hinge; gradient steps; cap {robust['cap']} rounds)",
+        f"robust loop (each round: a combined search; the airframes above closeness {a:g}, a {a * limit_deg:g} deg "
+        f"peak ({robust['margin'] - a:g} inside the report's margin), join the members, held to it by a hinge; "
+        f"tuning steps; until a search finds none; cap {robust['cap']} rounds)",
     ]
     for r in robust["rounds"]:
         w = r["worst"]
@@ -583,12 +596,21 @@ def _robust_lines(robust: dict, limit_deg: float) -> list[str]:
         sims = r["search"]["simulations"]
         head = f"  round {r['round']}: search ({sims['forward'] + sims['gradient']} simulations) worst {peak}"
         if r["converged"]:
-            lines.append(f"{head}, closeness {w['score']:.3f}: within the margin, done")
+            lines.append(f"{head}, closeness {w['score']:.3f}: within the aim, done")
             continue
+        c = lambda x: "diverged" if x >= FAILED else f"{x:.3f}"  # noqa: E731
+        loss = lambda x: "inadmissible" if x is None else f"{x:.4f}"  # noqa: E731
+        move = r["start"]
+        start = (
+            ""
+            if move["scale"] == 1.0
+            else f", steps from the gains slowed {move['scale']:g}x"
+            + ("" if move["channel"] is None else f" on {('roll', 'pitch', 'yaw')[move['channel']]}")
+        )
         lines.append(
-            f"{head}: +{len(r['added'])} airframes ({r['guarded']} held), closeness on them "
-            f"{r['closeness_before']:.3f} -> {r['closeness_after']:.3f}, loss {r['loss_before']:.4f} -> "
-            f"{r['loss_after']:.4f}"
+            f"{head}: +{len(r['added'])} airframes ({r['guarded']} held){start}; closeness on them "
+            f"{c(r['closeness_before'])} -> {c(r['closeness_after'])}, loss {loss(r['loss_before'])} -> "
+            f"{loss(r['loss_after'])}"
         )
     if not robust["rounds"][-1]["converged"]:
         lines.append(
@@ -596,6 +618,41 @@ def _robust_lines(robust: dict, limit_deg: float) -> list[str]:
             "gains that came out"
         )
     return lines
+
+
+def slowing_evidence(cfg: dict, jb: Job, g, controller: str, failures: list[dict]) -> dict | None:
+    """What the failures found for gains ``g`` would take: the least slowing of ``g``
+    (``tuning.slowed`` on every channel, over ``tuning.DESIGN_SCALES``) whose runs on every one of
+    ``failures`` (``Found.worst``'s dicts) stay within the failure limit, its worst peak [deg],
+    and which of the tuner's linear checks (``Tuner.linear_checks``) it breaks; None for gains
+    without (55) or where no slowing up to 8x passes them. Slowed gains that pass the failures
+    and every check are gains the robust loop did not reach; a check they break is what stands
+    between this population and a slower loop that flies it."""
+    from ..studies import worst as W
+
+    if not failures or not isinstance(g, DSUDEGains):
+        return None
+    t = cfg["tuning"]
+    p = W.Problem(mc_scenario(jb), g, jb.pop, controller, "peak", float(t["check_peak_limit_deg"]), "tuned")
+    scales = np.asarray(tu.DESIGN_SCALES)
+    n, S = len(failures), len(scales)
+    fields = {
+        k: np.tile(np.asarray([a["params"][k] for a in failures], np.float64), (S, 1)) for k in failures[0]["params"]
+    }
+    noise = np.tile(np.asarray([a["noise_key"] for a in failures], np.uint32), (S, 1))
+    gs = tu.slowed(g, np.repeat(scales, n)[:, None])
+    m = evaluate(apply(p.scenario, fields, noise), gs, controller)
+    peak = np.where(np.asarray(m.status)[:, None] == OK, np.degrees(np.asarray(m.peak)), np.inf).max(axis=1)
+    peak = peak.reshape(S, n).max(axis=1)
+    ok = np.flatnonzero(peak <= float(t["check_peak_limit_deg"]))
+    if ok.size == 0:
+        return None
+    i = int(ok[0])
+    probe, _ = build_tuner(cfg, jb.sc, jb.pop, rms_reference=None)
+    g1 = tu.slowed(g, scales[i])
+    checks = probe.linear_checks(DSUDEGains(*(np.asarray(v)[None] for v in g1)))
+    return dict(scale=float(scales[i]), n=n, worst_peak_deg=float(peak[i]),
+                breaks=[name for name, passed in checks.items() if not passed[0]])  # fmt: skip
 
 
 def engineer_report(
@@ -647,6 +704,9 @@ def engineer_report(
     if check and int(t["worst_sims"]) > 0:
         checked = {k: g for k, g in named.items() if k not in refs.unchecked}
         rep["worst"] = worst_rows(cfg, jb, checked, controller, progress)
+    w = rep.get("worst", {}).get("tuned")
+    if w and w["failed"]:
+        rep["slowing"] = slowing_evidence(cfg, jb, named["tuned"], controller, w["failures"])
     if check and adversarial and "tuned" in named:
         rep["adversarial_check"] = adversarial_check(cfg, jb, named["tuned"], controller, adversarial)
     if "tuned" in named:
@@ -754,6 +814,12 @@ def _failed_checks(tuner: tu.Tuner, g, row: dict) -> list[str]:
 # ---------------------------------------------------------------- the job
 
 
+def aim(t: dict) -> float:
+    """The closeness the robust loop works to: the report's margin less a buffer, so that a search
+    of other seeds than the loop's (the report's) still finds every airframe inside the margin."""
+    return float(t["adversarial_margin"]) - float(t["adversarial_buffer"])
+
+
 def _guard(scenario: Scenario, airframes: list[dict], capacity: int, t: dict) -> tu.Guard:
     """The adversarial airframes (``Found.worst``'s dicts) as the Tuner's ``Guard``: their params
     and noise keys in one batch at the search's ``scenario``, padded to ``capacity`` rows by
@@ -764,7 +830,7 @@ def _guard(scenario: Scenario, airframes: list[dict], capacity: int, t: dict) ->
     return tu.Guard(
         apply(scenario, fields, noise),
         limit=float(np.radians(t["check_peak_limit_deg"])),
-        margin=float(t["adversarial_margin"]),
+        margin=aim(t),
         weight=float(t["adversarial_weight"]),
         active=np.arange(capacity) < len(airframes),
     )
@@ -783,16 +849,49 @@ def _brief(a: dict) -> dict:
     )
 
 
+# The robust round's first move: the gains on a slower time scale (``tuning.slowed``), on every
+# channel or on one; with the gains themselves, 16 candidates (the shape of a CMA-ES batch).
+SLOWINGS = tuple((s, c) for s in (1.25, 1.5, 2.0) for c in (None, 0, 1, 2)) + ((1.15, None), (3.0, None), (4.0, None))
+
+
+def _round_start(tuner: tu.Tuner, g, closeness: np.ndarray):
+    """Where a robust round's steps start: ``g``, unless it is not admissible with the guard or
+    a guard airframe's hinge is at its cap (``closeness``: theirs at ``g``), and then the
+    admissible one of least loss of ``g`` and its slowed versions (``SLOWINGS``). Returns
+    (gains, (scale, channel or None), g's own loss: inf where g is not admissible). A loop that a
+    corner of the box drives into a slew-limited oscillation or a spin has no useful gradient
+    there (the capped hinge has none); slowing the loop down leaves such a basin, and the steps
+    that follow take back what it costs. Where the gradient has something to say, a slowing
+    would only trade one channel's accuracy for the hinge, and the steps alone do better."""
+    gd = tuner.guard
+    loss, _, _, ok = tuner.score(tuner.stack([g]), grad=True)  # the steps' program: nothing new to compile
+    own = float(np.where(ok, loss, np.inf)[0])
+    if not isinstance(g, DSUDEGains) or (np.isfinite(own) and closeness.max() < gd.margin + gd.cap):
+        return g, (1.0, None), own
+    cands, moves = [g], [(1.0, None)]
+    for s, c in SLOWINGS:
+        scale = np.full(3, s) if c is None else 1.0 + (s - 1.0) * np.eye(3)[c]
+        cands.append(DSUDEGains(*(np.asarray(v, np.float64) for v in tu.slowed(g, scale))))
+        moves.append((s, c))
+    loss, _, _, ok = tuner.score(tuner.stack(cands))
+    loss = np.where(ok, loss, np.inf)
+    i = int(np.argmin(loss)) if np.isfinite(loss).any() else 0
+    return cands[i], moves[i], own
+
+
 def robust_rounds(cfg: dict, jb: Job, refs: Refs, g, progress: bool, out: str, resume: bool):
     """The robust loop after the tuning (systune's for real parameter uncertainty, on the nonlinear
     loop): up to ``adversarial_rounds`` rounds of
 
-    1. falsify: the combined search (``falsify_sims`` simulations, seed check_seed + 1 + round:
-       never the report's) on the gains so far; if no airframe scores above
-       ``adversarial_margin`` the loop has converged and ends;
-    2. the ``adversarial_members`` highest-scoring distinct airframes above the margin join the
-       adversarial set (all rounds' together), held to the margin by a hinge (``tuning.Guard``);
-    3. ``adversarial_steps`` gradient steps from the gains so far on the members and that set.
+    1. falsify: the combined search (``falsify_sims`` simulations, seed check_seed + round, the
+       rounds counted from 1: never the report's) on the gains so far; if no airframe scores
+       above the aim (``aim``: ``adversarial_margin`` less ``adversarial_buffer``) the loop has
+       converged and ends;
+    2. the ``adversarial_members`` highest-scoring distinct airframes above the aim join the
+       adversarial set (all rounds' together), held to it by a hinge (``tuning.Guard``);
+    3. from the gains (or, where the gradient has nothing to say, a slowed version: ``_round_start``),
+       ``adversarial_sample_steps`` CMA-ES steps, then ``adversarial_steps`` gradient steps, on
+       the members and that set.
 
     Each finished round is written to ``out``/robust.json (the set, the rounds, the gains: plain
     JSON), which ``resume`` continues from; Ctrl-C drops the round in progress. Returns (gains,
@@ -801,10 +900,18 @@ def robust_rounds(cfg: dict, jb: Job, refs: Refs, g, progress: bool, out: str, r
 
     t = cfg["tuning"]
     R, M = int(t["adversarial_rounds"]), int(t["adversarial_members"])
-    margin, controller = float(t["adversarial_margin"]), t["controller"]
+    margin, controller = aim(t), t["controller"]
     has_55 = CONTROLLERS[controller].has_55
     rms_reference = refs.nominal[refs.nominal_reference] if has_55 else None
-    cfg_adv = {**cfg, "tuning": {**t, "method": "adam", "steps": int(t["adversarial_steps"])}}
+    sample, steps = int(t["adversarial_sample_steps"]), int(t["adversarial_steps"])
+    # each round: CMA-ES (global: it leaves a basin the gradient cannot) from its best start, then
+    # gradient steps from CMA-ES's best point
+    adv = (
+        dict(method="hybrid", steps=sample + steps, sample_steps=sample, starts=1)
+        if sample
+        else dict(method="adam", steps=steps)
+    )
+    cfg_adv = {**cfg, "tuning": {**t, **adv}}
     path = os.path.join(out, "robust.json")
     added, rounds = [], []
     if resume and os.path.exists(path):
@@ -838,13 +945,11 @@ def robust_rounds(cfg: dict, jb: Job, refs: Refs, g, progress: bool, out: str, r
                 added += over
                 guard = _guard(p.scenario, added, R * M, t)
                 tuner, method = build_tuner(cfg_adv, jb.sc, jb.pop, refs.cap, rms_reference, guard=guard)
-                state = method.init([g])
-                _, loss_before = method.best(state)
                 before = tuner.guard_closeness(tuner.stack([g]))[0, : len(added)]
-                bar = tqdm(
-                    total=int(t["adversarial_steps"]), disable=not progress, desc=f"robust round {r}: tune", unit="step"
-                )
-                while state.step < int(t["adversarial_steps"]) and not stop:
+                start, move, loss_before = _round_start(tuner, g, before)
+                state = method.init([start])
+                bar = tqdm(total=sample + steps, disable=not progress, desc=f"robust round {r}: tune", unit="step")
+                while state.step < sample + steps and not stop:
                     state, _ = method.step(state)
                     bar.set_postfix(loss=f"{method.best(state)[1]:.4f}")
                     bar.update(1)
@@ -860,8 +965,9 @@ def robust_rounds(cfg: dict, jb: Job, refs: Refs, g, progress: bool, out: str, r
                     added=[_brief(a) for a in over],
                     guarded=len(added),
                     members=tuner.K,
-                    loss_before=float(loss_before),
-                    loss_after=float(loss_after),
+                    start=dict(scale=move[0], channel=move[1]),
+                    loss_before=float(loss_before) if np.isfinite(loss_before) else None,
+                    loss_after=float(loss_after) if np.isfinite(loss_after) else None,
                     closeness_before=float(before.max()),
                     closeness_after=float(after.max()),
                 )
@@ -968,7 +1074,8 @@ def run_tuning(
         cfg, jb, named, refs, progress, check=not interrupted, mc_out=os.path.join(out, "mc_check"), adversarial=added
     )
     if rounds:
-        rep["robust"] = dict(rounds=rounds, margin=float(t["adversarial_margin"]), cap=int(t["adversarial_rounds"]))
+        rep["robust"] = dict(rounds=rounds, margin=float(t["adversarial_margin"]), aim=aim(t),
+                             cap=int(t["adversarial_rounds"]))  # fmt: skip
     if "targets" in rep:
         rep["verified"] = verified_block(rep)
         g_best.save(gains_path, verified=rep["verified"])

@@ -210,17 +210,25 @@ class Guard(NamedTuple):
 
     Each airframe's closeness to failing (``worst.closeness``: the peak |error| after the
     scenario's peak_after over ``limit``, channels combined) adds
-    ``weight * max(0, closeness - margin)`` to a gain set's loss: a hinge, so that an airframe
-    already inside the margin costs nothing and the typical airframe is not traded for it, as
-    it would be in the members' mean. A gain set on which one of them diverges is not
-    admissible. ``active`` (A,) marks the airframes in use; the others pad the batch to a
-    fixed size, so that the rounds of a robust loop share one program."""
+    ``weight * clip(closeness - margin, 0, cap)`` to a gain set's loss: a hinge, so that an
+    airframe already inside the margin costs nothing and the typical airframe is not traded
+    for it, as it would be in the members' mean; capped, because a run that spins or
+    oscillates far past the limit has no gradient worth following (its peak is chaotic in the
+    gains) and should rank as a clear failure, not as a thousand of them. A gain set on which
+    one of them diverges is not admissible. ``active`` (A,) marks the airframes in use; the
+    others pad the batch to a fixed size, so that the rounds of a robust loop share one program."""
 
     scenario: Scenario  # A airframes in one batch (``uncertainty.apply``) at the search's dt, T, peak_after
     limit: float  # the peak that fails [rad]
     margin: float = 0.75
     weight: float = 20.0
     active: Any = None  # (A,) bool; None: all
+    cap: float = 1.0  # the hinge's largest value per airframe, over weight (closeness margin + cap and above)
+
+    @property
+    def size(self) -> int:
+        """The airframes in the batch, padding included."""
+        return _members(self.scenario)
 
 
 def _members(sc: Scenario) -> int:
@@ -323,7 +331,7 @@ class Tuner:
         self.tx = optax.chain(optax.clip_by_global_norm(self.clip), getattr(optax, self.optimizer)(lr))
         self._devices = list(self.devices or jax.local_devices())
         self.K = _members(self.scenario)
-        self.A = 0 if self.guard is None else _members(self.guard.scenario)
+        self.A = 0 if self.guard is None else self.guard.size
         self._programs = {}
         sc = self.scenario
         first = lambda x: np.asarray(x, np.float64)[0] if np.ndim(x) == 2 else np.asarray(x, np.float64)  # noqa: E731
@@ -417,7 +425,7 @@ class Tuner:
         def hinge(zrep):
             m = evaluate(sc, self.constraint.gains(zrep), self.controller, self._devices, self.options)
             c = closeness(m, "peak", gd.limit)
-            return jnp.where(active, gd.weight * jnp.maximum(c - gd.margin, 0.0), 0.0), (c, m.status)
+            return jnp.where(active, gd.weight * jnp.clip(c - gd.margin, 0.0, gd.cap), 0.0), (c, m.status)
 
         def at(zrep):
             h, pull, aux = jax.vjp(hinge, zrep, has_aux=True)
@@ -554,7 +562,7 @@ class Tuner:
         S = np.shape(z[0])[0]
         S_pad = self._pad(S)
         zp = type(z)(*(pad_rows(np.asarray(v), S_pad - S) for v in z))
-        _, (c, _) = self._program(S_pad)[2][1](self._guard_rows(zp, S_pad))
+        _, (c, _), _ = self._program(S_pad)[2][0](self._guard_rows(zp, S_pad))  # the steps' program: no compile
         return np.asarray(c, np.float64)[: S_pad * self.A].reshape(S_pad, self.A)[:S]
 
     def score(self, z, grad: bool = False):
