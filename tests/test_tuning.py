@@ -135,7 +135,8 @@ def test_guard_adds_each_airframes_hinge_and_its_gradient():
     """The robust loop's adversarial airframes (``Guard``): each adds weight x max(0, closeness -
     margin) to the loss, closeness as the worst-case search scores the airframe's own run; an
     inactive (padding) row adds nothing, even where it diverges; the gradient through the
-    hinge matches central differences; an airframe that diverges makes the gains inadmissible."""
+    hinge matches central differences; an airframe that diverges makes the gains inadmissible;
+    ``hold`` swaps in another set of airframes without a compile."""
     from dsude_jax.studies import worst as W
 
     members = _members(1)
@@ -154,9 +155,10 @@ def test_guard_adds_each_airframes_hinge_and_its_gradient():
     base, _ = plain.loss(z)
     c = tn.guard_closeness(z)
     gz = dj.DSUDEGains(*(np.asarray(v, np.float64) for v in tn.constraint.gains(type(z)(*map(jnp.asarray, z)))))
+    owns = []
     for i in range(2):
         m = dj.evaluate(guarded, dj.DSUDEGains(*(v[i] for v in gz)))
-        own = np.asarray(W.closeness(m, "peak", limit))
+        owns.append(own := np.asarray(W.closeness(m, "peak", limit)))
         np.testing.assert_allclose(c[i, :2], own[:2], rtol=1e-9)
         assert own[2] == W.FAILED_SCORE and own[0] > margin
         np.testing.assert_allclose(loss[i] - base[i], weight * np.maximum(own[:2] - margin, 0).sum(), rtol=1e-9)
@@ -164,6 +166,16 @@ def test_guard_adds_each_airframes_hinge_and_its_gradient():
     assert np.all(tn.loss(z)[1].status == dj.OK)
     loose = tu.Tuner(members, guard=tu.Guard(guarded, limit, margin, weight))  # the diverging one counts
     assert not np.any(loose.loss(z)[1].status == dj.OK)
+    assert loose.fail_score == loose.weights.fail + weight * 1.0 * 3  # below every admissible gain set
+    # the next round's set, held by the programs compiled for the last: airframe 1 twice, 2 inactive
+    twice = {k: v[[1, 1, 2]] for k, v in draws.items()}
+    programs = dict(loose._programs)
+    again = U.apply(sc.replace(max_delay_steps=80), twice, keys[[1, 1, 2]])
+    loose.hold(tu.Guard(again, limit, margin, weight, active=np.array([True, True, False])))
+    held, m = loose.loss(z)
+    assert loose._programs == programs and np.all(m.status == dj.OK)
+    for i, own in enumerate(owns):
+        np.testing.assert_allclose(held[i] - base[i], 2 * weight * max(own[1] - margin, 0), rtol=1e-9)
 
 
 @pytest.mark.x64
@@ -457,7 +469,7 @@ SHORT_TOML = (
     "[tuning]\nsteps = 3\nsample_steps = 2\npopsize = 4\nstarts = 2\npopulation = 3\nswitch_at = 1.5\n"
     "check_n = 16\nworst_sims = 32\nworst_batch = 8\nworst_starts = 2\n"
     "falsify_sims = 16\nadversarial_rounds = 2\nadversarial_members = 2\nadversarial_steps = 2\n"
-    "adversarial_margin = 0.1\nadversarial_sample_steps = 1\n"
+    "adversarial_margin = 0.1\nadversarial_buffer = 0.05\nadversarial_sample_steps = 1\n"
 )
 
 

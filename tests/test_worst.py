@@ -173,6 +173,7 @@ def test_main_effects_and_where_the_failures_lie():
         (["--starts", "0"], r"search.starts: must be an integer >= 1, got 0"),
         (["--set", "search.nonsense=1"], r"\[search\]: unknown key\(s\) \['nonsense'\]"),
         (["--set", "population.DeadTime.high=-1"], r"population.DeadTime"),
+        (["--sims", "10"], r"--sims: at least search.batch = 64 simulations, got 10"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(tmp_path, args, match, run_main):
@@ -190,11 +191,12 @@ def test_command_writes_the_airframes_found_worst_first(tmp_path, run_main, caps
     from dsude_jax.cli import worst as cli
 
     out = tmp_path / "w"
-    args = ["--config", "rdsude", "--budget", "1", "--starts", "4", *SHORT_SET, "--out", str(out), "--no-progress"]
-    rc = cli.main(args)
+    args = ["--config", "rdsude", "--sims", "32", "--set", "search.batch=8", "--starts", "4", *SHORT_SET]
+    rc = cli.main([*args, "--out", str(out), "--no-progress"])
     assert rc == 0
     rep = json.loads((out / "worst.json").read_text())
-    assert rep["config"] == "rdsude" and rep["simulations"]["gradient"] >= 4
+    assert rep["config"] == "rdsude" and rep["method"] == "combined" and rep["simulations"]["gradient"] == 4
+    assert [s["simulations"] for s in rep["stages"]] == [8, 16, 16]
     scores = [a["score"] for a in rep["airframes"]]
     assert scores == sorted(scores, reverse=True)
     sc = dj.paper_scenario(**SHORT)
@@ -204,5 +206,8 @@ def test_command_writes_the_airframes_found_worst_first(tmp_path, run_main, caps
         assert set(a["params"]) == set(draws)
         fields = {k: np.asarray([v]) for k, v in a["params"].items()}
         m = dj.evaluate(U.apply(p.scenario, fields, np.asarray([a["noise_key"]], np.uint32)), p.gains, "rdsude")
-        np.testing.assert_allclose(np.degrees(np.asarray(m.peak))[0], a["peak_deg"], rtol=1e-4)
+        if a["diverged"]:
+            assert int(m.status[0]) != dj.OK and a["failed"]
+        else:
+            np.testing.assert_allclose(np.degrees(np.asarray(m.peak))[0], a["peak_deg"], rtol=1e-4)
     assert "worst found: peak" in capsys.readouterr().out

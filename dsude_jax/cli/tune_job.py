@@ -7,8 +7,10 @@ airframe and K airframes of its population), sets the reference gains
 (``reference_gains``: the paper's Table 1 and Table 3, the gains the user flies
 today (--gains) as the baseline the targets are measured against, and a stable
 design where Table 1 is not stable on this airframe), runs the configured method
-(``tuning.make_method``) with a progress bar, checkpoints and Ctrl-C, and then
-``engineer_report`` puts the reference and the tuned gains side by side:
+(``tuning.make_method``) with a progress bar, checkpoints and Ctrl-C, then the
+robust loop (``robust_rounds``: falsify by search, hold the airframes found to a
+margin, tune again), and then ``engineer_report`` puts the reference and the
+tuned gains side by side:
 
 - nominal run (the scenario, no random inputs): 14-16 s RMS, overshoot (the
   largest |error| after it first changes sign; whole run where it starts at
@@ -23,8 +25,12 @@ design where Table 1 is not stable on this airframe), runs the configured method
   Wilson interval, median and p95 RMS;
 - the largest Lyapunov exponent of the loop along the nominal run (``trajectory_rows``):
   below zero, small perturbations of the manoeuvre decay;
-- the worst airframe found in the population's support by gradient search
-  (``studies.worst``, ``worst_rows``): its peak, whether it fails, td, Ta, J.
+- the worst airframe found in the population's support by the combined search
+  (``studies.worst.combined_search``, ``worst_rows``): its peak, whether it fails,
+  td, Ta, J; where the tuned gains' failures lie and what slowing would fly them
+  (``slowing_evidence``);
+- the targets (``targets``), each about failures naming its check, and the same
+  as gains.json's ``verified`` block (``verified_block``).
 """
 
 from __future__ import annotations
@@ -133,8 +139,6 @@ def build_tuner(
     by = lambda cls: {f: t[key] for key, (c, f) in FIELDS.items() if c == cls}  # noqa: E731
     w = tu.LossWeights(**dict(by("LossWeights"), channels=tuple(float(x) for x in t["rms_weights"])))
     w = w._replace(peak_cap=cap, nominal_rms_cap=rms_cap)
-    if guard is not None:  # an inadmissible candidate ranks below every admissible one, hinges and all
-        w = w._replace(fail=w.fail + guard.weight * guard.cap * guard.size)
     tuner = tu.Tuner(
         sc_tune.replace(dt_check="off"),
         constraint=tu.Constraint55(**by("Constraint55")) if has_55 else None,
@@ -562,20 +566,32 @@ def _worst_lines(rep: dict, w: int, f3) -> list[str]:
                 f"{c['range'][0]:.4g}..{c['range'][1]:.4g} of the population's "
                 f"{c['box'][0]:.4g}..{c['box'][1]:.4g} (main effect {c['z']:+.1f} standard errors)"
             )
-        ev = rep.get("slowing")
-        if ev:
-            lines.append(
-                f"  slowed {ev['scale']:.2f}x (gains / {ev['scale']:.2f}, time constants x {ev['scale']:.2f}), the "
-                f"tuned gains fly the {ev['n']} airframes kept (worst peak {ev['worst_peak_deg']:.1f} deg)"
-                + (f" but break the tuner's checks: {'; '.join(ev['breaks'])}" if ev["breaks"] else
-                   " and pass the tuner's linear checks: more robust rounds (tuning.adversarial_rounds) may reach them")
-            )  # fmt: skip
         if rep.get("robust") and not rep["robust"]["rounds"][-1]["converged"]:
             lines.append(
-                f"  the robust loop ended at its cap of {rep['robust']['cap']} rounds without clearing "
-                "the margin: this part of the population defeats the gains it tried; narrow the "
-                "population there or change the hardware"
+                f"  the robust loop ended at its cap of {rep['robust']['cap']} rounds with airframes above its aim"
             )
+        ev = rep.get("slowing")
+        if ev is None:
+            lines.append(
+                "  no slowing of the tuned gains up to 8x flies them: this part of the population defeats the "
+                "gains the loop tried; narrow the population there or change the hardware"
+            )
+        else:
+            slowed = (
+                f"  slowed {ev['scale']:.2f}x (gains / {ev['scale']:.2f}, time constants x {ev['scale']:.2f}), the "
+                f"tuned gains fly the {ev['n']} airframes kept (worst peak {ev['worst_peak_deg']:.1f} deg)"
+            )
+            if ev["breaks"]:
+                lines.append(
+                    f"{slowed} but break the tuner's checks ({'; '.join(ev['breaks'])}): this part of the "
+                    "population asks for a slower loop than the checks allow; narrow the population there, "
+                    "relax the check or change the hardware"
+                )
+            else:
+                lines.append(
+                    f"{slowed} and pass the tuner's linear checks: more robust rounds (tuning.adversarial_rounds) "
+                    "may find gains that fly them"
+                )
     return lines
 
 
@@ -594,7 +610,8 @@ def _robust_lines(robust: dict, limit_deg: float) -> list[str]:
         w = r["worst"]
         peak = "diverged" if any(x is None for x in w["peak_deg"]) else f"{max(w['peak_deg']):.1f} deg"
         sims = r["search"]["simulations"]
-        head = f"  round {r['round']}: search ({sims['forward'] + sims['gradient']} simulations) worst {peak}"
+        n = sims["forward"] + sims["gradient"]
+        head = f"  round {r['round']} ({r['seconds']:.0f} s): search ({n} simulations) worst {peak}"
         if r["converged"]:
             lines.append(f"{head}, closeness {w['score']:.3f}: within the aim, done")
             continue
@@ -913,7 +930,7 @@ def robust_rounds(cfg: dict, jb: Job, refs: Refs, g, progress: bool, out: str, r
     )
     cfg_adv = {**cfg, "tuning": {**t, **adv}}
     path = os.path.join(out, "robust.json")
-    added, rounds = [], []
+    added, rounds, tuner, method = [], [], None, None
     if resume and os.path.exists(path):
         with open(path) as f:
             saved = json.load(f)
@@ -921,7 +938,7 @@ def robust_rounds(cfg: dict, jb: Job, refs: Refs, g, progress: bool, out: str, r
         g = type(g)(**{k: np.asarray(v, np.float64) for k, v in saved["gains"].items()})
     with stop_on_sigint("tune.py: interrupted; the robust round in progress is dropped (--resume repeats it)") as stop:
         while len(rounds) < R and not (rounds and rounds[-1]["converged"]) and not stop:
-            r = len(rounds) + 1
+            r, t0 = len(rounds) + 1, time.perf_counter()
             sims = int(t["falsify_sims"])
             bar = tqdm(total=sims, disable=not progress, desc=f"robust round {r}: falsify", unit="sim")
             p, found = worst_search(
@@ -944,7 +961,10 @@ def robust_rounds(cfg: dict, jb: Job, refs: Refs, g, progress: bool, out: str, r
             if over:
                 added += over
                 guard = _guard(p.scenario, added, R * M, t)
-                tuner, method = build_tuner(cfg_adv, jb.sc, jb.pop, refs.cap, rms_reference, guard=guard)
+                if tuner is None:
+                    tuner, method = build_tuner(cfg_adv, jb.sc, jb.pop, refs.cap, rms_reference, guard=guard)
+                else:  # the same programs, the next set of airframes
+                    tuner.hold(guard)
                 before = tuner.guard_closeness(tuner.stack([g]))[0, : len(added)]
                 start, move, loss_before = _round_start(tuner, g, before)
                 state = method.init([start])
@@ -971,6 +991,7 @@ def robust_rounds(cfg: dict, jb: Job, refs: Refs, g, progress: bool, out: str, r
                     closeness_before=float(before.max()),
                     closeness_after=float(after.max()),
                 )
+            row["seconds"] = round(time.perf_counter() - t0, 1)
             rounds.append(row)
             with open(path, "w") as f:
                 gains = {k: [float(x) for x in v] for k, v in g.per_channel()._asdict().items()}

@@ -408,31 +408,62 @@ class Tuner:
         return self._programs[S_pad]
 
     def _guard_program(self, S_pad: int):
-        """The jitted hinge of every (gain set, guard airframe) pair (``Guard``) and its vjp; None without a guard."""
+        """The jitted hinge of every (gain set, guard airframe) pair (``Guard``) and its vjp; None
+        without a guard. The airframes (the scenario's per-airframe rows) and ``active`` are
+        arguments, not constants, so that ``hold`` swaps in the next round's set without a compile."""
         if self.guard is None:
             return None
         from .worst import closeness
 
-        gd, A = self.guard, self.A
-        extra = self._guard_batch(S_pad) - S_pad * A  # padded on the host, as _pad does the members' batch
-        sc = jax.tree_util.tree_map(
-            lambda x: pad_rows(np.tile(x, (S_pad,) + (1,) * (np.ndim(x) - 1)), extra) if np.ndim(x) == 2 else x,
-            gd.scenario,
-        )
-        active = np.tile(np.ones(A, bool) if gd.active is None else np.asarray(gd.active, bool), S_pad)
-        active = np.concatenate([active, np.zeros(extra, bool)])
+        gd = self.guard
+        leaves, treedef = jax.tree_util.tree_flatten(gd.scenario)
+        rows = [i for i, x in enumerate(leaves) if np.ndim(x) == 2]
 
-        def hinge(zrep):
+        def hinge(zrep, per_airframe, active):
+            full = list(leaves)
+            for i, x in zip(rows, per_airframe):
+                full[i] = x
+            sc = jax.tree_util.tree_unflatten(treedef, full)
             m = evaluate(sc, self.constraint.gains(zrep), self.controller, self._devices, self.options)
             c = closeness(m, "peak", gd.limit)
             return jnp.where(active, gd.weight * jnp.clip(c - gd.margin, 0.0, gd.cap), 0.0), (c, m.status)
 
-        def at(zrep):
-            h, pull, aux = jax.vjp(hinge, zrep, has_aux=True)
+        def at(zrep, per_airframe, active):
+            h, pull, aux = jax.vjp(lambda z: hinge(z, per_airframe, active), zrep, has_aux=True)
             (grads,) = pull(jnp.ones_like(h))
             return h, aux, grads
 
-        return jax.jit(at), jax.jit(hinge)
+        return jax.jit(at), jax.jit(hinge), rows
+
+    def _guard_args(self, S_pad: int, rows: list) -> tuple:
+        """The guard program's data for S_pad gain sets: each per-airframe row of the guard's
+        scenario and ``active``, tiled once per gain set and padded on the host to ``_guard_batch``
+        (as ``_pad`` does the members' batch: padding inside a sharded program takes collectives)."""
+        gd = self.guard
+        extra = self._guard_batch(S_pad) - S_pad * self.A
+        leaves = jax.tree_util.tree_leaves(gd.scenario)
+        per = [pad_rows(np.tile(np.asarray(leaves[i]), (S_pad, 1)), extra) for i in rows]
+        active = np.tile(np.ones(self.A, bool) if gd.active is None else np.asarray(gd.active, bool), S_pad)
+        return per, np.concatenate([active, np.zeros(extra, bool)])
+
+    def hold(self, guard: Guard) -> None:
+        """Hold the gains to another set of airframes of the same batch (the robust loop's next
+        round): the compiled programs are kept; only the airframes and ``active`` change."""
+        if self.guard is None or guard.size != self.A:
+            raise DSUDEInputError(f"guard: a Tuner holds another set of {self.A} airframes, got {guard.size}")
+        old, new = (jax.tree_util.tree_structure(g.scenario) for g in (self.guard, guard))
+        if old != new or (guard.limit, guard.margin, guard.weight, guard.cap) != (
+            self.guard.limit, self.guard.margin, self.guard.weight, self.guard.cap
+        ):  # fmt: skip
+            raise DSUDEInputError("guard: another set of airframes at the same scenario, limit, margin, weight and cap")
+        self.guard = guard
+
+    @property
+    def fail_score(self) -> float:
+        """What an inadmissible candidate scores: ``weights.fail``, and with a guard its largest
+        possible hinge sum besides, so that it ranks below every admissible one, hinges and all."""
+        gd = self.guard
+        return self.weights.fail + (0.0 if gd is None else gd.weight * gd.cap * gd.size)
 
     def _guard_batch(self, S_pad: int) -> int:
         """The guard program's batch for S_pad gain sets: S_pad x A, padded to the devices' layout."""
@@ -471,7 +502,7 @@ class Tuner:
         held = None
         if guard is not None:
             zg = self._guard_rows(zp, S_pad)
-            held = (guard[0] if grad else guard[1])(zg), S_pad
+            held = (guard[0] if grad else guard[1])(zg, *self._guard_args(S_pad, guard[2])), S_pad
         return out, mats, S, held
 
     def _damping(self, mats, grad: bool):
@@ -562,7 +593,8 @@ class Tuner:
         S = np.shape(z[0])[0]
         S_pad = self._pad(S)
         zp = type(z)(*(pad_rows(np.asarray(v), S_pad - S) for v in z))
-        _, (c, _), _ = self._program(S_pad)[2][0](self._guard_rows(zp, S_pad))  # the steps' program: no compile
+        at, _, rows = self._program(S_pad)[2]
+        _, (c, _), _ = at(self._guard_rows(zp, S_pad), *self._guard_args(S_pad, rows))  # the steps' program: no compile
         return np.asarray(c, np.float64)[: S_pad * self.A].reshape(S_pad, self.A)[:S]
 
     def score(self, z, grad: bool = False):
@@ -773,7 +805,7 @@ def _unflat(cls, X: np.ndarray):
 @dataclasses.dataclass
 class Search:
     """Shared part of the gradient-free methods: candidates scored by ``Tuner`` on the same loss
-    and admissibility checks (an inadmissible candidate scores ``weights.fail``)."""
+    and admissibility checks (an inadmissible candidate scores ``Tuner.fail_score``)."""
 
     tuner: Tuner
     popsize: int = 16
@@ -785,7 +817,7 @@ class Search:
         """(loss with inadmissible = fail, accepted, worst metrics) of flat candidates X."""
         tn = self.tuner
         per, m, _, ok = tn.score(_unflat(tn.constraint.gains_cls, np.where(s.free, X, s.fixed)))
-        return np.where(ok, per, tn.weights.fail), ok, m
+        return np.where(ok, per, tn.fail_score), ok, m
 
     def _first(self, starts: list, sampler) -> SearchState:
         """The state at the best admissible start (the first start if none is)."""
