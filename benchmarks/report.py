@@ -259,7 +259,7 @@ def main_job_brief(d: dict) -> str:
 def robust_trade(d: dict) -> str:
     """docs/tuning.md: the robust loop's margin against the fleet median and the worst peak found."""
     head = ["robust loop", "fleet median RMS [deg] (r, p, y)", "Monte Carlo failures", "worst peak found [deg]",
-            "rounds", "nominal RMS [deg]", "wall [s]"]  # fmt: skip
+            "rounds", "nominal RMS [deg]"]  # fmt: skip
     out = []
     for r in d["rows"]:
         name = "off" if r["margin"] is None else f"margin {r['margin']:g} ({20 * r['margin']:g} deg)"
@@ -267,7 +267,7 @@ def robust_trade(d: dict) -> str:
         rounds = "-" if r["margin"] is None else f"{r['rounds']}" + ("" if r["converged"] else " (cap)")
         out.append([name, " / ".join(f"{x:.3f}" for x in r["rms_p50"]), f"{r['failures']} of {r['n']:,}",
                     peak + (" (fails)" if r["worst_failed"] else ""), rounds,
-                    " / ".join(f"{x:.4f}" for x in r["nominal_rms"]), f"{r['wall_s']:.0f}"])  # fmt: skip
+                    " / ".join(f"{x:.4f}" for x in r["nominal_rms"])])  # fmt: skip
     note = (
         f"Airframe: {d['airframe']}. Each margin resumes the loop-off run's main search (the same gains before "
         "the loop); the worst peak is the report's combined search (4096 simulations, seed 0)."
