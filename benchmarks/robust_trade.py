@@ -11,7 +11,7 @@ combined search, 4096 simulations, seed 0), the robust rounds and the command's 
 Writes benchmarks/results/robust_trade.json and docs/figures/robust_trade.png: the fleet median against the worst peak
 found, one point per margin.
 
-    python benchmarks/robust_trade.py                         # the paper's airframe (about 30 min)
+    python benchmarks/robust_trade.py                         # the paper's airframe: the main job, then once per margin
     python benchmarks/robust_trade.py --margins 0.75 0.5 --no-save
 """
 
