@@ -231,6 +231,11 @@ class Guard(NamedTuple):
         return _members(self.scenario)
 
 
+def _airframe_rows(leaves: list) -> list[int]:
+    """Which of a batched scenario's leaves hold one row per airframe (the 2-D ones)."""
+    return [i for i, x in enumerate(leaves) if np.ndim(x) == 2]
+
+
 def _members(sc: Scenario) -> int:
     """The number of airframes in a (possibly batched) scenario: 1 if unbatched."""
     return max((np.shape(x)[0] for x in jax.tree_util.tree_leaves(sc) if np.ndim(x) == 2), default=1)
@@ -417,7 +422,7 @@ class Tuner:
 
         gd = self.guard
         leaves, treedef = jax.tree_util.tree_flatten(gd.scenario)
-        rows = [i for i, x in enumerate(leaves) if np.ndim(x) == 2]
+        rows = _airframe_rows(leaves)
 
         def hinge(zrep, per_airframe, active):
             full = list(leaves)
@@ -433,16 +438,16 @@ class Tuner:
             (grads,) = pull(jnp.ones_like(h))
             return h, aux, grads
 
-        return jax.jit(at), jax.jit(hinge), rows
+        return jax.jit(at), jax.jit(hinge)
 
-    def _guard_args(self, S_pad: int, rows: list) -> tuple:
+    def _guard_args(self, S_pad: int) -> tuple:
         """The guard program's data for S_pad gain sets: each per-airframe row of the guard's
         scenario and ``active``, tiled once per gain set and padded on the host to ``_guard_batch``
         (as ``_pad`` does the members' batch: padding inside a sharded program takes collectives)."""
         gd = self.guard
         extra = self._guard_batch(S_pad) - S_pad * self.A
         leaves = jax.tree_util.tree_leaves(gd.scenario)
-        per = [pad_rows(np.tile(np.asarray(leaves[i]), (S_pad, 1)), extra) for i in rows]
+        per = [pad_rows(np.tile(np.asarray(leaves[i]), (S_pad, 1)), extra) for i in _airframe_rows(leaves)]
         active = np.tile(np.ones(self.A, bool) if gd.active is None else np.asarray(gd.active, bool), S_pad)
         return per, np.concatenate([active, np.zeros(extra, bool)])
 
@@ -451,8 +456,12 @@ class Tuner:
         round): the compiled programs are kept; only the airframes and ``active`` change."""
         if self.guard is None or guard.size != self.A:
             raise DSUDEInputError(f"guard: a Tuner holds another set of {self.A} airframes, got {guard.size}")
-        old, new = (jax.tree_util.tree_structure(g.scenario) for g in (self.guard, guard))
-        if old != new or (guard.limit, guard.margin, guard.weight, guard.cap) != (
+        (old, old_def), (new, new_def) = (jax.tree_util.tree_flatten(g.scenario) for g in (self.guard, guard))
+        # the programs hold the old set's shared leaves as constants: only the per-airframe rows may differ
+        same = old_def == new_def and all(
+            np.array_equal(a, b) for i, (a, b) in enumerate(zip(old, new)) if i not in _airframe_rows(old)
+        )
+        if not same or (guard.limit, guard.margin, guard.weight, guard.cap) != (
             self.guard.limit, self.guard.margin, self.guard.weight, self.guard.cap
         ):  # fmt: skip
             raise DSUDEInputError("guard: another set of airframes at the same scenario, limit, margin, weight and cap")
@@ -502,7 +511,7 @@ class Tuner:
         held = None
         if guard is not None:
             zg = self._guard_rows(zp, S_pad)
-            held = (guard[0] if grad else guard[1])(zg, *self._guard_args(S_pad, guard[2])), S_pad
+            held = (guard[0] if grad else guard[1])(zg, *self._guard_args(S_pad)), S_pad
         return out, mats, S, held
 
     def _damping(self, mats, grad: bool):
@@ -593,8 +602,8 @@ class Tuner:
         S = np.shape(z[0])[0]
         S_pad = self._pad(S)
         zp = type(z)(*(pad_rows(np.asarray(v), S_pad - S) for v in z))
-        at, _, rows = self._program(S_pad)[2]
-        _, (c, _), _ = at(self._guard_rows(zp, S_pad), *self._guard_args(S_pad, rows))  # the steps' program: no compile
+        at = self._program(S_pad)[2][0]
+        _, (c, _), _ = at(self._guard_rows(zp, S_pad), *self._guard_args(S_pad))  # the steps' program: no compile
         return np.asarray(c, np.float64)[: S_pad * self.A].reshape(S_pad, self.A)[:S]
 
     def score(self, z, grad: bool = False):
