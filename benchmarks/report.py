@@ -256,6 +256,25 @@ def main_job_brief(d: dict) -> str:
     )
 
 
+def robust_trade(d: dict) -> str:
+    """docs/tuning.md: the robust loop's margin against the fleet median and the worst peak found."""
+    head = ["robust loop", "fleet median RMS [deg] (r, p, y)", "Monte Carlo failures", "worst peak found [deg]",
+            "rounds", "nominal RMS [deg]"]  # fmt: skip
+    out = []
+    for r in d["rows"]:
+        name = "off" if r["margin"] is None else f"margin {r['margin']:g} ({20 * r['margin']:g} deg)"
+        peak = "diverged" if r["worst_peak_deg"] is None else f"{r['worst_peak_deg']:.1f}"
+        rounds = "-" if r["margin"] is None else f"{r['rounds']}" + ("" if r["converged"] else " (cap)")
+        out.append([name, " / ".join(f"{x:.3f}" for x in r["rms_p50"]), f"{r['failures']} of {r['n']:,}",
+                    peak + (" (fails)" if r["worst_failed"] else ""), rounds,
+                    " / ".join(f"{x:.4f}" for x in r["nominal_rms"])])  # fmt: skip
+    note = (
+        f"Airframe: {d['airframe']}. Each margin resumes the loop-off run's main search (the same gains before "
+        "the loop); the worst peak is the report's combined search (4096 simulations, seed 0)."
+    )
+    return f"{_origin(d)} {note}\n\n{_table(head, out)}"
+
+
 def unconfigured(d: dict) -> str:
     rows, batches = d["rows"], [str(b) for b in d["batches"]]
     names = {
@@ -293,6 +312,7 @@ RENDER = {
     "main_job": main_job,
     "main_job_brief": main_job_brief,
     "unconfigured": unconfigured,
+    "robust_trade": robust_trade,
 }
 SOURCE = {
     "throughput_brief": "throughput",

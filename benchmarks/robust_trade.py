@@ -8,7 +8,8 @@ Per run, from its report.json: the fleet median RMS and the failures of the Mont
 (10,000 fresh airframes, seed 0), the worst peak the report's worst-case search finds (the
 combined search, 4096 simulations, seed 0), the robust rounds and the command's wall time.
 
-Writes benchmarks/results/robust_trade.json and docs/figures/robust_trade.png: the fleet median against the worst peak
+Writes benchmarks/results/robust_trade.json (benchmarks/report.py renders it into
+docs/tuning.md) and docs/figures/robust_trade.png: the fleet median against the worst peak
 found, one point per margin.
 
     python benchmarks/robust_trade.py                         # the paper's airframe: the main job, then once per margin
