@@ -174,6 +174,17 @@ def test_guard_adds_each_airframes_hinge_and_its_gradient():
     loose.hold(tu.Guard(again, limit, margin, weight, active=np.array([True, True, False])))
     held, m = loose.loss(z)
     assert loose._programs == programs and np.all(m.status == dj.OK)
+    # the programs hold the shared leaves and the hinge as constants: a set that differs there is refused
+    leaves, tdef = jax.tree_util.tree_flatten(again)
+    i = next(i for i, x in enumerate(leaves) if i not in tu._airframe_rows(leaves) and np.size(x))
+    leaves[i] = np.asarray(leaves[i]) + 0.01
+    shifted = jax.tree_util.tree_unflatten(tdef, leaves)
+    for other in (tu.Guard(shifted, limit, margin, weight), tu.Guard(again, limit, 2 * margin, weight)):
+        with pytest.raises(dj.DSUDEInputError, match="guard: another set of airframes at the same scenario"):
+            loose.hold(other)
+    fewer = U.apply(sc.replace(max_delay_steps=80), {k: v[:2] for k, v in draws.items()}, keys[:2])
+    with pytest.raises(dj.DSUDEInputError, match="holds another set of 3 airframes, got 2"):
+        loose.hold(tu.Guard(fewer, limit, margin, weight))
     for i, own in enumerate(owns):
         np.testing.assert_allclose(held[i] - base[i], 2 * weight * max(own[1] - margin, 0), rtol=1e-9)
 
