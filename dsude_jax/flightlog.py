@@ -1,4 +1,4 @@
-"""Flight logs for identification: a CSV with a header row, or a PX4 ULog.
+"""Flight logs for identification: a CSV with a header row, a PX4 ULog or an ArduPilot DataFlash log.
 
 CSV columns (a header row; any order; other columns are ignored)::
 
@@ -8,17 +8,27 @@ CSV columns (a header row; any order; other columns are ignored)::
     u_phi, u_theta, u_psi  commanded torques [N m]
     phi_d, theta_d, psi_d  the reference the loop flew [rad]     optional
 
-A ULog (PX4; read with ``pyulog``) gives the angles from ``vehicle_attitude``
-(quaternion), the rates from ``vehicle_angular_velocity`` and the commands from
-``vehicle_torque_setpoint`` or ``actuator_controls_0``. Those commands are
-normalised (-1..1), not N m: ``FlightLog.normalised`` is True and the
-identification fits a torque scale per axis in place of J (see
-``studies.identify``).
+A ULog (``.ulg``, PX4; read with ``pyulog``) gives the angles from ``vehicle_attitude``
+(quaternion), the rates from ``vehicle_angular_velocity`` or, where an older PX4 has
+none, from ``vehicle_attitude``'s ``rollspeed``, ``pitchspeed``, ``yawspeed`` or the gyro
+in ``sensor_combined``, and the commands from ``vehicle_torque_setpoint`` or
+``actuator_controls_0``, each on its ``timestamp_sample`` where the topic has one. A
+DataFlash log (``.bin``, ArduPilot; read with ``pymavlink``) gives the angles from ATT
+(Roll, Pitch, Yaw [deg]), the rates and commands from RATE (R, P, Y [deg/s]; ROut,
+POut, YOut). Those commands are normalised (-1..1), not N m: ``FlightLog.normalised``
+is True and the identification fits a torque scale per axis in place of J (see
+``studies.identify``). Both are cut to their longest airborne part: the land detector
+or ArduPilot's flight events where the log has them, else the thrust above
+``THRUST_AIRBORNE``.
 
 ``read(path)`` checks what the identification relies on and raises
 ``DSUDEInputError`` with one line naming the file and the problem: a missing
-column, a non-finite value, time not increasing, a log too short to fit, or
-torques that look like mN m (or kN m) rather than N m.
+column or topic, a non-finite value, time not increasing, a vehicle that never
+flew, commands that never move, a log too short to fit, or torques that look like
+mN m (or kN m) rather than N m. A log that drops out (a gap of more than
+``DROPOUT_PERIODS`` of a signal's periods and ``DROPOUT_MIN``) is cut to its longest
+part without one, or refused with the times it drops out where no part is long
+enough; ``FlightLog.notes`` says what was cut, and where the rates came from.
 """
 
 from __future__ import annotations
@@ -43,6 +53,14 @@ MIN_SAMPLES = 50
 # like mN m or N mm: the factor 1000 the identification would otherwise put into J.
 TORQUE_LOW = 1e-4  # [N m]
 TORQUE_HIGH = 50.0  # [N m]
+# Normalised thrust (0..1) above which a multirotor is taken as airborne where the log has no
+# land detector or flight events: above the idle spin of armed motors (ArduPilot's MOT_SPIN_ARM
+# 0.1, MOT_SPIN_MIN 0.15 by default), below the hover thrust of any airframe that flies.
+THRUST_AIRBORNE = 0.2
+# A gap in a signal of more than DROPOUT_PERIODS of its median period and more than DROPOUT_MIN
+# is a dropout: the logger lost data there (a busy SD card), and a fit across it would invent it.
+DROPOUT_PERIODS = 5.0
+DROPOUT_MIN = 0.05  # [s]
 
 
 class FlightLog(NamedTuple):
@@ -57,6 +75,7 @@ class FlightLog(NamedTuple):
     u: np.ndarray  # (k, 3) [N m], or normalised (-1..1) where ``normalised``
     Theta_d: np.ndarray | None  # (n, 3) [rad] on ``t``
     normalised: bool
+    notes: tuple = ()  # what the reader chose or cut (the rates' source, dropouts), in words
 
     @property
     def span(self) -> tuple[float, float]:
@@ -81,14 +100,69 @@ class FlightLog(NamedTuple):
         return log
 
 
-def read(path: str | os.PathLike, topic: str | None = None) -> FlightLog:
-    """A CSV or a ULog (by extension ``.ulg``); ``topic`` picks the ULog command topic."""
+def read(path: str | os.PathLike, topic: str | None = None, t0: float | None = None, t1: float | None = None):
+    """A CSV, a ULog (``.ulg``) or a DataFlash log (``.bin``), cut to [t0, t1] and to its
+    longest part without a dropout; ``topic`` picks the ULog command topic."""
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise DSUDEInputError(f"{path}: no such file")
-    log = read_ulog(path, topic) if path.lower().endswith(".ulg") else read_csv(path)
+    ext = os.path.splitext(path)[1].lower()
+    if topic is not None and ext != ".ulg":
+        raise DSUDEInputError(f"--topic {topic}: picks a ULog (.ulg) topic; {path} is not a ULog")
+    log = {".ulg": lambda: read_ulog(path, topic), ".bin": lambda: read_dataflash(path)}.get(
+        ext, lambda: read_csv(path)
+    )()
     check(log)
-    return log
+    if t0 is not None or t1 is not None:
+        log = log.window(t0, t1)
+    return without_dropouts(log)
+
+
+def dropouts(log: FlightLog) -> list[tuple[float, float, str]]:
+    """The log's dropouts within its span, in time order, overlapping gaps of its signals as one:
+    (last sample before, first after [s], the signals that drop out)."""
+    a, b = log.span
+    gaps = []
+    for name, t in (("attitude", log.t), ("rates", log.t_omega), ("commands", log.t_u)):
+        if t is None:
+            continue
+        d = np.diff(t)
+        for i in np.flatnonzero(d > max(DROPOUT_PERIODS * float(np.median(d)), DROPOUT_MIN)):
+            if t[i + 1] > a and t[i] < b:
+                gaps.append((float(t[i]), float(t[i + 1]), name))
+    merged = []
+    for g0, g1, name in sorted(gaps):
+        if merged and g0 <= merged[-1][1]:
+            m0, m1, names = merged[-1]
+            merged[-1] = (m0, max(m1, g1), names if name in names.split(", ") else f"{names}, {name}")
+        else:
+            merged.append((g0, g1, name))
+    return merged
+
+
+def without_dropouts(log: FlightLog) -> FlightLog:
+    """The log's longest part between dropouts (``dropouts``), with a note that says so; the
+    log unchanged where it has none; refused where no part is long enough to fit."""
+    gaps = dropouts(log)
+    if not gaps:
+        return log
+    a, b = log.span
+    parts, start = [], a
+    for g0, g1, _ in gaps:
+        if g0 > start:
+            parts.append((start, g0))
+        start = max(start, g1)
+    parts.append((start, b))
+    best = max(parts, key=lambda p: p[1] - p[0])
+    where = ", ".join(f"{g0:.2f}-{g1:.2f} s ({n})" for g0, g1, n in gaps[:4])
+    where += f" and {len(gaps) - 4} more" if len(gaps) > 4 else ""
+    if best[1] - best[0] < MIN_DURATION:
+        raise DSUDEInputError(
+            f"{log.source}: the log drops out {len(gaps)} time(s), at {where}; its longest part without a "
+            f"dropout is {best[1] - best[0]:.3g} s, and a fit needs at least {MIN_DURATION:g} s"
+        )
+    note = f"the log drops out at {where}: fitted {best[0]:.2f}-{best[1]:.2f} s, its longest part without a dropout"
+    return log.window(*best)._replace(notes=log.notes + (note,))
 
 
 def read_csv(path: str) -> FlightLog:
@@ -143,48 +217,145 @@ def read_ulog(path: str, topic: str | None = None) -> FlightLog:
         ulog = ULog(path)
     except Exception as e:  # pyulog raises bare exceptions on a corrupt file
         raise DSUDEInputError(f"{path}: not a readable ULog ({type(e).__name__}: {e})") from None
-    data = {d.name: d for d in ulog.data_list if d.multi_id == 0}
+    data = {d.name: d.data for d in ulog.data_list if d.multi_id == 0}
     t_start = ulog.start_timestamp  # [us]; times are kept from the log's start
 
+    def has(name, fields):
+        return name in data and all(f in data[name] for f in fields)
+
     def topic_data(name, fields):
-        d = data.get(name)
-        if d is None:
+        if name not in data:
             raise DSUDEInputError(f"{path}: no {name} topic in the log")
-        miss = [f for f in fields if f not in d.data]
+        miss = [f for f in fields if f not in data[name]]
         if miss:
             raise DSUDEInputError(f"{path}: topic {name} lacks field(s) {', '.join(miss)}")
-        return (d.data["timestamp"] - t_start) * 1e-6, [np.asarray(d.data[f], float) for f in fields]
+        d = data[name]
+        # the instant the sample was taken where the topic logs it; ``timestamp`` is when it was published
+        ts = d["timestamp_sample"] if "timestamp_sample" in d else d["timestamp"]
+        t = (np.asarray(ts, float) - t_start) * 1e-6
+        x = np.stack([np.asarray(d[f], float) for f in fields], 1)
+        keep = np.concatenate([[True], np.diff(t) > 0])  # a repeated sample time: the same sample
+        return t[keep], x[keep]
 
     t, q = topic_data("vehicle_attitude", [f"q[{i}]" for i in range(4)])
-    Theta = _euler_zyx(np.stack(q, 1))
-    tw, w = topic_data("vehicle_angular_velocity", [f"xyz[{i}]" for i in range(3)])
+    Theta = _euler_zyx(q)
+    notes = []
+    rates = (
+        ("vehicle_angular_velocity", [f"xyz[{i}]" for i in range(3)]),
+        ("vehicle_attitude", ["rollspeed", "pitchspeed", "yawspeed"]),
+        ("sensor_combined", [f"gyro_rad[{i}]" for i in range(3)]),
+    )
+    src = next(((n, f) for n, f in rates if has(n, f)), None)
+    tw, w = topic_data(*src) if src else (None, None)
+    if src is None:
+        notes.append(
+            "no body rates in the log (vehicle_angular_velocity, vehicle_attitude's, sensor_combined): "
+            "the fit uses the angles alone"
+        )
+    elif src[0] != "vehicle_angular_velocity":
+        notes.append(f"body rates from {src[0]} ({', '.join(src[1])}): the log has no vehicle_angular_velocity")
     choices = [topic] if topic else ["vehicle_torque_setpoint", "actuator_controls_0"]
     fields = {"vehicle_torque_setpoint": [f"xyz[{i}]" for i in range(3)]}
     found = next((c for c in choices if c in data), None)
     if found is None:
         raise DSUDEInputError(f"{path}: no command topic ({' or '.join(choices)}) in the log")
     tu, u = topic_data(found, fields.get(found, [f"control[{i}]" for i in range(3)]))
-    # airborne only: the landed phases hold the commands at zero while the attitude rests on the ground
+    log = FlightLog(path, t, Theta, tw, w, tu, u, None, True, tuple(notes))
     land = data.get("vehicle_land_detected")
-    log = FlightLog(path, t, Theta, tw, np.stack(w, 1), tu, np.stack(u, 1), None, True)
-    if land is not None and "landed" in land.data:
-        tl, landed = (land.data["timestamp"] - t_start) * 1e-6, np.asarray(land.data["landed"], bool)
-        air = _longest_airborne(tl, landed, log.span)
-        if air is not None:
-            log = log.window(*air)
-    return log
+    if land is not None and "landed" in land:
+        tl = (np.asarray(land["timestamp"], float) - t_start) * 1e-6
+        return _airborne(log, tl, np.asarray(land["landed"], bool), "the land detector (vehicle_land_detected)")
+    thrusts = (
+        ("actuator_controls_0", "control[3]"),
+        ("vehicle_thrust_setpoint", "xyz[2]"),
+        ("vehicle_rates_setpoint", "thrust"),
+        ("vehicle_rates_setpoint", "thrust_body[2]"),
+    )
+    th = next(((n, f) for n, f in thrusts if has(n, [f])), None)
+    if th is None:
+        return log
+    tt, thrust = topic_data(th[0], [th[1]])
+    return _airborne(log, tt, np.abs(thrust[:, 0]) <= THRUST_AIRBORNE, f"the thrust ({th[0]} {th[1]})", thrust[:, 0])
+
+
+def read_dataflash(path: str) -> FlightLog:
+    """An ArduPilot DataFlash log: ATT's angles, RATE's rates and normalised outputs, cut to the
+    airborne part (flight events, STAT.isFlying, else the throttle: CTUN.ThO or RATE.AOut)."""
+    try:
+        from pymavlink import DFReader
+    except ImportError:  # pragma: no cover - a dependency
+        raise DSUDEInputError(f"{path}: reading a DataFlash log needs pymavlink (pip install pymavlink)") from None
+    want = {
+        "ATT": ("TimeUS", "Roll", "Pitch", "Yaw"),
+        "RATE": ("TimeUS", "R", "P", "Y", "ROut", "POut", "YOut", "AOut"),
+        "CTUN": ("TimeUS", "ThO"),
+        "STAT": ("TimeUS", "isFlying"),
+        "EV": ("TimeUS", "Id"),
+    }
+    rows = {k: [] for k in want}
+    try:
+        reader = DFReader.DFReader_binary(path)
+        while (m := reader.recv_match(type=list(want))) is not None:
+            name = m.get_type()
+            rows[name].append(tuple(getattr(m, f, np.nan) for f in want[name]))
+    except Exception as e:  # pymavlink raises bare exceptions on a corrupt file
+        raise DSUDEInputError(f"{path}: not a readable DataFlash log ({type(e).__name__}: {e})") from None
+    for name, what in (("ATT", "attitude"), ("RATE", "the rate controller's rates and outputs")):
+        if not rows[name]:
+            raise DSUDEInputError(
+                f"{path}: no {name} messages ({what}) in the log; ArduPilot logs them with LOG_BITMASK's "
+                "attitude bits (ATTITUDE_FAST: at the loop rate)"
+            )
+    arr = {k: np.asarray(v, float).reshape(-1, len(want[k])) for k, v in rows.items()}
+
+    def timed(a):
+        t = a[:, 0] * 1e-6
+        keep = np.concatenate([[True], np.diff(t) > 0])
+        return t[keep], a[keep, 1:]
+
+    t, att = timed(arr["ATT"])
+    tr, rate = timed(arr["RATE"])
+    Theta = np.unwrap(np.radians(att), axis=0)  # ArduPilot's yaw runs 0..360 deg
+    log = FlightLog(path, t, Theta, tr, np.radians(rate[:, :3]), tr, rate[:, 3:6], None, True)
+    ev = arr["EV"]
+    # ArduPilot's flight events (AP_Logger LogEvent): 10 armed, 11 disarmed, 18 landed, 28 airborne
+    ev = ev[np.isin(ev[:, 1], (10, 11, 18, 28))]
+    if np.any(ev[:, 1] == 28):
+        return _airborne(log, ev[:, 0] * 1e-6, ev[:, 1] != 28, "the flight events (EV: NOT_LANDED, LAND_COMPLETE)")
+    if len(arr["STAT"]):
+        ts, st = timed(arr["STAT"])
+        return _airborne(log, ts, st[:, 0] < 0.5, "STAT.isFlying")
+    tc, thr = timed(arr["CTUN"]) if len(arr["CTUN"]) else (tr, rate[:, 6:7])
+    name = "CTUN.ThO" if len(arr["CTUN"]) else "RATE.AOut"
+    return _airborne(log, tc, thr[:, 0] <= THRUST_AIRBORNE, f"the throttle ({name})", thr[:, 0])
+
+
+def _airborne(log: FlightLog, tl, landed, what: str, thrust=None) -> FlightLog:
+    """The log cut to its longest airborne interval by ``landed`` at times ``tl``; refused if it
+    never flew, in one line naming ``what`` said so (and the largest ``thrust`` where it is the throttle)."""
+    air = _longest_airborne(tl, landed, log.span)
+    if air is None:
+        if thrust is None:
+            said = f"{what} says landed throughout"
+        else:
+            top = float(np.max(np.abs(thrust)))
+            said = f"{what} never exceeds {top:.3g} (airborne above {THRUST_AIRBORNE:g} of full)"
+        raise DSUDEInputError(f"{log.source}: the vehicle never flew: {said}; identification needs a log of a flight")
+    return log.window(*air)
 
 
 def _longest_airborne(tl, landed, span):
-    """The longest interval the land detector says is airborne, within ``span``; None if none."""
+    """The longest interval ``landed`` (a series at times ``tl``, each value holding until the
+    next) says is airborne, within ``span``; None if none."""
     best, start = None, None
     edges = list(zip(tl, landed)) + [(span[1], True)]
     for ti, lnd in edges:
         if not lnd and start is None:
             start = max(ti, span[0])
         elif lnd and start is not None:
-            if best is None or ti - start > best[1] - best[0]:
-                best = (start, min(ti, span[1]))
+            end = min(ti, span[1])
+            if end > start and (best is None or end - start > best[1] - best[0]):
+                best = (start, end)
             start = None
     return best
 
@@ -215,6 +386,11 @@ def check(log: FlightLog) -> None:
     for name, x in (("angles", log.Theta), ("rates", log.omega), ("commands", log.u), ("reference", log.Theta_d)):
         if x is not None and not np.all(np.isfinite(x)):
             raise DSUDEInputError(f"{p}: the {name} hold NaN or inf")
+    if np.all(np.ptp(log.u, axis=0) <= 1e-9 + 1e-6 * float(np.abs(log.u).max())):
+        raise DSUDEInputError(
+            f"{p}: the commands never move (each axis holds one value): a log identifies the airframe "
+            "only through its response to changing commands"
+        )
     a, b = log.span
     if b - a < MIN_DURATION:
         raise DSUDEInputError(f"{p}: {b - a:.3g} s of flight; a fit needs at least {MIN_DURATION:g} s")
@@ -234,4 +410,4 @@ def check(log: FlightLog) -> None:
             )
 
 
-__all__ = ["FlightLog", "check", "read", "read_csv", "read_ulog"]
+__all__ = ["FlightLog", "check", "dropouts", "read", "read_csv", "read_dataflash", "read_ulog", "without_dropouts"]

@@ -15,6 +15,7 @@ import tomllib
 
 import numpy as np
 import pytest
+from log_writers import OLD_PX4, DataFlash, write_dataflash, write_px4_ulog
 from reference_solver import SampledFlight, write_log_csv
 
 from dsude_jax import airframe as airframes
@@ -157,6 +158,13 @@ def _good_rows(n=400, dt=0.01, scale=1.0):
         ("ulog_no_J", r"normalised.*give J with --J"),
         ("no_file", r"no such file"),
         ("td_step", r"--td-step: allowed \(0, 0\.1\]"),
+        # pyulog's AUAV X2.1 on an older PX4 (tests/data), carried by hand: never armed, thrust 0
+        ("never_flew", r"never flew: the thrust \(actuator_controls_0 control\[3\]\) never exceeds 0 "),
+        ("bin_on_ground", r"never flew: the throttle \(CTUN\.ThO\) never exceeds 0\.1 "),
+        ("bin_no_rate", r"no RATE messages .* LOG_BITMASK"),
+        ("frozen", r"the commands never move"),
+        ("dropouts", r"drops out 2 time\(s\), at 1\.49-2\.00 s \(attitude, commands\), 3\.49-4\.00 s .*is 1\.49 s"),
+        ("topic", r"--topic vehicle_torque_setpoint: picks a ULog"),
     ],
 )
 def test_bad_log_is_one_line_exit_2(case, match, tmp_path, capsys):
@@ -184,6 +192,23 @@ def test_bad_log_is_one_line_exit_2(case, match, tmp_path, capsys):
         path = ULOG
     elif case == "no_file":
         path = str(tmp_path / "none.csv")
+    elif case == "never_flew":
+        path = OLD_PX4
+    elif case in ("bin_on_ground", "bin_no_rate"):
+        path = str(tmp_path / "a.bin")
+        df = DataFlash()
+        for k in range(400):
+            df.add("ATT", 10_000 * k, Roll=math.sin(k / 20))
+            df.add("CTUN", 10_000 * k, ThO=0.1)
+            if case == "bin_on_ground":
+                df.add("RATE", 10_000 * k, ROut=0.1 * math.sin(k / 20), AOut=0.1)
+        df.write(path)
+    elif case == "frozen":
+        path = _bad(tmp_path, "a.csv", [r[:4] + [0.01, 0.02, 0.0] for r in rows])
+    elif case == "dropouts":  # 1.5 s between gaps of half a second: no part long enough to fit
+        path = _bad(tmp_path, "a.csv", [r for r in _good_rows(600) if (r[0] + 0.005) % 2.0 < 1.5])
+    elif case == "topic":
+        path, args = _bad(tmp_path, "a.csv", rows), ["--topic", "vehicle_torque_setpoint"]
     else:
         path, args = _bad(tmp_path, "a.csv", rows), ["--td-step", "0.5"]
     rc = cli.main([path, "--out", str(tmp_path / "x.toml"), "--no-progress", *args])
@@ -191,3 +216,62 @@ def test_bad_log_is_one_line_exit_2(case, match, tmp_path, capsys):
     assert rc == 2 and len(err) == 1, err
     assert __import__("re").search(match, err[0]), err[0]
     assert not (tmp_path / "x.toml").exists()
+
+
+# ------------------------------------------------------------ autopilot logs as users have them
+
+SCALE = (0.4, 0.4, 0.25)  # [N m per unit command]: what the fit's torque scales must find
+
+
+@pytest.fixture(scope="module")
+def flight():
+    return _log(4e-3, 6.0, seed=1, sine=False)
+
+
+def test_dataflash_reads_attitude_rates_outputs_and_the_airborne_part(flight, tmp_path):
+    """An ArduPilot DataFlash log (tests/log_writers.py, from the format's document): ATT in
+    centidegrees and yaw on 0..360, RATE in deg/s and normalised outputs, 1 s armed on the
+    ground first. The reader gives the flight back on its own time base, cut at the airborne
+    event or, without flight events, where the throttle leaves idle."""
+    for events in (True, False):
+        path = tmp_path / f"flight_{events}.bin"
+        write_dataflash(path, flight, SCALE, t_boot=3.0, takeoff=1.0, events=events)
+        log = flightlog.read(path)
+        assert log.normalised and log.span == pytest.approx((3.0, 9.0))
+        n = len(flight["t"])
+        np.testing.assert_allclose(log.t, flight["t"] + 3.0, atol=1e-6)
+        np.testing.assert_allclose(log.Theta, flight["Theta"], atol=math.radians(0.006))  # centidegrees
+        np.testing.assert_allclose(log.omega, flight["omega"], rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(log.u * SCALE, flight["u"], rtol=1e-6, atol=1e-9)
+        assert len(log.t_u) == n and log.notes == ()
+
+
+def test_older_px4_and_ardupilot_logs_fit_through_the_cli(flight, tmp_path):
+    """The command end to end on the two autopilots' logs of one flight (J given, normalised
+    commands): ArduPilot at the loop's rate recovers the torque scales, Ta and td; an older
+    PX4 whose logger wrote the commands at 50 Hz (every 5th sample of the 250 Hz loop), the
+    attitude at 125 Hz and dropped out for 0.3 s says where its rates came from, what it cut,
+    and that 20 ms between commands cannot place td on a 5 ms grid: td's interval is widened
+    to +-10 ms around the estimate and holds the truth."""
+    J = [str(v) for v in TRUTH["J"]]
+    bin_, ulg = tmp_path / "flight.bin", tmp_path / "old_px4.ulg"
+    write_dataflash(bin_, flight, SCALE)
+    write_px4_ulog(ulg, flight, SCALE, command_every=5, attitude_every=2, gap=(1.0, 1.3))
+    out = tmp_path / "ardupilot.toml"
+    _identify_cli(bin_, "--J", *J, "--td-max", "0.06", "--no-sinusoid", "--out", out)
+    est = _fit_json(out)["estimates"]
+    for ax, s in zip(("phi", "theta", "psi"), SCALE):
+        assert est[f"torque_scale_{ax}"]["value"] == pytest.approx(s, rel=0.01)
+    assert est["Ta"]["value"] == pytest.approx(TRUTH["Ta"], rel=0.02)
+    assert est["td"]["value"] == pytest.approx(TRUTH["td"]) and est["td"]["determined"]
+    out = tmp_path / "px4.toml"
+    stdout = _identify_cli(ulg, "--J", *J, "--td-max", "0.08", "--no-sinusoid", "--out", out)
+    fit = _fit_json(out)
+    notes = "\n".join(fit["notes"])
+    assert "body rates from vehicle_attitude" in notes and "note: body rates" in stdout
+    assert "the log drops out at 1.98-2.32 s (commands, attitude, rates): fitted 2.32-7.00 s" in notes
+    assert "logged at 50 Hz (every 20 ms)" in notes
+    td = fit["estimates"]["td"]
+    assert td["hi"] - td["lo"] >= 0.02 - 1e-9 and td["lo"] <= TRUTH["td"] <= td["hi"], td
+    for ax, s in zip(("phi", "theta", "psi"), SCALE):
+        assert fit["estimates"][f"torque_scale_{ax}"]["value"] == pytest.approx(s, rel=0.03)

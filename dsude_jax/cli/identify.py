@@ -8,13 +8,22 @@ sinusoidal disturbance torques. The loop that flew the log may be any controller
 Examples:
   identify.py flight.csv --out my_quad.toml
   identify.py log.ulg --J 0.03 0.03 0.05 --out my_quad.toml   # PX4: commands are normalised
+  identify.py 00000042.BIN --J 0.03 0.03 0.05 --out my_quad.toml   # ArduPilot: normalised too
   identify.py flight.csv --t0 12 --t1 60 --td-max 0.3 --out my_quad.toml
 
 A CSV log has a header row: t [s], phi, theta, psi [rad], optional p, q, r
 [rad/s], u_phi, u_theta, u_psi [N m], optional phi_d, theta_d, psi_d. A ULog
-(.ulg) is read with pyulog: vehicle_attitude, vehicle_angular_velocity, and
-vehicle_torque_setpoint or actuator_controls_0 (normalised: give J with --J,
-and the fit finds a torque scale per axis), cut to its longest airborne part.
+(.ulg, PX4) is read with pyulog: vehicle_attitude, the rates from
+vehicle_angular_velocity (an older PX4's vehicle_attitude rates or
+sensor_combined's gyro without it), and vehicle_torque_setpoint or
+actuator_controls_0. A DataFlash log (.bin, ArduPilot) is read with pymavlink:
+ATT's angles, RATE's rates and outputs. Both have normalised commands: give J
+with --J, and the fit finds a torque scale per axis. Both are cut to their
+longest airborne part (the land detector or flight events, else the thrust);
+a log that never flew, whose commands never move, or that drops out with no
+part long enough left is refused. A log's dropouts are cut around, and a
+command log too slow for the dead-time grid widens td's interval; the notes
+printed at the end say so.
 
 Writes --out (the airframe file: tune.py --airframe, montecarlo.py --airframe),
 and beside it STEM_fit.json (every estimate with its standard error, 95%
@@ -38,7 +47,7 @@ def parser() -> argparse.ArgumentParser:
         prog="identify.py", description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )  # fmt: skip
-    ap.add_argument("log", help="flight log: .csv (torques in N m) or .ulg (PX4)")
+    ap.add_argument("log", help="flight log: .csv (torques in N m), .ulg (PX4) or .bin (ArduPilot)")
     ap.add_argument("--out", default="airframe.toml", help="airframe file to write (default airframe.toml)")
     ap.add_argument("--name", help="the airframe's name (default: the log's file name)")
     ap.add_argument("--J", type=float, nargs=3, metavar=("JX", "JY", "JZ"), help="known inertia [kg m^2]; "
@@ -90,9 +99,7 @@ def main(argv=None) -> int:
         _check(args)
         from dsude_jax import flightlog
 
-        log = flightlog.read(args.log, args.topic)
-        if args.t0 is not None or args.t1 is not None:
-            log = log.window(args.t0, args.t1)
+        log = flightlog.read(args.log, args.topic, args.t0, args.t1)
         if log.normalised and args.J is None:
             raise DSUDEInputError(
                 f"{args.log}: the commands are normalised (-1..1), so J cannot be told from the torque scale; "

@@ -411,7 +411,8 @@ def _identify(log, dt, segment, td_step, td_max, sinusoid, J_known, Ta0, iterati
             f"{log.source}: the commands are normalised, so J cannot be told from the torque scale; give J (--J)"
         )
     pb = Problem(log, dt, segment, J_known)
-    notes = []
+    notes = list(log.notes)
+    hold = _command_hold(log, td_step, notes)
     sigma = (math.radians(0.1), math.radians(0.5))
     b0 = _b_guess(log, pb, J_known)
     fn = _Jitted(pb, False)
@@ -469,7 +470,7 @@ def _identify(log, dt, segment, td_step, td_max, sinusoid, J_known, Ta0, iterati
         N = int(grid[moved])
         x, cost, Jm, more = _lm(fn, x, N, sigma, iterations)
         its += more
-    est, cond = _estimates(x, Jm, sine, pb, J_known, grid * dt, chi2, N * dt, td_step, notes)
+    est, cond = _estimates(x, Jm, sine, pb, J_known, grid * dt, chi2, N * dt, td_step, hold, notes)
     r = np.asarray(fn.r(x, N, jnp.asarray(sigma)))
     rms, i = {}, 0
     for (name, *_rest, meas), sgm in zip(pb.meas, sigma):
@@ -570,9 +571,29 @@ def _sine_start(fn, x, N, pb: Problem, sigma, Jm, band=(0.1, 20.0)):
     return np.where(strong, f0, f0[strong].mean())
 
 
-def _estimates(x, Jm, sine, pb: Problem, J_known, td_grid, chi2, td, td_step, notes):
+def _command_hold(log: FlightLog, td_step: float, notes: list) -> float:
+    """How far apart the logged commands are [s] where that limits td (0 where it does not), with
+    a note that says so. The fit holds each logged command until the next; where the commands
+    are logged slower than the measurements, or by an autopilot (normalised: its rate loop runs
+    faster than it logs), the commands between two samples are unknown, and a dead time is
+    placed no closer than half that period."""
+    period = float(np.median(np.diff(log.t_u)))
+    meas = min(float(np.median(np.diff(t))) for t in (log.t, log.t_omega) if t is not None)
+    if period <= td_step * (1 + 1e-6) or not (log.normalised or period > 1.5 * meas):
+        return 0.0
+    notes.append(
+        f"the commands are logged at {1 / period:.3g} Hz (every {period * 1e3:.3g} ms), slower than the "
+        f"{td_step * 1e3:g} ms dead-time grid: the log places td no closer than about +-{period * 500:.3g} ms, "
+        "and td's interval is widened by that (the other intervals take the logged commands as held between "
+        "samples, and may be too narrow)"
+    )
+    return period
+
+
+def _estimates(x, Jm, sine, pb: Problem, J_known, td_grid, chi2, td, td_step, hold, notes):
     """Estimates with standard errors (the physical parameters' block of (J^T J)^-1, the
-    segments' states marginalised) and the determined flags."""
+    segments' states marginalised) and the determined flags; td's interval widened by half the
+    command log's period ``hold`` where it limits td (``_command_hold``)."""
     G = n_global(sine)
     A = Jm.T @ Jm
     d = np.sqrt(np.maximum(np.diag(A), 1e-300))
@@ -651,6 +672,7 @@ def _estimates(x, Jm, sine, pb: Problem, J_known, td_grid, chi2, td, td_step, no
         ok, why = False, "the 95% set reaches the scan's start"
     if hi >= td_grid[-1] - 1e-12:
         ok, why = False, "the 95% set reaches the scan's end (raise --td-max)"
+    lo, hi = max(lo - hold / 2, 0.0), hi + hold / 2
     if td - lo > width or hi - td > width:
         ok, why = False, f"the 95% set {lo * 1e3:.0f}-{hi * 1e3:.0f} ms is wider than +-{width * 1e3:.0f} ms"
     est["td"] = Estimate("td", float(td), (hi - lo) / (2 * Z95), False, lo, hi, ok, "s", why)
