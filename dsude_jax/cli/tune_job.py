@@ -611,9 +611,8 @@ def _robust_lines(robust: dict, limit_deg: float) -> list[str]:
         peak = "diverged" if any(x is None for x in w["peak_deg"]) else f"{max(w['peak_deg']):.1f} deg"
         sims = r["search"]["simulations"]
         n = sims["forward"] + sims["gradient"]
-        took = (
-            f" ({r['seconds']:.0f} s)" if "seconds" in r else ""
-        )  # a resumed robust.json may carry rows without timings
+        # a resumed robust.json may carry rows without timings
+        took = f" ({r['seconds']:.0f} s)" if "seconds" in r else ""
         head = f"  round {r['round']}{took}: search ({n} simulations) worst {peak}"
         if r["converged"]:
             lines.append(f"{head}, closeness {w['score']:.3f}: within the aim, done")
