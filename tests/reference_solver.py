@@ -224,7 +224,13 @@ class SampledFlight:
     rate PI, on J_nom) sampled every ``period`` on noisy measurements, its command held.
 
     Not DSUDE, and sharing no code with dsude_jax: the logs tests/test_identify.py fits. Before
-    t = 0 the drone flew on the first command (the actuator at rest on it)."""
+    t = 0 the drone flew on the first command (the actuator at rest on it).
+
+    What the fit's model lacks, where asked: ``damping`` c [N m s/rad] per axis, an aerodynamic
+    torque -c omega; ``torque_limit`` [N m] per axis, the largest torque the rotors deliver (the
+    log records the command asked for); ``vibration`` (amplitude [rad/s], frequency [Hz]) on
+    the measured rates (the amplitude on roll, -0.8 and 0.5 of it on pitch and yaw), as a
+    frame's resonance shows in a gyro."""
 
     def __init__(
         self,
@@ -243,6 +249,9 @@ class SampledFlight:
         noise=(0.1 * D2R, 0.5 * D2R),
         seed=0,
         reference=excitation,
+        damping=(0.0, 0.0, 0.0),
+        torque_limit=(np.inf, np.inf, np.inf),
+        vibration=(0.0, 70.0),
     ):
         self.J, self.Ta, self.td = np.asarray(J, float), np.broadcast_to(np.asarray(Ta, float), (3,)), float(td)
         self.tau_d = np.asarray(tau_d, float)
@@ -252,6 +261,8 @@ class SampledFlight:
         self.gains = tuple(np.asarray(v, float) for v in (angle_kp, rate_kp, rate_ki))
         self.rng = np.random.default_rng(seed)
         self.reference = reference
+        self.damping, self.torque_limit = np.asarray(damping, float), np.asarray(torque_limit, float)
+        self.vibration = vibration
 
     def rhs(self, t, y, u_delayed):
         phi, theta = y[0], y[1]
@@ -265,7 +276,8 @@ class SampledFlight:
         ]
         tau = y[6:9]
         ext = self.tau_d + self.amp * np.sin(2 * math.pi * self.freq * t + self.phase)
-        domega = (tau + np.array([(J[1] - J[2]) * q * r, (J[2] - J[0]) * p * r, (J[0] - J[1]) * p * q]) + ext) / J
+        coupling = np.array([(J[1] - J[2]) * q * r, (J[2] - J[0]) * p * r, (J[0] - J[1]) * p * q])
+        domega = (np.clip(tau, -self.torque_limit, self.torque_limit) + coupling + ext - self.damping * y[3:6]) / J
         return np.concatenate([dTheta, domega, (u_delayed - tau) / self.Ta])
 
     def fly(self, T: float, rtol=1e-9, atol=1e-11) -> dict:
@@ -280,6 +292,7 @@ class SampledFlight:
             t = k * h
             Th = y[0:3] + self.rng.normal(0, self.noise[0], 3)
             om = y[3:6] + self.rng.normal(0, self.noise[1], 3)
+            om += self.vibration[0] * math.sin(2 * math.pi * self.vibration[1] * t) * np.array([1.0, -0.8, 0.5])
             ref = self.reference(t)
             e = ref - Th
             e[2] = (e[2] + math.pi) % (2 * math.pi) - math.pi

@@ -79,10 +79,12 @@ def test_recovers_every_parameter_of_a_pid_flown_log(fit_250hz):
     assert e["tau_sin_amp_phi"] == pytest.approx(SINE["amp"][0], rel=0.1)
     assert e["tau_sin_freq_phi"] == pytest.approx(SINE["freq"][0], rel=0.02)
     assert fit["undetermined"] == []
-    # the residuals are the sensors' noise: 0.1 deg and 0.5 deg/s
+    # the residuals are the sensors' noise: 0.1 deg and 0.5 deg/s, and white
     assert np.degrees(fit["residual_rms"]["angle"]) == pytest.approx([0.1] * 3, rel=0.15)
     assert np.degrees(fit["residual_rms"]["rate"]) == pytest.approx([0.5] * 3, rel=0.15)
-    assert "J_phi" in stdout and "wrote" in stdout
+    assert fit["whiteness"]["white"] and fit["intervals"] == "classical"
+    assert len(fit["whiteness"]["ljung_box_over_lags"]) == 6
+    assert "J_phi" in stdout and "residuals: white" in stdout and "wrote" in stdout
 
 
 @pytest.mark.slow
@@ -275,3 +277,30 @@ def test_older_px4_and_ardupilot_logs_fit_through_the_cli(flight, tmp_path):
     assert td["hi"] - td["lo"] >= 0.02 - 1e-9 and td["lo"] <= TRUTH["td"] <= td["hi"], td
     for ax, s in zip(("phi", "theta", "psi"), SCALE):
         assert fit["estimates"][f"torque_scale_{ax}"]["value"] == pytest.approx(s, rel=0.03)
+
+
+@pytest.mark.slow
+def test_a_log_the_model_does_not_fit_says_so(tmp_path):
+    """An airframe with what the model lacks (reference_solver.SampledFlight): rate damping
+    0.01 N m s/rad on every axis, a yaw torque that saturates 9 % of the time, a 3 deg/s 70 Hz
+    vibration on the gyro; 12 s at 200 Hz. The fit must say that its residuals are not the
+    sensors' noise (Ljung-Box), take its intervals from the segment sandwich, and report no
+    sinusoid (mismatch leaves torques at the manoeuvre's frequencies that a sinusoid would fit:
+    without the test it reported one on every axis). td's interval holds the truth; the biases
+    that the whole log shares (J_psi +12 % from the saturation) are in no interval, which is
+    why the file says so."""
+    fl = SampledFlight(**TRUTH, period=5e-3, seed=5, damping=(0.01,) * 3, torque_limit=(np.inf, np.inf, 0.17),
+                       vibration=(math.radians(3.0), 70.0)).fly(12.0)  # fmt: skip
+    assert 0.05 < np.mean(np.abs(fl["u"][:, 2]) > 0.17) < 0.1
+    write_log_csv(tmp_path / "mismatch.csv", fl)
+    out = tmp_path / "mismatch.toml"
+    stdout = _identify_cli(tmp_path / "mismatch.csv", "--td-max", "0.06", "--segment", "0.5", "--out", out)
+    fit = _fit_json(out)
+    assert not fit["whiteness"]["white"] and fit["intervals"] == "sandwich"
+    assert max(fit["whiteness"]["ljung_box_over_lags"].values()) > 100 * idf.WHITE_LIMIT
+    assert "residuals are NOT the sensors' noise" in stdout and "segment sandwich (cluster-robust over 24" in stdout
+    e = fit["estimates"]
+    assert not any(e[f"tau_sin_amp_{a}"]["determined"] for a in idf.AXES if f"tau_sin_amp_{a}" in e)
+    assert e["td"]["lo"] <= TRUTH["td"] <= e["td"]["hi"]
+    tables = tomllib.loads(out.read_text())
+    assert "disturbance" not in tables and "residuals are NOT the sensors' noise" in out.read_text()

@@ -156,9 +156,10 @@ def main(argv=None) -> int:
     print(fit.table())
     rms = ", ".join(f"{k} {' '.join(f'{v:.3g}' for v in vs)}" for k, vs in fit.rms.items())
     print(f"residual RMS [rad, rad/s]: {rms}")
+    print(fit.residual_line())
     if fit.undetermined():
         print("not determined by this log: " + ", ".join(fit.undetermined()))
-    if fit.sine and fit.not_detected():
+    if fit.sine and fit.not_detected() and fit.white:
         print("no sinusoidal torque detected on: " + ", ".join(fit.not_detected()))
     for n in fit.notes:
         print(f"note: {n}")

@@ -62,6 +62,11 @@ TORQUE_LIMIT = 0.2  # [rad/s^2] ... and a torque over J within +-0.2 rad/s^2
 TD_LIMIT = 0.5  # ... and td's 95% set within +-50% of the estimate (at least one grid step)
 Z95 = 1.96
 CHI2_95 = 3.84  # one degree of freedom
+# The residuals' whiteness: Ljung-Box's Q over WHITE_LAGS lags per signal and axis, over the
+# lags (1 on average for white noise). Above WHITE_LIMIT (chi^2 with 20 degrees of freedom
+# beyond 2.6 x 20: p < 1e-4 for one series) what the fit leaves is not the sensors' noise.
+WHITE_LAGS = 20
+WHITE_LIMIT = 2.6
 THETA_LIMIT = math.radians(85.0)  # the clip of eq. (1)'s tan(theta), as in the simulator
 
 
@@ -235,6 +240,13 @@ class Fit:
     sine: bool = False
     iterations: int = 0
     notes: list = field(default_factory=list)
+    whiteness: dict = field(default_factory=dict)  # Ljung-Box Q / WHITE_LAGS per "signal axis"
+    intervals: str = "classical"  # "classical": (J^T J)^-1; "sandwich": cluster-robust over the segments
+
+    @property
+    def white(self) -> bool:
+        """Whether the residuals pass the whiteness test (``WHITE_LIMIT``) on every signal and axis."""
+        return all(q <= WHITE_LIMIT for q in self.whiteness.values())
 
     def undetermined(self) -> list[str]:
         """Parameters the log does not determine (a sinusoid not detected is not one of them)."""
@@ -248,6 +260,28 @@ class Fit:
             for a in AXES
             if f"tau_sin_amp_{a}" in self.estimates and not self.estimates[f"tau_sin_amp_{a}"].determined
         ]
+
+    def residual_line(self) -> str:
+        """What the whiteness test says of the residuals, and which intervals that gives."""
+        if not self.whiteness:
+            return "residuals: too few samples for the whiteness test"
+        worst = sorted(self.whiteness.items(), key=lambda kv: -kv[1])
+        if self.white:
+            return (
+                f"residuals: white (Ljung-Box Q/{WHITE_LAGS} at most {worst[0][1]:.2g}, limit {WHITE_LIMIT:g}): "
+                "the sensors' noise; intervals from (J^T J)^-1"
+            )
+        bad = ", ".join(f"{k} {q:.3g}" for k, q in worst if q > WHITE_LIMIT)
+        how = (
+            f"intervals from the segment sandwich (cluster-robust over {self.segments} segments)"
+            if self.intervals == "sandwich"
+            else f"intervals from (J^T J)^-1, too narrow ({self.segments} segments are too few for the segment "
+            "sandwich: a longer log or a shorter --segment)"
+        )
+        return (
+            f"residuals are NOT the sensors' noise (Ljung-Box Q/{WHITE_LAGS}: {bad}; limit {WHITE_LIMIT:g}): the "
+            f"model lacks something this airframe has; {how}; no sinusoid reported"
+        )
 
     def table(self) -> str:
         rows = [f"{'parameter':>18} | {'estimate':>12} | {'95% interval':>25} | determined"]
@@ -470,8 +504,15 @@ def _identify(log, dt, segment, td_step, td_max, sinusoid, J_known, Ta0, iterati
         N = int(grid[moved])
         x, cost, Jm, more = _lm(fn, x, N, sigma, iterations)
         its += more
-    est, cond = _estimates(x, Jm, sine, pb, J_known, grid * dt, chi2, N * dt, td_step, hold, notes)
     r = np.asarray(fn.r(x, N, jnp.asarray(sigma)))
+    white = _whiteness(r, pb)
+    robust = None
+    if any(q > WHITE_LIMIT for q in white.values()):
+        robust = _sandwich(Jm, r, fn, pb)
+        if robust is not None:  # td's profile threshold grows with the residuals' dispersion
+            _profile_out(fn, x, grid, chi2, sigma, robust[1] * CHI2_95, scan_iterations)
+    not_white = any(q > WHITE_LIMIT for q in white.values())
+    est, cond = _estimates(x, Jm, sine, pb, J_known, grid * dt, chi2, N * dt, td_step, hold, notes, robust, not_white)
     rms, i = {}, 0
     for (name, *_rest, meas), sgm in zip(pb.meas, sigma):
         n = meas.size
@@ -494,7 +535,58 @@ def _identify(log, dt, segment, td_step, td_max, sinusoid, J_known, Ta0, iterati
         sine,
         its,
         notes,
+        white,
+        "classical" if robust is None else "sandwich",
     )
+
+
+def _whiteness(r, pb: Problem) -> dict:
+    """Ljung-Box's statistic over ``WHITE_LAGS`` lags, over the lags, of each signal's residual
+    per axis in time order: about 1 where the residuals are white noise."""
+    out, i, m = {}, 0, WHITE_LAGS
+    for name, *_rest, meas in pb.meas:
+        e = r[i : i + meas.size].reshape(-1, 3)
+        i += meas.size
+        n = len(e)
+        for a, ax in enumerate(AXES):
+            x = e[:, a] - e[:, a].mean()
+            v = float(x @ x)
+            if n <= 2 * m or v == 0.0:
+                continue
+            rho = np.array([float(x[:-k] @ x[k:]) / v for k in range(1, m + 1)])
+            out[f"{name} {ax}"] = float(n * (n + 2) * np.sum(rho**2 / (n - np.arange(1, m + 1))) / m)
+    return out
+
+
+def _sandwich(Jm, r, fn: _Jitted, pb: Problem):
+    """The physical parameters' cluster-robust covariance over the segments (each segment one
+    cluster: the residuals may be correlated within it and the model wrong), and the
+    dispersion (the median ratio of its variances to the classical ones, at least 1); None
+    where there are too few segments for it (no more than the parameters)."""
+    G, S = fn.G, pb.S
+    if S <= G:
+        return None
+    seg = np.concatenate([np.repeat(m[1], 3) for m in pb.meas])
+    A = Jm.T @ Jm
+    cov = np.linalg.pinv(A, hermitian=True)
+    g = np.stack([Jm[seg == k, :].T @ r[seg == k] for k in range(S)])  # each segment's score
+    meat = g.T @ g * (S / (S - 1))
+    robust = (cov @ meat @ cov)[:G, :G]
+    ratio = np.diag(robust) / np.maximum(np.diag(cov)[:G], 1e-300)
+    return robust, max(float(np.median(ratio)), 1.0)
+
+
+def _profile_out(fn, x, grid, chi2, sigma, limit, iterations) -> None:
+    """td's profile filled out from its minimum, each way, until the cost is ``limit`` past it."""
+    i0 = int(np.nanargmin(chi2))
+    for direction in (-1, 1):
+        i = i0 + direction
+        while 0 <= i < len(grid):
+            if np.isnan(chi2[i]):
+                chi2[i] = _lm(fn, x, int(grid[i]), sigma, iterations)[1]
+            if chi2[i] > chi2[i0] + limit:
+                break
+            i += direction
 
 
 def _noise(fn, x, N, pb: Problem, sigma):
@@ -590,10 +682,16 @@ def _command_hold(log: FlightLog, td_step: float, notes: list) -> float:
     return period
 
 
-def _estimates(x, Jm, sine, pb: Problem, J_known, td_grid, chi2, td, td_step, hold, notes):
+def _estimates(x, Jm, sine, pb: Problem, J_known, td_grid, chi2, td, td_step, hold, notes, robust, not_white):
     """Estimates with standard errors (the physical parameters' block of (J^T J)^-1, the
     segments' states marginalised) and the determined flags; td's interval widened by half the
-    command log's period ``hold`` where it limits td (``_command_hold``)."""
+    command log's period ``hold`` where it limits td (``_command_hold``).
+
+    Where the residuals are not white (``not_white``) and ``robust`` = (the segment sandwich's
+    covariance, its dispersion) is given (``_sandwich``): each variance is the larger of the
+    two, td's profile threshold is scaled by the dispersion, and no sinusoid is reported (a
+    sinusoid cannot be told from what the model lacks: damping, saturation, flexible modes
+    leave torques at the manoeuvre's own frequencies)."""
     G = n_global(sine)
     A = Jm.T @ Jm
     d = np.sqrt(np.maximum(np.diag(A), 1e-300))
@@ -614,6 +712,11 @@ def _estimates(x, Jm, sine, pb: Problem, J_known, td_grid, chi2, td, td_step, ho
     # a direction the data barely see gives a variance the pseudo-inverse caps (or drops, to
     # zero): a parameter with a share in it is undetermined
     var = np.diag(cov)[:G].copy()
+    cov_g = cov[:G, :G]
+    if robust is not None:
+        extra = np.maximum(var - np.diag(robust[0]), 0.0)
+        cov_g = robust[0] + np.diag(extra)
+        var = np.diag(cov_g).copy()
     var[~np.isfinite(var)] = np.inf
     var[(np.abs(V[:G, ~keep]) > 1e-3).any(1)] = np.inf
     p = _split(x, sine, pb.S)
@@ -632,7 +735,6 @@ def _estimates(x, Jm, sine, pb: Problem, J_known, td_grid, chi2, td, td_step, ho
     for i, ax in enumerate(AXES):
         est[f"tau_d_{ax}"] = _additive(f"tau_d_{ax}", p["d"][i], std["d"][i], J_of[i], "N m")
     if sine:
-        cov_g = cov[:G, :G]
         names, size = _sizes(True)
         off = {n: sum(size[m] for m in names[: names.index(n)]) for n in names}
         for i, ax in enumerate(AXES):
@@ -643,28 +745,30 @@ def _estimates(x, Jm, sine, pb: Problem, J_known, td_grid, chi2, td, td_step, ho
             if amp > 0:
                 grad[ia], grad[ib] = al / amp, be / amp
             s_amp = float(np.sqrt(max(grad @ cov_g @ grad, 0.0)))
-            seen = amp > 3 * s_amp
+            seen = amp > 3 * s_amp and not not_white
             e = _additive(f"tau_sin_amp_{ax}", amp, s_amp, J_of[i], "N m")
             e.lo = max(e.lo, 0.0)
-            if not seen:
+            if not_white:
+                e.determined, e.why = False, "not told from model mismatch (the residuals are not white)"
+            elif not seen:
                 e.determined, e.why = False, "not detected (amplitude within 3 standard errors of 0)"
             est[e.name] = e
             f = _positive(f"tau_sin_freq_{ax}", float(np.exp(p["log_f"][i])), float(std["log_f"][i]), "Hz")
+            why = "" if seen else ("no sinusoid reported" if not_white else "no sinusoid detected")
             if not seen:
-                f.determined, f.why = False, "no sinusoid detected"
+                f.determined, f.why = False, why
             est[f.name] = f
             gph = np.zeros(G)
             if amp > 0:
                 gph[ia], gph[ib] = -be / amp**2, al / amp**2
             s_ph = float(np.sqrt(max(gph @ cov_g @ gph, 0.0)))
             phase = float(math.atan2(be, al))
-            why = "" if seen else "no sinusoid detected"
             ph = Estimate(
                 f"tau_sin_phase_{ax}", phase, s_ph, False, phase - Z95 * s_ph, phase + Z95 * s_ph, seen, "rad", why
             )
             est[ph.name] = ph
     # td from its profile
-    inside = td_grid[chi2 <= np.nanmin(chi2) + CHI2_95]
+    inside = td_grid[chi2 <= np.nanmin(chi2) + CHI2_95 * (1.0 if robust is None else robust[1])]
     lo, hi = float(inside.min()), float(inside.max())
     width = max(TD_LIMIT * td, td_step)
     ok, why = True, ""
@@ -784,6 +888,8 @@ def airframe_tables(fit: Fit, log: FlightLog, name: str = "identified", td_step:
     head = [f"identified by tuning/identify.py from {os.path.basename(log.source)} ({log.span[1] - log.span[0]:.1f} s)"]
     if left:
         head.append("the log does not determine " + ", ".join(left) + ": the paper's nominal values stand in")
+    if not fit.white:
+        head.append(fit.residual_line())
     if fit.normalised:
         head.append(
             "torque scale [N m per unit command]: "
@@ -852,6 +958,8 @@ def to_json(fit: Fit) -> dict:
         sinusoid=fit.sine,
         iterations=fit.iterations,
         notes=fit.notes,
+        whiteness=dict(lags=WHITE_LAGS, limit=WHITE_LIMIT, white=fit.white, ljung_box_over_lags=fit.whiteness),
+        intervals=fit.intervals,
     )
 
 
