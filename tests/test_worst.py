@@ -183,6 +183,28 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, args, match, run_main):
     assert rc == 2 and len(lines) == 1 and __import__("re").search(match, lines[0]), lines
 
 
+def test_combined_search_focuses_on_the_corner_its_screen_points_to():
+    """Where the screen's main effects are clear, the combined search spends a stage on corners
+    with those coordinates at their worse end and the others at random ends, with population
+    draws after the screen's as noise keys; its records replay like the others'."""
+    sc = dj.paper_scenario(**SHORT)
+    p = W.Problem(sc, dj.DSUDEGains.table1(), U.default_population(), "rdsude", limit_deg=8.0, name="rdsude")
+    f = W.combined_search(p, sims=256, seed=3, batch=16, starts=4)
+    effect, se = f.effects["effect"], f.effects["se"]
+    clear = np.abs(effect) > W.EFFECT_Z * se
+    assert clear.any() and not clear.all()
+    assert [k for k, _ in f.stages] == ["corner screen", "focused corners", "CMA-ES", "gradient"]
+    assert dict(f.stages)["corner screen"] == 64 and dict(f.stages)["focused corners"] == 16
+    fixed = np.where(clear, (effect > 0).astype(float), np.nan)
+    X, score = W.corner_screen(p, W.Found(p.support), 32, 16, 3, W._Limits(), fixed=fixed, first=64)
+    assert X.shape == (32, len(effect)) and np.isfinite(score).all()
+    np.testing.assert_array_equal(X[:, clear], np.broadcast_to(fixed[clear], (32, int(clear.sum()))))
+    assert set(np.unique(X[:, ~clear])) == {0.0, 1.0}
+    records = f.worst(10**6)
+    peak, status = p.replay(records)
+    np.testing.assert_allclose(peak, [a["peak_deg"] for a in records], rtol=2e-5, atol=2e-5)
+
+
 @pytest.mark.slow
 def test_command_writes_the_airframes_found_worst_first(tmp_path, run_main, capsys):
     """worst.py on RDSUDE (which fails on a few percent of the population) at 2 s runs: its

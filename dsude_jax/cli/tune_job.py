@@ -532,7 +532,7 @@ def _worst_lines(rep: dict, w: int, f3) -> list[str]:
     J0 = np.asarray(rep["J_nominal"])
     lines = [
         "",
-        f"worst airframe found (combined search in the population's support: corner screen, CMA-ES, "
+        f"worst airframe found (combined search in the population's support: corner screen, focused corners, CMA-ES, "
         f"gradient; seed {rep['check_seed']}; the tuned gains get the whole budget, the others stop at their "
         "first failure); angles in degrees",
     ]

@@ -558,18 +558,23 @@ def cma_search(
     return found
 
 
-def corner_screen(problem: Problem, found: Found, n: int, batch: int, seed: int, lim: _Limits):
+def corner_screen(
+    problem: Problem, found: Found, n: int, batch: int, seed: int, lim: _Limits, fixed=None, first: int = 0
+):
     """``n`` random corners of the box (every coordinate, td included, at one of its two ends, each
     end with probability 1/2: a two-level random design), in batches of ``batch``, corner i with
-    population draw i's noise key. Returns the design (n', dimension) in {0, 1} and the scores
+    population draw ``first`` + i's noise key; ``fixed`` (dimension,): the ends of the coordinates
+    held (0 or 1), NaN where free. Returns the design (n', dimension) in {0, 1} and the scores
     (n',) of the corners run (n' < n where ``lim`` ended it first)."""
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(seed + first)
     X = rng.integers(0, 2, (n, _dimension(problem))).astype(np.float64)
+    if fixed is not None:
+        X = np.where(np.isnan(fixed), X, fixed)
     scores = []
     for r in _rounds(found, lim._replace(rounds=-(-n // batch))):
         x = X[r * batch : (r + 1) * batch]
         u, idx = _split(problem, x)
-        _, _, noise = problem.draws(seed, np.arange(r * batch, r * batch + len(x)))
+        _, _, noise = problem.draws(seed, first + np.arange(r * batch, r * batch + len(x)))
         scores.append(problem.forward(u, idx, noise, found))
     s = np.concatenate(scores) if scores else np.zeros(0)
     return X[: len(s)], s
@@ -594,6 +599,11 @@ def main_effects(X: np.ndarray, score: np.ndarray, cap: float = 2.0) -> tuple[np
 # Combined search: the shares of its simulation budget that go to the corner screen and to
 # CMA-ES; the rest is gradient ascent from the best airframes found.
 SCREEN_SHARE, CMA_SHARE = 0.25, 0.5
+# ... and of CMA-ES's, to corners with the coordinates of clear main effect at their worse end,
+# the rest at random ends: a failure that needs several coordinates at their worst together (a
+# weak yaw: largest J_psi, slowest slew, least torque, longest td) is one corner in 2^k of the
+# screen's, and the effects point to it
+FOCUS_SHARE = 0.0625
 EFFECT_Z = 2.0  # a main effect this many standard errors from zero sets its coordinate's end
 
 
@@ -609,16 +619,20 @@ def combined_search(
     should_stop: Callable[[], bool] | None = None,
     stop_at_failure: bool = False,
 ) -> Found:
-    """The verifier: a budget of ``sims`` simulations in three stages, one record of all.
+    """The verifier: a budget of ``sims`` simulations in four stages, one record of all.
 
     1. Corner screen (``SCREEN_SHARE``): random corners of the box (``corner_screen``), and
        each coordinate's main effect on the score (``main_effects``). Worst airframes sit at
        corners of a few coordinates (dead time, lag, inertia, limits) that the gradient at a
        typical draw does not point to; a two-level design finds them without 2^dimension runs.
-    2. CMA-ES (``CMA_SHARE``) from the corner the screen points to: the coordinates whose main
-       effect is clear (``EFFECT_Z`` standard errors) at their worse end, the others at the
-       centre; global, it reaches the far corners and mixes the coordinates.
-    3. Gradient ascent (the rest) from the ``starts`` highest-scoring airframes found that have
+    2. Focused corners (``FOCUS_SHARE``, where any effect is clear: ``EFFECT_Z`` standard
+       errors): corners with those coordinates at their worse end, the others at random ends.
+       A failure that needs several coordinates at their worst together is one corner in 2^k
+       of the screen's; the effects point to it.
+    3. CMA-ES (``CMA_SHARE``, less the focused corners) from the corner the screen points to:
+       the clear coordinates at their worse end, the others at the centre; global, it reaches
+       the far corners and mixes the coordinates.
+    4. Gradient ascent (the rest) from the ``starts`` highest-scoring airframes found that have
        not failed yet: local, it climbs the near-failures over the limit.
 
     Every stage's noise keys are population draws of ``seed``; the stages' simulations are in
@@ -638,8 +652,14 @@ def combined_search(
     found.stages.append(("corner screen", found.simulations))
     effect, se = main_effects(X, s)
     clear = np.abs(effect) > EFFECT_Z * se
-    x0 = np.where(clear, (effect > 0).astype(np.float64), 0.5)
+    worse = (effect > 0).astype(np.float64)
+    x0 = np.where(clear, worse, 0.5)
     found.effects = dict(effect=effect, se=se)
+    if clear.any():
+        n_focus = max(1, round(FOCUS_SHARE * sims / batch)) * batch
+        lim_f = lim._replace(sims=found.simulations + n_focus)
+        corner_screen(problem, found, n_focus, batch, seed, lim_f, fixed=np.where(clear, worse, np.nan), first=n_screen)
+        found.stages.append(("focused corners", found.simulations - n_screen))
     if _dimension(problem) >= 2:
         _, _, noise = problem.draws(seed, np.arange(batch))
         _cma(problem, found, x0, sigma0, noise, seed, lim._replace(sims=n_screen + round(CMA_SHARE * sims)))
