@@ -556,6 +556,11 @@ def test_ctrl_c_then_resume_on_an_own_airframe_with_baseline_gains(tmp_path, cap
     assert "Monte Carlo check: 16 fresh airframes" in text and "targets for the tuned gains" in text
     assert "airframe: mine" in text and "worst airframe found" in text and "robust loop" in text
     assert "no failure found by the worst-case search: combined search, 32 simulations" in text
+    phases = [r["phase"] for r in rep["profile"]]  # this (resumed) process's phases, in order
+    assert phases[:3] == ["setup: references, tuner", "tuning", "robust loop"] and phases[-1] == "plots"
+    assert {"Monte Carlo check", "worst-case search"} <= set(phases)
+    assert all(r["wall_s"] >= 0 and r["compile_s"] >= 0 for r in rep["profile"]) and "time by phase" in text
+    assert next(r["wall_s"] for r in rep["profile"] if r["phase"] == "Monte Carlo check") > 0
     verified = json.loads((out / "gains.json").read_text())["verified"]
     assert verified["monte_carlo"]["airframes"] == 16 and verified["worst_case"]["worst"]["params"] == w["params"]
 

@@ -16,7 +16,7 @@ run's dt refuses is not accepted. The method (tuning.method) is CMA-ES
 followed by gradient steps from its best points ("hybrid"), or "adam",
 "cma", "random" alone. Preset nominal tunes for the nominal airframe only.
 
-Then the robust loop (tuning.adversarial_rounds, 6 at most): a worst-case
+Then the robust loop (tuning.adversarial_rounds, 8 at most): a worst-case
 search of the population's support (dsude_jax.studies.worst.combined_search)
 on the gains; the airframes it finds above the margin (closeness 0.75, a
 15 deg peak against the 20 deg limit) join the members, held to the margin by
@@ -162,7 +162,7 @@ TUNING = {
     "worst_starts": 16,
     # the robust loop: rounds of falsify (a combined search of falsify_sims), add the airframes
     # above the margin as adversarial members (hinged at the margin), adversarial_steps steps
-    "adversarial_rounds": 6,
+    "adversarial_rounds": 8,
     "adversarial_members": 8,
     "adversarial_sample_steps": 0,
     "adversarial_steps": 60,

@@ -46,6 +46,7 @@ import numpy as np
 
 from .. import airframe as airframes
 from ..model.controllers import CONTROLLERS, DSUDEGains
+from ..phases import Phases
 from ..sim.metrics import OK
 from ..sim.rollout import evaluate, simulate
 from ..sim.scenario import Scenario, nice_dt
@@ -683,9 +684,12 @@ def engineer_report(
     check: bool,
     mc_out: str | None = None,
     adversarial: list | None = None,
+    clock: Phases | None = None,
 ) -> dict:
     """The report of gain sets ``named`` (the references and the tuned ones) on the job's airframe;
-    ``adversarial``: the robust loop's airframes, simulated again with the tuned gains."""
+    ``adversarial``: the robust loop's airframes, simulated again with the tuned gains; ``clock``
+    times its phases."""
+    clock = clock or Phases()
     t = cfg["tuning"]
     controller = t["controller"]
     switch_at = float(t["switch_at"])
@@ -708,26 +712,29 @@ def engineer_report(
         baseline=refs.baseline,
         nominal_reference=refs.nominal_reference,
     )
-    todo = {k: g for k, g in named.items() if k not in refs.nominal}
-    rep["nominal"] = {**refs.nominal, **nominal_rows(sc, todo, controller, switch_at)}
-    rep["nominal"] = {k: rep["nominal"][k] for k in named}
-    linearized = CONTROLLERS[controller].has_rates and all(isinstance(g, DSUDEGains) for g in named.values())
-    rep["linear"] = linear_rows(sc, named, controller) if linearized else {}
-    rep["delay"] = simulated_delay_margin(sc, named, controller)
-    rep["lyapunov"] = trajectory_rows(sc, named, controller)
+    with clock("report: nominal runs, linear loop, delay margins, exponent"):
+        todo = {k: g for k, g in named.items() if k not in refs.nominal}
+        rep["nominal"] = {**refs.nominal, **nominal_rows(sc, todo, controller, switch_at)}
+        rep["nominal"] = {k: rep["nominal"][k] for k in named}
+        linearized = CONTROLLERS[controller].has_rates and all(isinstance(g, DSUDEGains) for g in named.values())
+        rep["linear"] = linear_rows(sc, named, controller) if linearized else {}
+        rep["delay"] = simulated_delay_margin(sc, named, controller)
+        rep["lyapunov"] = trajectory_rows(sc, named, controller)
+    checked = {k: g for k, g in named.items() if k not in refs.unchecked}
     if check and int(t["check_n"]) > 0:
-        checked = {k: g for k, g in named.items() if k not in refs.unchecked}
-        rep["mc"] = mc_check(cfg, jb, checked, controller, progress, out=mc_out)
+        with clock("Monte Carlo check"):
+            rep["mc"] = mc_check(cfg, jb, checked, controller, progress, out=mc_out)
     elif int(t["check_n"]) > 0:
         rep["mc_note"] = "Monte Carlo check: skipped (interrupted; rerun with --resume)"
     if check and int(t["worst_sims"]) > 0:
-        checked = {k: g for k, g in named.items() if k not in refs.unchecked}
-        rep["worst"] = worst_rows(cfg, jb, checked, controller, progress)
+        with clock("worst-case search"):
+            rep["worst"] = worst_rows(cfg, jb, checked, controller, progress)
     w = rep.get("worst", {}).get("tuned")
-    if w and w["failed"]:
-        rep["slowing"] = slowing_evidence(cfg, jb, named["tuned"], controller, w["failures"])
-    if check and adversarial and "tuned" in named:
-        rep["adversarial_check"] = adversarial_check(cfg, jb, named["tuned"], controller, adversarial)
+    with clock("report: slowing, adversarial airframes"):
+        if w and w["failed"]:
+            rep["slowing"] = slowing_evidence(cfg, jb, named["tuned"], controller, w["failures"])
+        if check and adversarial and "tuned" in named:
+            rep["adversarial_check"] = adversarial_check(cfg, jb, named["tuned"], controller, adversarial)
     if "tuned" in named:
         rep["targets"] = targets(rep)
     return rep
@@ -1058,16 +1065,18 @@ def run_tuning(
 ) -> int:
     """The tune.py job on ``airframe`` (default: the paper's): returns the exit code (0 done,
     130 interrupted)."""
-    jb = job(cfg, airframe)
-    cfg, sc = jb.cfg, jb.sc
-    t = cfg["tuning"]
-    _check_writable(out)
-    refs = reference_gains(jb, gains_file)
-    has_55 = CONTROLLERS[t["controller"]].has_55
-    rms_reference = refs.nominal[refs.nominal_reference] if has_55 else None
-    tuner, method = build_tuner(cfg, sc, jb.pop, refs.cap, rms_reference=rms_reference)
-    starts = starts_for(cfg, tuner, refs.starts)
-    state = method.init(starts)
+    clock = Phases()
+    with clock("setup: references, tuner"):
+        jb = job(cfg, airframe)
+        cfg, sc = jb.cfg, jb.sc
+        t = cfg["tuning"]
+        _check_writable(out)
+        refs = reference_gains(jb, gains_file)
+        has_55 = CONTROLLERS[t["controller"]].has_55
+        rms_reference = refs.nominal[refs.nominal_reference] if has_55 else None
+        tuner, method = build_tuner(cfg, sc, jb.pop, refs.cap, rms_reference=rms_reference)
+        starts = starts_for(cfg, tuner, refs.starts)
+        state = method.init(starts)
     ckpt, hist_path = os.path.join(out, "checkpoint.npz"), os.path.join(out, "history.csv")
     history = []
     if not resume and os.path.exists(os.path.join(out, "robust.json")):
@@ -1080,7 +1089,8 @@ def run_tuning(
             with open(hist_path) as f:
                 history = [dict(r) for r in csv.DictReader(f)][: state.step]
     t_start = time.perf_counter() - (float(history[-1]["time_s"]) if history else 0.0)
-    state, stop = _tune_loop(method, state, t, history, t_start, ckpt, hist_path, progress)
+    with clock("tuning"):
+        state, stop = _tune_loop(method, state, t, history, t_start, ckpt, hist_path, progress)
     interrupted = bool(stop)
     checkpoint.save(ckpt, state)
     _write_history(hist_path, history)
@@ -1089,13 +1099,15 @@ def run_tuning(
     rounds, added = [], []
     robust = int(t["adversarial_rounds"]) > 0 and bool(t["population"]) and int(t["falsify_sims"]) > 0
     if not interrupted and robust:
-        g_best, rounds, added, interrupted = robust_rounds(cfg, jb, refs, g_best, progress, out, resume)
+        with clock("robust loop"):
+            g_best, rounds, added, interrupted = robust_rounds(cfg, jb, refs, g_best, progress, out, resume)
     gains_path = os.path.join(out, "gains.json")
     g_best.save(gains_path)
     named = {**refs.named, "tuned": g_best}
     rep = engineer_report(
-        cfg, jb, named, refs, progress, check=not interrupted, mc_out=os.path.join(out, "mc_check"), adversarial=added
-    )
+        cfg, jb, named, refs, progress, check=not interrupted, mc_out=os.path.join(out, "mc_check"),
+        adversarial=added, clock=clock,
+    )  # fmt: skip
     if rounds:
         rep["robust"] = dict(rounds=rounds, margin=float(t["adversarial_margin"]), aim=aim(t),
                              cap=int(t["adversarial_rounds"]))  # fmt: skip
@@ -1108,7 +1120,10 @@ def run_tuning(
         f"(nominal{f' + {members - 1} of the population' if members > 1 else ''}), {wall:.1f} s, "
         f"best loss {loss_best:.4f}"
     )
-    text = format_report(rep)
+    with clock("plots"):
+        written = _plots(out, sc, history, named, rep, t["controller"])
+    rep["profile"] = clock.rows
+    text = format_report(rep) + "\n" + clock.line()
     with open(os.path.join(out, "report.txt"), "w") as f:
         f.write(text + "\n")
     with open(os.path.join(out, "report.json"), "w") as f:
@@ -1121,7 +1136,6 @@ def run_tuning(
             f"report.txt says which airframes and where",
             file=sys.stderr,
         )
-    written = _plots(out, sc, history, named, rep, t["controller"])
     print(
         f"wrote {out}/gains.json, report.txt, report.json, history.csv, checkpoint.npz, "
         + ", ".join(written)
