@@ -3,8 +3,9 @@
 Runs ``python tuning/tune.py --preset paper`` (a subprocess, exactly the README's
 command) into a fresh folder, then:
 
-- writes benchmarks/results/main_job.json: the run's report.json and report.txt, its
-  wall time, the command and commit (``benchmarks/report.py`` renders the report into
+- writes benchmarks/results/main_job.json: the run's report.json (with its time by phase,
+  compile time apart: the job's ``profile``; an empty compilation cache of its own) and
+  report.txt, its wall time, the command and commit (``benchmarks/report.py`` renders the report into
   docs/tuning.md and the headline table into the README);
 - copies the run's gains.json to docs/tuned_gains_fleet.json and its response.png and
   margins.png to docs/figures/tuned_response.png and tuned_margins.png.
@@ -42,8 +43,10 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, "run")
         cmd = [sys.executable, os.path.join(ROOT, "tuning", "tune.py"), "--preset", "paper", "--out", out]
+        # an empty compilation cache of its own, as on a fresh machine: the profile's compile times are whole
+        env = dict(os.environ, DSUDE_JAX_CACHE=os.path.join(tmp, "xla"))
         t0 = time.perf_counter()
-        rc = subprocess.run(cmd, cwd=ROOT).returncode
+        rc = subprocess.run(cmd, cwd=ROOT, env=env).returncode
         wall = time.perf_counter() - t0
         if rc != 0:
             print(f"main_job.py: tune.py exited {rc}", file=sys.stderr)

@@ -222,6 +222,22 @@ def main_job(d: dict) -> str:
     return f"{_origin(d)} The whole command took {d['wall_s']:.0f} s; `report.txt`:\n\n{body}"
 
 
+def main_job_profile(d: dict) -> str:
+    """docs/performance.md: the main job's time by phase, and how much of it went to compiling."""
+    rows = d["report"].get("profile")
+    if not rows:
+        return f"{_origin(d)} The stored run predates the job's profile; `python benchmarks/main_job.py` writes one."
+    total = sum(r["wall_s"] for r in rows)
+    out = [[r["phase"], f"{r['wall_s']:.1f}", f"{r['compile_s']:.1f}", f"{100 * r['wall_s'] / total:.0f} %"]
+           for r in rows]  # fmt: skip
+    out.append(["all phases", f"{total:.1f}", f"{sum(r['compile_s'] for r in rows):.1f}", "100 %"])
+    note = (
+        f"`python tuning/tune.py --preset paper`, its compilation cache empty (the benchmark's own folder); "
+        f"the whole command {d['wall_s']:.0f} s, with the process's start and imports."
+    )
+    return f"{_origin(d)} {note}\n\n{_table(['phase', 'wall [s]', 'of it compiling [s]', 'share'], out)}"
+
+
 def main_job_brief(d: dict) -> str:
     """The README's table: the main job's report on Table 1, Table 3 and the tuned gains."""
     rep = d["report"]
@@ -311,12 +327,14 @@ RENDER = {
     "trajectory_verdict": trajectory_verdict,
     "main_job": main_job,
     "main_job_brief": main_job_brief,
+    "main_job_profile": main_job_profile,
     "unconfigured": unconfigured,
     "robust_trade": robust_trade,
 }
 SOURCE = {
     "throughput_brief": "throughput",
     "main_job_brief": "main_job",
+    "main_job_profile": "main_job",
 }  # a table rendered from another table's result
 
 
