@@ -659,7 +659,8 @@ def combined_search(
         n_focus = max(1, round(FOCUS_SHARE * sims / batch)) * batch
         lim_f = lim._replace(sims=found.simulations + n_focus)
         corner_screen(problem, found, n_focus, batch, seed, lim_f, fixed=np.where(clear, worse, np.nan), first=n_screen)
-        found.stages.append(("focused corners", found.simulations - n_screen))
+        if found.simulations > n_screen:
+            found.stages.append(("focused corners", found.simulations - n_screen))
     if _dimension(problem) >= 2:
         _, _, noise = problem.draws(seed, np.arange(batch))
         _cma(problem, found, x0, sigma0, noise, seed, lim._replace(sims=n_screen + round(CMA_SHARE * sims)))
