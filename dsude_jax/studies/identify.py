@@ -689,7 +689,9 @@ def _estimates(x, Jm, sine, pb: Problem, J_known, td_grid, chi2, td, td_step, ho
 
     Where the residuals are not white (``not_white``) and ``robust`` = (the segment sandwich's
     covariance, its dispersion) is given (``_sandwich``): each variance is the larger of the
-    two, td's profile threshold is scaled by the dispersion, and no sinusoid is reported (a
+    two, td's profile threshold is scaled by the dispersion and its interval is at least a grid
+    step each way (mismatch can move the profile's minimum by a step and leave its 95% set that
+    step alone), and no sinusoid is reported (a
     sinusoid cannot be told from what the model lacks: damping, saturation, flexible modes
     leave torques at the manoeuvre's own frequencies)."""
     G = n_global(sine)
@@ -777,6 +779,8 @@ def _estimates(x, Jm, sine, pb: Problem, J_known, td_grid, chi2, td, td_step, ho
     if hi >= td_grid[-1] - 1e-12:
         ok, why = False, "the 95% set reaches the scan's end (raise --td-max)"
     lo, hi = max(lo - hold / 2, 0.0), hi + hold / 2
+    if not_white:
+        lo, hi = max(min(lo, td - td_step), 0.0), max(hi, td + td_step)
     if td - lo > width or hi - td > width:
         ok, why = False, f"the 95% set {lo * 1e3:.0f}-{hi * 1e3:.0f} ms is wider than +-{width * 1e3:.0f} ms"
     est["td"] = Estimate("td", float(td), (hi - lo) / (2 * Z95), False, lo, hi, ok, "s", why)
