@@ -506,19 +506,14 @@ def _identify(log, dt, segment, td_step, td_max, sinusoid, J_known, Ta0, iterati
         its += more
     r = np.asarray(fn.r(x, N, jnp.asarray(sigma)))
     white = _whiteness(r, pb)
-    robust = None
-    if any(q > WHITE_LIMIT for q in white.values()):
-        robust = _sandwich(Jm, r, fn, pb)
-        if robust is not None:  # td's profile threshold grows with the residuals' dispersion
-            _profile_out(fn, x, grid, chi2, sigma, robust[1] * CHI2_95, scan_iterations)
     not_white = any(q > WHITE_LIMIT for q in white.values())
+    robust = _sandwich(Jm, r, fn, pb) if not_white else None
+    if robust is not None:  # td's profile threshold grows with the residuals' dispersion
+        _profile_out(fn, x, grid, chi2, sigma, robust[1] * CHI2_95, scan_iterations)
     est, cond = _estimates(x, Jm, sine, pb, J_known, grid * dt, chi2, N * dt, td_step, hold, notes, robust, not_white)
-    rms, i = {}, 0
-    for (name, *_rest, meas), sgm in zip(pb.meas, sigma):
-        n = meas.size
-        e = r[i : i + n].reshape(-1, 3) * sgm
-        rms[name] = tuple(float(v) for v in np.sqrt((e**2).mean(0)))
-        i += n
+    rms = {
+        name: tuple(float(v) for v in np.sqrt(((e * sg) ** 2).mean(0))) for (name, e), sg in zip(_signals(r, pb), sigma)
+    }
     return Fit(
         est,
         (tuple(grid * dt), tuple(float(c) for c in chi2)),
@@ -540,13 +535,20 @@ def _identify(log, dt, segment, td_step, td_max, sinusoid, J_known, Ta0, iterati
     )
 
 
+def _signals(r, pb: Problem) -> list:
+    """The residual vector ``r`` split by signal, in ``pb.meas``'s order: (name, (n, 3) in time order)."""
+    out, i = [], 0
+    for name, *_rest, meas in pb.meas:
+        out.append((name, r[i : i + meas.size].reshape(-1, 3)))
+        i += meas.size
+    return out
+
+
 def _whiteness(r, pb: Problem) -> dict:
     """Ljung-Box's statistic over ``WHITE_LAGS`` lags, over the lags, of each signal's residual
     per axis in time order: about 1 where the residuals are white noise."""
-    out, i, m = {}, 0, WHITE_LAGS
-    for name, *_rest, meas in pb.meas:
-        e = r[i : i + meas.size].reshape(-1, 3)
-        i += meas.size
+    out, m = {}, WHITE_LAGS
+    for name, e in _signals(r, pb):
         n = len(e)
         for a, ax in enumerate(AXES):
             x = e[:, a] - e[:, a].mean()
@@ -592,11 +594,7 @@ def _profile_out(fn, x, grid, chi2, sigma, limit, iterations) -> None:
 def _noise(fn, x, N, pb: Problem, sigma):
     """Each signal's noise level: the RMS of its residual (at least 1e-6)."""
     r = np.asarray(fn.r(x, N, jnp.asarray(sigma)))
-    out, i = [], 0
-    for (*_rest, meas), sg in zip(pb.meas, sigma):
-        n = meas.size
-        out.append(max(float(np.sqrt(np.mean((r[i : i + n] * sg) ** 2))), 1e-6))
-        i += n
+    out = [max(float(np.sqrt(np.mean((e * sg) ** 2))), 1e-6) for (_, e), sg in zip(_signals(r, pb), sigma)]
     return tuple(out) + sigma[len(out) :]
 
 

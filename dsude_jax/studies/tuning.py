@@ -458,8 +458,9 @@ class Tuner:
             raise DSUDEInputError(f"guard: a Tuner holds another set of {self.A} airframes, got {guard.size}")
         (old, old_def), (new, new_def) = (jax.tree_util.tree_flatten(g.scenario) for g in (self.guard, guard))
         # the programs hold the old set's shared leaves as constants: only the per-airframe rows may differ
+        rows = set(_airframe_rows(old))
         same = old_def == new_def and all(
-            np.array_equal(a, b) for i, (a, b) in enumerate(zip(old, new)) if i not in _airframe_rows(old)
+            np.array_equal(a, b) for i, (a, b) in enumerate(zip(old, new)) if i not in rows
         )
         if not same or (guard.limit, guard.margin, guard.weight, guard.cap) != (
             self.guard.limit, self.guard.margin, self.guard.weight, self.guard.cap
