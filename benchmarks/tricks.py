@@ -49,8 +49,8 @@ if setting == "loop_kernels":
 dj.runtime.configure(**cfg_rt)
 import jax, numpy as np
 from dsude_jax import uncertainty as U
-from dsude_jax.cli import tune_job
-from dsude_jax.cli.tune import PRESETS
+from dsude_jax import tune
+from dsude_jax.tune import problem
 from dsude_jax.sim import scenario as scenario_mod
 warnings.simplefilter("ignore", dj.DtWarning)
 ON = dj.Options()
@@ -82,14 +82,13 @@ def mc_call(name):
     return run
 
 def tune_call(preset, name):
-    cfg = copy.deepcopy(PRESETS[preset])
     with variant(name) as opts:
-        jb = tune_job.job(cfg)
+        jb = tune.resolve(tune.TuneConfig.preset(preset))
         cfg = jb.cfg
-        tuner, _ = tune_job.build_tuner(cfg, jb.sc, jb.pop)
+        tuner, _ = problem.build_tuner(cfg, jb.sc, jb.pop)
         tuner.options = opts
         tuner.__post_init__()
-        state = [tuner.init(tune_job.starts_for(cfg, tuner, [dj.DSUDEGains.table1(), dj.DSUDEGains.table3()]))]
+        state = [tuner.init(problem.starts_for(cfg, tuner, [dj.DSUDEGains.table1(), dj.DSUDEGains.table3()]))]
         def step():
             state[0] = tuner.step(state[0])[0]
         step()  # compile under the variant: the static configuration is fixed when traced

@@ -47,22 +47,19 @@ def main(argv=None) -> int:
     import jax
     import numpy as np
 
-    from dsude_jax.cli import tune_job
-    from dsude_jax.cli.tune import PRESETS
+    from dsude_jax import tune
     from dsude_jax.studies import tuning as tu
+    from dsude_jax.tune import problem
 
     names = {"nominal": "nominal", "robust": "paper"}
     results = {}
     for preset in args.presets.split(","):
-        base = json.loads(json.dumps(PRESETS[names[preset]]))
         rows = {m: [] for m in ("default", "adam", "random", "cma")}
         for seed in range(args.seeds):
-            cfg = json.loads(json.dumps(base))
-            cfg["tuning"]["seed"] = seed
-            jb = tune_job.job(cfg)
+            jb = tune.resolve(tune.TuneConfig.preset(names[preset], seed=seed))
             cfg, sc, pop = jb.cfg, jb.sc, jb.pop
-            tuner, default = tune_job.build_tuner(cfg, sc, pop)
-            t = cfg["tuning"]
+            tuner, default = problem.build_tuner(cfg, sc, pop)
+            t = cfg.tuning
             methods = {
                 "default": default,
                 "adam": tu.Tuner(
@@ -75,15 +72,15 @@ def main(argv=None) -> int:
                     delay_factor=tuner.delay_factor,
                     nominal_weight=tuner.nominal_weight,
                 ),
-                "random": tu.RandomSearch(tuner, popsize=t["popsize"], sigma=t["sigma"], seed=seed),
-                "cma": tu.CMASearch(tuner, popsize=t["popsize"], sigma=t["sigma"], seed=seed),
+                "random": tu.RandomSearch(tuner, popsize=t.popsize, sigma=t.sigma, seed=seed),
+                "cma": tu.CMASearch(tuner, popsize=t.popsize, sigma=t.sigma, seed=seed),
             }
-            starts = tune_job.starts_for(cfg, tuner, [dj.DSUDEGains.table1(), dj.DSUDEGains.table3()])
+            starts = problem.starts_for(cfg, tuner, [dj.DSUDEGains.table1(), dj.DSUDEGains.table3()])
             for m in methods.values():  # compile every program before any clock starts
                 s = m.init(starts)
                 s, _ = m.step(s)
             if isinstance(default, tu.HybridSearch):  # and the gradient phase's
-                d = tu.HybridSearch(tuner, sample_steps=1, popsize=t["popsize"], sigma=t["sigma"], keep=t["starts"])
+                d = tu.HybridSearch(tuner, sample_steps=1, popsize=t.popsize, sigma=t.sigma, keep=t.starts)
                 s = d.init(starts)
                 for _ in range(2):
                     s, _ = d.step(s)
@@ -93,7 +90,7 @@ def main(argv=None) -> int:
                 t0 = time.perf_counter()
                 s = m.init(starts)
                 n_cand = 0
-                while (budget is None and s.step < t["steps"]) or (
+                while (budget is None and s.step < t.steps) or (
                     budget is not None and time.perf_counter() - t0 < budget
                 ):
                     s, info = m.step(s)

@@ -54,14 +54,13 @@ def problem(case: str, rare_td_high: float, tuned_gains: str | None = None, airf
 
     tuned = dj.DSUDEGains.load(tuned_gains or os.path.join(ROOT, "benchmarks", "data", "worst_case_gains.json"))
     if airframe:  # the tuned case on the airframe's own population, as the tune job checks it
-        from dsude_jax.cli import tune_job
-        from dsude_jax.cli.tune import PRESETS
+        from dsude_jax import tune
+        from dsude_jax.tune.problem import mc_scenario
 
         if case != "tuned":
             raise SystemExit("worst_case.py: --airframe runs the tuned case only (--cases tuned)")
-        cfg = PRESETS["paper"]
-        jb = tune_job.job(cfg, tune_job.airframe_from(cfg, airframe))
-        return W.Problem(tune_job.mc_scenario(jb), tuned, jb.pop, "dsude", name="tuned")
+        jb = tune.resolve(tune.TuneConfig.preset("paper"), airframe)
+        return W.Problem(mc_scenario(jb), tuned, jb.pop, "dsude", name="tuned")
     sc = dj.paper_scenario(noise_period=5e-3)
     if case == "often":
         return W.Problem(sc, dj.DSUDEGains.table1(), population_from_config({}), "rdsude", name="rdsude")

@@ -187,6 +187,18 @@ def load(path: str | os.PathLike, overrides: dict | None = None, overrides_from:
     return from_tables(tables, path, os.path.dirname(os.path.abspath(path)), overrides, overrides_from)
 
 
+# [scenario] keys of a job's configuration that change the airframe's nominal model (and the
+# uncertainty relative to it); the others are simulation settings.
+OVERRIDE_KEYS = ("J", "Ta", "td", "tau_d")
+
+
+def from_config(scenario: dict, path: str | os.PathLike | None = None) -> Airframe:
+    """The airframe file (the paper's without one) with a configuration's [scenario] keys J, Ta,
+    td, tau_d over its nominal model."""
+    over = {k: scenario[k] for k in OVERRIDE_KEYS if k in scenario}
+    return load(path, over, "[scenario]") if path else paper(over, "[scenario]")
+
+
 def from_tables(
     tables: dict,
     source: str,

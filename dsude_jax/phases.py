@@ -58,10 +58,15 @@ class Phases:
 
     def line(self) -> str:
         """The phases in one line: wall time (of it compiling) each, and the total."""
-        total = sum(r["wall_s"] for r in self.rows)
-        comp = sum(r["compile_s"] for r in self.rows)
-        each = ", ".join(f"{r['phase']} {r['wall_s']:.0f} s ({r['compile_s']:.0f})" for r in self.rows)
-        return f"time by phase [s] (of it compiling): {each}; total {total:.0f} s ({comp:.0f})"
+        return line(self.rows)
 
 
-__all__ = ["COMPILE_EVENTS", "Phases"]
+def line(rows: list[dict]) -> str:
+    """``Phases.rows`` in one line: wall time (of it compiling) each, and the total."""
+    total = sum(r["wall_s"] for r in rows)
+    comp = sum(r["compile_s"] for r in rows)
+    each = ", ".join(f"{r['phase']} {r['wall_s']:.0f} s ({r['compile_s']:.0f})" for r in rows)
+    return f"time by phase [s] (of it compiling): {each}; total {total:.0f} s ({comp:.0f})"
+
+
+__all__ = ["COMPILE_EVENTS", "Phases", "line"]

@@ -386,8 +386,9 @@ def test_the_tune_jobs_defaults_are_the_library_classes():
     key by name (a non-default value for every mapped key arrives on its field)."""
     import dataclasses
 
-    from dsude_jax.cli import tune_job
-    from dsude_jax.cli.tune import FIELDS, PRESETS, field_default
+    from dsude_jax import tune
+    from dsude_jax.tune.config import FIELDS, PRESETS, field_default
+    from dsude_jax.tune.problem import build_tuner
 
     preset = PRESETS["paper"]["tuning"]
     for key, where in FIELDS.items():
@@ -405,8 +406,8 @@ def test_the_tune_jobs_defaults_are_the_library_classes():
     for key, v in preset.items():
         if key in FIELDS and key not in changed:
             changed[key] = v + 1 if isinstance(v, int) else v * 0.5 if isinstance(v, float) else v
-    jb = tune_job.job({"tuning": dict(preset, **changed, switch_at=8.0), "scenario": {}, "population": {}})
-    tuner, method = tune_job.build_tuner(jb.cfg, jb.sc, jb.pop, rms_reference=None)
+    jb = tune.resolve(tune.TuneConfig.preset("paper", **changed, switch_at=8.0))
+    tuner, method = build_tuner(jb.cfg, jb.sc, jb.pop, rms_reference=None)
     objs = {"LossWeights": tuner.weights, "Tuner": tuner, "Constraint55": tuner.constraint, "HybridSearch": method}
     for key, (name, field) in FIELDS.items():
         got = getattr(objs[name], field)
@@ -417,13 +418,13 @@ def test_report_monte_carlo_check_counts_what_the_runs_say():
     """The report's check: the fresh airframes (check_seed), each gain set at its own dt, the
     failure count and median RMS equal to evaluating those airframes directly."""
     from dsude_jax import montecarlo as mc
-    from dsude_jax.cli import tune_job
-    from dsude_jax.cli.tune import TUNING
+    from dsude_jax import tune
+    from dsude_jax.tune.checks import mc_check
 
-    jb = tune_job.job({"tuning": dict(TUNING, check_n=24, check_seed=7), "scenario": {}, "population": {}})
+    jb = tune.resolve(tune.TuneConfig.preset("paper", check_n=24, check_seed=7))
     pop = jb.pop
     named = {"Table 1": dj.DSUDEGains.table1(), "slow": dj.DSUDEGains.table1()._replace(k1=0.5)}
-    rep = tune_job.mc_check(jb.cfg, jb, named, "dsude", progress=False)
+    rep = mc_check(jb.cfg, jb, named, "dsude")
     sc = dj.paper_scenario(noise_period=5e-3)
     draws, keys = U.sample_batch(pop, sc, 7, np.arange(24))
     for name, g in named.items():
@@ -569,13 +570,13 @@ def _replays(cfg, af, rep, tuned, baseline, first):
     """What the job reports replays: every worst-case row's airframe and the failures it keeps,
     simulated again by themselves with their gains, reach the reported peaks; the robust loop's
     adversarial airframes (its file's, one round kept across the Ctrl-C) give the report's row."""
-    from dsude_jax.cli import tune_job
+    from dsude_jax import tune
     from dsude_jax.cli.common import merge_config
-    from dsude_jax.cli.tune import PRESETS
     from dsude_jax.studies import worst as W
+    from dsude_jax.tune.problem import mc_scenario
 
-    c = merge_config(PRESETS["paper"], str(cfg), [], "")
-    jb = tune_job.job(c, tune_job.airframe_from(c, str(af)))
+    c = tune.TuneConfig.from_dict(merge_config(tune.PRESETS["paper"], str(cfg), [], ""))
+    jb = tune.resolve(c, str(af))
     robust = json.loads((cfg.parent / "run" / "robust.json").read_text())
     assert robust["rounds"][0] == first["rounds"][0] and len(robust["rounds"]) == 2
     assert robust["added"][: len(first["added"])] == first["added"] and rep["robust"]["rounds"] == robust["rounds"]
@@ -583,14 +584,14 @@ def _replays(cfg, af, rep, tuned, baseline, first):
     for name, row in rep["worst"].items():
         if name not in gains:  # a slowed baseline: the report's own design
             continue
-        p = W.Problem(tune_job.mc_scenario(jb), gains[name], jb.pop, "dsude", "peak", 20.0, name)
+        p = W.Problem(mc_scenario(jb), gains[name], jb.pop, "dsude", "peak", 20.0, name)
         records = [row, *row["failures"]]
         peak, status = p.replay(records)
         diverged = np.array([a["diverged"] for a in records])
         np.testing.assert_array_equal(status != dj.OK, diverged, err_msg=name)
         reported = np.array([a["peak_deg"] for a in records if not a["diverged"]], np.float64).reshape(-1, 3)
         np.testing.assert_allclose(peak[~diverged], reported, rtol=2e-5, atol=2e-5, err_msg=name)
-    p = W.Problem(tune_job.mc_scenario(jb), tuned, jb.pop, "dsude", "peak", 20.0, "tuned")
+    p = W.Problem(mc_scenario(jb), tuned, jb.pop, "dsude", "peak", 20.0, "tuned")
     peak, _ = p.replay(robust["added"])
     assert rep["adversarial_check"]["n"] == len(robust["added"]) >= 1
     np.testing.assert_allclose(rep["adversarial_check"]["worst_peak_deg"], peak.max(), rtol=1e-6)

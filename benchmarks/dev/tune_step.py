@@ -36,23 +36,22 @@ def main():
     dj.runtime.configure(**dj.runtime.CLI)
     import jax
 
-    from dsude_jax.cli import tune_job
-    from dsude_jax.cli.tune import PRESETS
+    from dsude_jax import tune
     from dsude_jax.studies import tuning as tu
+    from dsude_jax.tune import problem
 
-    cfg = copy.deepcopy(PRESETS["paper"])
-    jb = tune_job.job(cfg)
+    jb = tune.resolve(tune.TuneConfig.preset("paper"))
     cfg, sc, pop = jb.cfg, jb.sc, jb.pop
-    tuner, _ = tune_job.build_tuner(cfg, sc, pop)
+    tuner, _ = problem.build_tuner(cfg, sc, pop)
     one = copy.copy(tuner)
     one.devices = jax.local_devices()[:1]
     one.__post_init__()
-    t = cfg["tuning"]
-    starts = tune_job.starts_for(cfg, tuner, [dj.DSUDEGains.table1(), dj.DSUDEGains.table3()])
+    t = cfg.tuning
+    starts = problem.starts_for(cfg, tuner, [dj.DSUDEGains.table1(), dj.DSUDEGains.table3()])
     schemes = {}
     for label, tn in ((f"{len(jax.local_devices())} devices", tuner), ("1 device", one)):
         schemes[f"gradient step, {label}"] = tn
-        schemes[f"CMA-ES step, {label}"] = tu.CMASearch(tn, popsize=t["popsize"], sigma=t["sigma"])
+        schemes[f"CMA-ES step, {label}"] = tu.CMASearch(tn, popsize=t.popsize, sigma=t.sigma)
     states = {k: m.init(starts) for k, m in schemes.items()}
     for k, m in schemes.items():  # compile
         m.step(states[k])

@@ -40,18 +40,10 @@ def add_airframe_argument(ap) -> None:
     )
 
 
-# [scenario] keys that change the airframe's nominal model (and the uncertainty relative to it);
-# the others are simulation settings.
-AIRFRAME_KEYS = ("J", "Ta", "td", "tau_d")
-
-
-def airframe_from(scenario: dict, path: str | None):
-    """The airframe file (the paper's without one), with a configuration's [scenario] keys J, Ta,
-    td, tau_d over its nominal model."""
-    from .. import airframe as airframes
-
-    over = {k: scenario[k] for k in AIRFRAME_KEYS if k in scenario}
-    return airframes.load(path, over, "[scenario]") if path else airframes.paper(over, "[scenario]")
+# [scenario] keys that change the airframe's nominal model; the airframe named by --airframe
+# (or the paper's) with them over it.
+from ..airframe import OVERRIDE_KEYS as AIRFRAME_KEYS  # noqa: E402, F401
+from ..airframe import from_config as airframe_from  # noqa: E402, F401
 
 
 def merge_config(preset: dict, config_file: str | None, sets: list[str] | None, example: str) -> dict:

@@ -50,7 +50,8 @@ history.csv, loss.png, response.png, margins.png, checkpoint.npz, robust.json
 (the robust loop's rounds and airframes). Ctrl-C stops cleanly after the step
 in progress (in the robust loop: drops the round in progress) and writes them
 with the best gains so far (the checks are skipped); --resume continues. Exit
-codes: 0 done, 2 bad configuration or input, 130 interrupted.
+codes: 0 done, 2 bad configuration or input, 130 interrupted. The job itself is
+dsude_jax.tune.run (a library call, docs/tuning.md); this is its command line.
 
 Config file (TOML), every key optional:
   [scenario]   J, Ta, td, tau_d: the airframe's nominal model (its relative
@@ -89,103 +90,27 @@ Config file (TOML), every key optional:
 from __future__ import annotations
 
 import argparse
+import contextlib
+import signal
 import sys
+import threading
 
-from .common import ConfigError, add_airframe_argument, add_config_arguments, check_keys, merge_config
+from .common import ConfigError, add_airframe_argument, add_config_arguments, merge_config
 
-# tuning.* keys that set a field of the library's classes (studies.tuning), which own
-# their defaults: key -> (class name, field). build_tuner passes each by this map.
-FIELDS = {
-    "rms_weights": ("LossWeights", "channels"),
-    "overshoot_weight": ("LossWeights", "overshoot"),
-    "peak_weight": ("LossWeights", "peak"),
-    "iae_weight": ("LossWeights", "iae"),
-    "effort_weight": ("LossWeights", "effort"),
-    "rate_weight": ("LossWeights", "rate"),
-    "damping_weight": ("LossWeights", "damping"),
-    "damping_floor": ("LossWeights", "damping_floor"),
-    "corner_floor": ("LossWeights", "corner_floor"),
-    "slow_weight": ("LossWeights", "slow"),
-    "slow_floor": ("LossWeights", "slow_floor"),
-    "steps": ("Tuner", "steps"),
-    "learning_rate": ("Tuner", "learning_rate"),
-    "optimizer": ("Tuner", "optimizer"),
-    "schedule": ("Tuner", "schedule"),
-    "clip": ("Tuner", "clip"),
-    "controller": ("Tuner", "controller"),
-    "risk": ("Tuner", "risk"),
-    "nominal_weight": ("Tuner", "nominal_weight"),
-    "alpha_max": ("Tuner", "alpha_max"),
-    "damping_min": ("Tuner", "damping_min"),
-    "corner_damping_min": ("Tuner", "corner_damping_min"),
-    "delay_factor": ("Tuner", "delay_factor"),
-    "margin": ("Constraint55", "margin"),
-    "sample_steps": ("HybridSearch", "sample_steps"),
-    "starts": ("HybridSearch", "keep"),
-    "popsize": ("HybridSearch", "popsize"),
-    "sigma": ("HybridSearch", "sigma"),
-    "seed": ("HybridSearch", "seed"),
+# What the first Ctrl-C does in each stoppable phase (a phase's name starts with the key); in
+# any other phase (the references, the checks) it aborts as usual.
+STOPS = {
+    "tuning": "tune.py: interrupted; finishing this step, then writing the best gains so far "
+    "(resume with --resume; Ctrl-C again to abort)",
+    "robust round": "tune.py: interrupted; the robust round in progress is dropped (--resume repeats it)",
 }
 
 
-def field_default(cls_name: str, field: str):
-    """The default of ``studies.tuning.<cls_name>.<field>`` (a list where it is a tuple, as TOML has it)."""
-    import dataclasses
+def load_config(args):
+    """The preset, --config and --set merged, then the flags, as a checked ``TuneConfig``."""
+    from ..tune.config import PRESETS, TuneConfig
+    from ..validation import DSUDEInputError
 
-    from ..studies import tuning as tu
-
-    cls = getattr(tu, cls_name)
-    if dataclasses.is_dataclass(cls):
-        v = next(f.default for f in dataclasses.fields(cls) if f.name == field)
-    else:
-        v = cls._field_defaults[field]
-    return list(v) if isinstance(v, tuple) else v
-
-
-# The tune job's settings: the classes' defaults, and the job's own.
-TUNING = {
-    "method": "hybrid",
-    **{key: field_default(*where) for key, where in FIELDS.items()},
-    "dt": 5e-3,
-    "horizon": None,
-    "population": 31,
-    "population_seed": 1,
-    "switch_at": None,
-    "peak_cap_factor": 0.0,
-    "nominal_rms_cap_factor": 0.9,
-    "check_n": 10000,
-    "check_seed": 0,
-    "check_peak_limit_deg": 20.0,
-    # the report's worst-case search per gain set (studies.worst.combined_search), in simulations
-    "worst_sims": 4096,
-    "worst_batch": 64,
-    "worst_starts": 16,
-    # the robust loop: rounds of falsify (a combined search of falsify_sims), add the airframes
-    # above the margin as adversarial members (hinged at the margin), adversarial_steps steps
-    "adversarial_rounds": 8,
-    "adversarial_members": 8,
-    "adversarial_sample_steps": 0,
-    "adversarial_steps": 60,
-    "adversarial_margin": 0.75,
-    "adversarial_buffer": 0.1,
-    "adversarial_weight": 20.0,
-    "falsify_sims": 4096,
-}
-PRESETS = {
-    # The fleet: nominal airframe + 31 of the default population, tuned at 5 ms (the
-    # population's sensor period), reported at the paper's 1 ms.
-    "paper": {"scenario": {"dt": 1e-3}, "population": {}, "tuning": dict(TUNING)},
-    # The nominal airframe alone, at 1 ms (the paper's single-airframe problem).
-    "nominal": {
-        "scenario": {"dt": 1e-3},
-        "population": {},
-        "tuning": dict(TUNING, population=0, dt=1e-3),
-    },
-}
-SCENARIO_KEYS = {"Ta", "td", "dt", "T", "J", "tau_d", "integrator", "rms_window", "peak_after"}
-
-
-def load_config(args) -> dict:
     cfg = merge_config(PRESETS[args.preset], args.config, args.set, "tuning.steps=50")
     for flag, name in (
         ("steps", "steps"),
@@ -197,97 +122,71 @@ def load_config(args) -> dict:
     ):
         if getattr(args, flag) is not None:
             cfg["tuning"][name] = getattr(args, flag)
-    check_keys(cfg, "scenario", SCENARIO_KEYS)
-    check_keys(cfg, "tuning", TUNING)
-    t = cfg["tuning"]
-    for name, lo in (
-        ("steps", 1),
-        ("starts", 1),
-        ("sample_steps", 0),
-        ("popsize", 2),
-        ("population", 0),
-        ("population_seed", 0),
-        ("seed", 0),
-        ("check_n", 0),
-        ("check_seed", 0),
-        ("worst_sims", 0),
-        ("worst_batch", 2),
-        ("worst_starts", 1),
-        ("adversarial_rounds", 0),
-        ("adversarial_members", 1),
-        ("adversarial_steps", 1),
-        ("adversarial_sample_steps", 0),
-        ("falsify_sims", 1),
-    ):
-        if not isinstance(t[name], int) or isinstance(t[name], bool) or t[name] < lo:
-            raise ConfigError(f"tuning.{name}: must be an integer >= {lo}, got {t[name]!r}")
-    for name in (
-        "sigma",
-        "learning_rate",
-        "nominal_weight",
-        "overshoot_weight",
-        "peak_weight",
-        "iae_weight",
-        "effort_weight",
-        "rate_weight",
-        "damping_weight",
-        "damping_floor",
-        "corner_floor",
-        "corner_damping_min",
-        "slow_weight",
-        "peak_cap_factor",
-        "nominal_rms_cap_factor",
-        "damping_min",
-        "delay_factor",
-        "check_peak_limit_deg",
-        "clip",
-        "adversarial_weight",
-        "adversarial_buffer",
-    ):
-        v = t[name]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0 or v == float("inf"):
-            raise ConfigError(f"tuning.{name}: must be a finite number >= 0, got {v!r}")
-    for name in ("alpha_max", "slow_floor"):
-        if isinstance(t[name], bool) or not isinstance(t[name], (int, float)) or not t[name] < 0:
-            raise ConfigError(f"tuning.{name}: must be a number < 0 [1/s], got {t[name]!r}")
-    w = t["rms_weights"]
-    if not (isinstance(w, list) and len(w) == 3 and all(isinstance(x, (int, float)) and x >= 0 for x in w)):
-        raise ConfigError(f"tuning.rms_weights: must be 3 numbers >= 0 (roll, pitch, yaw), got {w!r}")
-    for name in ("dt", "horizon"):
-        v = t[name]
-        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0):
-            raise ConfigError(f"tuning.{name}: must be a number > 0 [s], got {v!r}")
-    v = t["switch_at"]
-    if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0):
-        raise ConfigError(f"tuning.switch_at: must be a number >= 0 [s], got {v!r}")
-    if not 0 <= t["margin"] < 1:
-        raise ConfigError(f"tuning.margin: allowed range [0, 1), got {t['margin']!r}")
-    v = t["adversarial_margin"]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= 1:
-        raise ConfigError(f"tuning.adversarial_margin: allowed range (0, 1] (closeness to failing), got {v!r}")
-    if not t["adversarial_buffer"] < v:
-        raise ConfigError(f"tuning.adversarial_buffer: must be below tuning.adversarial_margin = {v:g}, "
-                          f"got {t['adversarial_buffer']!r}")  # fmt: skip
-    for name in ("worst_sims", "falsify_sims"):
-        if 0 < t[name] < t["worst_batch"]:
-            raise ConfigError(
-                f"tuning.{name}: 0 or at least tuning.worst_batch = {t['worst_batch']} simulations, got {t[name]}"
-            )
-    # Checked here, not when the Tuner is built: that comes after the reference runs compile.
-    from ..studies.tuning import METHODS, OPTIMIZERS
+    try:
+        return TuneConfig.from_dict(cfg)
+    except DSUDEInputError as e:
+        raise ConfigError(str(e)) from None
 
-    if t["optimizer"] not in OPTIMIZERS:
-        raise ConfigError(f"tuning.optimizer: unknown {t['optimizer']!r}; choose one of {', '.join(OPTIMIZERS)}")
-    if t["method"] not in METHODS:
-        raise ConfigError(f"tuning.method: unknown {t['method']!r}; choose hybrid, adam, cma or random")
-    if t["risk"] not in ("mean", "cvar"):
-        raise ConfigError(f"tuning.risk: unknown {t['risk']!r}; choose mean or cvar")
-    if not isinstance(cfg["population"], dict):
-        raise ConfigError("[population]: expected a table of samplers")
-    return cfg
+
+class Bars:
+    """The job's progress (``dsude_jax.tune.Event``) as tqdm bars, one per phase; ``phase`` is
+    the phase in progress, which the Ctrl-C handler reads."""
+
+    def __init__(self, enabled: bool):
+        self.enabled, self.phase, self.bar = enabled, "setup", None
+
+    def __call__(self, e) -> None:
+        if e.phase != self.phase:
+            self.close()
+            self.phase = e.phase
+        if not self.enabled:
+            return
+        if self.bar is None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=e.total, initial=e.done, desc=e.phase, unit=e.unit)
+        else:
+            self.bar.update(e.done - self.bar.n)
+        if e.loss is not None:
+            self.bar.set_postfix(loss=f"{e.loss:.4f}")
+        if e.done >= e.total:
+            self.close()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+@contextlib.contextmanager
+def ctrl_c(bars: Bars):
+    """Yield a list that becomes non-empty at the first Ctrl-C in a stoppable phase (``STOPS``,
+    after printing what it does); the job polls it between steps, so what it writes describes
+    finished steps. A second Ctrl-C, or one in another phase, raises KeyboardInterrupt."""
+    stop: list = []
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+
+    def on_sigint(signum, frame):
+        signal.signal(signal.SIGINT, previous)
+        message = next((m for k, m in STOPS.items() if bars.phase.startswith(k)), None)
+        if message is None:
+            raise KeyboardInterrupt
+        bars.close()
+        print(message, file=sys.stderr)
+        stop.append(True)
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        yield stop
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def main(argv=None) -> int:
+    from ..tune.config import PRESETS
+
     ap = argparse.ArgumentParser(
         prog="tune.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -316,14 +215,31 @@ def main(argv=None) -> int:
     import dsude_jax as dj
 
     dj.runtime.configure(**dj.runtime.CLI)
-    from dsude_jax.cli.tune_job import airframe_from, run_tuning
+    from ..tune import run
 
+    bars = Bars(not args.no_progress)
     try:
-        af = airframe_from(cfg, args.airframe)
-        return run_tuning(cfg, args.out, af, gains_file=args.gains, resume=args.resume, progress=not args.no_progress)
+        with ctrl_c(bars) as stop:
+            rep = run(cfg, args.airframe, gains=args.gains, out=args.out, resume=args.resume, progress=bars,
+                      stop=lambda: bool(stop))  # fmt: skip
     except dj.DSUDEInputError as e:
         print(f"tune.py: {e}", file=sys.stderr)
         return 2
+    finally:
+        bars.close()
+    print(rep.format())
+    if rep.failures_found:
+        print(
+            f"tune.py: warning: the tuned gains FAIL where our own checks looked ({'; '.join(rep.failures_found)}); "
+            f"report.txt says which airframes and where",
+            file=sys.stderr,
+        )
+    print(
+        f"wrote {args.out}/gains.json, report.txt, report.json, history.csv, checkpoint.npz, "
+        + ", ".join(rep.written)
+        + (", mc_check/ (results.npz: every airframe's parameters and metrics)" if rep.mc else "")
+    )
+    return 130 if rep.interrupted else 0
 
 
 if __name__ == "__main__":
