@@ -11,8 +11,9 @@ Layout (docs/model.md for the equations):
   (the step, scanned over time, vmapped once), ``adjoint``, ``metrics``,
   ``integrators``, ``arrays``, ``devices``;
 - ``studies``: ``stability``, ``tuning``, ``uncertainty``, ``montecarlo``, ``paper``;
-- ``cli``: the jobs behind ``tuning/tune.py``, ``tuning/montecarlo.py`` and
-  ``python -m dsude_jax.cli.paper`` (configuration, reports, CSV, plots).
+- ``tune``: the tune job as a library call (``tune.run(config, airframe) -> TuneResult``);
+- ``cli``: the command lines behind ``tuning/tune.py``, ``tuning/montecarlo.py`` and
+  ``python -m dsude_jax.cli.paper`` (configuration, progress, Ctrl-C, reports, CSV, plots).
 
 Importing it changes nothing about the process; ``runtime.configure`` applies
 the process settings (host devices, XLA CPU options, compilation cache).

@@ -18,8 +18,8 @@ The loop a user with their own quadrotor runs, end to end (docs/airframes.md):
 
 1. `tuning/identify.py LOG --out my_quad.toml`: fit J, the actuator lag Ta, the dead time td
    and the disturbance torques to a flight they already logged, with any controller;
-2. `tuning/tune.py --airframe my_quad.toml`: gains for that airframe and the uncertainty
-   the fit leaves, inside (55);
+2. `tuning/tune.py --airframe my_quad.toml` (here its library call, `dsude_jax.tune.run`):
+   gains for that airframe and the uncertainty the fit leaves, inside (55);
 3. `tuning/montecarlo.py --airframe ... --gains ...`: how those gains hold up.
 
 We have no real flight here, so the log comes from `tests/reference_solver.py`: the plant and
@@ -129,8 +129,15 @@ search starts from Table 1 on a slower time scale that passes them.""",
     ),
     (
         "code",
-        """run_dir = os.path.join(work, "run")
-print(run("../tuning/tune.py", "--airframe", airframe_path, *TUNE_ARGS, "--out", run_dir, "--no-progress"))
+        """import dsude_jax as dj
+from dsude_jax import tune
+
+dj.runtime.configure(**dj.runtime.CLI)  # the command-line tools' process settings, before JAX runs
+config = tune.TuneConfig.preset("paper", **TUNE)
+run_dir = os.path.join(work, "run")
+result = tune.run(config, airframe_path, out=run_dir)  # tune.py --airframe my_quad.toml, in this process
+print(result.format())
+print("targets not met:", [t.name for t in result.targets if not t.met] or "none")
 display(Image(filename=os.path.join(run_dir, "response.png")))""",
     ),
     (
@@ -174,16 +181,15 @@ def main():
         # 8 s flown of the airframe's 14 (its last step is at 7 s), the tuner's peak from 5 s
         short = ["--set", "scenario.T=8.0", "--set", "scenario.rms_window=[6.0, 8.0]",
                  "--set", "scenario.peak_after=5.0"]  # fmt: skip
-        tune = [*short, "--set", "tuning.switch_at=5.0", "--set", "tuning.steps=3", "--set", "tuning.sample_steps=2",
-                "--set", "tuning.popsize=4", "--set", "tuning.starts=2", "--set", "tuning.population=3",
-                "--set", "tuning.check_n=16", "--set", "tuning.worst_sims=0",
-                "--set", "tuning.adversarial_rounds=0"]  # fmt: skip
+        tune = dict(scenario=dict(T=8.0, rms_window=[6.0, 8.0], peak_after=5.0), switch_at=5.0, steps=3,
+                    sample_steps=2, popsize=4, starts=2, population=3, check_n=16, worst_sims=0,
+                    adversarial_rounds=0)  # fmt: skip
         # the fit at the log's own 5 ms step (the later --dt wins)
         first = (f'LOG_SECONDS = 4.0\nIDENTIFY_ARGS = ["--td-max", "0.04", "--dt", "0.005"]\n'
-                 f"TUNE_ARGS = {json.dumps(tune)}\nMC_ARGS = {json.dumps(short)}\nMC_N = 16")  # fmt: skip
+                 f"TUNE = {json.dumps(tune)}\nMC_ARGS = {json.dumps(short)}\nMC_N = 16")  # fmt: skip
     else:
-        tune = ["--set", "tuning.check_n=2000"]  # the main job's settings, a 2,000-airframe check
-        first = f"LOG_SECONDS = 8.0\nIDENTIFY_ARGS = []\nTUNE_ARGS = {json.dumps(tune)}\nMC_ARGS = []\nMC_N = 2000"
+        tune = dict(check_n=2000)  # the main job's settings, a 2,000-airframe check
+        first = f"LOG_SECONDS = 8.0\nIDENTIFY_ARGS = []\nTUNE = {json.dumps(tune)}\nMC_ARGS = []\nMC_N = 2000"
     # the sizes go into the first code cell, after its imports (a cell of its own would print
     # nothing); lists as JSON, in the double quotes ruff format keeps
     kind, source = CELLS[1]

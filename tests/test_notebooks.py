@@ -64,11 +64,12 @@ def test_reproduce_paper_notebook_runs_and_prints_the_verdicts_of_the_docs(tmp_p
 
 def test_your_airframe_notebook_runs(tmp_path):
     """The own-airframe loop at small sizes: a log from the independent solver, identified
-    (every parameter's error printed), tuned for with tune.py --airframe, checked on the truth."""
+    (every parameter's error printed), tuned for by the job's library call (``dsude_jax.tune.run``
+    in the kernel: its report printed, the run folder written), checked on the truth."""
     text, outputs = _run_builder("make_your_airframe.py", tmp_path, "--small")
     assert "logged 4 s at 200 Hz" in text and "95% interval holds the truth" in text
     assert "airframe: my_quad" in text and "Monte Carlo check: 16 fresh airframes" in text
-    assert "tuned" in text.split("Monte Carlo check")[-1]
+    assert "tuned" in text.split("Monte Carlo check")[-1] and "targets not met:" in text
     assert sum("image/png" in o.get("data", {}) for o in outputs) == 3
 
 

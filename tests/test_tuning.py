@@ -414,6 +414,33 @@ def test_the_tune_jobs_defaults_are_the_library_classes():
         assert (list(got) if isinstance(got, tuple) else got) == changed[key], key
 
 
+def test_tune_config_checks_what_the_command_line_checks():
+    """TuneConfig is the one place a configuration is checked: the library call refuses what
+    tune.py refuses, with the same line; a checked configuration survives its plain-data form;
+    an Airframe object with [scenario]'s nominal-model keys is refused (they apply to a file)."""
+    from dsude_jax import airframe as A
+    from dsude_jax import tune
+
+    for bad, match in (
+        (dict(steps=0), r"^tuning\.steps: must be an integer >= 1, got 0$"),
+        (dict(method="newton"), r"^tuning\.method: unknown 'newton'; choose hybrid, adam, cma or random$"),
+        (dict(rms_weights=[1, 2]), r"^tuning\.rms_weights: must be 3 numbers >= 0"),
+        (dict(adversarial_margin=1.5), r"^tuning\.adversarial_margin: allowed range \(0, 1\]"),
+        (dict(adversarial_buffer=0.8), r"^tuning\.adversarial_buffer: must be below tuning\.adversarial_margin"),
+        (dict(worst_sims=10), r"^tuning\.worst_sims: 0 or at least tuning\.worst_batch = 64"),
+        (dict(stepz=3), r"^\[tuning\]: unknown key\(s\) \['stepz'\]"),
+    ):
+        with pytest.raises(dj.DSUDEInputError, match=match):
+            tune.TuneConfig.preset("paper", **bad)
+    c = tune.TuneConfig.preset("paper", scenario={"T": 8.0}, check_n=16)
+    assert tune.TuneConfig.from_dict(c.to_dict()) == c and c.scenario == {"dt": 1e-3, "T": 8.0}
+    assert c.replace(steps=5).tuning.steps == 5 and c.tuning.steps == 140
+    with pytest.raises(dj.DSUDEInputError, match=r"^\[scenario\]: J change an airframe's nominal model"):
+        tune.resolve(tune.TuneConfig.preset("paper", scenario={"J": [0.1, 0.1, 0.2]}), A.paper())
+    jb = tune.resolve(tune.TuneConfig.preset("paper"), os.path.join(ROOT, "examples", "airframes", "heavy_slow.toml"))
+    assert jb.cfg.tuning.switch_at == jb.airframe.switch_at and jb.cfg.tuning.horizon == jb.sc.rms_window[1]
+
+
 def test_report_monte_carlo_check_counts_what_the_runs_say():
     """The report's check: the fresh airframes (check_seed), each gain set at its own dt, the
     failure count and median RMS equal to evaluating those airframes directly."""

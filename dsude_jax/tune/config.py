@@ -245,12 +245,13 @@ class TuneConfig:
         return cls(scenario, population, t)
 
     @classmethod
-    def preset(cls, name: str = "paper", **tuning) -> TuneConfig:
-        """A preset (``PRESETS``) with [tuning] fields changed."""
+    def preset(cls, name: str = "paper", scenario: dict | None = None, **tuning) -> TuneConfig:
+        """A preset (``PRESETS``) with [scenario] keys and [tuning] fields changed."""
         if name not in PRESETS:
             raise DSUDEInputError(f"preset: unknown {name!r}; choose {' or '.join(sorted(PRESETS))}")
         cfg = PRESETS[name]
-        return cls.from_dict({**cfg, "tuning": {**cfg["tuning"], **tuning}})
+        scenario = {**cfg["scenario"], **(scenario or {})}
+        return cls.from_dict({**cfg, "scenario": scenario, "tuning": {**cfg["tuning"], **tuning}})
 
     def replace(self, **tuning) -> TuneConfig:
         """This configuration with [tuning] fields changed (checked)."""
