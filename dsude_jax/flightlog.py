@@ -40,6 +40,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .model.plant import THETA_LIMIT
 from .validation import DSUDEInputError
 
 ANGLES = ("phi", "theta", "psi")
@@ -394,8 +395,11 @@ def check(log: FlightLog) -> None:
     a, b = log.span
     if b - a < MIN_DURATION:
         raise DSUDEInputError(f"{p}: {b - a:.3g} s of flight; a fit needs at least {MIN_DURATION:g} s")
-    if np.abs(log.Theta[:, :2]).max() >= math.radians(85):
-        raise DSUDEInputError(f"{p}: roll or pitch reaches 85 deg or more; are the angles in degrees, not radians?")
+    if np.abs(log.Theta[:, :2]).max() >= THETA_LIMIT:
+        raise DSUDEInputError(
+            f"{p}: roll or pitch reaches {math.degrees(THETA_LIMIT):g} deg or more (the Euler-angle model's "
+            "domain); are the angles in degrees, not radians?"
+        )
     if not log.normalised:
         top = float(np.abs(log.u).max())
         if top > TORQUE_HIGH:

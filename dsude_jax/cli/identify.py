@@ -141,7 +141,7 @@ def main(argv=None) -> int:
         return 130
     bar.close()
     name = args.name or os.path.splitext(os.path.basename(args.log))[0]
-    tables, comments = idf.airframe_tables(fit, log, name, args.td_step)
+    tables, comments = idf.airframe_tables(fit, log, airframes.PAPER["airframe"], name, args.td_step)
     text = airframes.dumps(tables, comments)
     with open(args.out, "w") as f:
         f.write(text)

@@ -6,12 +6,17 @@ One airframe, three channels; everything is a (3,) vector in channel order
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from .trig import sin_cos
+
+# [rad] the Euler-angle model's domain: eq. (1)'s tan(theta) and 1/cos(theta) are clipped at this
+# pitch, and a run that reaches it has left the model (metrics.LEFT_DOMAIN).
+THETA_LIMIT = math.radians(85.0)
 
 
 class Disturbance(NamedTuple):
@@ -96,7 +101,10 @@ def body_rates_dot(params: PlantParams, omega: jax.Array, tau: jax.Array, tau_ex
     at the stage time (the rollout evaluates it once per step for all stages,
     see ``Disturbance.at_offsets``) plus the random band-limited torque of ``noise``.
     """
-    J = params.J
+    return (tau + gyroscopic(params.J, omega) + tau_ext) / params.J
+
+
+def gyroscopic(J: jax.Array, omega: jax.Array) -> jax.Array:
+    """Eq. (2)'s coupling torque of the body rates, ((Jy - Jz) q r, (Jz - Jx) p r, (Jx - Jy) p q) [N m]."""
     p, q, r = omega[0], omega[1], omega[2]
-    coupling = jnp.stack([(J[1] - J[2]) * q * r, (J[2] - J[0]) * p * r, (J[0] - J[1]) * p * q])
-    return (tau + coupling + tau_ext) / J
+    return jnp.stack([(J[1] - J[2]) * q * r, (J[2] - J[0]) * p * r, (J[0] - J[1]) * p * q])

@@ -19,7 +19,6 @@ values, so that the scenario can check they lie on the dt grid.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 from collections.abc import Callable
 from typing import NamedTuple
@@ -27,6 +26,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from .pytree import static_dataclass, static_field
 
 DEG = np.pi / 180.0
 
@@ -63,18 +64,7 @@ def with_derivatives(ref, t, seg, order: int) -> RefSample:
     return out._replace(x1d_dddot=d(f2)(t)) if order >= 3 else out
 
 
-def _static_dataclass(cls):
-    """Frozen dataclass registered as a pytree; fields marked static are metadata."""
-    cls = dataclasses.dataclass(frozen=True)(cls)
-    return jax.tree_util.register_dataclass(cls)
-
-
-def _static(default):
-    """A dataclass field that is pytree metadata (static under jit), not a leaf."""
-    return dataclasses.field(default=default, metadata=dict(static=True))
-
-
-@_static_dataclass
+@static_dataclass
 class PaperReference:
     """The paper's Fig. 3 trajectories (Section 4), analytic derivatives.
 
@@ -83,13 +73,13 @@ class PaperReference:
     All numbers are static: changing them recompiles (they are the paper's).
     """
 
-    phi_d: float = _static(10.0 * DEG)
-    theta_amp: float = _static(30.0 * DEG)
-    theta_period: float = _static(10.0)
-    psi_0: float = _static(10.0 * DEG)
-    psi_amp: float = _static(20.0 * DEG)
-    psi_period: float = _static(8.0)
-    psi_switch: float = _static(8.0)
+    phi_d: float = static_field(10.0 * DEG)
+    theta_amp: float = static_field(30.0 * DEG)
+    theta_period: float = static_field(10.0)
+    psi_0: float = static_field(10.0 * DEG)
+    psi_amp: float = static_field(20.0 * DEG)
+    psi_period: float = static_field(8.0)
+    psi_switch: float = static_field(8.0)
 
     def __call__(self, t, seg) -> RefSample:
         w_th = 2.0 * jnp.pi / self.theta_period
@@ -106,7 +96,7 @@ class PaperReference:
         return (self.psi_switch,)
 
 
-@_static_dataclass
+@static_dataclass
 class Step:
     """Per-channel step: ``initial`` before ``t_step``, ``value`` from ``t_step`` on [rad, s]."""
 
@@ -122,7 +112,7 @@ class Step:
         return tuple(float(v) for v in np.unique(np.asarray(self.t_step)) if v > 0.0)
 
 
-@_static_dataclass
+@static_dataclass
 class Sinusoid:
     """Per-channel ``offset + amp sin(2 pi freq t + phase)`` [rad, Hz, rad]."""
 
@@ -140,7 +130,7 @@ class Sinusoid:
         return ()
 
 
-@_static_dataclass
+@static_dataclass
 class FromFunction:
     """A user reference ``fn(t, seg) -> (3,) angles``; the derivative comes from ``jax.jvp``.
 
@@ -148,8 +138,8 @@ class FromFunction:
     ``seg`` (not ``t``) and list the switch times in ``breakpoints``.
     """
 
-    fn: Callable = _static(None)
-    breaks: tuple = _static(())
+    fn: Callable = static_field(None)
+    breaks: tuple = static_field(())
 
     def __call__(self, t, seg) -> RefSample:
         x1d, x1d_dot = jax.jvp(lambda tt: self.fn(tt, seg), (t,), (jnp.ones_like(t),))
@@ -220,7 +210,7 @@ def _uneven_spline(t: np.ndarray, y: np.ndarray, tq: np.ndarray) -> np.ndarray:
     return a * y[i] + b * y[i + 1] + ((a**3 - a) * M[i] + (b**3 - b) * M[i + 1]) * h**2 / 6.0
 
 
-@_static_dataclass
+@static_dataclass
 class Tabulated:
     """Reference angles tabulated against time (a manoeuvre from a CSV file) [s, rad].
 
@@ -231,9 +221,9 @@ class Tabulated:
     uneven) samples. The table is static: a new manoeuvre compiles once.
     """
 
-    coef: FrozenArray = _static(None)  # (n - 1, 4, 3) spline coefficients
-    t0: float = _static(0.0)
-    h: float = _static(0.01)
+    coef: FrozenArray = static_field(None)  # (n - 1, 4, 3) spline coefficients
+    t0: float = static_field(0.0)
+    h: float = static_field(0.01)
 
     @classmethod
     def from_samples(cls, t, angles) -> Tabulated:

@@ -32,3 +32,17 @@ TABLEAUS = {
         order=4,
     ),
 }
+
+
+def rk_step(tableau: Tableau, f, y, h):
+    """One explicit Runge-Kutta step of y' = f(y, s) from y over h, s the time into the step (for
+    a model whose inputs are known inside the step; the rollout's own stages carry the dead-time
+    buffer instead)."""
+    ks = []
+    for c, row in zip(tableau.c, tableau.a):
+        yi = y
+        for a, k in zip(row, ks):
+            if a:
+                yi = yi + (a * h) * k
+        ks.append(f(yi, c * h))
+    return y + h * sum(b * k for b, k in zip(tableau.b, ks) if b)

@@ -26,8 +26,9 @@ import numpy as np
 from ..model.actuator import ActuatorParams, ring_slots
 from ..model.controllers import CONTROLLERS, ControllerParams, DSUDEGains, controller_name, resolve
 from ..model.noise import NoiseParams, seed_key, seed_key_host
-from ..model.plant import Disturbance, PlantParams
-from ..model.references import DEG, PaperReference, _static
+from ..model.plant import THETA_LIMIT, Disturbance, PlantParams
+from ..model.pytree import static_field
+from ..model.references import PaperReference
 from ..validation import DSUDEInputError, channels, check_multiple, check_values, is_tracer, on_grid
 from .integrators import TABLEAUS
 
@@ -103,20 +104,20 @@ class Scenario:
     omega0: Any = 0.0
     reference: Any = PaperReference()
 
-    dt: float = _static(5e-3)
-    T: float = _static(20.0)
-    integrator: str = _static("rk4")
-    xi_source: str = _static("measured")
-    dtype: str = _static("float32")
-    rms_window: tuple = _static((14.0, 16.0))
-    peak_after: float = _static(5.0)
-    theta_limit: float = _static(85.0 * DEG)
-    state_bound: float = _static(1e6)
-    max_delay_steps: Any = _static(None)
-    save_every: int = _static(1)
-    dt_check: str = _static("warn")
-    noise_period: Any = _static(None)
-    transient: bool = _static(True)
+    dt: float = static_field(5e-3)
+    T: float = static_field(20.0)
+    integrator: str = static_field("rk4")
+    xi_source: str = static_field("measured")
+    dtype: str = static_field("float32")
+    rms_window: tuple = static_field((14.0, 16.0))
+    peak_after: float = static_field(5.0)
+    theta_limit: float = static_field(THETA_LIMIT)
+    state_bound: float = static_field(1e6)
+    max_delay_steps: Any = static_field(None)
+    save_every: int = static_field(1)
+    dt_check: str = static_field("warn")
+    noise_period: Any = static_field(None)
+    transient: bool = static_field(True)
 
     def __post_init__(self):
         # Config files and JSON give lists; static fields must be hashable.
@@ -271,7 +272,7 @@ def prepare(sc: Scenario, gains: DSUDEGains, controller: str = "dsude") -> Prepa
     _warn_off_grid_switches(sc)
     if sc.dt_check != "off":
         _check_dt(sc, params, controller)
-    static = _static(sc, controller, params, batch, n_steps, slots)
+    static = static_field(sc, controller, params, batch, n_steps, slots)
     # Concrete values stay numpy arrays: jit moves them to the device in its C++
     # dispatch, where a jnp.asarray per leaf (27 of them) and a seed key from
     # jax.random would cost 1-2 ms of a single evaluation's latency.
@@ -380,7 +381,7 @@ def _warn_off_grid_switches(sc: Scenario) -> None:
             )
 
 
-def _static(sc: Scenario, controller: str, params: SimParams, batch, n_steps: int, slots: int) -> Static:
+def static_field(sc: Scenario, controller: str, params: SimParams, batch, n_steps: int, slots: int) -> Static:
     """The static configuration of a run: what the step branches on."""
     dt = float(sc.dt)
     # The static flags below read the values as given (numbers, or tracers from the

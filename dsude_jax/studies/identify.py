@@ -53,7 +53,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..flightlog import FlightLog
-from ..model.plant import euler_rates
+from ..model.plant import THETA_LIMIT, euler_rates, gyroscopic
+from ..sim.integrators import TABLEAUS, rk_step
 from ..validation import DSUDEInputError
 
 AXES = ("phi", "theta", "psi")
@@ -67,10 +68,9 @@ CHI2_95 = 3.84  # one degree of freedom
 # beyond 2.6 x 20: p < 1e-4 for one series) what the fit leaves is not the sensors' noise.
 WHITE_LAGS = 20
 WHITE_LIMIT = 2.6
-THETA_LIMIT = math.radians(85.0)  # the clip of eq. (1)'s tan(theta), as in the simulator
 
 
-class Problem:
+class LogGrid:
     """A log on the simulation grid: held commands, segments, the measurements' grid positions."""
 
     def __init__(self, log: FlightLog, dt: float, segment: float, J_known=None):
@@ -138,7 +138,7 @@ def n_global(sine: bool) -> int:
     return sum(_sizes(sine)[1].values())
 
 
-def simulate(x, N, pb: Problem, sine: bool):
+def simulate(x, N, pb: LogGrid, sine: bool):
     """States (Theta, omega) at the grid points of every segment, (S, L + 1, 6), for parameters x
     and a dead time of N grid steps."""
     p = _split(x, sine, pb.S)
@@ -156,10 +156,8 @@ def simulate(x, N, pb: Problem, sine: bool):
     J = (1.0 / b) if pb.J_known is None else jnp.asarray(pb.J_known)
     t = dt * k
 
-    def accel(omega, tau_t, tt):
-        p_, q, r = omega[0], omega[1], omega[2]
-        coupling = jnp.stack([(J[1] - J[2]) * q * r, (J[2] - J[0]) * p_ * r, (J[0] - J[1]) * p_ * q]) / J
-        out = b * tau_t + d + coupling
+    def accel(omega, tau_t, tt):  # eq. (2) over J, the torque scale b (1 / J, or fitted with J given)
+        out = b * tau_t + d + gyroscopic(J, omega) / J
         if sine:
             w = 2 * jnp.pi * jnp.exp(p["log_f"])
             out = out + p["alpha"] * jnp.sin(w * tt) + p["beta"] * jnp.cos(w * tt)
@@ -174,12 +172,7 @@ def simulate(x, N, pb: Problem, sine: bool):
             Th, om = y[:3], y[3:]
             return jnp.concatenate([euler_rates(Th, om, THETA_LIMIT), accel(om, tau_at(s), tt + s)])
 
-        h = dt
-        k1 = f(y, 0.0)
-        k2 = f(y + 0.5 * h * k1, 0.5 * h)
-        k3 = f(y + 0.5 * h * k2, 0.5 * h)
-        k4 = f(y + h * k3, h)
-        y1 = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        y1 = rk_step(TABLEAUS["rk4"], f, y, dt)
         return y1, y1
 
     def segment(y0, tau_s, u_s, t_s):
@@ -190,7 +183,7 @@ def simulate(x, N, pb: Problem, sine: bool):
     return jax.vmap(segment)(y0, tau.reshape(S, L, 3), ud.reshape(S, L, 3), t.reshape(S, L))
 
 
-def residuals(x, N, pb: Problem, sine: bool, sigma):
+def residuals(x, N, pb: LogGrid, sine: bool, sigma):
     """Angle and rate errors at the logged times over their noise levels (sigma: angle, rate)."""
     ys = simulate(x, N, pb, sine)
     out = []
@@ -306,7 +299,7 @@ class _Jitted:
     segment at once, and spread to the segments' own columns afterwards. G + 6 tangents, not
     G + 6 S."""
 
-    def __init__(self, pb: Problem, sine: bool):
+    def __init__(self, pb: LogGrid, sine: bool):
         G, S = n_global(sine), pb.S
         P = G + 6 * S
         T = np.zeros((G + 6, P))
@@ -370,7 +363,7 @@ def _lm(fn: _Jitted, x, N, sigma, iterations: int, mu: float = 1e-3, tol: float 
     return x, cost, Jm, it
 
 
-def _x0(pb: Problem, sine: bool, b0, Ta0, freq0=None):
+def _x0(pb: LogGrid, sine: bool, b0, Ta0, freq0=None):
     g = [np.log(b0), [np.log(Ta0)], np.zeros(3)]
     if sine:
         g += [np.zeros(3), np.zeros(3), np.log(freq0)]
@@ -379,7 +372,7 @@ def _x0(pb: Problem, sine: bool, b0, Ta0, freq0=None):
     )
 
 
-def _b_guess(log: FlightLog, pb: Problem, J_known):
+def _b_guess(log: FlightLog, pb: LogGrid, J_known):
     """A start for b: J_known's (a normalised log: 1 / J, the torque scale 1) or a regression of
     the rates' slope on the commands (a long lag or delay biases it low; the fit moves it)."""
     if log.normalised:
@@ -444,7 +437,7 @@ def _identify(log, dt, segment, td_step, td_max, sinusoid, J_known, Ta0, iterati
         raise DSUDEInputError(
             f"{log.source}: the commands are normalised, so J cannot be told from the torque scale; give J (--J)"
         )
-    pb = Problem(log, dt, segment, J_known)
+    pb = LogGrid(log, dt, segment, J_known)
     notes = list(log.notes)
     hold = _command_hold(log, td_step, notes)
     sigma = (math.radians(0.1), math.radians(0.5))
@@ -535,7 +528,7 @@ def _identify(log, dt, segment, td_step, td_max, sinusoid, J_known, Ta0, iterati
     )
 
 
-def _signals(r, pb: Problem) -> list:
+def _signals(r, pb: LogGrid) -> list:
     """The residual vector ``r`` split by signal, in ``pb.meas``'s order: (name, (n, 3) in time order)."""
     out, i = [], 0
     for name, *_rest, meas in pb.meas:
@@ -544,7 +537,7 @@ def _signals(r, pb: Problem) -> list:
     return out
 
 
-def _whiteness(r, pb: Problem) -> dict:
+def _whiteness(r, pb: LogGrid) -> dict:
     """Ljung-Box's statistic over ``WHITE_LAGS`` lags, over the lags, of each signal's residual
     per axis in time order: about 1 where the residuals are white noise."""
     out, m = {}, WHITE_LAGS
@@ -560,7 +553,7 @@ def _whiteness(r, pb: Problem) -> dict:
     return out
 
 
-def _sandwich(Jm, r, fn: _Jitted, pb: Problem):
+def _sandwich(Jm, r, fn: _Jitted, pb: LogGrid):
     """The physical parameters' cluster-robust covariance over the segments (each segment one
     cluster: the residuals may be correlated within it and the model wrong), and the
     dispersion (the median ratio of its variances to the classical ones, at least 1); None
@@ -591,14 +584,14 @@ def _profile_out(fn, x, grid, chi2, sigma, limit, iterations) -> None:
             i += direction
 
 
-def _noise(fn, x, N, pb: Problem, sigma):
+def _noise(fn, x, N, pb: LogGrid, sigma):
     """Each signal's noise level: the RMS of its residual (at least 1e-6)."""
     r = np.asarray(fn.r(x, N, jnp.asarray(sigma)))
     out = [max(float(np.sqrt(np.mean((e * sg) ** 2))), 1e-6) for (_, e), sg in zip(_signals(r, pb), sigma)]
     return tuple(out) + sigma[len(out) :]
 
 
-def _sine_columns(pb: Problem, sigma, freq: float) -> np.ndarray:
+def _sine_columns(pb: LogGrid, sigma, freq: float) -> np.ndarray:
     """(n, 6) residual columns of a sinusoidal torque at ``freq`` [Hz] per axis, its sine then
     its cosine amplitude (over J), in the linearised model: a rate error is the torque's
     integral since its segment's start, an angle error the double integral (small angles, no
@@ -621,7 +614,7 @@ def _sine_columns(pb: Problem, sigma, freq: float) -> np.ndarray:
     return np.concatenate(cols)
 
 
-def _sine_start(fn, x, N, pb: Problem, sigma, Jm, band=(0.1, 20.0)):
+def _sine_start(fn, x, N, pb: LogGrid, sigma, Jm, band=(0.1, 20.0)):
     """Per axis, the frequency [Hz] at which a sinusoidal torque would lower the fit's cost
     most, or None if no axis's best lowers it by 25 (chi-squared units) and by 4x its median
     over the frequencies; an axis without one takes the mean of those with.
@@ -680,7 +673,7 @@ def _command_hold(log: FlightLog, td_step: float, notes: list) -> float:
     return period
 
 
-def _estimates(x, Jm, sine, pb: Problem, J_known, td_grid, chi2, td, td_step, hold, notes, robust, not_white):
+def _estimates(x, Jm, sine, pb: LogGrid, J_known, td_grid, chi2, td, td_step, hold, notes, robust, not_white):
     """Estimates with standard errors (the physical parameters' block of (J^T J)^-1, the
     segments' states marginalised) and the determined flags; td's interval widened by half the
     command log's period ``hold`` where it limits td (``_command_hold``).
@@ -803,7 +796,7 @@ def _additive(name, accel, s, J, unit):
 
 def simulated(fit: Fit, log: FlightLog):
     """The fit's simulation at the grid (t [s], (S (L + 1)) times, Theta, omega), for the plot."""
-    pb = Problem(log, fit.dt, fit.segment, fit.J_known)
+    pb = LogGrid(log, fit.dt, fit.segment, fit.J_known)
     with jax.enable_x64(True):
         ys = np.asarray(simulate(jnp.asarray(fit.x), fit.N, pb, fit.sine))
     t = pb.t0 + pb.dt * (np.arange(pb.S)[:, None] * pb.L + np.arange(pb.L + 1)[None])
@@ -813,15 +806,14 @@ def simulated(fit: Fit, log: FlightLog):
 # ---------------------------------------------------------------- the airframe file
 
 
-def airframe_tables(fit: Fit, log: FlightLog, name: str = "identified", td_step: float = 5e-3):
+def airframe_tables(fit: Fit, log: FlightLog, nominal: dict, name: str = "identified", td_step: float = 5e-3):
     """The fit as airframe tables (``airframe.dumps``) and their comments: determined estimates
     as the nominal model, their 95% intervals (widened to at least ``MIN_SPREAD``) as the
-    uncertainty, undetermined ones left to the defaults (``airframe.PAPER``'s nominal value, the
-    default range), the residual RMS as the sensor noise."""
-    from ..airframe import PAPER
-
+    uncertainty, undetermined ones left to the defaults (``nominal``'s value: the caller's
+    [airframe] table, ``airframe.PAPER``'s for the command; the default range), the residual RMS
+    as the sensor noise."""
     e = fit.estimates
-    nom = PAPER["airframe"]
+    nom = nominal
     comments, left = {}, []
     if fit.normalised:
         J = list(fit.J_known)
@@ -968,7 +960,7 @@ def to_json(fit: Fit) -> dict:
 __all__ = [
     "Estimate",
     "Fit",
-    "Problem",
+    "LogGrid",
     "airframe_tables",
     "identify",
     "pick_dt",
