@@ -45,12 +45,9 @@ from .model.plant import Disturbance
 from .model.references import DEG, PaperReference, Sinusoid, Step, Tabulated
 from .sim.scenario import Scenario
 from .studies import uncertainty as U
-from .validation import DSUDEInputError, on_grid
+from .validation import DSUDEInputError
 
-# Default torque ranges as angular accelerations [rad/s^2], times the airframe's J per axis:
-# on the paper's J (0.1025, 0.0859, 0.115 kg m^2) they come to about the paper population's
-# 0.1, 0.05, 0.03 and 0.02 N m.
-TORQUE_SCALE = {"tau_d": 1.0, "tau_d_amp": 0.5, "tau_band": 0.3, "d_a": 0.2}
+TORQUE_SCALE = U.TORQUE_SCALE  # the default torque ranges (rad/s^2 x J)
 
 TABLES = {
     "airframe": {"name", "J", "Ta", "td", "tau_d"},
@@ -72,19 +69,6 @@ TABLES = {
         "offset_deg",  # sinusoids
         "file",  # csv
     },
-    "uncertainty": {
-        "J",
-        "Ta",
-        "td",
-        "tau_d",
-        "tau_d_amp",
-        "tau_d_freq",
-        "tau_band",
-        "d_a",
-        "u_limit",
-        "rate_limit",
-        "initial",
-    },
 }
 REFERENCE_KINDS = {
     "paper": set(),
@@ -92,20 +76,9 @@ REFERENCE_KINDS = {
     "sinusoids": {"amp_deg", "freq_hz", "phase_deg", "offset_deg"},
     "csv": {"file"},
 }
-# What each [uncertainty] key accepts, beside false.
-FORMS = {
-    "J": {"relative"},
-    "Ta": {"relative", "absolute", "per_channel"},
-    "td": {"offset", "absolute", "step"},
-    "tau_d": {"offset", "absolute"},
-    "tau_d_amp": {"relative", "absolute"},
-    "tau_d_freq": {"relative", "absolute"},
-    "tau_band": {"absolute", "tc"},
-    "d_a": {"offset", "absolute"},
-    "u_limit": {"relative", "absolute"},
-    "rate_limit": {"relative", "absolute"},
-    "initial": {"Theta_deg", "omega_deg_s"},
-}
+# What each [uncertainty] key accepts, beside false (each sampler's ``FILE_KEYS``).
+FORMS = {key: forms for cls in U.SAMPLERS.values() for key, (forms, _) in cls.FILE_KEYS.items()}
+TABLES["uncertainty"] = set(FORMS)
 
 PAPER = {
     "airframe": {"name": "paper", "J": [0.1025, 0.0859, 0.115], "Ta": 0.05, "td": 0.04, "tau_d": [0.05, 0.02, 0.01]},
@@ -486,102 +459,68 @@ def _spec(u: dict, key: str, default, where: str):
     return v
 
 
-def _population(u: dict, nom: dict, sensors: dict, where: str) -> tuple[U.Population, dict]:
-    """The samplers of an [uncertainty] table, in ``uncertainty.SAMPLERS`` order, and the table
-    with its defaults filled in."""
-    J, tau_d = nom["J"], nom["tau_d"]
-    has_sine = bool(np.any(np.asarray(tau_d.amp) > 0))
-    finite = lambda v: bool(np.all(np.isfinite(np.asarray(v))))  # noqa: E731
-    defaults = {
-        "J": {"relative": [0.8, 1.2]},
-        "Ta": {"relative": [0.6, 1.4]},
-        "td": {"offset": [-0.02, 0.02], "step": 0.005},
-        "tau_d": {"offset": _pm(_scaled(J, TORQUE_SCALE["tau_d"]))},
-        "tau_d_amp": {"relative": [0.5, 1.5]} if has_sine else {"absolute": [0.0, list(_scaled(J, 0.5))]},
-        "tau_d_freq": {"relative": [0.8, 1.25]} if has_sine else {"absolute": [0.1, 2.0]},
-        "tau_band": {"absolute": [0.0, list(_scaled(J, TORQUE_SCALE["tau_band"]))], "tc": 0.1},
-        "d_a": {"offset": _pm(_scaled(J, TORQUE_SCALE["d_a"]))},
-        "u_limit": {"relative": [0.8, 1.2]} if finite(nom["u_limit"]) else False,
-        "rate_limit": {"relative": [0.8, 1.2]} if finite(nom["rate_limit"]) else False,
-        "initial": {"Theta_deg": 5.0, "omega_deg_s": 10.0},
-    }
-    specs = {k: _spec(u, k, d, where) for k, d in defaults.items()}
-    comps = []
-    s = specs["J"]
-    if s:
-        lo, hi = _range(where, "J", s, "relative", per_axis=False)
-        if abs((1 - lo) - (hi - 1)) > 1e-9 or not 0 < lo <= 1:
-            raise DSUDEInputError(
-                f"{where}: uncertainty.J.relative: must be [1 - s, 1 + s] with 0 <= s < 1, got {[lo, hi]}"
-            )
-        comps.append(U.Inertia(spread=_r12(1 - lo)))
-    s = specs["Ta"]
-    if s:
-        lo, hi = _range(where, "Ta", s, "relative" if "relative" in s else "absolute")
-        if "relative" in s:
-            lo, hi = _times(nom["Ta"], lo), _times(nom["Ta"], hi)
-        comps.append(U.ActuatorLag(low=lo, high=hi, per_channel=bool(s.get("per_channel", False))))
-    s = specs["td"]
-    if s:
-        step = _number(where, "uncertainty.td.step", s.get("step", 0.005), 0.0, False)
-        lo, hi = _range(where, "td", s, "offset" if "offset" in s else "absolute", per_axis=False)
-        if "offset" in s:
-            lo, hi = max(0.0, _r12(nom["td"] + lo)), _r12(nom["td"] + hi)
-        if not on_grid(nom["td"], step):
-            raise DSUDEInputError(
-                f"{where}: airframe.td = {nom['td']:g} s must be a multiple of uncertainty.td.step = {step:g} s "
-                "(the dead-time grid); round td or give a finer step"
-            )
-        lo, hi = _r12(step * math.ceil(lo / step - 1e-9)), _r12(step * math.floor(hi / step + 1e-9))
-        comps.append(U.DeadTime(low=lo, high=hi, step=step))
-    s = specs["tau_d"]
-    if s:
-        comps.append(_centred(U.ConstantTorque, where, "tau_d", s, tau_d.const))
-    s = specs["tau_d_amp"]
-    if s:
-        amp = _range(where, "tau_d_amp", s, "relative" if "relative" in s else "absolute")
-        if "relative" in s:
-            amp = tuple(_times(tau_d.amp, a) for a in amp)
-        fs = specs["tau_d_freq"] or {"absolute": [0.1, 2.0]}
-        freq = _range(where, "tau_d_freq", fs, "relative" if "relative" in fs else "absolute")
-        if "relative" in fs:
-            freq = tuple(_times(tau_d.freq, f) for f in freq)
-        if np.any(np.asarray(freq[0]) <= 0):
-            raise DSUDEInputError(f"{where}: uncertainty.tau_d_freq: frequencies must be > 0 [Hz], got {list(freq)}")
-        comps.append(U.SinusoidalTorque(amp=amp, freq=freq))
-    s = specs["tau_band"]
-    if s:
-        std = _range(where, "tau_band", s, "absolute")
-        comps.append(
-            U.BandLimitedTorque(std=std, tc=_number(where, "uncertainty.tau_band.tc", s.get("tc", 0.1), 0, False))
-        )
-    s = specs["d_a"]
-    if s:
-        comps.append(_centred(U.ActuatorBias, where, "d_a", s, nom["d_a"]))
-    if sensors["Theta_std_deg"] or sensors["omega_std_deg_s"]:
-        comps.append(U.SensorNoise(Theta=sensors["Theta_std_deg"] * DEG, omega=sensors["omega_std_deg_s"] * DEG))
-    s = specs["initial"]
-    if s:
-        comps.append(
-            U.InitialState(
-                Theta=_number(where, "uncertainty.initial.Theta_deg", s.get("Theta_deg", 5.0), 0.0) * DEG,
-                omega=_number(where, "uncertainty.initial.omega_deg_s", s.get("omega_deg_s", 10.0), 0.0) * DEG,
-            )
-        )
-    for key, cls in (("u_limit", U.TorqueLimit), ("rate_limit", U.RateLimit)):
-        s = specs[key]
-        if not s:
-            continue
-        lo, hi = _range(where, key, s, "relative" if "relative" in s else "absolute")
-        if "relative" in s:
-            if not finite(nom[key]):
-                raise DSUDEInputError(f"{where}: uncertainty.{key}: relative to limits.{key} = inf; give absolute")
-            lo, hi = _times(nom[key], lo), _times(nom[key], hi)
+class _Uncertainty:
+    """An airframe file's [uncertainty] as each sampler reads it (``uncertainty.Sampler.from_file``):
+    the entries with their defaults (``Sampler.FILE_KEYS``) filled in, the nominal model, the
+    sensors, and checked reads whose errors name the file and the key."""
+
+    def __init__(self, u: dict, nom: dict, sensors: dict, where: str):
+        self.nominal, self.sensors, self.where = nom, sensors, where
+        self.has_sine = bool(np.any(np.asarray(nom["tau_d"].amp) > 0))
+        self.specs = {
+            key: _spec(u, key, default(self), where)
+            for cls in U.SAMPLERS.values()
+            for key, (_, default) in cls.FILE_KEYS.items()
+        }
+
+    def spec(self, key: str):
+        return self.specs[key]
+
+    def error(self, key: str, message: str) -> DSUDEInputError:
+        return DSUDEInputError(f"{self.where}: uncertainty.{key}: {message}")
+
+    def range(self, key: str, per_axis: bool = True, spec: dict | None = None):
+        """(form, low, high) of an entry's range, in the one form it gives (relative, absolute, offset)."""
+        spec = self.specs[key] if spec is None else spec
+        form = next(f for f in ("relative", "absolute", "offset") if f in spec)
+        return (form, *_range(self.where, key, spec, form, per_axis))
+
+    def number(self, key: str, v, low: float = -math.inf, low_inclusive: bool = True) -> float:
+        return _number(self.where, f"uncertainty.{key}", v, low, low_inclusive)
+
+    def scaled(self, a: float):
+        """``a`` [rad/s^2] times the nominal J per axis [N m]."""
+        return _scaled(self.nominal["J"], a)
+
+    def centred(self, cls, key: str, nominal):
+        return _centred(cls, self.where, key, self.specs[key], nominal)
+
+    def limits(self, cls, key: str):
+        """TorqueLimit or RateLimit from a relative (to ``limits.<key>``) or absolute range; None: off."""
+        if not self.specs[key]:
+            return None
+        form, lo, hi = self.range(key)
+        if form == "relative":
+            if not self.finite(self.nominal[key]):
+                raise self.error(key, f"relative to limits.{key} = inf; give absolute")
+            lo, hi = _times(self.nominal[key], lo), _times(self.nominal[key], hi)
         if np.any(np.asarray(lo) <= 0):
-            raise DSUDEInputError(f"{where}: uncertainty.{key}: limits must be > 0, got low {lo}")
-        comps.append(cls(low=lo, high=hi))
-    filled = {k: v for k, v in specs.items() if v is not False}
-    filled.update({k: False for k, v in specs.items() if v is False})
+            raise self.error(key, f"limits must be > 0, got low {lo}")
+        return cls(low=lo, high=hi)
+
+    r12 = staticmethod(lambda x: _r12(x))
+    times = staticmethod(lambda a, b: _times(a, b))
+    pm = staticmethod(lambda x: _pm(x))
+    finite = staticmethod(lambda v: bool(np.all(np.isfinite(np.asarray(v)))))
+
+
+def _population(u: dict, nom: dict, sensors: dict, where: str) -> tuple[U.Population, dict]:
+    """The samplers of an [uncertainty] table (each ``SAMPLERS`` class reads its entries), in
+    ``uncertainty.SAMPLERS`` order, and the table with its defaults filled in."""
+    f = _Uncertainty(u, nom, sensors, where)
+    comps = [c for cls in U.SAMPLERS.values() if (c := cls.from_file(f)) is not None]
+    filled = {k: v for k, v in f.specs.items() if v is not False}
+    filled.update({k: False for k, v in f.specs.items() if v is False})
     return U.Population(tuple(comps)), filled
 
 

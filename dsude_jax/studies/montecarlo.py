@@ -36,7 +36,7 @@ from ..sim.metrics import OK, RUN_STATUSES, Status
 from ..sim.rollout import evaluate, to_host
 from ..sim.scenario import Scenario, nice_dt, prepare, recommended_dt
 from ..validation import DSUDEInputError, on_grid
-from .uncertainty import Population, apply, sample_batch
+from .uncertainty import Population, Sampler, apply, sample_batch
 
 METRIC_FIELDS = ("rms", "peak", "iae", "effort", "u_max")
 CHANNELS = ("roll", "pitch", "yaw")
@@ -57,7 +57,7 @@ def resolve_dt(sc: Scenario, cfg: Config, pop: Population) -> float:
     Every sampled dead time must lie on the grid, so the choice is refused (with
     the sampler named) when the population's td grid is not a multiple of it.
     """
-    steps = [(type(c).__name__, c.step) for c in pop.components if getattr(c, "step", None) is not None]
+    steps = [(type(c).__name__, g) for c in pop.components if isinstance(c, Sampler) and (g := c.time_grid())]
     if sc.noise_period is not None:
         steps.append(("noise_period", float(sc.noise_period)))
     fits = lambda dt: all(on_grid(st, dt) for _, st in steps)  # noqa: E731

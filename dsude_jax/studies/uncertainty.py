@@ -29,7 +29,7 @@ import dataclasses
 import functools
 import math
 import zlib
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -38,9 +38,13 @@ import numpy as np
 from ..model.plant import Disturbance
 from ..model.references import DEG
 from ..sim.scenario import Scenario
-from ..validation import DSUDEInputError, channels
+from ..validation import DSUDEInputError, channels, on_grid
 
 _TAU_D_PARTS = ("const", "amp", "freq", "phase")
+# An airframe file's default torque ranges as angular accelerations [rad/s^2], times the
+# airframe's J per axis: on the paper's J (0.1025, 0.0859, 0.115 kg m^2) they come to about the
+# paper population's 0.1, 0.05, 0.03 and 0.02 N m.
+TORQUE_SCALE = {"tau_d": 1.0, "tau_d_amp": 0.5, "tau_band": 0.3, "d_a": 0.2}
 
 
 def _axes(v):
@@ -97,7 +101,74 @@ def _largest(v) -> float:
 
 
 @dataclasses.dataclass(frozen=True)
-class Inertia:
+class Coordinate:
+    """One sampled field as coordinates u in [0, 1]: value = lo + u (hi - lo) per axis
+    (geometric between lo and hi where ``log``); ``shared``: one u for the three axes."""
+
+    field: str
+    lo: tuple
+    hi: tuple
+    shared: bool = False
+    log: bool = False
+
+    @property
+    def width(self) -> int:
+        return 1 if self.shared else 3
+
+
+def _three(v) -> tuple:
+    return tuple(float(x) for x in np.broadcast_to(np.asarray(v, np.float64), (3,)))
+
+
+def _span(center, magnitude):
+    c, m = np.asarray(_three(center)), np.asarray(_three(magnitude))
+    return tuple(c - m), tuple(c + m)
+
+
+def _limit_default(f, key: str):
+    """A limit's default range in an airframe file: +-20 % about a finite nominal limit, else none."""
+    return {"relative": [0.8, 1.2]} if f.finite(f.nominal[key]) else False
+
+
+class Sampler:
+    """What a population asks of each sampler, beside its draw (``__call__``) and ``check``:
+
+    - ``support(sc)``: the box it draws from, as (coordinates, fixed fields, td grid or None),
+      which the worst-case search searches (``worst.support``);
+    - ``corner()``: its part of the worst corner for the linear checks (``Ta``: the largest
+      plant lag, ``td``: the largest dead time, ``J_ratio``: J_nominal / J at the lightest
+      airframe); nothing by default;
+    - ``time_grid()``: the time step its draws lie on (a dead-time grid), which a simulation's dt
+      must divide; None by default.
+
+    - ``FILE_KEYS`` and ``from_file``: its entries in an airframe file, their defaults, and the
+      sampler they give (``airframe``'s reader asks each sampler in turn).
+
+    A new sampler subclasses it (a frozen dataclass, its settings the defaults) and joins
+    ``SAMPLERS``; nothing else switches on its type."""
+
+    # The airframe file's [uncertainty] keys it reads: key -> (the forms the entry accepts, its
+    # default as a function of the file's reader ``f``: a table, or False for none).
+    FILE_KEYS: ClassVar[dict] = {}
+
+    @classmethod
+    def from_file(cls, f) -> Sampler | None:
+        """The sampler an airframe file gives (``f``: ``airframe``'s reader of its [uncertainty],
+        [sensors] and nominal model: checked reads that name the file and the key); None: off."""
+        return None
+
+    def support(self, sc: Scenario) -> tuple[list, dict, tuple | None]:
+        raise DSUDEInputError(f"population: the worst-case search has no support for sampler {type(self).__name__!r}")
+
+    def corner(self) -> dict:
+        return {}
+
+    def time_grid(self) -> float | None:
+        return None
+
+
+@dataclasses.dataclass(frozen=True)
+class Inertia(Sampler):
     """Per-axis inertia J = J_nominal * U(1 - spread, 1 + spread) (default +-20%)."""
 
     spread: float = 0.2
@@ -109,9 +180,27 @@ class Inertia:
         J = jnp.asarray(channels(sc.J, "J"))
         return {"J": J * _uniform(key, 1 - self.spread, 1 + self.spread)}
 
+    def support(self, sc: Scenario):
+        J = np.asarray(_three(sc.J))
+        return [Coordinate("J", tuple(J * (1 - self.spread)), tuple(J * (1 + self.spread)))], {}, None
+
+    def corner(self) -> dict:
+        return {"J_ratio": 1.0 / (1.0 - self.spread)}
+
+    FILE_KEYS: ClassVar[dict] = {"J": ({"relative"}, lambda f: {"relative": [0.8, 1.2]})}
+
+    @classmethod
+    def from_file(cls, f):
+        if not f.spec("J"):
+            return None
+        _, lo, hi = f.range("J", per_axis=False)
+        if abs((1 - lo) - (hi - 1)) > 1e-9 or not 0 < lo <= 1:
+            raise f.error("J.relative", f"must be [1 - s, 1 + s] with 0 <= s < 1, got {[lo, hi]}")
+        return cls(spread=f.r12(1 - lo))
+
 
 @dataclasses.dataclass(frozen=True)
-class ActuatorLag:
+class ActuatorLag(Sampler):
     """Actuator time constant Ta ~ U(low, high) [s] (default 30-70 ms around the nominal 50 ms),
     one value for all three channels unless ``per_channel``. With three bounds per side, one
     uniform draw places every axis at the same point of its own range (a shared lag factor)."""
@@ -136,9 +225,27 @@ class ActuatorLag:
         Ta = _uniform(key, self.low, self.high, shape)
         return {"Ta": jnp.broadcast_to(Ta, (3,))}
 
+    def support(self, sc: Scenario):
+        return [Coordinate("Ta", _three(self.low), _three(self.high), shared=not self.per_channel)], {}, None
+
+    def corner(self) -> dict:
+        return {"Ta": self.max_Ta}
+
+    FILE_KEYS: ClassVar[dict] = {"Ta": ({"relative", "absolute", "per_channel"}, lambda f: {"relative": [0.6, 1.4]})}
+
+    @classmethod
+    def from_file(cls, f):
+        s = f.spec("Ta")
+        if not s:
+            return None
+        form, lo, hi = f.range("Ta")
+        if form == "relative":
+            lo, hi = f.times(f.nominal["Ta"], lo), f.times(f.nominal["Ta"], hi)
+        return cls(low=lo, high=hi, per_channel=bool(s.get("per_channel", False)))
+
 
 @dataclasses.dataclass(frozen=True)
-class DeadTime:
+class DeadTime(Sampler):
     """Dead time td uniform on the grid {low, low + step, ..., high} [s] (default 20-60 ms
     in 5 ms steps; td must be a multiple of every dt it runs at), one value for all channels."""
 
@@ -162,9 +269,41 @@ class DeadTime:
         n = jax.random.randint(key, (1,), n_lo, n_hi + 1)
         return {"td": jnp.broadcast_to(n * self.step, (3,))}
 
+    def support(self, sc: Scenario):
+        n_lo, n_hi = round(self.low / self.step), round(self.high / self.step)
+        return [], {}, tuple(round(n * self.step, 9) for n in range(n_lo, n_hi + 1))
+
+    def corner(self) -> dict:
+        return {"td": self.max_td}
+
+    def time_grid(self) -> float:
+        return self.step
+
+    FILE_KEYS: ClassVar[dict] = {
+        "td": ({"offset", "absolute", "step"}, lambda f: {"offset": [-0.02, 0.02], "step": 0.005})
+    }
+
+    @classmethod
+    def from_file(cls, f):
+        s = f.spec("td")
+        if not s:
+            return None
+        step = f.number("td.step", s.get("step", cls.step), 0.0, False)
+        form, lo, hi = f.range("td", per_axis=False)
+        td = f.nominal["td"]
+        if form == "offset":
+            lo, hi = max(0.0, f.r12(td + lo)), f.r12(td + hi)
+        if not on_grid(td, step):
+            raise DSUDEInputError(
+                f"{f.where}: airframe.td = {td:g} s must be a multiple of uncertainty.td.step = {step:g} s "
+                "(the dead-time grid); round td or give a finer step"
+            )
+        lo, hi = f.r12(step * math.ceil(lo / step - 1e-9)), f.r12(step * math.floor(hi / step + 1e-9))
+        return cls(low=lo, high=hi, step=step)
+
 
 @dataclasses.dataclass(frozen=True)
-class ConstantTorque:
+class ConstantTorque(Sampler):
     """Constant external torque tau_d.const ~ U(center - magnitude, center + magnitude) per axis
     [N m] (default 0 +- 0.1, twice the paper's largest component)."""
 
@@ -178,9 +317,20 @@ class ConstantTorque:
     def __call__(self, key, sc: Scenario) -> dict:
         return {"tau_d.const": _centred(key, self.center, self.magnitude)}
 
+    def support(self, sc: Scenario):
+        return [Coordinate("tau_d.const", *_span(self.center, self.magnitude))], {}, None
+
+    FILE_KEYS: ClassVar[dict] = {
+        "tau_d": ({"offset", "absolute"}, lambda f: {"offset": f.pm(f.scaled(TORQUE_SCALE["tau_d"]))})
+    }
+
+    @classmethod
+    def from_file(cls, f):
+        return f.centred(cls, "tau_d", f.nominal["tau_d"].const) if f.spec("tau_d") else None
+
 
 @dataclasses.dataclass(frozen=True)
-class SinusoidalTorque:
+class SinusoidalTorque(Sampler):
     """tau_d.amp ~ U(amp) [N m], freq log-uniform in ``freq`` [Hz], phase ~ U(0, 2 pi), per axis
     (default amplitude 0-0.05 N m, 0.1-2 Hz; each bound one number or three)."""
 
@@ -200,9 +350,47 @@ class SinusoidalTorque:
             "tau_d.phase": _uniform(kp, 0.0, 2 * math.pi),
         }
 
+    def support(self, sc: Scenario):
+        amp, freq = self.amp, self.freq
+        return (
+            [
+                Coordinate("tau_d.amp", _three(amp[0]), _three(amp[1])),
+                Coordinate("tau_d.freq", _three(freq[0]), _three(freq[1]), log=True),
+                Coordinate("tau_d.phase", _three(0.0), _three(2 * math.pi)),
+            ],
+            {},
+            None,
+        )
+
+    FILE_KEYS: ClassVar[dict] = {
+        "tau_d_amp": (
+            {"relative", "absolute"},
+            lambda f: {"relative": [0.5, 1.5]} if f.has_sine else {"absolute": [0.0, list(f.scaled(0.5))]},
+        ),
+        "tau_d_freq": (
+            {"relative", "absolute"},
+            lambda f: {"relative": [0.8, 1.25]} if f.has_sine else {"absolute": [0.1, 2.0]},
+        ),
+    }
+
+    @classmethod
+    def from_file(cls, f):
+        if not f.spec("tau_d_amp"):
+            return None
+        tau_d = f.nominal["tau_d"]
+        form, *amp = f.range("tau_d_amp")
+        if form == "relative":
+            amp = [f.times(tau_d.amp, a) for a in amp]
+        form, *freq = f.range("tau_d_freq", spec=f.spec("tau_d_freq") or {"absolute": [0.1, 2.0]})
+        if form == "relative":
+            freq = [f.times(tau_d.freq, x) for x in freq]
+        if np.any(np.asarray(freq[0]) <= 0):
+            raise f.error("tau_d_freq", f"frequencies must be > 0 [Hz], got {list(freq)}")
+        return cls(amp=tuple(amp), freq=tuple(freq))
+
 
 @dataclasses.dataclass(frozen=True)
-class BandLimitedTorque:
+class BandLimitedTorque(Sampler):
     """Ornstein-Uhlenbeck disturbance torque (see ``noise``): stationary std ~ U(std) per axis [N m]
     (each bound one number or three), correlation time tc [s] (default 0-0.03 N m, tc = 0.1 s:
     flat up to 1.6 Hz)."""
@@ -217,9 +405,31 @@ class BandLimitedTorque:
     def __call__(self, key, sc: Scenario) -> dict:
         return {"tau_noise": _uniform(key, *self.std), "tau_noise_tc": jnp.full((3,), self.tc)}
 
+    def support(self, sc: Scenario):
+        return (
+            [Coordinate("tau_noise", _three(self.std[0]), _three(self.std[1]))],
+            {"tau_noise_tc": _three(self.tc)},
+            None,
+        )
+
+    FILE_KEYS: ClassVar[dict] = {
+        "tau_band": (
+            {"absolute", "tc"},
+            lambda f: {"absolute": [0.0, list(f.scaled(TORQUE_SCALE["tau_band"]))], "tc": 0.1},
+        )
+    }
+
+    @classmethod
+    def from_file(cls, f):
+        s = f.spec("tau_band")
+        if not s:
+            return None
+        _, *std = f.range("tau_band")
+        return cls(std=tuple(std), tc=f.number("tau_band.tc", s.get("tc", cls.tc), 0, False))
+
 
 @dataclasses.dataclass(frozen=True)
-class ActuatorBias:
+class ActuatorBias(Sampler):
     """Actuator disturbance d_a ~ U(center - magnitude, center + magnitude) per axis [N m]
     (default 0 +- 0.02)."""
 
@@ -233,9 +443,20 @@ class ActuatorBias:
     def __call__(self, key, sc: Scenario) -> dict:
         return {"d_a": _centred(key, self.center, self.magnitude)}
 
+    def support(self, sc: Scenario):
+        return [Coordinate("d_a", *_span(self.center, self.magnitude))], {}, None
+
+    FILE_KEYS: ClassVar[dict] = {
+        "d_a": ({"offset", "absolute"}, lambda f: {"offset": f.pm(f.scaled(TORQUE_SCALE["d_a"]))})
+    }
+
+    @classmethod
+    def from_file(cls, f):
+        return f.centred(cls, "d_a", f.nominal["d_a"]) if f.spec("d_a") else None
+
 
 @dataclasses.dataclass(frozen=True)
-class SensorNoise:
+class SensorNoise(Sampler):
     """White measurement noise, std per sample: angles [rad] (default 0.1 deg), rates [rad/s]
     (default 0.5 deg/s). Fixed levels; the draws come from each sample's noise key."""
 
@@ -249,9 +470,17 @@ class SensorNoise:
     def __call__(self, key, sc: Scenario) -> dict:
         return {"Theta_noise": jnp.full((3,), self.Theta), "omega_noise": jnp.full((3,), self.omega)}
 
+    def support(self, sc: Scenario):
+        return [], {"Theta_noise": _three(self.Theta), "omega_noise": _three(self.omega)}, None
+
+    @classmethod
+    def from_file(cls, f):  # the file's [sensors] levels
+        Theta, omega = f.sensors["Theta_std_deg"], f.sensors["omega_std_deg_s"]
+        return cls(Theta=Theta * DEG, omega=omega * DEG) if Theta or omega else None
+
 
 @dataclasses.dataclass(frozen=True)
-class InitialState:
+class InitialState(Sampler):
     """Initial attitude ~ U(-Theta, Theta) [rad] and rates ~ U(-omega, omega) [rad/s] per axis
     (default 5 deg, 10 deg/s)."""
 
@@ -266,9 +495,26 @@ class InitialState:
         k1, k2 = jax.random.split(key)
         return {"Theta0": _uniform(k1, -self.Theta, self.Theta), "omega0": _uniform(k2, -self.omega, self.omega)}
 
+    def support(self, sc: Scenario):
+        return [Coordinate("Theta0", *_span(0.0, self.Theta)), Coordinate("omega0", *_span(0.0, self.omega))], {}, None
+
+    FILE_KEYS: ClassVar[dict] = {
+        "initial": ({"Theta_deg", "omega_deg_s"}, lambda f: {"Theta_deg": 5.0, "omega_deg_s": 10.0})
+    }
+
+    @classmethod
+    def from_file(cls, f):
+        s = f.spec("initial")
+        if not s:
+            return None
+        return cls(
+            Theta=f.number("initial.Theta_deg", s.get("Theta_deg", 5.0), 0.0) * DEG,
+            omega=f.number("initial.omega_deg_s", s.get("omega_deg_s", 10.0), 0.0) * DEG,
+        )
+
 
 @dataclasses.dataclass(frozen=True)
-class TorqueLimit:
+class TorqueLimit(Sampler):
     """Actuator saturation |u_a| <= u_limit, u_limit ~ U(low, high) [N m], per axis (default 2-4 N m:
     the paper's yaw command peaks at 15.7 N m at the 8 s switch, roll and pitch stay under 1)."""
 
@@ -281,9 +527,23 @@ class TorqueLimit:
     def __call__(self, key, sc: Scenario) -> dict:
         return {"u_limit": _uniform(key, self.low, self.high)}
 
+    def support(self, sc: Scenario):
+        return [Coordinate("u_limit", _three(self.low), _three(self.high))], {}, None
+
+    FILE_KEYS: ClassVar[dict] = {
+        "u_limit": (
+            {"relative", "absolute"},
+            lambda f: {"relative": [0.8, 1.2]} if f.finite(f.nominal["u_limit"]) else False,
+        )
+    }
+
+    @classmethod
+    def from_file(cls, f):
+        return f.limits(cls, "u_limit")
+
 
 @dataclasses.dataclass(frozen=True)
-class RateLimit:
+class RateLimit(Sampler):
     """Actuator slew limit |tau_dot| <= rate_limit ~ U(low, high) [N m/s], per axis (default 50-200)."""
 
     low: float | tuple = 50.0
@@ -294,6 +554,20 @@ class RateLimit:
 
     def __call__(self, key, sc: Scenario) -> dict:
         return {"rate_limit": _uniform(key, self.low, self.high)}
+
+    def support(self, sc: Scenario):
+        return [Coordinate("rate_limit", _three(self.low), _three(self.high))], {}, None
+
+    FILE_KEYS: ClassVar[dict] = {
+        "rate_limit": (
+            {"relative", "absolute"},
+            lambda f: {"relative": [0.8, 1.2]} if f.finite(f.nominal["rate_limit"]) else False,
+        )
+    }
+
+    @classmethod
+    def from_file(cls, f):
+        return f.limits(cls, "rate_limit")
 
 
 SAMPLERS = {
@@ -341,7 +615,19 @@ class Population:
 
     @property
     def max_td(self) -> float:
-        return max([c.max_td for c in self.components if hasattr(c, "max_td")], default=0.0)
+        return max([c.corner().get("td", 0.0) for c in self.components if isinstance(c, Sampler)], default=0.0)
+
+    def corner(self) -> dict:
+        """The components' worst corner for the linear checks (``Sampler.corner``), merged."""
+        out = {}
+        for c in self.components:
+            if isinstance(c, Sampler):
+                out.update(c.corner())
+        return out
+
+    def time_grids(self) -> list[float]:
+        """The time steps the components' draws lie on (``Sampler.time_grid``)."""
+        return [g for c in self.components if isinstance(c, Sampler) and (g := c.time_grid()) is not None]
 
     def describe(self) -> list[dict]:
         return [{"sampler": type(c).__name__, **dataclasses.asdict(c)} for c in self.components]

@@ -56,7 +56,7 @@ from ..sim.rollout import evaluate
 from ..sim.scenario import Scenario
 from ..validation import DSUDEInputError
 from . import montecarlo as mc
-from .uncertainty import Population, apply, sample_batch
+from .uncertainty import Coordinate, Population, Sampler, apply, sample_batch
 
 # log-sum-exp temperature over the three channels' ratios (a ratio of 1 fails): 0.02
 # puts the combination within 0.02 ln 3 = 0.022 of the largest ratio.
@@ -65,69 +65,6 @@ TEMP = 0.02
 # that stayed finite (whose ratios are their peaks over the limit, tens at most)
 FAILED_SCORE = 1e3
 MEASURES = ("peak", "rms")
-
-
-@dataclasses.dataclass(frozen=True)
-class Coordinate:
-    """One sampled field as coordinates u in [0, 1]: value = lo + u (hi - lo) per axis
-    (geometric between lo and hi where ``log``); ``shared``: one u for the three axes."""
-
-    field: str
-    lo: tuple
-    hi: tuple
-    shared: bool = False
-    log: bool = False
-
-    @property
-    def width(self) -> int:
-        return 1 if self.shared else 3
-
-
-def _three(v) -> tuple:
-    return tuple(float(x) for x in np.broadcast_to(np.asarray(v, np.float64), (3,)))
-
-
-def _span(center, magnitude):
-    c, m = np.asarray(_three(center)), np.asarray(_three(magnitude))
-    return tuple(c - m), tuple(c + m)
-
-
-def _coordinates(c, sc: Scenario) -> tuple[list[Coordinate], dict, tuple | None]:
-    """A sampler's coordinates, fixed fields and td grid (the support of what it draws)."""
-    name = type(c).__name__
-    if name == "Inertia":
-        J = np.asarray(_three(sc.J))
-        return [Coordinate("J", tuple(J * (1 - c.spread)), tuple(J * (1 + c.spread)))], {}, None
-    if name == "ActuatorLag":
-        return [Coordinate("Ta", _three(c.low), _three(c.high), shared=not c.per_channel)], {}, None
-    if name == "DeadTime":
-        n_lo, n_hi = round(c.low / c.step), round(c.high / c.step)
-        return [], {}, tuple(round(n * c.step, 9) for n in range(n_lo, n_hi + 1))
-    if name == "ConstantTorque":
-        return [Coordinate("tau_d.const", *_span(c.center, c.magnitude))], {}, None
-    if name == "SinusoidalTorque":
-        return (
-            [
-                Coordinate("tau_d.amp", _three(c.amp[0]), _three(c.amp[1])),
-                Coordinate("tau_d.freq", _three(c.freq[0]), _three(c.freq[1]), log=True),
-                Coordinate("tau_d.phase", _three(0.0), _three(2 * math.pi)),
-            ],
-            {},
-            None,
-        )
-    if name == "BandLimitedTorque":
-        return [Coordinate("tau_noise", _three(c.std[0]), _three(c.std[1]))], {"tau_noise_tc": _three(c.tc)}, None
-    if name == "ActuatorBias":
-        return [Coordinate("d_a", *_span(c.center, c.magnitude))], {}, None
-    if name == "SensorNoise":
-        return [], {"Theta_noise": _three(c.Theta), "omega_noise": _three(c.omega)}, None
-    if name == "InitialState":
-        return [Coordinate("Theta0", *_span(0.0, c.Theta)), Coordinate("omega0", *_span(0.0, c.omega))], {}, None
-    if name == "TorqueLimit":
-        return [Coordinate("u_limit", _three(c.low), _three(c.high))], {}, None
-    if name == "RateLimit":
-        return [Coordinate("rate_limit", _three(c.low), _three(c.high))], {}, None
-    raise DSUDEInputError(f"population: the worst-case search has no support for sampler {name!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -185,7 +122,9 @@ def support(pop: Population, sc: Scenario) -> Support:
     """The box that ``pop`` draws from around ``sc``'s nominal airframe (see the module docstring)."""
     coords, fixed, grid = [], {}, None
     for c in pop.components:
-        cs, fx, g = _coordinates(c, sc)
+        if not isinstance(c, Sampler):
+            raise DSUDEInputError(f"population: the worst-case search has no support for sampler {type(c).__name__!r}")
+        cs, fx, g = c.support(sc)
         coords += cs
         fixed.update(fx)
         grid = g if g is not None else grid

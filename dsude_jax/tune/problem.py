@@ -144,14 +144,14 @@ def build_tuner(
 
 
 def corner_of(sc: Scenario, pop: Population, t) -> tuple[float, float, float]:
-    """The worst corner of the population for the linear checks: the largest plant Ta and td
-    its samplers draw (``ActuatorLag.high``, ``DeadTime.high``; td at least delay_factor x the
-    nominal td) and the lightest airframe (``Inertia``: J_nom / J = 1 / (1 - spread))."""
-    kinds = {type(c).__name__: c for c in pop.components}
-    Ta = kinds["ActuatorLag"].max_Ta if "ActuatorLag" in kinds else float(np.max(sc.Ta))
-    td = max(pop.max_td, t.delay_factor * float(np.max(np.asarray(sc.td))))
-    r = 1.0 / (1.0 - kinds["Inertia"].spread) if "Inertia" in kinds else 1.0
-    return float(Ta), float(td), float(r)
+    """The worst corner of the population for the linear checks (``Population.corner``: each
+    sampler's part): the largest plant Ta and td its samplers draw (td at least delay_factor x
+    the nominal td) and the lightest airframe (J_nom / J); the nominal model where no sampler
+    draws them."""
+    c = pop.corner()
+    Ta = c.get("Ta", float(np.max(sc.Ta)))
+    td = max(c.get("td", 0.0), t.delay_factor * float(np.max(np.asarray(sc.td))))
+    return float(Ta), float(td), float(c.get("J_ratio", 1.0))
 
 
 def starts_for(cfg: TuneConfig, tuner: tu.Tuner, base: list) -> list:
@@ -173,7 +173,7 @@ def mc_scenario(jb: Job) -> Scenario:
     and the population's grid) on its grid, the noise redrawn every sensor period."""
     period = jb.airframe.sensor_period
     grid = [period, *np.atleast_1d(np.asarray(jb.sc.td, float))]
-    grid += [c.step for c in jb.pop.components if getattr(c, "step", None) is not None]
+    grid += jb.pop.time_grids()
     dt = nice_dt(min(MC_DT, period), grid)
     if dt is None:
         raise DSUDEInputError(
