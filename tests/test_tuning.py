@@ -441,28 +441,42 @@ def test_tune_config_checks_what_the_command_line_checks():
     assert jb.cfg.tuning.switch_at == jb.airframe.switch_at and jb.cfg.tuning.horizon == jb.sc.rms_window[1]
 
 
-def test_report_monte_carlo_check_counts_what_the_runs_say():
+def test_report_monte_carlo_check_counts_what_the_runs_say(monkeypatch):
     """The report's check: the fresh airframes (check_seed), each gain set at its own dt, the
-    failure count and median RMS equal to evaluating those airframes directly."""
+    failure count and median RMS equal to evaluating those airframes directly. A reference that
+    fails one of the first SETTLE_N airframes stops there (Table 3 here); the others and the
+    tuned gains run them all."""
     from dsude_jax import montecarlo as mc
     from dsude_jax import tune
-    from dsude_jax.tune.checks import mc_check
+    from dsude_jax.tune import checks
 
+    monkeypatch.setattr(checks, "SETTLE_N", 8)
     jb = tune.resolve(tune.TuneConfig.preset("paper", check_n=24, check_seed=7))
     pop = jb.pop
-    named = {"Table 1": dj.DSUDEGains.table1(), "slow": dj.DSUDEGains.table1()._replace(k1=0.5)}
-    rep = mc_check(jb.cfg, jb, named, "dsude")
+    named = {
+        "Table 1": dj.DSUDEGains.table1(),
+        "Table 3": dj.DSUDEGains.table3(),
+        "tuned": dj.DSUDEGains.table1()._replace(k1=0.5),
+    }
+    rep = checks.mc_check(jb.cfg, jb, named, "dsude")
     sc = dj.paper_scenario(noise_period=5e-3)
-    draws, keys = U.sample_batch(pop, sc, 7, np.arange(24))
     for name, g in named.items():
+        n = rep[name]["n"]  # the airframes 0..n-1, in one batch as the check ran them
+        draws, keys = U.sample_batch(pop, sc, 7, np.arange(n))
         dt = mc.resolve_dt(sc, mc.Config(name, g), pop)
         m = dj.evaluate(U.apply(sc.replace(dt=dt, max_delay_steps=mc.max_delay_steps(pop, sc, dt)), draws, keys), g)
         bad = (np.asarray(m.status) != dj.OK) | (np.degrees(np.asarray(m.peak)).max(1) > 20.0)
-        assert rep[name]["failures"] == int(bad.sum()) and rep[name]["n"] == 24
+        assert n == (8 if name != "tuned" and bad[:8].any() else 24), name
+        assert rep[name]["failures"] == int(bad.sum()), name
         ok = np.asarray(m.status) == dj.OK
-        np.testing.assert_allclose(rep[name]["rms_p50"], np.median(np.degrees(np.asarray(m.rms))[ok], 0), rtol=1e-6)
+        p50 = np.median(np.degrees(np.asarray(m.rms))[ok], 0)
+        # Table 3's loop is barely stable (68 % of the population fails it): the float32 rounding
+        # that differs between the runner's compiled program and this one moves its RMS by 1e-4
+        rtol = 1e-3 if name == "Table 3" else 1e-6
+        np.testing.assert_allclose(rep[name]["rms_p50"], p50, rtol=rtol, err_msg=name)
         lo, hi = rep[name]["wilson95"]
         assert lo <= bad.mean() <= hi
+    assert rep["Table 3"]["n"] == 8 and rep["Table 1"]["n"] == rep["tuned"]["n"] == 24
 
 
 def _cli(*args, cwd=None):

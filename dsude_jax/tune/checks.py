@@ -26,6 +26,7 @@ from .result import TuneResult
 DELAY_GRID_STEP = 5e-3  # [s] simulated delay margin: the td grid (a multiple of every dt used here)
 DELAY_GRID_MAX = 0.3  # [s]
 FAILURES_KEPT = 10  # failing airframes a worst-case row keeps (the report.json's "failures")
+SETTLE_N = 1000  # airframes a reference gain set's Monte Carlo check runs before a failure settles it
 
 
 def trajectory_rows(sc: Scenario, named: dict, controller: str) -> dict:
@@ -72,35 +73,54 @@ def simulated_delay_margin(sc: Scenario, named: dict, controller: str) -> dict:
 
 
 def mc_check(
-    cfg: TuneConfig, jb: Job, named: dict, controller: str, progress: Progress | None = None, out: str | None = None
+    cfg: TuneConfig,
+    jb: Job,
+    named: dict,
+    controller: str,
+    progress: Progress | None = None,
+    out: str | None = None,
+    tuned: str = "tuned",
 ) -> dict:
     """The Monte Carlo check: ``check_n`` fresh airframes of the job's population (seed
     ``check_seed``), the noise redrawn at the airframe's sensor period, each gain set at the dt
-    it needs (``montecarlo.resolve_dt``); per gain set failures, Wilson 95%, median/p95 RMS."""
+    it needs (``montecarlo.resolve_dt``); per gain set failures, Wilson 95%, median/p95 RMS.
+
+    The gain sets beside ``tuned`` (the references) are checked sequentially: first on airframes
+    0..``SETTLE_N`` - 1, and one that fails any of them stops there (its Wilson interval then
+    excludes 0: "it fails" is settled, and its failure rate is known to a few per cent); the
+    others go on to all ``check_n`` with the tuned gains, which always get them all. With ``out``
+    the runs go to ``out`` (those on all airframes) and ``out``/references (the first stage)."""
     t = cfg.tuning
-    sc, pop = mc_scenario(jb), jb.pop
-    configs = [mc.Config(name.replace(" ", "_").lower(), g, controller) for name, g in named.items()]
     n = int(t.check_n)
     if out is not None and os.path.exists(os.path.join(out, "manifest.json")):
         import shutil
 
         shutil.rmtree(out)  # a new check for new gains (montecarlo.py --resume continues runs, not this)
+    refs = {k: g for k, g in named.items() if k != tuned} if n > SETTLE_N else {}
+    rows = {}
+    if refs:
+        sub = None if out is None else os.path.join(out, "references")
+        rows = _mc_rows(cfg, jb, refs, controller, SETTLE_N, progress, sub, "Monte Carlo check: references")
+    rest = {k: g for k, g in named.items() if not (k in rows and rows[k]["failures"] > 0)}
+    rows.update(_mc_rows(cfg, jb, rest, controller, n, progress, out, "Monte Carlo check"))
+    return {k: rows[k] for k in named}
+
+
+def _mc_rows(cfg: TuneConfig, jb: Job, named: dict, controller: str, n: int, progress, out, phase: str) -> dict:
+    """``named`` on airframes 0..n-1 of the check (``mc_check``): their rows."""
+    t = cfg.tuning
+    sc, pop = mc_scenario(jb), jb.pop
+    configs = [mc.Config(name.replace(" ", "_").lower(), g, controller) for name, g in named.items()]
     res = mc.run(
-        sc,
-        configs,
-        pop,
-        n,
-        seed=int(t.check_seed),
-        chunk=4096,
-        out=out,
-        progress=lambda d, _: emit(progress, "Monte Carlo check", d, n, "airframe"),
-    )
+        sc, configs, pop, n, seed=int(t.check_seed), chunk=4096, out=out,
+        progress=lambda d, _: emit(progress, phase, d, n, "airframe"),
+    )  # fmt: skip
     summary = mc.summarize(res, peak_limit_deg=float(t.check_peak_limit_deg))
-    out = {}
-    for (name, _), c in zip(named.items(), configs):
+    rows = {}
+    for name, c in zip(named, configs):
         s = summary["configs"][c.name]
         r = s["metrics"]["rms_deg"]
-        out[name] = dict(
+        rows[name] = dict(
             n=s["n"],
             failures=s["failures"],
             wilson95=s["wilson95"],
@@ -108,7 +128,7 @@ def mc_check(
             rms_p95=r["p95"] if r else None,
             dt=float(mc.resolve_dt(sc, c, pop)),
         )
-    return out
+    return rows
 
 
 def worst_search(cfg: TuneConfig, jb: Job, g, controller: str, seed: int, sims: int, name: str, **kw):

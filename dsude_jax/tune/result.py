@@ -203,15 +203,20 @@ class TuneResult:
                     f"{r['delay_margin_linear'] * 1e3:10.0f} ms | {d['delay_margin_sim'] * 1e3:7.0f} ms"
                 )
         if self.mc:
-            m0 = next(iter(self.mc.values()))
-            lines += ["", f"Monte Carlo check: {m0['n']} fresh airframes of the population (seed {self.check_seed})"]
+            N = max(r["n"] for r in self.mc.values())
+            short = min(r["n"] for r in self.mc.values())
+            head = f"Monte Carlo check: {N} fresh airframes of the population (seed {self.check_seed})"
+            if short < N:
+                head += f"; a reference that fails one of the first {short} stops there"
+            lines += ["", head]
             lines.append(
                 f"{'gains':>{w}s} | {'dt':>6s} | {'failures [Wilson 95%]':>24s} | "
                 f"{'median RMS (r, p, y)':>23s} | {'p95 RMS (r, p, y)':>23s}"
             )
             for k in (k for k in names if k in self.mc):
                 r = self.mc[k]
-                fr = f"{r['failures']} ({100 * r['failures'] / r['n']:.2f}% [{100 * r['wilson95'][0]:.2f}, "
+                of = "" if r["n"] == N else f" of {r['n']}"
+                fr = f"{r['failures']}{of} ({100 * r['failures'] / r['n']:.2f}% [{100 * r['wilson95'][0]:.2f}, "
                 fr += f"{100 * r['wilson95'][1]:.2f}])"
                 p50 = f3(r["rms_p50"]) if r["rms_p50"] else "-"
                 p95 = f3(r["rms_p95"]) if r["rms_p95"] else "-"
