@@ -251,25 +251,7 @@ def engineer_report(
     clock = clock or Phases()
     t = cfg.tuning
     controller, switch_at, sc = t.controller, float(t.switch_at), jb.sc
-    rep = TuneResult(
-        airframe=jb.airframe.describe(),
-        scenario=f"dt = {sc.dt:g} s, T = {sc.T:g} s, population: {len(jb.pop.components)} samplers "
-        f"({', '.join(type(c).__name__ for c in jb.pop.components)})",
-        notes=list(refs.notes),
-        rms_window=list(sc.rms_window),
-        switch_at=switch_at,
-        td=float(np.max(np.asarray(sc.td))),
-        J_nominal=[float(x) for x in np.broadcast_to(np.asarray(sc.J, np.float64), (3,))],
-        peak_after=float(sc.peak_after),
-        check_seed=int(t.check_seed),
-        peak_limit_deg=float(t.check_peak_limit_deg),
-        margin=float(t.adversarial_margin),
-        delay_factor=float(t.delay_factor),
-        damping_min=float(t.damping_min),
-        baseline=refs.baseline,
-        nominal_reference=refs.nominal_reference,
-        gains=named.get("tuned"),
-    )
+    rep = _header(cfg, jb, refs, named.get("tuned"))
     with clock("report: nominal runs, linear loop, delay margins, exponent"):
         todo = {k: g for k, g in named.items() if k not in refs.nominal}
         rows = {**refs.nominal, **nominal_rows(sc, todo, controller, switch_at)}
@@ -296,3 +278,27 @@ def engineer_report(
     if "tuned" in named:
         rep.targets = rep.check_targets()
     return rep
+
+
+def _header(cfg: TuneConfig, jb: Job, refs: Refs, tuned) -> TuneResult:
+    """A report with what it is about filled in (the airframe, the scenario, the targets' settings)."""
+    t, sc = cfg.tuning, jb.sc
+    return TuneResult(
+        airframe=jb.airframe.describe(),
+        scenario=f"dt = {sc.dt:g} s, T = {sc.T:g} s, population: {len(jb.pop.components)} samplers "
+        f"({', '.join(type(c).__name__ for c in jb.pop.components)})",
+        notes=list(refs.notes),
+        rms_window=list(sc.rms_window),
+        switch_at=float(t.switch_at),
+        td=float(np.max(np.asarray(sc.td))),
+        J_nominal=[float(x) for x in np.broadcast_to(np.asarray(sc.J, np.float64), (3,))],
+        peak_after=float(sc.peak_after),
+        check_seed=int(t.check_seed),
+        peak_limit_deg=float(t.check_peak_limit_deg),
+        margin=float(t.adversarial_margin),
+        delay_factor=float(t.delay_factor),
+        damping_min=float(t.damping_min),
+        baseline=refs.baseline,
+        nominal_reference=refs.nominal_reference,
+        gains=tuned,
+    )

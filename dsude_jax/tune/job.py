@@ -53,8 +53,7 @@ def run(
     ``stop`` is polled between steps: once it returns True the job keeps what was done (the
     gains so far, checkpointed), skips the checks, and returns with ``interrupted`` set."""
     config = TuneConfig.preset("paper") if config is None else config
-    if isinstance(config, dict):
-        config = TuneConfig.from_dict(config)
+    config = TuneConfig.from_dict(config) if isinstance(config, dict) else config
     stop = stop or (lambda: False)
     if out is not None:
         _check_writable(out)
@@ -62,12 +61,8 @@ def run(
         raise DSUDEInputError("resume: needs the run folder (out) to continue from")
     clock = Phases()
     with clock("setup: references, tuner"):
-        jb = resolve(config, airframe)
+        jb, refs, tuner, method, state = _setup(config, airframe, gains)
         cfg, t = jb.cfg, jb.cfg.tuning
-        refs = reference_gains(jb, gains)
-        rms_reference = refs.nominal[refs.nominal_reference] if CONTROLLERS[t.controller].has_55 else None
-        tuner, method = build_tuner(cfg, jb.sc, jb.pop, refs.cap, rms_reference=rms_reference)
-        state = method.init(starts_for(cfg, tuner, refs.starts))
     files = _RunFolder(out)
     state, history = files.start(state, method, resume)
     t_start = time.perf_counter() - (float(history[-1]["time_s"]) if history else 0.0)
@@ -84,27 +79,39 @@ def run(
                 cfg, jb, refs, g_best, out=out, resume=resume, progress=progress, stop=stop
             )
     files.gains(g_best)
-    rep = engineer_report(
-        cfg, jb, {**refs.named, "tuned": g_best}, refs, check=not interrupted, progress=progress,
-        mc_out=files.path("mc_check"), adversarial=added, clock=clock,
-    )  # fmt: skip
+    named = {**refs.named, "tuned": g_best}
+    rep = engineer_report(cfg, jb, named, refs, check=not interrupted, progress=progress,
+                          mc_out=files.path("mc_check"), adversarial=added, clock=clock)  # fmt: skip
     rep.interrupted = interrupted
     if rounds:
         rep.robust = dict(rounds=rounds, margin=float(t.adversarial_margin), aim=t.aim, cap=t.adversarial_rounds)
     rep.verified = rep.verified_block()
     files.gains(g_best, verified=rep.verified)
-    members = tuner.K
-    rep.tuning_line = (
-        f"tuning: {t.method}, {state.step} steps, {members} airframe{'s' if members > 1 else ''} "
-        f"(nominal{f' + {members - 1} of the population' if members > 1 else ''}), {wall:.1f} s, "
-        f"best loss {loss_best:.4f}"
-    )
+    rep.tuning_line = _tuning_line(t, state.step, tuner.K, wall, loss_best)
     if out is not None:
         with clock("plots"):
-            rep.written = plots(out, jb.sc, history, {**refs.named, "tuned": g_best}, rep, t.controller)
+            rep.written = plots(out, jb.sc, history, named, rep, t.controller)
     rep.profile = clock.rows
     files.report(rep)
     return rep
+
+
+def _setup(config: TuneConfig, airframe, gains):
+    """The job resolved, its reference gains, the Tuner, its method and the method's first state."""
+    jb = resolve(config, airframe)
+    t = jb.cfg.tuning
+    refs = reference_gains(jb, gains)
+    rms_reference = refs.nominal[refs.nominal_reference] if CONTROLLERS[t.controller].has_55 else None
+    tuner, method = build_tuner(jb.cfg, jb.sc, jb.pop, refs.cap, rms_reference=rms_reference)
+    return jb, refs, tuner, method, method.init(starts_for(jb.cfg, tuner, refs.starts))
+
+
+def _tuning_line(t, steps: int, members: int, wall: float, loss: float) -> str:
+    return (
+        f"tuning: {t.method}, {steps} steps, {members} airframe{'s' if members > 1 else ''} "
+        f"(nominal{f' + {members - 1} of the population' if members > 1 else ''}), {wall:.1f} s, "
+        f"best loss {loss:.4f}"
+    )
 
 
 def _tune_loop(method, state, t, history: list, t_start: float, files, progress: Progress | None, stop):

@@ -170,63 +170,18 @@ class TuneResult:
 
     def format(self) -> str:
         """report.txt: the tables, the robust loop's rounds, the worst airframes and the targets."""
-        f3 = lambda a: " ".join(f"{v:7.4f}" for v in a)  # noqa: E731
-        names = list(self.nominal)
-        w = max(10, *(len(k) for k in names))
+        w = max(10, *(len(k) for k in self.nominal))
         lines = [self.airframe, self.scenario]
         lines += [f"note: {x}" for x in self.notes]
-        lines += ["", "nominal run (no random inputs); angles in degrees"]
-        window = "RMS {:g}-{:g} s (r, p, y)".format(*self.rms_window)
-        lam = self.lyapunov or {}
-        lines.append(
-            f"{'gains':>{w}s} | {window:>23s} | {'overshoot (r, p, y)':>23s} | "
-            f"{'peak after ' + format(self.switch_at, 'g') + ' s':>23s} | sim"
-            + (" | exponent along the run [1/s]" if lam else "")
-        )
-        for k in names:
-            r = self.nominal[k]
-            ex = "" if not lam else " | " + ("failed" if lam.get(k) is None else f"{lam[k]:.3f}")
-            lines.append(
-                f"{k:>{w}s} | {f3(r['rms'])} | {f3(r['overshoot'])} | {f3(r['peak_switch'])} | "
-                f"{'ok' if r['ok'] else 'FAILED':>3s}{ex}"
-            )
-        if self.linear:
-            lines += ["", f"delay-aware linear loop at td = {self.td * 1e3:g} ms, and delay margins"]
-            lines.append(
-                f"{'gains':>{w}s} | {'slowest mode [1/s]':>18s} | {'least zeta':>10s} | "
-                f"{'margin linear':>13s} | {'margin sim':>10s}"
-            )
-            for k in names:
-                r, d = self.linear[k], self.delay[k]
-                lines.append(
-                    f"{k:>{w}s} | {r['slowest']:18.3f} | {r['zeta']:10.3f} | "
-                    f"{r['delay_margin_linear'] * 1e3:10.0f} ms | {d['delay_margin_sim'] * 1e3:7.0f} ms"
-                )
+        lines += self._nominal_lines(w)
         if self.mc:
-            N = max(r["n"] for r in self.mc.values())
-            short = min(r["n"] for r in self.mc.values())
-            head = f"Monte Carlo check: {N} fresh airframes of the population (seed {self.check_seed})"
-            if short < N:
-                head += f"; a reference that fails one of the first {short} stops there"
-            lines += ["", head]
-            lines.append(
-                f"{'gains':>{w}s} | {'dt':>6s} | {'failures [Wilson 95%]':>24s} | "
-                f"{'median RMS (r, p, y)':>23s} | {'p95 RMS (r, p, y)':>23s}"
-            )
-            for k in (k for k in names if k in self.mc):
-                r = self.mc[k]
-                of = "" if r["n"] == N else f" of {r['n']}"
-                fr = f"{r['failures']}{of} ({100 * r['failures'] / r['n']:.2f}% [{100 * r['wilson95'][0]:.2f}, "
-                fr += f"{100 * r['wilson95'][1]:.2f}])"
-                p50 = f3(r["rms_p50"]) if r["rms_p50"] else "-"
-                p95 = f3(r["rms_p95"]) if r["rms_p95"] else "-"
-                lines.append(f"{k:>{w}s} | {r['dt'] * 1e3:4.1f}ms | {fr:>24s} | {p50:>23s} | {p95:>23s}")
+            lines += self._mc_lines(w)
         elif self.mc_note:
             lines += ["", self.mc_note]
         if self.robust:
             lines += _robust_lines(self.robust, self.peak_limit_deg)
         if self.worst:
-            lines += self._worst_lines(w, f3)
+            lines += self._worst_lines(w, _f3)
         if self.targets:
             lines += ["", "targets for the tuned gains"]
             lines += [f"  [{'met' if ok else 'NOT MET'}] {name}: {nums}" for name, ok, nums in self.targets]
@@ -234,6 +189,59 @@ class TuneResult:
         if self.profile:
             lines.append(phases.line(self.profile))
         return "\n".join(lines)
+
+    def _nominal_lines(self, w: int) -> list[str]:
+        """The nominal runs' table and the linear loop's (slowest mode, damping, delay margins)."""
+        lines = ["", "nominal run (no random inputs); angles in degrees"]
+        window = "RMS {:g}-{:g} s (r, p, y)".format(*self.rms_window)
+        lam = self.lyapunov or {}
+        lines.append(
+            f"{'gains':>{w}s} | {window:>23s} | {'overshoot (r, p, y)':>23s} | "
+            f"{'peak after ' + format(self.switch_at, 'g') + ' s':>23s} | sim"
+            + (" | exponent along the run [1/s]" if lam else "")
+        )
+        for k, r in self.nominal.items():
+            ex = "" if not lam else " | " + ("failed" if lam.get(k) is None else f"{lam[k]:.3f}")
+            lines.append(
+                f"{k:>{w}s} | {_f3(r['rms'])} | {_f3(r['overshoot'])} | {_f3(r['peak_switch'])} | "
+                f"{'ok' if r['ok'] else 'FAILED':>3s}{ex}"
+            )
+        if not self.linear:
+            return lines
+        lines += ["", f"delay-aware linear loop at td = {self.td * 1e3:g} ms, and delay margins"]
+        lines.append(
+            f"{'gains':>{w}s} | {'slowest mode [1/s]':>18s} | {'least zeta':>10s} | "
+            f"{'margin linear':>13s} | {'margin sim':>10s}"
+        )
+        for k in self.nominal:
+            r, d = self.linear[k], self.delay[k]
+            lines.append(
+                f"{k:>{w}s} | {r['slowest']:18.3f} | {r['zeta']:10.3f} | "
+                f"{r['delay_margin_linear'] * 1e3:10.0f} ms | {d['delay_margin_sim'] * 1e3:7.0f} ms"
+            )
+        return lines
+
+    def _mc_lines(self, w: int) -> list[str]:
+        """The Monte Carlo check's table; a reference row that stopped early says of how many."""
+        N = max(r["n"] for r in self.mc.values())
+        short = min(r["n"] for r in self.mc.values())
+        head = f"Monte Carlo check: {N} fresh airframes of the population (seed {self.check_seed})"
+        if short < N:
+            head += f"; a reference that fails one of the first {short} stops there"
+        lines = ["", head]
+        lines.append(
+            f"{'gains':>{w}s} | {'dt':>6s} | {'failures [Wilson 95%]':>24s} | "
+            f"{'median RMS (r, p, y)':>23s} | {'p95 RMS (r, p, y)':>23s}"
+        )
+        for k in (k for k in self.nominal if k in self.mc):
+            r = self.mc[k]
+            of = "" if r["n"] == N else f" of {r['n']}"
+            fr = f"{r['failures']}{of} ({100 * r['failures'] / r['n']:.2f}% [{100 * r['wilson95'][0]:.2f}, "
+            fr += f"{100 * r['wilson95'][1]:.2f}])"
+            p50 = _f3(r["rms_p50"]) if r["rms_p50"] else "-"
+            p95 = _f3(r["rms_p95"]) if r["rms_p95"] else "-"
+            lines.append(f"{k:>{w}s} | {r['dt'] * 1e3:4.1f}ms | {fr:>24s} | {p50:>23s} | {p95:>23s}")
+        return lines
 
     def _worst_lines(self, w: int, f3) -> list[str]:
         """The report's worst-case table, and where the tuned gains' failures lie."""
@@ -263,45 +271,54 @@ class TuneResult:
             )
         tuned = self.worst.get("tuned")
         if tuned and tuned["failed"]:
-            lines += [
-                "",
-                f"where the tuned gains fail: {tuned['failing']} failing simulations in the search; "
-                f"{len(tuned['failures'])} distinct airframes kept in report.json (worst.tuned.failures)",
-            ]
-            for c in tuned["where"]:
-                axis = "" if c["axis"] is None else f"[{'rpy'[c['axis']]}]"
+            lines += self._failure_lines(tuned)
+        return lines
+
+    def _failure_lines(self, tuned: dict) -> list[str]:
+        """Where the tuned gains fail (the search's main effects), and what slowing would take."""
+        lines = [
+            "",
+            f"where the tuned gains fail: {tuned['failing']} failing simulations in the search; "
+            f"{len(tuned['failures'])} distinct airframes kept in report.json (worst.tuned.failures)",
+        ]
+        for c in tuned["where"]:
+            axis = "" if c["axis"] is None else f"[{'rpy'[c['axis']]}]"
+            lines.append(
+                f"  {c['field']}{axis} at its {c['worse']} end: the failures span "
+                f"{c['range'][0]:.4g}..{c['range'][1]:.4g} of the population's "
+                f"{c['box'][0]:.4g}..{c['box'][1]:.4g} (main effect {c['z']:+.1f} standard errors)"
+            )
+        if self.robust and not self.robust["rounds"][-1]["converged"]:
+            lines.append(
+                f"  the robust loop ended at its cap of {self.robust['cap']} rounds with airframes above its aim"
+            )
+        ev = self.slowing
+        if ev is None:
+            lines.append(
+                "  no slowing of the tuned gains up to 8x flies them: this part of the population defeats the "
+                "gains the loop tried; narrow the population there or change the hardware"
+            )
+        else:
+            slowed = (
+                f"  slowed {ev['scale']:.2f}x (gains / {ev['scale']:.2f}, time constants x {ev['scale']:.2f}), the "
+                f"tuned gains fly the {ev['n']} airframes kept (worst peak {ev['worst_peak_deg']:.1f} deg)"
+            )
+            if ev["breaks"]:
                 lines.append(
-                    f"  {c['field']}{axis} at its {c['worse']} end: the failures span "
-                    f"{c['range'][0]:.4g}..{c['range'][1]:.4g} of the population's "
-                    f"{c['box'][0]:.4g}..{c['box'][1]:.4g} (main effect {c['z']:+.1f} standard errors)"
-                )
-            if self.robust and not self.robust["rounds"][-1]["converged"]:
-                lines.append(
-                    f"  the robust loop ended at its cap of {self.robust['cap']} rounds with airframes above its aim"
-                )
-            ev = self.slowing
-            if ev is None:
-                lines.append(
-                    "  no slowing of the tuned gains up to 8x flies them: this part of the population defeats the "
-                    "gains the loop tried; narrow the population there or change the hardware"
+                    f"{slowed} but break the tuner's checks ({'; '.join(ev['breaks'])}): this part of the "
+                    "population asks for a slower loop than the checks allow; narrow the population there, "
+                    "relax the check or change the hardware"
                 )
             else:
-                slowed = (
-                    f"  slowed {ev['scale']:.2f}x (gains / {ev['scale']:.2f}, time constants x {ev['scale']:.2f}), the "
-                    f"tuned gains fly the {ev['n']} airframes kept (worst peak {ev['worst_peak_deg']:.1f} deg)"
+                lines.append(
+                    f"{slowed} and pass the tuner's linear checks: more robust rounds (tuning.adversarial_rounds) "
+                    "may find gains that fly them"
                 )
-                if ev["breaks"]:
-                    lines.append(
-                        f"{slowed} but break the tuner's checks ({'; '.join(ev['breaks'])}): this part of the "
-                        "population asks for a slower loop than the checks allow; narrow the population there, "
-                        "relax the check or change the hardware"
-                    )
-                else:
-                    lines.append(
-                        f"{slowed} and pass the tuner's linear checks: more robust rounds (tuning.adversarial_rounds) "
-                        "may find gains that fly them"
-                    )
         return lines
+
+
+def _f3(a) -> str:
+    return " ".join(f"{v:7.4f}" for v in a)
 
 
 def search_line(w: dict, seed: int) -> str:
