@@ -428,75 +428,23 @@ def pick_dt(log: FlightLog, td_step: float) -> float:
 
 def _identify(log, dt, segment, td_step, td_max, sinusoid, J_known, Ta0, iterations, scan_iterations, progress):
     dt = pick_dt(log, td_step) if dt is None else float(dt)
-    ratio = td_step / dt
-    if abs(ratio - round(ratio)) > 1e-9 or ratio < 1:
-        raise DSUDEInputError(f"td_step = {td_step:g} s: must be a whole multiple of dt = {dt:g} s")
-    if segment < 10 * dt:
-        raise DSUDEInputError(f"segment = {segment:g} s: must be at least 10 steps of dt = {dt:g} s")
-    if log.normalised and J_known is None:
-        raise DSUDEInputError(
-            f"{log.source}: the commands are normalised, so J cannot be told from the torque scale; give J (--J)"
-        )
+    _check_grid(log, dt, segment, td_step, J_known)
     pb = LogGrid(log, dt, segment, J_known)
     notes = list(log.notes)
     hold = _command_hold(log, td_step, notes)
-    sigma = (math.radians(0.1), math.radians(0.5))
-    b0 = _b_guess(log, pb, J_known)
+    grid = np.arange(0, int(round(td_max / dt)) + 1, int(round(td_step / dt)))
     fn = _Jitted(pb, False)
-    step = int(round(ratio))
-    grid = np.arange(0, int(round(td_max / dt)) + 1, step)
-    x0 = _x0(pb, False, b0, Ta0)
-    # the noise levels first, at a middle dead time, then the scan with them
-    x1, _, _, _ = _lm(fn, x0, int(grid[len(grid) // 3]), sigma, scan_iterations)
-    sigma = _noise(fn, x1, int(grid[len(grid) // 3]), pb, sigma)
-    chi2 = np.empty(len(grid))
-    fits = []
-    for i, N in enumerate(grid):
-        xi, c, _, _ = _lm(fn, x1, int(N), sigma, scan_iterations)
-        chi2[i] = c
-        fits.append(xi)
-        if progress:
-            progress(i + 1, len(grid))
-    best = int(np.argmin(chi2))
-    N = int(grid[best])
-    x, cost, Jm, its = _lm(fn, fits[best], N, sigma, iterations)
+    x, N, sigma = _scan(fn, pb, grid, _x0(pb, False, _b_guess(log, pb, J_known), Ta0), scan_iterations, progress)
+    x, cost, Jm, its = _lm(fn, x, N, sigma, iterations)
     sigma = _noise(fn, x, N, pb, sigma)
     x, cost, Jm, more = _lm(fn, x, N, sigma, iterations)
     its += more
     sine = False
     if sinusoid:
-        f0 = _sine_start(fn, x, N, pb, sigma, Jm)
-        if f0 is not None:
-            fs = _Jitted(pb, True)
-            xs0 = np.concatenate([x[:7], np.zeros(6), np.log(f0), x[7:]])
-            xs, cs, Js, its_s = _lm(fs, xs0, N, sigma, iterations)
-            its += its_s
-            if cs < cost:
-                fn, x, cost, Jm, sine = fs, xs, cs, Js, True
-            else:
-                notes.append("a sinusoid at the matched filter's best frequency did not lower the cost")
-    # td's profile at the final model and noise levels: short refits walking out from the
-    # estimate until the cost is well past the 95% level; a lower cost on the way moves the
-    # estimate there (the scan's short fits may rank neighbours wrongly)
-    for _ in range(6):
-        chi2 = np.full(len(grid), np.nan)
-        i0 = int(np.searchsorted(grid, N))
-        chi2[i0] = cost
-        moved = None
-        for direction in (-1, 1):
-            i = i0 + direction
-            while 0 <= i < len(grid):
-                chi2[i] = _lm(fn, x, int(grid[i]), sigma, scan_iterations)[1]
-                if chi2[i] < cost * (1 - 1e-9) and (moved is None or chi2[i] < chi2[moved]):
-                    moved = i
-                if chi2[i] > (cost if moved is None else chi2[moved]) + 10 * CHI2_95:
-                    break
-                i += direction
-        if moved is None:
-            break
-        N = int(grid[moved])
-        x, cost, Jm, more = _lm(fn, x, N, sigma, iterations)
+        fn, x, cost, Jm, sine, more = _with_sinusoid(fn, pb, x, N, sigma, cost, Jm, iterations, notes)
         its += more
+    fit = (x, N, cost, Jm, its)
+    x, N, cost, Jm, its, chi2 = _td_profile(fn, grid, fit, sigma, iterations, scan_iterations)
     r = np.asarray(fn.r(x, N, jnp.asarray(sigma)))
     white = _whiteness(r, pb)
     not_white = any(q > WHITE_LIMIT for q in white.values())
@@ -526,6 +474,80 @@ def _identify(log, dt, segment, td_step, td_max, sinusoid, J_known, Ta0, iterati
         white,
         "classical" if robust is None else "sandwich",
     )
+
+
+def _check_grid(log, dt: float, segment: float, td_step: float, J_known) -> None:
+    """The fit's grid against the log and the dead-time step, before anything compiles."""
+    ratio = td_step / dt
+    if abs(ratio - round(ratio)) > 1e-9 or ratio < 1:
+        raise DSUDEInputError(f"td_step = {td_step:g} s: must be a whole multiple of dt = {dt:g} s")
+    if segment < 10 * dt:
+        raise DSUDEInputError(f"segment = {segment:g} s: must be at least 10 steps of dt = {dt:g} s")
+    if log.normalised and J_known is None:
+        raise DSUDEInputError(
+            f"{log.source}: the commands are normalised, so J cannot be told from the torque scale; give J (--J)"
+        )
+
+
+def _scan(fn, pb: LogGrid, grid, x0, scan_iterations: int, progress):
+    """The noise levels at a middle dead time, then short fits over the td grid with them:
+    (the best fit's x, its td in grid steps, the noise levels)."""
+    sigma = (math.radians(0.1), math.radians(0.5))
+    x1, _, _, _ = _lm(fn, x0, int(grid[len(grid) // 3]), sigma, scan_iterations)
+    sigma = _noise(fn, x1, int(grid[len(grid) // 3]), pb, sigma)
+    chi2 = np.empty(len(grid))
+    fits = []
+    for i, N in enumerate(grid):
+        xi, c, _, _ = _lm(fn, x1, int(N), sigma, scan_iterations)
+        chi2[i] = c
+        fits.append(xi)
+        if progress:
+            progress(i + 1, len(grid))
+    best = int(np.argmin(chi2))
+    return fits[best], int(grid[best]), sigma
+
+
+def _with_sinusoid(fn, pb: LogGrid, x, N: int, sigma, cost, Jm, iterations: int, notes: list):
+    """The fit with a sinusoidal torque at the matched filter's best frequency, where it lowers
+    the cost: (fn, x, cost, Jm, sine, iterations)."""
+    f0 = _sine_start(fn, x, N, pb, sigma, Jm)
+    if f0 is None:
+        return fn, x, cost, Jm, False, 0
+    fs = _Jitted(pb, True)
+    xs0 = np.concatenate([x[:7], np.zeros(6), np.log(f0), x[7:]])
+    xs, cs, Js, its = _lm(fs, xs0, N, sigma, iterations)
+    if cs < cost:
+        return fs, xs, cs, Js, True, its
+    notes.append("a sinusoid at the matched filter's best frequency did not lower the cost")
+    return fn, x, cost, Jm, False, its
+
+
+def _td_profile(fn, grid, fit, sigma, iterations: int, scan_iterations: int):
+    """td's profile at the final model and noise levels: short refits walking out from the
+    estimate until the cost is well past the 95% level; a lower cost on the way moves the
+    estimate there (the scan's short fits may rank neighbours wrongly). Returns the fit
+    (x, N, cost, Jm, iterations) and the profile (chi2 over the grid, NaN where not reached)."""
+    x, N, cost, Jm, its = fit
+    for _ in range(6):
+        chi2 = np.full(len(grid), np.nan)
+        i0 = int(np.searchsorted(grid, N))
+        chi2[i0] = cost
+        moved = None
+        for direction in (-1, 1):
+            i = i0 + direction
+            while 0 <= i < len(grid):
+                chi2[i] = _lm(fn, x, int(grid[i]), sigma, scan_iterations)[1]
+                if chi2[i] < cost * (1 - 1e-9) and (moved is None or chi2[i] < chi2[moved]):
+                    moved = i
+                if chi2[i] > (cost if moved is None else chi2[moved]) + 10 * CHI2_95:
+                    break
+                i += direction
+        if moved is None:
+            break
+        N = int(grid[moved])
+        x, cost, Jm, more = _lm(fn, x, N, sigma, iterations)
+        its += more
+    return x, N, cost, Jm, its, chi2
 
 
 def _signals(r, pb: LogGrid) -> list:
@@ -686,6 +708,35 @@ def _estimates(x, Jm, sine, pb: LogGrid, J_known, td_grid, chi2, td, td_step, ho
     sinusoid cannot be told from what the model lacks: damping, saturation, flexible modes
     leave torques at the manoeuvre's own frequencies)."""
     G = n_global(sine)
+    cov_g, var, cond = _covariance(Jm, G, robust)
+    p = _split(x, sine, pb.S)
+    std = _split(np.concatenate([np.sqrt(var), np.zeros(len(x) - G)]), sine, pb.S)
+    est = {}
+    b, sb = np.exp(p["log_b"]), std["log_b"]
+    Jk = None if J_known is None else np.asarray(J_known, float)
+    for i, ax in enumerate(AXES):
+        if pb.normalised:
+            scale = b[i] * Jk[i]
+            est[f"torque_scale_{ax}"] = _positive(f"torque_scale_{ax}", scale, sb[i], "N m per unit")
+        else:
+            est[f"J_{ax}"] = _positive(f"J_{ax}", 1.0 / b[i], sb[i], "kg m^2")
+    est["Ta"] = _positive("Ta", float(np.exp(p["log_Ta"])), float(std["log_Ta"]), "s")
+    J_of = (1.0 / b) if not pb.normalised else Jk
+    for i, ax in enumerate(AXES):
+        est[f"tau_d_{ax}"] = _additive(f"tau_d_{ax}", p["d"][i], std["d"][i], J_of[i], "N m")
+    if sine:
+        for i in range(3):
+            est.update(_sine_estimates(i, p, std, cov_g, J_of[i], not_white))
+    est["td"] = _td_estimate(td_grid, chi2, td, td_step, hold, robust, not_white)
+    if cond > 1e8:
+        notes.append(f"the physical parameters' normalised information matrix has condition number {cond:.3g}")
+    return est, cond
+
+
+def _covariance(Jm, G: int, robust):
+    """The physical parameters' covariance (the first ``G``; the segments' states eliminated),
+    their variances (inf where the data barely see them) and the normalised information's
+    condition number; with ``robust`` (the sandwich's covariance) each variance the larger."""
     A = Jm.T @ Jm
     d = np.sqrt(np.maximum(np.diag(A), 1e-300))
     As = A / d[:, None] / d[None, :]
@@ -712,55 +763,45 @@ def _estimates(x, Jm, sine, pb: LogGrid, J_known, td_grid, chi2, td, td_step, ho
         var = np.diag(cov_g).copy()
     var[~np.isfinite(var)] = np.inf
     var[(np.abs(V[:G, ~keep]) > 1e-3).any(1)] = np.inf
-    p = _split(x, sine, pb.S)
-    std = _split(np.concatenate([np.sqrt(var), np.zeros(len(x) - G)]), sine, pb.S)
-    est = {}
-    b, sb = np.exp(p["log_b"]), std["log_b"]
-    Jk = None if J_known is None else np.asarray(J_known, float)
-    for i, ax in enumerate(AXES):
-        if pb.normalised:
-            scale = b[i] * Jk[i]
-            est[f"torque_scale_{ax}"] = _positive(f"torque_scale_{ax}", scale, sb[i], "N m per unit")
-        else:
-            est[f"J_{ax}"] = _positive(f"J_{ax}", 1.0 / b[i], sb[i], "kg m^2")
-    est["Ta"] = _positive("Ta", float(np.exp(p["log_Ta"])), float(std["log_Ta"]), "s")
-    J_of = (1.0 / b) if not pb.normalised else Jk
-    for i, ax in enumerate(AXES):
-        est[f"tau_d_{ax}"] = _additive(f"tau_d_{ax}", p["d"][i], std["d"][i], J_of[i], "N m")
-    if sine:
-        names, size = _sizes(True)
-        off = {n: sum(size[m] for m in names[: names.index(n)]) for n in names}
-        for i, ax in enumerate(AXES):
-            al, be = p["alpha"][i], p["beta"][i]
-            amp = math.hypot(al, be)
-            ia, ib = off["alpha"] + i, off["beta"] + i
-            grad = np.zeros(G)
-            if amp > 0:
-                grad[ia], grad[ib] = al / amp, be / amp
-            s_amp = float(np.sqrt(max(grad @ cov_g @ grad, 0.0)))
-            seen = amp > 3 * s_amp and not not_white
-            e = _additive(f"tau_sin_amp_{ax}", amp, s_amp, J_of[i], "N m")
-            e.lo = max(e.lo, 0.0)
-            if not_white:
-                e.determined, e.why = False, "not told from model mismatch (the residuals are not white)"
-            elif not seen:
-                e.determined, e.why = False, "not detected (amplitude within 3 standard errors of 0)"
-            est[e.name] = e
-            f = _positive(f"tau_sin_freq_{ax}", float(np.exp(p["log_f"][i])), float(std["log_f"][i]), "Hz")
-            why = "" if seen else ("no sinusoid reported" if not_white else "no sinusoid detected")
-            if not seen:
-                f.determined, f.why = False, why
-            est[f.name] = f
-            gph = np.zeros(G)
-            if amp > 0:
-                gph[ia], gph[ib] = -be / amp**2, al / amp**2
-            s_ph = float(np.sqrt(max(gph @ cov_g @ gph, 0.0)))
-            phase = float(math.atan2(be, al))
-            ph = Estimate(
-                f"tau_sin_phase_{ax}", phase, s_ph, False, phase - Z95 * s_ph, phase + Z95 * s_ph, seen, "rad", why
-            )
-            est[ph.name] = ph
-    # td from its profile
+    return cov_g, var, cond
+
+
+def _sine_estimates(i: int, p: dict, std: dict, cov_g, J: float, not_white: bool) -> dict:
+    """Axis i's sinusoid: amplitude, frequency and phase, reported only where the amplitude is
+    beyond 3 standard errors of 0 and the residuals are white."""
+    ax, G = AXES[i], len(cov_g)
+    names, size = _sizes(True)
+    off = {n: sum(size[m] for m in names[: names.index(n)]) for n in names}
+    al, be = p["alpha"][i], p["beta"][i]
+    amp = math.hypot(al, be)
+    ia, ib = off["alpha"] + i, off["beta"] + i
+    grad = np.zeros(G)
+    if amp > 0:
+        grad[ia], grad[ib] = al / amp, be / amp
+    s_amp = float(np.sqrt(max(grad @ cov_g @ grad, 0.0)))
+    seen = amp > 3 * s_amp and not not_white
+    e = _additive(f"tau_sin_amp_{ax}", amp, s_amp, J, "N m")
+    e.lo = max(e.lo, 0.0)
+    if not_white:
+        e.determined, e.why = False, "not told from model mismatch (the residuals are not white)"
+    elif not seen:
+        e.determined, e.why = False, "not detected (amplitude within 3 standard errors of 0)"
+    f = _positive(f"tau_sin_freq_{ax}", float(np.exp(p["log_f"][i])), float(std["log_f"][i]), "Hz")
+    why = "" if seen else ("no sinusoid reported" if not_white else "no sinusoid detected")
+    if not seen:
+        f.determined, f.why = False, why
+    gph = np.zeros(G)
+    if amp > 0:
+        gph[ia], gph[ib] = -be / amp**2, al / amp**2
+    s_ph = float(np.sqrt(max(gph @ cov_g @ gph, 0.0)))
+    phase = float(math.atan2(be, al))
+    ph = Estimate(f"tau_sin_phase_{ax}", phase, s_ph, False, phase - Z95 * s_ph, phase + Z95 * s_ph, seen, "rad", why)
+    return {e.name: e, f.name: f, ph.name: ph}
+
+
+def _td_estimate(td_grid, chi2, td: float, td_step: float, hold: float, robust, not_white: bool) -> Estimate:
+    """td from its profile: the 95% set (threshold scaled by the sandwich's dispersion), widened by
+    half the command hold, and at least a grid step each way where the residuals are not white."""
     inside = td_grid[chi2 <= np.nanmin(chi2) + CHI2_95 * (1.0 if robust is None else robust[1])]
     lo, hi = float(inside.min()), float(inside.max())
     width = max(TD_LIMIT * td, td_step)
@@ -774,10 +815,7 @@ def _estimates(x, Jm, sine, pb: LogGrid, J_known, td_grid, chi2, td, td_step, ho
         lo, hi = max(min(lo, td - td_step), 0.0), max(hi, td + td_step)
     if td - lo > width or hi - td > width:
         ok, why = False, f"the 95% set {lo * 1e3:.0f}-{hi * 1e3:.0f} ms is wider than +-{width * 1e3:.0f} ms"
-    est["td"] = Estimate("td", float(td), (hi - lo) / (2 * Z95), False, lo, hi, ok, "s", why)
-    if cond > 1e8:
-        notes.append(f"the physical parameters' normalised information matrix has condition number {cond:.3g}")
-    return est, cond
+    return Estimate("td", float(td), (hi - lo) / (2 * Z95), False, lo, hi, ok, "s", why)
 
 
 def _positive(name, value, s_log, unit):
@@ -812,8 +850,7 @@ def airframe_tables(fit: Fit, log: FlightLog, nominal: dict, name: str = "identi
     uncertainty, undetermined ones left to the defaults (``nominal``'s value: the caller's
     [airframe] table, ``airframe.PAPER``'s for the command; the default range), the residual RMS
     as the sensor noise."""
-    e = fit.estimates
-    nom = nominal
+    e, nom = fit.estimates, nominal
     comments, left = {}, []
     if fit.normalised:
         J = list(fit.J_known)
@@ -851,27 +888,9 @@ def airframe_tables(fit: Fit, log: FlightLog, nominal: dict, name: str = "identi
                 "phase": [_sig(e[f"tau_sin_phase_{a}"].value) if ok else 0.0 for a, ok in zip(AXES, seen)],
             }
             comments["disturbance"] = "the sinusoidal torque found in the log (phase at the log's start)"
-    t_meas = log.t_omega if log.omega is not None else log.t
-    sensors = {"Theta_std_deg": _sig(math.degrees(float(np.mean(fit.rms["angle"]))))}
-    if "rate" in fit.rms:
-        sensors["omega_std_deg_s"] = _sig(math.degrees(float(np.mean(fit.rms["rate"]))))
-    sensors["period"] = round(float(np.median(np.diff(t_meas))), 4)
-    tables["sensors"] = sensors
+    tables["sensors"] = _sensors(fit, log)
     comments["sensors"] = "the fit's residual RMS: the sensors' noise and what the model leaves (an upper bound)"
-    unc = {}
-    if J_ok:
-        w = min(max(float(np.expm1(Z95 * max(x.std for x in Je))), MIN_SPREAD["J"]), 0.9)
-        unc["J"] = {"relative": [_sig(1 - w), _sig(1 + w)]}  # the Inertia sampler's symmetric form
-    if Ta_ok:
-        f = max(float(np.exp(Z95 * e["Ta"].std)), 1 + MIN_SPREAD["Ta"])
-        unc["Ta"] = {"relative": [_sig(1 / f), _sig(f)]}
-    if td_ok:
-        td, lo, hi = e["td"].value, e["td"].lo, e["td"].hi
-        w = max(math.ceil(round(max(td - lo, hi - td) / td_step, 9)) * td_step, MIN_SPREAD["td"])
-        unc["td"] = {"offset": [round(-min(w, td), 6), round(w, 6)], "step": td_step}
-    if all(tau_ok):
-        w = [max(Z95 * e[f"tau_d_{a}"].std, MIN_SPREAD["tau_d"] * Jv) for a, Jv in zip(AXES, J)]
-        unc["tau_d"] = {"offset": [[_sig(-x) for x in w], [_sig(x) for x in w]]}
+    unc = _uncertainty(e, J, J_ok, Ta_ok, td_ok, tau_ok, td_step)
     if unc:
         tables["uncertainty"] = unc
         comments["uncertainty"] = (
@@ -879,6 +898,23 @@ def airframe_tables(fit: Fit, log: FlightLog, nominal: dict, name: str = "identi
             + ", ".join(f"{k} {v:g}" for k, v in MIN_SPREAD.items())
             + " (J, Ta relative; td [s]; tau_d [rad/s^2] x J); the rest the defaults"
         )
+    comments["airframe"] = _head(fit, log, left, scale if fit.normalised else None)
+    return tables, comments
+
+
+def _sensors(fit: Fit, log: FlightLog) -> dict:
+    """The identified file's [sensors]: the residual RMS as the noise levels, the log's period."""
+    t_meas = log.t_omega if log.omega is not None else log.t
+    sensors = {"Theta_std_deg": _sig(math.degrees(float(np.mean(fit.rms["angle"]))))}
+    if "rate" in fit.rms:
+        sensors["omega_std_deg_s"] = _sig(math.degrees(float(np.mean(fit.rms["rate"]))))
+    sensors["period"] = round(float(np.median(np.diff(t_meas))), 4)
+    return sensors
+
+
+def _head(fit: Fit, log: FlightLog, left: list, scale) -> str:
+    """The identified file's first comment: the log, what it does not determine, the residuals'
+    verdict, the torque scales of normalised commands."""
     head = [f"identified by tuning/identify.py from {os.path.basename(log.source)} ({log.span[1] - log.span[0]:.1f} s)"]
     if left:
         head.append("the log does not determine " + ", ".join(left) + ": the paper's nominal values stand in")
@@ -891,8 +927,28 @@ def airframe_tables(fit: Fit, log: FlightLog, nominal: dict, name: str = "identi
                 f"{a} {x.value:.4g}" + ("" if x.determined else " (not determined)") for a, x in zip(AXES, scale)
             )
         )
-    comments["airframe"] = "\n".join(head)
-    return tables, comments
+    return "\n".join(head)
+
+
+def _uncertainty(e: dict, J, J_ok: bool, Ta_ok: bool, td_ok: bool, tau_ok: list, td_step: float) -> dict:
+    """The identified file's [uncertainty]: the determined estimates' 95% intervals, widened to
+    at least ``MIN_SPREAD``, in the airframe file's forms."""
+    unc = {}
+    if J_ok:
+        Je = [e[f"J_{a}"] for a in AXES]
+        w = min(max(float(np.expm1(Z95 * max(x.std for x in Je))), MIN_SPREAD["J"]), 0.9)
+        unc["J"] = {"relative": [_sig(1 - w), _sig(1 + w)]}  # the Inertia sampler's symmetric form
+    if Ta_ok:
+        f = max(float(np.exp(Z95 * e["Ta"].std)), 1 + MIN_SPREAD["Ta"])
+        unc["Ta"] = {"relative": [_sig(1 / f), _sig(f)]}
+    if td_ok:
+        td, lo, hi = e["td"].value, e["td"].lo, e["td"].hi
+        w = max(math.ceil(round(max(td - lo, hi - td) / td_step, 9)) * td_step, MIN_SPREAD["td"])
+        unc["td"] = {"offset": [round(-min(w, td), 6), round(w, 6)], "step": td_step}
+    if all(tau_ok):
+        w = [max(Z95 * e[f"tau_d_{a}"].std, MIN_SPREAD["tau_d"] * Jv) for a, Jv in zip(AXES, J)]
+        unc["tau_d"] = {"offset": [[_sig(-x) for x in w], [_sig(x) for x in w]]}
+    return unc
 
 
 MIN_SPREAD = {"J": 0.1, "Ta": 0.2, "td": 0.01, "tau_d": 0.1}  # J, Ta relative; td [s]; tau_d [rad/s^2]
