@@ -262,17 +262,26 @@ def read_ulog(path: str, topic: str | None = None) -> FlightLog:
         raise DSUDEInputError(f"{path}: no command topic ({' or '.join(choices)}) in the log")
     tu, u = topic_data(found, fields.get(found, [f"control[{i}]" for i in range(3)]))
     log = FlightLog(path, t, Theta, tw, w, tu, u, None, True, tuple(notes))
+    return _ulog_airborne(log, data, t_start, has, topic_data)
+
+
+# Where a ULog says the vehicle flew, after the land detector: its thrust command, by PX4 version.
+ULOG_THRUSTS = (
+    ("actuator_controls_0", "control[3]"),
+    ("vehicle_thrust_setpoint", "xyz[2]"),
+    ("vehicle_rates_setpoint", "thrust"),
+    ("vehicle_rates_setpoint", "thrust_body[2]"),
+)
+
+
+def _ulog_airborne(log: FlightLog, data: dict, t_start, has, topic_data) -> FlightLog:
+    """The log cut to the airborne part: by the land detector where it is logged, else by the
+    thrust command (``ULOG_THRUSTS``); the whole log where neither is."""
     land = data.get("vehicle_land_detected")
     if land is not None and "landed" in land:
         tl = (np.asarray(land["timestamp"], float) - t_start) * 1e-6
         return _airborne(log, tl, np.asarray(land["landed"], bool), "the land detector (vehicle_land_detected)")
-    thrusts = (
-        ("actuator_controls_0", "control[3]"),
-        ("vehicle_thrust_setpoint", "xyz[2]"),
-        ("vehicle_rates_setpoint", "thrust"),
-        ("vehicle_rates_setpoint", "thrust_body[2]"),
-    )
-    th = next(((n, f) for n, f in thrusts if has(n, [f])), None)
+    th = next(((n, f) for n, f in ULOG_THRUSTS if has(n, [f])), None)
     if th is None:
         return log
     tt, thrust = topic_data(th[0], [th[1]])

@@ -90,6 +90,37 @@ def _check(args) -> None:
         raise DSUDEInputError(f"--out {args.out}: an airframe file ends in .toml")
 
 
+def _write(args, fit, log) -> None:
+    """The airframe file, its _fit.json and _fit.png, and the summary on stdout."""
+    from dsude_jax import airframe as airframes
+    from dsude_jax.studies import identify as idf
+
+    name = args.name or os.path.splitext(os.path.basename(args.log))[0]
+    tables, comments = idf.airframe_tables(fit, log, airframes.PAPER["airframe"], name, args.td_step)
+    text = airframes.dumps(tables, comments)
+    with open(args.out, "w") as f:
+        f.write(text)
+    airframes.load(args.out)  # what tune.py --airframe will read
+    stem = os.path.splitext(args.out)[0]
+    with open(stem + "_fit.json", "w") as f:
+        json.dump(idf.to_json(fit), f, indent=1, default=float)
+    idf.plot(fit, log, stem + "_fit.png")
+    a, b = log.span
+    print(f"log: {args.log}, {b - a:.1f} s, {'normalised commands' if log.normalised else 'torques in N m'}")
+    print(f"fit: dt = {fit.dt:g} s, {fit.segments} segments of {fit.segment:g} s, {fit.iterations} iterations")
+    print(fit.table())
+    rms = ", ".join(f"{k} {' '.join(f'{v:.3g}' for v in vs)}" for k, vs in fit.rms.items())
+    print(f"residual RMS [rad, rad/s]: {rms}")
+    print(fit.residual_line())
+    if fit.undetermined():
+        print("not determined by this log: " + ", ".join(fit.undetermined()))
+    if fit.sine and fit.not_detected() and fit.white:
+        print("no sinusoidal torque detected on: " + ", ".join(fit.not_detected()))
+    for n in fit.notes:
+        print(f"note: {n}")
+    print(f"wrote {args.out}, {stem}_fit.json, {stem}_fit.png")
+
+
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
     import dsude_jax as dj
@@ -111,7 +142,6 @@ def main(argv=None) -> int:
     dj.runtime.configure(compilation_cache=True)
     from tqdm import tqdm
 
-    from dsude_jax import airframe as airframes
     from dsude_jax.studies import identify as idf
 
     bar = tqdm(disable=args.no_progress, desc="dead-time scan", unit="td")
@@ -140,30 +170,7 @@ def main(argv=None) -> int:
         print("identify.py: interrupted; nothing written", file=sys.stderr)
         return 130
     bar.close()
-    name = args.name or os.path.splitext(os.path.basename(args.log))[0]
-    tables, comments = idf.airframe_tables(fit, log, airframes.PAPER["airframe"], name, args.td_step)
-    text = airframes.dumps(tables, comments)
-    with open(args.out, "w") as f:
-        f.write(text)
-    airframes.load(args.out)  # what tune.py --airframe will read
-    stem = os.path.splitext(args.out)[0]
-    with open(stem + "_fit.json", "w") as f:
-        json.dump(idf.to_json(fit), f, indent=1, default=float)
-    idf.plot(fit, log, stem + "_fit.png")
-    a, b = log.span
-    print(f"log: {args.log}, {b - a:.1f} s, {'normalised commands' if log.normalised else 'torques in N m'}")
-    print(f"fit: dt = {fit.dt:g} s, {fit.segments} segments of {fit.segment:g} s, {fit.iterations} iterations")
-    print(fit.table())
-    rms = ", ".join(f"{k} {' '.join(f'{v:.3g}' for v in vs)}" for k, vs in fit.rms.items())
-    print(f"residual RMS [rad, rad/s]: {rms}")
-    print(fit.residual_line())
-    if fit.undetermined():
-        print("not determined by this log: " + ", ".join(fit.undetermined()))
-    if fit.sine and fit.not_detected() and fit.white:
-        print("no sinusoidal torque detected on: " + ", ".join(fit.not_detected()))
-    for n in fit.notes:
-        print(f"note: {n}")
-    print(f"wrote {args.out}, {stem}_fit.json, {stem}_fit.png")
+    _write(args, fit, log)
     return 0
 
 

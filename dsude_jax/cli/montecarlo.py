@@ -221,6 +221,38 @@ def main(argv=None) -> int:
         return 2
 
 
+def _report(sc, configs, pop, r: dict, results: dict, wall: float, out: str, af) -> dict:
+    """The run's summary (statistics, the population, the step check and the accuracy note),
+    written to out as summary.json, summary.txt and the plots, and printed."""
+    from dsude_jax import montecarlo as mc
+    from dsude_jax.cli import montecarlo_report as report
+
+    summary = mc.summarize(results, peak_limit_deg=r["peak_limit_deg"])
+    summary["population"] = pop.describe()
+    if af is not None:
+        summary["airframe"] = af.describe()
+    summary["rms_window"], summary["peak_after"] = list(sc.rms_window), sc.peak_after
+    summary["dt"] = {c.name: mc.resolve_dt(sc, c, pop) for c in configs}
+    summary["wall_s_this_process"] = round(wall, 2)
+    table = report.format_table(summary)
+    if af is not None:
+        table = af.describe() + "\n" + table
+    if r["step_check"] and summary["complete"]:
+        summary["step_check"] = mc.step_check(sc, configs, pop, r["step_check"], seed=r["seed"])
+        table += "\n" + report.format_step_check(summary["step_check"])
+    note = mc.accuracy_note(pop, r["step_check"])
+    if note:
+        summary["notes"] = [note]
+        table += "\n" + note
+    report.write_summary(summary, out)
+    with open(os.path.join(out, "summary.txt"), "w") as f:
+        f.write(table + "\n")
+    print(table)
+    files = report.plots(results, summary, out)
+    print(f"wrote {out}/results.npz, summary.json, summary.txt, " + ", ".join(os.path.basename(p) for p in files))
+    return summary
+
+
 def run_job(sc, configs, pop, cfg: dict, out: str, resume: bool, progress: bool, af=None) -> int:
     import time
 
@@ -228,7 +260,6 @@ def run_job(sc, configs, pop, cfg: dict, out: str, resume: bool, progress: bool,
     from tqdm import tqdm
 
     from dsude_jax import montecarlo as mc
-    from dsude_jax.cli import montecarlo_report as report
 
     r = cfg["run"]
     os.makedirs(out, exist_ok=True)
@@ -272,29 +303,7 @@ def run_job(sc, configs, pop, cfg: dict, out: str, resume: bool, progress: bool,
     if not results:
         print("montecarlo.py: interrupted before the first chunk finished; nothing to summarize", file=sys.stderr)
         return 130
-    summary = mc.summarize(results, peak_limit_deg=r["peak_limit_deg"])
-    summary["population"] = pop.describe()
-    if af is not None:
-        summary["airframe"] = af.describe()
-    summary["rms_window"], summary["peak_after"] = list(sc.rms_window), sc.peak_after
-    summary["dt"] = {c.name: mc.resolve_dt(sc, c, pop) for c in configs}
-    summary["wall_s_this_process"] = round(wall, 2)
-    table = report.format_table(summary)
-    if af is not None:
-        table = af.describe() + "\n" + table
-    if r["step_check"] and summary["complete"]:
-        summary["step_check"] = mc.step_check(sc, configs, pop, r["step_check"], seed=r["seed"])
-        table += "\n" + report.format_step_check(summary["step_check"])
-    note = mc.accuracy_note(pop, r["step_check"])
-    if note:
-        summary["notes"] = [note]
-        table += "\n" + note
-    report.write_summary(summary, out)
-    with open(os.path.join(out, "summary.txt"), "w") as f:
-        f.write(table + "\n")
-    print(table)
-    files = report.plots(results, summary, out)
-    print(f"wrote {out}/results.npz, summary.json, summary.txt, " + ", ".join(os.path.basename(p) for p in files))
+    summary = _report(sc, configs, pop, r, results, wall, out, af)
     return 0 if summary["complete"] else 130
 
 

@@ -58,6 +58,29 @@ def _error_figure(curves, title, path, ylabel="{} error [deg]"):
     plt.close(fig)
 
 
+def _fig7(runs: dict, path: str) -> None:
+    """Fig. 7: the UDE estimation errors, pitch channel, from the true lumped disturbances."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    for name, tr in runs.items():
+        for ax, f, fh, label in zip(
+            axes,
+            (tr.f1, tr.f2, tr.fa),
+            (tr.f1_hat, tr.f2_hat, tr.fa_hat),
+            ("f1 - f1_hat [rad/s]", "f2 - f2_hat [rad/s^2]", "fa - fa_hat [rad/s^2]"),
+        ):
+            ax.plot(np.asarray(tr.t), np.asarray(f[:, 1] - fh[:, 1]), lw=0.8, label=name)
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
+    axes[0].legend()
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle("UDE estimation errors, pitch channel (cf. Fig. 7)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _figures(folder: str, sc, out) -> None:
     """Figs. 3-7 (Fig. 5 from Table 2's runs ``out``) into ``folder``."""
     g1, g3 = DSUDEGains.table1(), DSUDEGains.table3()
@@ -103,26 +126,28 @@ def _figures(folder: str, sc, out) -> None:
         os.path.join(folder, "fig6_tables.png"),
     )
 
-    # Fig. 7: UDE estimation errors, pitch channel, from the true lumped disturbances.
-    import matplotlib.pyplot as plt
+    _fig7({"Table 1": tr1, "Table 3": tr3}, os.path.join(folder, "fig7_ude_errors.png"))
 
-    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
-    for name, tr in (("Table 1", tr1), ("Table 3", tr3)):
-        for ax, f, fh, label in zip(
-            axes,
-            (tr.f1, tr.f2, tr.fa),
-            (tr.f1_hat, tr.f2_hat, tr.fa_hat),
-            ("f1 - f1_hat [rad/s]", "f2 - f2_hat [rad/s^2]", "fa - fa_hat [rad/s^2]"),
-        ):
-            ax.plot(np.asarray(tr.t), np.asarray(f[:, 1] - fh[:, 1]), lw=0.8, label=name)
-            ax.set_ylabel(label)
-            ax.grid(alpha=0.3)
-    axes[0].legend()
-    axes[-1].set_xlabel("t [s]")
-    fig.suptitle("UDE estimation errors, pitch channel (cf. Fig. 7)")
-    fig.tight_layout()
-    fig.savefig(os.path.join(folder, "fig7_ude_errors.png"), dpi=110)
-    plt.close(fig)
+
+def _print_table2():
+    """Table 2 beside the paper's, and its sensitivity to what the paper leaves unstated; returns its runs."""
+    rms, out, dt = table2()
+    print(
+        f"Table 2: RMS of the attitude tracking error over 14-16 s [deg], DSUDE, Table 1 gains, "
+        f"Ta = 0.05 s (assumed), td = 0.04 s, dt = {dt:g} s"
+    )
+    print(f"{'Ts':>7s} | {'roll':>18s} {'pitch':>18s} {'yaw':>18s}   (ours / paper / rel. diff)")
+    for i, ts in enumerate(TABLE2_TS):
+        cells = [
+            f"{rms[i, c]:.4f}/{TABLE2_PAPER[i, c]:.4f}/{rms[i, c] / TABLE2_PAPER[i, c] - 1:+5.0%}" for c in range(3)
+        ]
+        print(f"{ts:7.3f} | " + " ".join(f"{c:>18s}" for c in cells))
+    print("\nTable 2's sensitivity to what the paper leaves unstated: mean |relative difference| to its 12 values")
+    print(f"{'setting':>36s} | {'roll':>6s} {'pitch':>6s} {'yaw':>6s} | all 12")
+    for r in table2_sensitivity(runs=(rms, out, dt)):
+        print(f"{r['setting']:>36s} | " + " ".join(f"{x:6.1%}" for x in r["mean_abs"]) + f" | {r['mean_abs_all']:6.1%}")
+
+    return out
 
 
 def main(argv=None) -> int:
@@ -150,22 +175,7 @@ def main(argv=None) -> int:
     os.makedirs(args.out, exist_ok=True)
 
     t0 = time.perf_counter()
-    rms, out, dt = table2()
-    print(
-        f"Table 2: RMS of the attitude tracking error over 14-16 s [deg], DSUDE, Table 1 gains, "
-        f"Ta = 0.05 s (assumed), td = 0.04 s, dt = {dt:g} s"
-    )
-    print(f"{'Ts':>7s} | {'roll':>18s} {'pitch':>18s} {'yaw':>18s}   (ours / paper / rel. diff)")
-    for i, ts in enumerate(TABLE2_TS):
-        cells = [
-            f"{rms[i, c]:.4f}/{TABLE2_PAPER[i, c]:.4f}/{rms[i, c] / TABLE2_PAPER[i, c] - 1:+5.0%}" for c in range(3)
-        ]
-        print(f"{ts:7.3f} | " + " ".join(f"{c:>18s}" for c in cells))
-    print("\nTable 2's sensitivity to what the paper leaves unstated: mean |relative difference| to its 12 values")
-    print(f"{'setting':>36s} | {'roll':>6s} {'pitch':>6s} {'yaw':>6s} | all 12")
-    for r in table2_sensitivity(runs=(rms, out, dt)):
-        print(f"{r['setting']:>36s} | " + " ".join(f"{x:6.1%}" for x in r["mean_abs"]) + f" | {r['mean_abs_all']:6.1%}")
-
+    out = _print_table2()
     sc = paper_scenario()
     g1, g3 = DSUDEGains.table1(), DSUDEGains.table3()
     m1 = evaluate(sc, g1)

@@ -402,47 +402,9 @@ def summarize(results: dict, peak_limit_deg: float | None = None, n_worst: int =
         for f in METRIC_FIELDS:
             label, fn = conv.get(f, (f, lambda a: a))
             metrics[label] = _stats(fn(np.asarray(results[f"{name}/{f}"])[ok]))
-        score = np.where(ok, np.max(np.degrees(results[f"{name}/peak"]), axis=1), np.inf)
-        # Worst first: failures by how early they failed, then the largest peak.
-        order = np.lexsort((-score, np.where(ok, np.inf, results[f"{name}/t_fail"])))[:n_worst]
-        worst = [
-            dict(
-                index=int(results["index"][i]),
-                status=Status(int(status[i])).label,
-                t_fail=None if ok[i] else float(results[f"{name}/t_fail"][i]),
-                peak_deg=[float(v) for v in np.degrees(results[f"{name}/peak"][i])] if ok[i] else None,
-                rms_deg=[float(v) for v in np.degrees(results[f"{name}/rms"][i])] if ok[i] else None,
-                params={c: float(v[i]) for c, v in cols.items()},
-            )
-            for i in order
-        ]
+        worst = _worst(results, name, ok, cols, n_worst)
         total_rms = np.where(ok, np.degrees(results[f"{name}/rms"]).sum(1), np.nan)
-        sens = {}
-        for c, v in cols.items():
-            edges = np.unique(np.quantile(v, np.linspace(0, 1, n_bins + 1)))
-            if edges.size < 2:
-                continue
-            b = np.clip(np.searchsorted(edges, v, side="right") - 1, 0, edges.size - 2)
-            rows = []
-            for j in range(edges.size - 1):
-                sel = b == j
-                kj, nj = int(bad[sel].sum()), int(sel.sum())
-                ok_j = sel & ok
-                rows.append(
-                    dict(
-                        low=float(edges[j]),
-                        high=float(edges[j + 1]),
-                        n=nj,
-                        failures=kj,
-                        rate=kj / nj if nj else 0.0,
-                        wilson95=list(wilson(kj, nj)),
-                        median_rms_deg=float(np.median(total_rms[ok_j])) if ok_j.any() else None,
-                    )
-                )
-            rates = [r["rate"] for r in rows]
-            sens[c] = dict(
-                bins=rows, spread=float(max(rates) - min(rates)), rank_corr_rms=_spearman(v[ok], total_rms[ok])
-            )
+        sens = _sensitivity(cols, bad, ok, total_rms, n_bins)
         out["configs"][name] = dict(
             n=n,
             failures=k,
@@ -457,6 +419,54 @@ def summarize(results: dict, peak_limit_deg: float | None = None, n_worst: int =
     if peak_limit_deg is not None:
         out["peak_limit_deg"] = peak_limit_deg
     return out
+
+
+def _worst(results: dict, name: str, ok: np.ndarray, cols: dict, n_worst: int) -> list[dict]:
+    """The worst samples of a configuration: failures by how early they failed, then the largest peak."""
+    status = results[f"{name}/status"]
+    score = np.where(ok, np.max(np.degrees(results[f"{name}/peak"]), axis=1), np.inf)
+    order = np.lexsort((-score, np.where(ok, np.inf, results[f"{name}/t_fail"])))[:n_worst]
+    return [
+        dict(
+            index=int(results["index"][i]),
+            status=Status(int(status[i])).label,
+            t_fail=None if ok[i] else float(results[f"{name}/t_fail"][i]),
+            peak_deg=[float(v) for v in np.degrees(results[f"{name}/peak"][i])] if ok[i] else None,
+            rms_deg=[float(v) for v in np.degrees(results[f"{name}/rms"][i])] if ok[i] else None,
+            params={c: float(v[i]) for c, v in cols.items()},
+        )
+        for i in order
+    ]
+
+
+def _sensitivity(cols: dict, bad: np.ndarray, ok: np.ndarray, total_rms: np.ndarray, n_bins: int) -> dict:
+    """Per sampled parameter: the failure rate and median RMS in its quantile bins, the rates'
+    spread, and the rank correlation of the parameter with the total RMS."""
+    sens = {}
+    for c, v in cols.items():
+        edges = np.unique(np.quantile(v, np.linspace(0, 1, n_bins + 1)))
+        if edges.size < 2:
+            continue
+        b = np.clip(np.searchsorted(edges, v, side="right") - 1, 0, edges.size - 2)
+        rows = []
+        for j in range(edges.size - 1):
+            sel = b == j
+            kj, nj = int(bad[sel].sum()), int(sel.sum())
+            ok_j = sel & ok
+            rows.append(
+                dict(
+                    low=float(edges[j]),
+                    high=float(edges[j + 1]),
+                    n=nj,
+                    failures=kj,
+                    rate=kj / nj if nj else 0.0,
+                    wilson95=list(wilson(kj, nj)),
+                    median_rms_deg=float(np.median(total_rms[ok_j])) if ok_j.any() else None,
+                )
+            )
+        rates = [r["rate"] for r in rows]
+        sens[c] = dict(bins=rows, spread=float(max(rates) - min(rates)), rank_corr_rms=_spearman(v[ok], total_rms[ok]))
+    return sens
 
 
 def _spearman(x: np.ndarray, y: np.ndarray) -> float | None:

@@ -525,6 +525,44 @@ class MapSimulation(NamedTuple):
     trajectory: bool = False
 
 
+def _linear_verdicts(sc, g, controller: str, col: Collocation, secs: dict):
+    """The map's three analytic verdicts, each timed into ``secs``: (55)'s conditions, the
+    delay-free linear loop's rightmost root, and the delay-aware one (with where it did not
+    converge); returns (conditions, alpha0, alpha_td, unconverged, td)."""
+    t0 = time.perf_counter()
+    c = conditions_55(g)
+    secs["55"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    A0, A1, td = hover_loop(sc, g, controller)
+    alpha0 = np.linalg.eigvals(A0 + A1).real.max(axis=-1)
+    secs["linear"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if td > 0:
+        alpha_td, unconverged = _delay_aware_roots(A0, A1, td, col.M, col.band, col.tol)
+    else:
+        alpha_td, unconverged = alpha0, np.zeros(alpha0.shape, bool)
+    secs["delay-aware"] = time.perf_counter() - t0
+    return c, alpha0, alpha_td, unconverged, td
+
+
+def _simulated_verdicts(sc, g, controller: str, simu: MapSimulation, n: int, progress, secs: dict):
+    """The map's simulated verdict (and the exponent along the run where asked), timed into
+    ``secs``: (verdicts, dt per cell, RMS, the dt groups, exponents or None)."""
+    t0 = time.perf_counter()
+    if simu.run:
+        sim, dts, rms, groups = _simulated_cells(sc, g, controller, simu.max_halvings, progress)
+    else:
+        sim, dts, groups = np.full(n * n, Status.UNRESOLVED), np.full(n * n, sc.dt), []
+        rms = np.full((n * n, 3), np.inf)
+    secs["simulation"] = time.perf_counter() - t0
+    lam = None
+    if simu.trajectory and simu.run:
+        t0 = time.perf_counter()
+        lam = _cell_exponents(sc, g, controller, sim, dts).reshape(n, n)
+        secs["trajectory"] = time.perf_counter() - t0
+    return sim, dts, rms, groups, lam
+
+
 def region_map(
     x_name: str,
     x_range,
@@ -558,37 +596,8 @@ def region_map(
         raise DSUDEInputError("region_map: needs an unbatched scenario (one airframe)")
     xs, ys, g = _map_grid(x_name, y_name, x_range, y_range, n, log, base or DSUDEGains.table1())
     secs = {}
-
-    t0 = time.perf_counter()
-    c = conditions_55(g)
-    secs["55"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    A0, A1, td = hover_loop(sc, g, controller)
-    alpha0 = np.linalg.eigvals(A0 + A1).real.max(axis=-1)
-    secs["linear"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    if td > 0:
-        alpha_td, unconverged = _delay_aware_roots(A0, A1, td, col.M, col.band, col.tol)
-    else:
-        alpha_td, unconverged = alpha0, np.zeros(alpha0.shape, bool)
-    secs["delay-aware"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    if simu.run:
-        sim, dts, rms, groups = _simulated_cells(sc, g, controller, simu.max_halvings, progress)
-    else:
-        sim, dts, groups = np.full(n * n, Status.UNRESOLVED), np.full(n * n, sc.dt), []
-        rms = np.full((n * n, 3), np.inf)
-    secs["simulation"] = time.perf_counter() - t0
-
-    lam = None
-    if simu.trajectory and simu.run:
-        t0 = time.perf_counter()
-        lam = _cell_exponents(sc, g, controller, sim, dts).reshape(n, n)
-        secs["trajectory"] = time.perf_counter() - t0
-
+    c, alpha0, alpha_td, unconverged, td = _linear_verdicts(sc, g, controller, col, secs)
+    sim, dts, rms, groups, lam = _simulated_verdicts(sc, g, controller, simu, n, progress, secs)
     shape = (n, n)
     return RegionMap(
         x_name=x_name,

@@ -313,21 +313,7 @@ class Tuner:
     guard: Guard | None = None  # airframes held to a margin (the robust loop's), in a program of their own
 
     def __post_init__(self):
-        cls = resolve(self.controller).gains_cls
-        if self.constraint is None:
-            self.constraint = Constraint55() if resolve(self.controller).has_55 else LogGains(cls)
-        if self.constraint.gains_cls is not cls:
-            raise DSUDEInputError(f"constraint: {type(self.constraint).__name__} does not map to {cls.__name__}")
-        if self.optimizer not in OPTIMIZERS:
-            raise DSUDEInputError(f"optimizer: unknown {self.optimizer!r}; choose one of {', '.join(OPTIMIZERS)}")
-        if not self.learning_rate > 0:
-            raise DSUDEInputError(f"learning_rate: allowed range (0, inf), got {self.learning_rate!r}")
-        if self.schedule not in ("constant", "cosine"):
-            raise DSUDEInputError(f"schedule: unknown {self.schedule!r}; choose constant or cosine")
-        if self.risk not in ("mean", "cvar"):
-            raise DSUDEInputError(f"risk: unknown {self.risk!r}; choose mean or cvar")
-        if not 0 <= self.cvar_alpha < 1:
-            raise DSUDEInputError(f"cvar_alpha: allowed range [0, 1), got {self.cvar_alpha!r}")
+        self._check_settings()
         lr = (
             optax.cosine_decay_schedule(self.learning_rate, max(self.steps, 1))
             if self.schedule == "cosine"
@@ -362,29 +348,50 @@ class Tuner:
                 'Scenario.xi_source: tuning checks the linear loop, which models a measured xi; got "model"'
             )
 
+        self._mats = self._mats_pull = None
         if self._linearized and (self.weights.damping or self.weights.slow):
-            Ta_nom = jnp.asarray(self._Ta_nom, jnp.float32)
-            Tp0, r0 = (jnp.asarray(x, jnp.float32) for x in self._plant0)
+            self._mats, self._mats_pull = self._jacobian_programs(ctrl)
 
-            def mats(z):
-                """The loop matrices (nominal airframe, worst corner) of the gain sets in z, (S, 3, n, n)."""
-                g = self.constraint.gains(z)
-                S = g.k1.shape[0]
-                flat = DSUDEGains(*(jnp.broadcast_to(v, (S, 3)).reshape(-1) for v in g))
-                per = lambda x: jnp.broadcast_to(x.astype(flat.k1.dtype), (S, 3)).reshape(-1)  # noqa: E731
-                Ta = per(Ta_nom)
-                Tp, r = jnp.full_like(Ta, self._corner[0]), jnp.full_like(Ta, self._corner[2])
-                out = st.loop_jacobians(ctrl, flat, Ta, per(Tp0), per(r0)) + st.loop_jacobians(ctrl, flat, Ta, Tp, r)
-                return tuple(a.reshape((S, 3) + a.shape[-2:]) for a in out)
+    def _check_settings(self) -> None:
+        """The settings' checks, before anything is traced; the constraint's default for the controller."""
+        cls = resolve(self.controller).gains_cls
+        if self.constraint is None:
+            self.constraint = Constraint55() if resolve(self.controller).has_55 else LogGains(cls)
+        if self.constraint.gains_cls is not cls:
+            raise DSUDEInputError(f"constraint: {type(self.constraint).__name__} does not map to {cls.__name__}")
+        if self.optimizer not in OPTIMIZERS:
+            raise DSUDEInputError(f"optimizer: unknown {self.optimizer!r}; choose one of {', '.join(OPTIMIZERS)}")
+        if not self.learning_rate > 0:
+            raise DSUDEInputError(f"learning_rate: allowed range (0, inf), got {self.learning_rate!r}")
+        if self.schedule not in ("constant", "cosine"):
+            raise DSUDEInputError(f"schedule: unknown {self.schedule!r}; choose constant or cosine")
+        if self.risk not in ("mean", "cvar"):
+            raise DSUDEInputError(f"risk: unknown {self.risk!r}; choose mean or cvar")
+        if not 0 <= self.cvar_alpha < 1:
+            raise DSUDEInputError(f"cvar_alpha: allowed range [0, 1), got {self.cvar_alpha!r}")
 
-            def pull(z, cot):
-                out, vjp = jax.vjp(mats, z)
-                return vjp(tuple(c.astype(o.dtype) for c, o in zip(cot, out)))[0]
+    def _jacobian_programs(self, ctrl):
+        """The loop matrices (nominal airframe, worst corner) of the gain sets in z, (S, 3, n, n),
+        and their pullback, compiled: the damping and slow-mode terms of the loss."""
+        Ta_nom = jnp.asarray(self._Ta_nom, jnp.float32)
+        Tp0, r0 = (jnp.asarray(x, jnp.float32) for x in self._plant0)
 
-            self._mats = jax.jit(mats)
-            self._mats_pull = jax.jit(pull)
-        else:
-            self._mats = None
+        def mats(z):
+            """The loop matrices (nominal airframe, worst corner) of the gain sets in z, (S, 3, n, n)."""
+            g = self.constraint.gains(z)
+            S = g.k1.shape[0]
+            flat = DSUDEGains(*(jnp.broadcast_to(v, (S, 3)).reshape(-1) for v in g))
+            per = lambda x: jnp.broadcast_to(x.astype(flat.k1.dtype), (S, 3)).reshape(-1)  # noqa: E731
+            Ta = per(Ta_nom)
+            Tp, r = jnp.full_like(Ta, self._corner[0]), jnp.full_like(Ta, self._corner[2])
+            out = st.loop_jacobians(ctrl, flat, Ta, per(Tp0), per(r0)) + st.loop_jacobians(ctrl, flat, Ta, Tp, r)
+            return tuple(a.reshape((S, 3) + a.shape[-2:]) for a in out)
+
+        def pull(z, cot):
+            out, vjp = jax.vjp(mats, z)
+            return vjp(tuple(c.astype(o.dtype) for c, o in zip(cot, out)))[0]
+
+        return jax.jit(mats), jax.jit(pull)
 
     # ------------------------------------------------------------ the loss, on the host
 

@@ -587,19 +587,7 @@ def combined_search(
 
     lim = _Limits(should_stop=stop, progress=progress)
     n_screen = max(1, round(SCREEN_SHARE * sims / batch)) * batch
-    X, s = corner_screen(problem, found, n_screen, batch, seed, lim._replace(sims=n_screen))
-    found.stages.append(("corner screen", found.simulations))
-    effect, se = main_effects(X, s)
-    clear = np.abs(effect) > EFFECT_Z * se
-    worse = (effect > 0).astype(np.float64)
-    x0 = np.where(clear, worse, 0.5)
-    found.effects = dict(effect=effect, se=se)
-    if clear.any():
-        n_focus = max(1, round(FOCUS_SHARE * sims / batch)) * batch
-        lim_f = lim._replace(sims=found.simulations + n_focus)
-        corner_screen(problem, found, n_focus, batch, seed, lim_f, fixed=np.where(clear, worse, np.nan), first=n_screen)
-        if found.simulations > n_screen:
-            found.stages.append(("focused corners", found.simulations - n_screen))
+    x0 = _corners(problem, found, n_screen, max(1, round(FOCUS_SHARE * sims / batch)) * batch, batch, seed, lim)
     if _dimension(problem) >= 2:
         _, _, noise = problem.draws(seed, np.arange(batch))
         _cma(problem, found, x0, sigma0, noise, seed, lim._replace(sims=n_screen + round(CMA_SHARE * sims)))
@@ -614,6 +602,24 @@ def combined_search(
     _ascend(problem, found, start, refill, learning_rate, lim._replace(sims=sims))
     found.stages.append(("gradient", found.simulations - sum(n for _, n in found.stages)))
     return found
+
+
+def _corners(problem: Problem, found: Found, n_screen: int, n_focus: int, batch: int, seed: int, lim) -> np.ndarray:
+    """The combined search's first two stages: the corner screen and its main effects, then the
+    focused corners where an effect is clear; returns CMA-ES's start (the clear coordinates at
+    their worse end, the others at the centre)."""
+    X, s = corner_screen(problem, found, n_screen, batch, seed, lim._replace(sims=n_screen))
+    found.stages.append(("corner screen", found.simulations))
+    effect, se = main_effects(X, s)
+    clear = np.abs(effect) > EFFECT_Z * se
+    worse = (effect > 0).astype(np.float64)
+    found.effects = dict(effect=effect, se=se)
+    if clear.any():
+        lim_f = lim._replace(sims=found.simulations + n_focus)
+        corner_screen(problem, found, n_focus, batch, seed, lim_f, fixed=np.where(clear, worse, np.nan), first=n_screen)
+        if found.simulations > n_screen:
+            found.stages.append(("focused corners", found.simulations - n_screen))
+    return np.where(clear, worse, 0.5)
 
 
 def coordinate_names(support: Support) -> list[tuple[str, int | None]]:
