@@ -255,8 +255,12 @@ def main_job_brief(d: dict) -> str:
     ]  # fmt: skip
     mc = rep.get("mc") or {}
     if mc:
-        n = next(iter(mc.values()))["n"]
-        fails = lambda r: f"{r['failures']:,}" + (f" ({100 * r['failures'] / r['n']:.0f} %)" if r["failures"] else "")  # noqa: E731
+        n = max(r["n"] for r in mc.values())
+
+        def fails(r):  # a reference that failed early stopped there: the count says of how many
+            of = "" if r["n"] == n else f" of {r['n']:,}"
+            return f"{r['failures']:,}{of}" + (f" ({100 * r['failures'] / r['n']:.0f} %)" if r["failures"] else "")
+
         rows.append([f"{n:,} fresh airframes: failures"] + [fails(mc[k]) if k in mc else "-" for k in names])
         rows.append(["their median RMS [deg]"] + [f(mc[k]["rms_p50"]) if k in mc and mc[k]["rms_p50"] else "-"
                                                   for k in names])  # fmt: skip
