@@ -9,6 +9,13 @@ import os
 
 from _build import build_and_run
 
+MD_TARGETS = """The targets are the report's verdict on the tuned gains, each naming the check behind it.
+Where the worst-case search or the robust loop's own airframes break the gains, the target reads
+NOT MET, `tune.py` warns, and the report says where in the box the failures lie (the coordinates
+at their worse end) and whether a slower loop would fly them: the part of the population to
+narrow, or the hardware to change (a torque or slew limit, the dead time), before these
+gains fly. Gains with a NOT MET are not verified, whatever the Monte Carlo check says."""
+
 CELLS = [
     (
         "md",
@@ -139,6 +146,10 @@ result = tune.run(config, airframe_path, out=run_dir)  # tune.py --airframe my_q
 print(result.format())
 print("targets not met:", [t.name for t in result.targets if not t.met] or "none")
 display(Image(filename=os.path.join(run_dir, "response.png")))""",
+    ),
+    (
+        "md",
+        MD_TARGETS,
     ),
     (
         "md",
