@@ -50,12 +50,8 @@ def _brief(a: dict) -> dict:
 
 
 # The robust round's first move: the gains on a slower time scale (``tuning.slowed``), on every
-# channel or on one; with the gains themselves, 16 candidates (the shape of a CMA-ES batch). The
-# small ones matter where the gains' slowest mode sits near the admissibility bound (alpha_max):
-# there a slowing of more than a few per cent is not admissible.
-SLOWINGS = tuple((s, c) for s in (1.25, 1.5) for c in (None, 0, 1, 2)) + tuple(
-    (s, None) for s in (1.03, 1.06, 1.09, 1.15, 2.0, 3.0, 4.0)
-)
+# channel or on one; with the gains themselves, 16 candidates (the shape of a CMA-ES batch).
+SLOWINGS = tuple((s, c) for s in (1.25, 1.5, 2.0) for c in (None, 0, 1, 2)) + ((1.15, None), (3.0, None), (4.0, None))
 
 
 def _round_start(tuner: tu.Tuner, g, closeness: np.ndarray):
