@@ -527,6 +527,30 @@ SHORT_TOML = (
 
 
 @pytest.mark.slow
+def test_the_job_as_a_library_call_writes_nothing_without_a_folder(tmp_path, monkeypatch):
+    """``dsude_jax.tune.run`` with out=None and a stop that answers at once: the setup's references,
+    no tuning step, no checks; the result says it was interrupted, holds the report's rows and
+    targets, and serializes to report.json's plain data; nothing is written anywhere."""
+    import tomllib
+
+    from dsude_jax import tune
+
+    monkeypatch.chdir(tmp_path)
+    c = tomllib.loads(SHORT_TOML)
+    cfg = tune.TuneConfig.preset("paper", scenario=c["scenario"], **c["tuning"])
+    events = []
+    rep = tune.run(cfg, out=None, progress=events.append, stop=lambda: True)
+    assert rep.interrupted and rep.mc is None and rep.worst is None and "skipped" in rep.mc_note
+    assert set(rep.nominal) == {"Table 1", "Table 3", "tuned"} and rep.targets and rep.written == []
+    assert isinstance(rep.gains, dj.DSUDEGains) and st.conditions_55(rep.gains).holds.all()
+    data = rep.to_json()
+    assert json.loads(json.dumps(data)) == data and "gains" not in data and data["targets"][0][0] == rep.targets[0].name
+    assert "targets for the tuned gains" in rep.format() and rep.verified["targets"]
+    assert [e.phase for e in events] == ["tuning (hybrid)"] and events[0].done == 0
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.slow
 def test_ctrl_c_then_resume_on_an_own_airframe_with_baseline_gains(tmp_path, capsys):
     """The main job end to end on a small problem, on an airframe file with [airframe] alone and
     baseline gains (--airframe, --gains), in this process (the command's main, a real SIGINT; the
