@@ -459,6 +459,10 @@ def _spec(u: dict, key: str, default, where: str):
     return v
 
 
+def _pm(x: tuple) -> list:
+    return [[-v for v in x], list(x)]
+
+
 class _Uncertainty:
     """An airframe file's [uncertainty] as each sampler reads it (``uncertainty.Sampler.from_file``):
     the entries with their defaults (``Sampler.FILE_KEYS``) filled in, the nominal model, the
@@ -508,9 +512,9 @@ class _Uncertainty:
             raise self.error(key, f"limits must be > 0, got low {lo}")
         return cls(low=lo, high=hi)
 
-    r12 = staticmethod(lambda x: _r12(x))
-    times = staticmethod(lambda a, b: _times(a, b))
-    pm = staticmethod(lambda x: _pm(x))
+    r12 = staticmethod(_r12)
+    times = staticmethod(_times)
+    pm = staticmethod(_pm)
     finite = staticmethod(lambda v: bool(np.all(np.isfinite(np.asarray(v)))))
 
 
@@ -522,10 +526,6 @@ def _population(u: dict, nom: dict, sensors: dict, where: str) -> tuple[U.Popula
     filled = {k: v for k, v in f.specs.items() if v is not False}
     filled.update({k: False for k, v in f.specs.items() if v is False})
     return U.Population(tuple(comps)), filled
-
-
-def _pm(x: tuple) -> list:
-    return [[-v for v in x], list(x)]
 
 
 def _centred(cls, where: str, key: str, s: dict, nominal):

@@ -84,19 +84,24 @@ def check_keys(cfg: dict, section: str, allowed) -> None:
 
 
 @contextlib.contextmanager
-def stop_on_sigint(message: str):
+def stop_on_sigint(message):
     """Yield a list that becomes non-empty at the first Ctrl-C (after printing ``message``); the job
     polls it between units of work, so what it writes always describes finished units. A second
-    Ctrl-C raises KeyboardInterrupt as usual. Outside the main thread (no signals) it only yields."""
+    Ctrl-C raises KeyboardInterrupt as usual. ``message`` may be a callable, asked at the Ctrl-C:
+    None from it means that moment has nothing to finish, and the Ctrl-C aborts. Outside the main
+    thread (no signals) it only yields."""
     stop: list = []
     if threading.current_thread() is not threading.main_thread():
         yield stop
         return
 
     def on_sigint(signum, frame):
-        print(message, file=sys.stderr)
-        stop.append(True)
         signal.signal(signal.SIGINT, previous)
+        text = message() if callable(message) else message
+        if text is None:
+            raise KeyboardInterrupt
+        print(text, file=sys.stderr)
+        stop.append(True)
 
     previous = signal.signal(signal.SIGINT, on_sigint)
     try:

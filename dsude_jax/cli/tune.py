@@ -90,12 +90,9 @@ Config file (TOML), every key optional:
 from __future__ import annotations
 
 import argparse
-import contextlib
-import signal
 import sys
-import threading
 
-from .common import ConfigError, add_airframe_argument, add_config_arguments, merge_config
+from .common import ConfigError, add_airframe_argument, add_config_arguments, merge_config, stop_on_sigint
 
 # What the first Ctrl-C does in each stoppable phase (a phase's name starts with the key); in
 # any other phase (the references, the checks) it aborts as usual.
@@ -157,31 +154,12 @@ class Bars:
             self.bar.close()
             self.bar = None
 
-
-@contextlib.contextmanager
-def ctrl_c(bars: Bars):
-    """Yield a list that becomes non-empty at the first Ctrl-C in a stoppable phase (``STOPS``,
-    after printing what it does); the job polls it between steps, so what it writes describes
-    finished steps. A second Ctrl-C, or one in another phase, raises KeyboardInterrupt."""
-    stop: list = []
-    if threading.current_thread() is not threading.main_thread():
-        yield stop
-        return
-
-    def on_sigint(signum, frame):
-        signal.signal(signal.SIGINT, previous)
-        message = next((m for k, m in STOPS.items() if bars.phase.startswith(k)), None)
-        if message is None:
-            raise KeyboardInterrupt
-        bars.close()
-        print(message, file=sys.stderr)
-        stop.append(True)
-
-    previous = signal.signal(signal.SIGINT, on_sigint)
-    try:
-        yield stop
-    finally:
-        signal.signal(signal.SIGINT, previous)
+    def on_ctrl_c(self) -> str | None:
+        """What the first Ctrl-C does in the phase in progress (``STOPS``); None: it aborts."""
+        message = next((m for k, m in STOPS.items() if self.phase.startswith(k)), None)
+        if message is not None:
+            self.close()
+        return message
 
 
 def main(argv=None) -> int:
@@ -219,7 +197,7 @@ def main(argv=None) -> int:
 
     bars = Bars(not args.no_progress)
     try:
-        with ctrl_c(bars) as stop:
+        with stop_on_sigint(bars.on_ctrl_c) as stop:
             rep = run(cfg, args.airframe, gains=args.gains, out=args.out, resume=args.resume, progress=bars,
                       stop=lambda: bool(stop))  # fmt: skip
     except dj.DSUDEInputError as e:

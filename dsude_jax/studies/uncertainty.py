@@ -513,61 +513,48 @@ class InitialState(Sampler):
         )
 
 
+class _Limit(Sampler):
+    """An actuator limit per axis ~ U(low, high): its Scenario field and its airframe file's
+    [uncertainty] key are both ``FIELD``; the file's default is +-20 % about a finite nominal
+    limit (none for an infinite one)."""
+
+    FIELD: ClassVar[str]
+
+    def __init_subclass__(cls, **kw):
+        super().__init_subclass__(**kw)
+        cls.FILE_KEYS = {cls.FIELD: ({"relative", "absolute"}, lambda f, k=cls.FIELD: _limit_default(f, k))}
+
+    def check(self, sc: Scenario) -> None:
+        _check_range(type(self).__name__, "(low, high)", (self.low, self.high), low_inclusive=False)
+
+    def __call__(self, key, sc: Scenario) -> dict:
+        return {self.FIELD: _uniform(key, self.low, self.high)}
+
+    def support(self, sc: Scenario):
+        return [Coordinate(self.FIELD, _three(self.low), _three(self.high))], {}, None
+
+    @classmethod
+    def from_file(cls, f):
+        return f.limits(cls, cls.FIELD)
+
+
 @dataclasses.dataclass(frozen=True)
-class TorqueLimit(Sampler):
+class TorqueLimit(_Limit):
     """Actuator saturation |u_a| <= u_limit, u_limit ~ U(low, high) [N m], per axis (default 2-4 N m:
     the paper's yaw command peaks at 15.7 N m at the 8 s switch, roll and pitch stay under 1)."""
 
+    FIELD: ClassVar[str] = "u_limit"
     low: float | tuple = 2.0
     high: float | tuple = 4.0
 
-    def check(self, sc: Scenario) -> None:
-        _check_range("TorqueLimit", "(low, high)", (self.low, self.high), low_inclusive=False)
-
-    def __call__(self, key, sc: Scenario) -> dict:
-        return {"u_limit": _uniform(key, self.low, self.high)}
-
-    def support(self, sc: Scenario):
-        return [Coordinate("u_limit", _three(self.low), _three(self.high))], {}, None
-
-    FILE_KEYS: ClassVar[dict] = {
-        "u_limit": (
-            {"relative", "absolute"},
-            lambda f: {"relative": [0.8, 1.2]} if f.finite(f.nominal["u_limit"]) else False,
-        )
-    }
-
-    @classmethod
-    def from_file(cls, f):
-        return f.limits(cls, "u_limit")
-
 
 @dataclasses.dataclass(frozen=True)
-class RateLimit(Sampler):
+class RateLimit(_Limit):
     """Actuator slew limit |tau_dot| <= rate_limit ~ U(low, high) [N m/s], per axis (default 50-200)."""
 
+    FIELD: ClassVar[str] = "rate_limit"
     low: float | tuple = 50.0
     high: float | tuple = 200.0
-
-    def check(self, sc: Scenario) -> None:
-        _check_range("RateLimit", "(low, high)", (self.low, self.high), low_inclusive=False)
-
-    def __call__(self, key, sc: Scenario) -> dict:
-        return {"rate_limit": _uniform(key, self.low, self.high)}
-
-    def support(self, sc: Scenario):
-        return [Coordinate("rate_limit", _three(self.low), _three(self.high))], {}, None
-
-    FILE_KEYS: ClassVar[dict] = {
-        "rate_limit": (
-            {"relative", "absolute"},
-            lambda f: {"relative": [0.8, 1.2]} if f.finite(f.nominal["rate_limit"]) else False,
-        )
-    }
-
-    @classmethod
-    def from_file(cls, f):
-        return f.limits(cls, "rate_limit")
 
 
 SAMPLERS = {

@@ -122,9 +122,7 @@ def support(pop: Population, sc: Scenario) -> Support:
     """The box that ``pop`` draws from around ``sc``'s nominal airframe (see the module docstring)."""
     coords, fixed, grid = [], {}, None
     for c in pop.components:
-        if not isinstance(c, Sampler):
-            raise DSUDEInputError(f"population: the worst-case search has no support for sampler {type(c).__name__!r}")
-        cs, fx, g = c.support(sc)
+        cs, fx, g = c.support(sc) if isinstance(c, Sampler) else Sampler.support(c, sc)  # the latter refuses
         coords += cs
         fixed.update(fx)
         grid = g if g is not None else grid

@@ -181,7 +181,7 @@ class TuneResult:
         if self.robust:
             lines += _robust_lines(self.robust, self.peak_limit_deg)
         if self.worst:
-            lines += self._worst_lines(w, _f3)
+            lines += self._worst_lines(w)
         if self.targets:
             lines += ["", "targets for the tuned gains"]
             lines += [f"  [{'met' if ok else 'NOT MET'}] {name}: {nums}" for name, ok, nums in self.targets]
@@ -243,7 +243,7 @@ class TuneResult:
             lines.append(f"{k:>{w}s} | {r['dt'] * 1e3:4.1f}ms | {fr:>24s} | {p50:>23s} | {p95:>23s}")
         return lines
 
-    def _worst_lines(self, w: int, f3) -> list[str]:
+    def _worst_lines(self, w: int) -> list[str]:
         """The report's worst-case table, and where the tuned gains' failures lie."""
         names = [k for k in self.nominal if k in self.worst]
         J0 = np.asarray(self.J_nominal)
@@ -260,7 +260,7 @@ class TuneResult:
         for k in names:
             r = self.worst[k]
             p = r["params"]
-            peak = "diverged" if r["diverged"] else f3(r["peak_deg"])
+            peak = "diverged" if r["diverged"] else _f3(r["peak_deg"])
             td = f"{p['td'][0] * 1e3:3.0f}ms" if "td" in p else "-"
             Ta = f"{p['Ta'][0] * 1e3:3.0f}ms" if "Ta" in p else "-"
             J = " ".join(f"{v:6.3f}" for v in np.asarray(p["J"]) / J0) if "J" in p else "-"
