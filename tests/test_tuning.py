@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -477,6 +478,81 @@ def test_report_monte_carlo_check_counts_what_the_runs_say(monkeypatch):
         lo, hi = rep[name]["wilson95"]
         assert lo <= bad.mean() <= hi
     assert rep["Table 3"]["n"] == 8 and rep["Table 1"]["n"] == rep["tuned"]["n"] == 24
+
+
+def test_robust_loop_converges_after_clean_searches_in_a_row(monkeypatch):
+    """The loop's control, with the search and the steps stubbed: a round whose search finds
+    airframes above the aim holds them and tunes; a clean round searches again with the next
+    seed; the loop ends after ``clean_searches`` clean rounds in a row, and the report says so."""
+    from dsude_jax import tune
+    from dsude_jax.tune import result, robust
+
+    scores = iter([0.9, 0.2, 0.8, 0.3, 0.1, 0.9])  # the worst airframe's closeness, round by round
+    seeds = []
+
+    class Found:
+        def __init__(self, score):
+            self.score = score
+
+        def worst(self, n):
+            p = {"J": [0.01, 0.02, 0.03], "td": [0.02]}
+            return [dict(params=p, noise_key=[0, 1], peak_deg=[30 * self.score] * 3, score=self.score, failed=False)]
+
+        def summary(self):
+            return dict(simulations=dict(forward=16, gradient=0))
+
+    class Problem:
+        scenario = None
+
+    def search(cfg, jb, g, controller, seed, sims, name, progress, should_stop):
+        seeds.append(seed)
+        return Problem(), Found(next(scores))
+
+    tuned = dict(guarded=1, members=4, start=dict(scale=1.0, channel=None), loss_before=1.0, loss_after=0.5,
+                 closeness_before=0.9, closeness_after=0.5)  # fmt: skip
+    monkeypatch.setattr(robust, "worst_search", search)
+    monkeypatch.setattr(robust._Loop, "hold", lambda self, scenario: None)
+    monkeypatch.setattr(robust._Loop, "tune", lambda self, r, over, progress, stop: {**tuned, "added": over})
+    cfg = tune.TuneConfig.preset("paper", adversarial_rounds=8, check_seed=3)
+    assert cfg.tuning.clean_searches == 2 and cfg.tuning.aim == pytest.approx(0.65)
+    g, rounds, added, stopped = robust.robust_rounds(cfg, None, None, "gains")
+    assert [r["clean"] for r in rounds] == [0, 1, 0, 1, 2] and seeds == [4, 5, 6, 7, 8]
+    assert [r["converged"] for r in rounds] == [False] * 4 + [True] and len(added) == 2 and not stopped
+    lines = result._robust_lines(dict(rounds=rounds, margin=0.75, aim=0.65, cap=8, clean_searches=2), 20.0)
+    assert "until 2 searches in a row find none" in lines[1]
+    assert lines[3].endswith("within the aim, searched again with the next seed") and lines[-1].endswith("done")
+
+
+def test_robust_round_start_tries_small_slowings_where_no_large_one_is_admissible():
+    """``_round_start`` with a capped hinge: the least-loss admissible of the gains and their
+    SLOWINGS; where none of those slowings passes the checks, of FINE_SLOWINGS (the same batch)."""
+    from dsude_jax.tune import robust
+
+    g = dj.DSUDEGains.table1()
+
+    class Tuner:
+        guard = SimpleNamespace(margin=0.65, cap=1.0)
+
+        def __init__(self, admissible):
+            self.admissible, self.batches = admissible, []
+
+        def stack(self, gs):
+            return gs
+
+        def score(self, gs, grad=False):
+            self.batches.append(len(gs))
+            # the loss falls with the slowing (k1 halves at 2x); admissible below a scale
+            slow = np.array([np.max(g.per_channel().k1 / c.k1) for c in gs])
+            ok = (slow <= self.admissible) | (len(gs) == 1)
+            return 1.0 / slow, None, None, ok
+
+    t = Tuner(admissible=1.3)
+    start, move, own = robust._round_start(t, g, np.array([2.0]))
+    assert move == (1.25, None) and t.batches == [1, 16] and own == 1.0
+    t = Tuner(admissible=1.1)
+    start, move, own = robust._round_start(t, g, np.array([2.0]))
+    assert move == (1.09, None) and t.batches == [1, 16, 16] and len(robust.FINE_SLOWINGS) == 15
+    np.testing.assert_allclose(start.k1, g.k1 / 1.09)
 
 
 def _cli(*args, cwd=None):

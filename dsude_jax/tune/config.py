@@ -181,6 +181,9 @@ class Tuning:
     adversarial_buffer: float = _setting(finite, 0.1)
     adversarial_weight: float = _setting(finite, 20.0)
     falsify_sims: int = _setting(integer(1), 4096)
+    # the loop ends after this many rounds in a row whose searches (each its own seed) find nothing
+    # above the aim: one seed's miss is not a verdict
+    clean_searches: int = _setting(integer(1), 2)
 
     def check(self) -> None:
         """Raise DSUDEInputError naming the first field whose value is not allowed."""

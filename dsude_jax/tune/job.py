@@ -29,7 +29,7 @@ from .config import TuneConfig
 from .plots import plots
 from .problem import Progress, build_tuner, emit, resolve, starts_for
 from .result import TuneResult
-from .robust import robust_rounds
+from .robust import loop_record, robust_rounds
 
 CHECKPOINT_EVERY = 10  # steps
 
@@ -83,8 +83,7 @@ def run(
     rep = engineer_report(cfg, jb, named, refs, check=not interrupted, progress=progress,
                           mc_out=files.path("mc_check"), adversarial=added, clock=clock)  # fmt: skip
     rep.interrupted = interrupted
-    if rounds:
-        rep.robust = dict(rounds=rounds, margin=float(t.adversarial_margin), aim=t.aim, cap=t.adversarial_rounds)
+    rep.robust = loop_record(t, rounds)
     rep.verified = rep.verified_block()
     files.gains(g_best, verified=rep.verified)
     rep.tuning_line = _tuning_line(t, state.step, tuner.K, wall, loss_best)

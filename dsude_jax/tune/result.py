@@ -289,9 +289,9 @@ class TuneResult:
                 f"{c['box'][0]:.4g}..{c['box'][1]:.4g} (main effect {c['z']:+.1f} standard errors)"
             )
         if self.robust and not self.robust["rounds"][-1]["converged"]:
-            lines.append(
-                f"  the robust loop ended at its cap of {self.robust['cap']} rounds with airframes above its aim"
-            )
+            last = self.robust["rounds"][-1]
+            why = "before a second search confirmed its last" if not last["added"] else "with airframes above its aim"
+            lines.append(f"  the robust loop ended at its cap of {self.robust['cap']} rounds {why}")
         ev = self.slowing
         if ev is None:
             lines.append(
@@ -335,7 +335,8 @@ def _robust_lines(robust: dict, limit_deg: float) -> list[str]:
         "",
         f"robust loop (each round: a combined search; the airframes above closeness {a:g}, a {a * limit_deg:g} deg "
         f"peak ({robust['margin'] - a:g} inside the report's margin), join the members, held to it by a hinge; "
-        f"tuning steps; until a search finds none; cap {robust['cap']} rounds)",
+        f"tuning steps; until {robust.get('clean_searches', 1)} searches in a row find none; "
+        f"cap {robust['cap']} rounds)",
     ]
     for r in robust["rounds"]:
         w = r["worst"]
@@ -345,8 +346,9 @@ def _robust_lines(robust: dict, limit_deg: float) -> list[str]:
         # a resumed robust.json may carry rows without timings
         took = f" ({r['seconds']:.0f} s)" if "seconds" in r else ""
         head = f"  round {r['round']}{took}: search ({n} simulations) worst {peak}"
-        if r["converged"]:
-            lines.append(f"{head}, closeness {w['score']:.3f}: within the aim, done")
+        if not r["added"]:
+            then = "done" if r["converged"] else "searched again with the next seed"
+            lines.append(f"{head}, closeness {w['score']:.3f}: within the aim, {then}")
             continue
         c = lambda x: "diverged" if x >= FAILED_SCORE else f"{x:.3f}"  # noqa: E731
         loss = lambda x: "inadmissible" if x is None else f"{x:.4f}"  # noqa: E731

@@ -52,29 +52,43 @@ def _brief(a: dict) -> dict:
 # The robust round's first move: the gains on a slower time scale (``tuning.slowed``), on every
 # channel or on one; with the gains themselves, 16 candidates (the shape of a CMA-ES batch).
 SLOWINGS = tuple((s, c) for s in (1.25, 1.5, 2.0) for c in (None, 0, 1, 2)) + ((1.15, None), (3.0, None), (4.0, None))
+# Where none of those passes the linear checks (a loop whose slowest mode sits near alpha_max,
+# which a slowing of 1.15x already pushes past it), small ones, in a batch of the same shape.
+FINE_SLOWINGS = tuple((s, c) for s in (1.03, 1.06, 1.09) for c in (None, 0, 1, 2)) + (
+    (1.015, None), (1.045, None), (1.075, None)
+)  # fmt: skip
+
+
+def _slowed(g, moves) -> list:
+    """``g`` slowed by each (scale, channel or None: every channel) of ``moves``."""
+    out = []
+    for s, c in moves:
+        scale = np.full(3, s) if c is None else 1.0 + (s - 1.0) * np.eye(3)[c]
+        out.append(DSUDEGains(*(np.asarray(v, np.float64) for v in tu.slowed(g, scale))))
+    return out
 
 
 def _round_start(tuner: tu.Tuner, g, closeness: np.ndarray):
     """Where a robust round's steps start: ``g``, unless it is not admissible with the guard or
     a guard airframe's hinge is at its cap (``closeness``: theirs at ``g``), and then the
-    admissible one of least loss of ``g`` and its slowed versions (``SLOWINGS``). Returns
-    (gains, (scale, channel or None), g's own loss: inf where g is not admissible). A loop that a
-    corner of the box drives into a slew-limited oscillation or a spin has no useful gradient
-    there (the capped hinge has none); slowing the loop down leaves such a basin, and the steps
-    that follow take back what it costs. Where the gradient has something to say, a slowing
-    would only trade one channel's accuracy for the hinge, and the steps alone do better."""
+    admissible one of least loss of ``g`` and its slowed versions (``SLOWINGS``, or
+    ``FINE_SLOWINGS`` where no slowing of those is admissible). Returns (gains, (scale, channel
+    or None), g's own loss: inf where g is not admissible). A loop that a corner of the box drives
+    into a slew-limited oscillation or a spin has no useful gradient there (the capped hinge has
+    none); slowing the loop down leaves such a basin, and the steps that follow take back what it
+    costs. Where the gradient has something to say, a slowing would only trade one channel's
+    accuracy for the hinge, and the steps alone do better."""
     gd = tuner.guard
     loss, _, _, ok = tuner.score(tuner.stack([g]), grad=True)  # the steps' program: nothing new to compile
     own = float(np.where(ok, loss, np.inf)[0])
     if not isinstance(g, DSUDEGains) or (np.isfinite(own) and closeness.max() < gd.margin + gd.cap):
         return g, (1.0, None), own
-    cands, moves = [g], [(1.0, None)]
-    for s, c in SLOWINGS:
-        scale = np.full(3, s) if c is None else 1.0 + (s - 1.0) * np.eye(3)[c]
-        cands.append(DSUDEGains(*(np.asarray(v, np.float64) for v in tu.slowed(g, scale))))
-        moves.append((s, c))
-    loss, _, _, ok = tuner.score(tuner.stack(cands))
-    loss = np.where(ok, loss, np.inf)
+    for slowings in (SLOWINGS, FINE_SLOWINGS):
+        cands, moves = [g, *_slowed(g, slowings)], [(1.0, None), *slowings]
+        loss, _, _, ok = tuner.score(tuner.stack(cands))
+        loss = np.where(ok, loss, np.inf)
+        if np.isfinite(loss[1:]).any():
+            break
     i = int(np.argmin(loss)) if np.isfinite(loss).any() else 0
     return cands[i], moves[i], own
 
@@ -151,6 +165,24 @@ class _Loop:
         )
 
 
+def loop_record(t: Tuning, rounds: list) -> dict | None:
+    """The report's record of the loop (None where it did not run): its rounds and settings."""
+    if not rounds:
+        return None
+    margin = float(t.adversarial_margin)
+    return dict(rounds=rounds, margin=margin, aim=t.aim, cap=t.adversarial_rounds, clean_searches=t.clean_searches)
+
+
+def _clean_before(rounds: list) -> int:
+    """How many rounds in a row at the end of ``rounds`` found nothing above the aim."""
+    n = 0
+    for row in reversed(rounds):
+        if row["added"]:
+            break
+        n += 1
+    return n
+
+
 def robust_rounds(
     cfg: TuneConfig, jb: Job, refs: Refs, g, *, out: str | None = None, resume: bool = False,
     progress: Progress | None = None, stop=lambda: False,
@@ -158,9 +190,10 @@ def robust_rounds(
     """The robust loop after the tuning: up to ``adversarial_rounds`` rounds of
 
     1. falsify: the combined search (``falsify_sims`` simulations, seed check_seed + round, the
-       rounds counted from 1: never the report's) on the gains so far; if no airframe scores
-       above the aim (``Tuning.aim``: ``adversarial_margin`` less ``adversarial_buffer``) the
-       loop has converged and ends;
+       rounds counted from 1: never the report's) on the gains so far; when no airframe scores
+       above the aim (``Tuning.aim``: ``adversarial_margin`` less ``adversarial_buffer``) in
+       ``clean_searches`` rounds in a row (the later ones search the same gains with the next
+       seeds) the loop has converged and ends;
     2. the ``adversarial_members`` highest-scoring distinct airframes above the aim join the
        adversarial set (all rounds' together), held to it by a hinge (``tuning.Guard``);
     3. from the gains (or, where the gradient has nothing to say, a slowed version: ``_round_start``),
@@ -188,7 +221,11 @@ def robust_rounds(
             break
         worst = found.worst(t.adversarial_members)
         over = [a for a in worst if a["score"] > t.aim]
-        row = dict(round=r, search=found.summary(), worst=_brief(worst[0]), converged=not over, added=[])
+        clean = 1 + _clean_before(rounds) if not over else 0
+        row = dict(
+            round=r, search=found.summary(), worst=_brief(worst[0]), clean=clean,
+            converged=clean >= t.clean_searches, added=[],
+        )  # fmt: skip
         if over:
             loop.added += over
             loop.hold(p.scenario)
