@@ -100,6 +100,26 @@ def test_airframe_file_from_the_fit_loads_with_its_ranges(fit_250hz):
     assert "does not determine" not in text and "fitted" in text and "[disturbance]" in text
 
 
+@pytest.mark.parametrize("std", [0.01, 0.0629, 0.0631, 0.1234, 2.0])
+def test_identified_ranges_load_whatever_their_width(std, tmp_path):
+    """The [uncertainty] the fit writes loads for any interval width: the inertia range is the
+    sampler's symmetric [1 - s, 1 + s] (rounding each end on its own broke that for a spread of
+    0.1311), the other ranges as written."""
+    J = [0.05, 0.062, 0.09]
+    e = {f"J_{a}": idf.Estimate(f"J_{a}", v, std, True, 0, 0, True) for a, v in zip(idf.AXES, J)}
+    e["Ta"] = idf.Estimate("Ta", 0.07, std, True, 0, 0, True)
+    e["td"] = idf.Estimate("td", 0.03, 0.0, False, 0.025, 0.035, True)
+    for a in idf.AXES:
+        e[f"tau_d_{a}"] = idf.Estimate(f"tau_d_{a}", 0.0, std * 0.01, False, 0, 0, True)
+    unc = idf._uncertainty(e, J, True, True, True, [True] * 3, 5e-3)
+    path = tmp_path / "a.toml"
+    nominal = {"name": "a", "J": J, "Ta": 0.07, "td": 0.03, "tau_d": [0.0] * 3}
+    path.write_text(airframes.dumps({"airframe": nominal, "uncertainty": unc}))
+    inertia = next(c for c in airframes.load(path).population.components if type(c).__name__ == "Inertia")
+    w = min(max(math.expm1(idf.Z95 * std), idf.MIN_SPREAD["J"]), 0.9)
+    assert inertia.spread == pytest.approx(w, abs=1e-4)
+
+
 @pytest.mark.slow
 def test_cli_on_a_100hz_log_without_rates(tmp_path):
     """The command end to end on a 100 Hz log with angles only (rates from their slope), fit
@@ -286,9 +306,10 @@ def test_a_log_the_model_does_not_fit_says_so(tmp_path):
     vibration on the gyro; 12 s at 200 Hz. The fit must say that its residuals are not the
     sensors' noise (Ljung-Box), take its intervals from the segment sandwich, and report no
     sinusoid (mismatch leaves torques at the manoeuvre's frequencies that a sinusoid would fit:
-    without the test it reported one on every axis). td's interval holds the truth; the biases
-    that the whole log shares (J_psi +12 % from the saturation) are in no interval, which is
-    why the file says so."""
+    without the test it reported one on every axis). It fits the rate damping (the truth within
+    3 standard errors on every axis), and with it J_phi, J_theta, Ta and td hold the truth (left
+    out, J came out 3 % high and Ta 15 % low, outside their intervals); the saturation's bias
+    that the whole log shares (J_psi +10 %) is in no interval, which is why the file says so."""
     fl = SampledFlight(**TRUTH, period=5e-3, seed=5, damping=(0.01,) * 3, torque_limit=(np.inf, np.inf, 0.17),
                        vibration=(math.radians(3.0), 70.0)).fly(12.0)  # fmt: skip
     assert 0.05 < np.mean(np.abs(fl["u"][:, 2]) > 0.17) < 0.1
@@ -301,6 +322,11 @@ def test_a_log_the_model_does_not_fit_says_so(tmp_path):
     assert "residuals are NOT the sensors' noise" in stdout and "segment sandwich (cluster-robust over 24" in stdout
     e = fit["estimates"]
     assert not any(e[f"tau_sin_amp_{a}"]["determined"] for a in idf.AXES if f"tau_sin_amp_{a}" in e)
-    assert e["td"]["lo"] <= TRUTH["td"] <= e["td"]["hi"]
+    assert fit["rate_damping"] and "a rate damping (-c omega" in stdout
+    for a in idf.AXES:
+        c = e[f"rate_damping_{a}"]
+        assert c["determined"] and abs(c["value"] - 0.01) < 3 * c["std"], c
+    for k, truth in (("J_phi", TRUTH["J"][0]), ("J_theta", TRUTH["J"][1]), ("Ta", TRUTH["Ta"]), ("td", TRUTH["td"])):
+        assert e[k]["lo"] <= truth * (1 + 1e-9) and truth * (1 - 1e-9) <= e[k]["hi"], (k, e[k])
     tables = tomllib.loads(out.read_text())
     assert "disturbance" not in tables and "residuals are NOT the sensors' noise" in out.read_text()

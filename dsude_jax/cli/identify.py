@@ -60,6 +60,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--dt", type=float, help="simulation step [s] (default: from the log's command rate)")
     ap.add_argument("--topic", help="ULog command topic (default vehicle_torque_setpoint, else actuator_controls_0)")
     ap.add_argument("--no-sinusoid", action="store_true", help="do not look for a sinusoidal torque")
+    ap.add_argument(
+        "--no-damping", action="store_true", help="do not fit a rate damping where the residuals are not white"
+    )
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     return ap
 
@@ -158,6 +161,7 @@ def main(argv=None) -> int:
             td_step=args.td_step,
             td_max=args.td_max,
             sinusoid=not args.no_sinusoid,
+            damping=not args.no_damping,
             J_known=args.J,
             progress=progress,
         )

@@ -34,6 +34,12 @@ short fit at every grid value, the full fit at the best. Uncertainty:
 - td: the profile of the cost over the grid, the values within
   chi2_min + 3.84 (95%).
 
+Where the residuals are not white (Ljung-Box), the model lacks something the airframe has; the
+intervals then come from the segment sandwich, and a rate damping per axis, -kappa omega in
+(2) (kappa = c / J), is fitted where it lowers the cost beyond chance (``_with_damping``): left
+out, the aerodynamic damping of a real frame biases J high and Ta low in every segment alike,
+which no interval built from the segments' spread holds.
+
 A parameter is ``determined`` when its 95% interval is narrower than
 ``RELATIVE_LIMIT`` (relative) or ``TORQUE_LIMIT`` (the torques, in angular
 acceleration), the td profile has its 95% set within ``TD_LIMIT`` of the
@@ -68,6 +74,7 @@ CHI2_95 = 3.84  # one degree of freedom
 # beyond 2.6 x 20: p < 1e-4 for one series) what the fit leaves is not the sensors' noise.
 WHITE_LAGS = 20
 WHITE_LIMIT = 2.6
+DAMPING_CHI2 = 16.27  # chi^2 with 3 degrees of freedom at p = 1e-3: a rate damping's cost reduction
 
 
 class LogGrid:
@@ -116,15 +123,16 @@ def _interp(t, x, at):
 
 GLOBAL_BASE = ("log_b", "log_Ta", "d")  # (3,), (), (3,)
 GLOBAL_SINE = ("alpha", "beta", "log_f")  # (3,) each
+GLOBAL_DAMPING = ("kappa",)  # (3,): rate damping over J [1/s]
 
 
-def _sizes(sine: bool):
-    names = GLOBAL_BASE + (GLOBAL_SINE if sine else ())
+def _sizes(sine: bool, damping: bool = False):
+    names = GLOBAL_BASE + (GLOBAL_SINE if sine else ()) + (GLOBAL_DAMPING if damping else ())
     return names, {n: (1 if n == "log_Ta" else 3) for n in names}
 
 
-def _split(x, sine: bool, S: int):
-    names, size = _sizes(sine)
+def _split(x, sine: bool, S: int, damping: bool = False):
+    names, size = _sizes(sine, damping)
     out, i = {}, 0
     for n in names:
         out[n] = x[i : i + size[n]] if size[n] > 1 else x[i]
@@ -134,14 +142,14 @@ def _split(x, sine: bool, S: int):
     return out
 
 
-def n_global(sine: bool) -> int:
-    return sum(_sizes(sine)[1].values())
+def n_global(sine: bool, damping: bool = False) -> int:
+    return sum(_sizes(sine, damping)[1].values())
 
 
-def simulate(x, N, pb: LogGrid, sine: bool):
+def simulate(x, N, pb: LogGrid, sine: bool, damping: bool = False):
     """States (Theta, omega) at the grid points of every segment, (S, L + 1, 6), for parameters x
-    and a dead time of N grid steps."""
-    p = _split(x, sine, pb.S)
+    and a dead time of N grid steps; ``damping``: with the rate-damping nuisance -kappa omega."""
+    p = _split(x, sine, pb.S, damping)
     dt, L, S = pb.dt, pb.L, pb.S
     b, Ta, d = jnp.exp(p["log_b"]), jnp.exp(p["log_Ta"]), p["d"]
     u = jnp.asarray(pb.u)
@@ -161,6 +169,8 @@ def simulate(x, N, pb: LogGrid, sine: bool):
         if sine:
             w = 2 * jnp.pi * jnp.exp(p["log_f"])
             out = out + p["alpha"] * jnp.sin(w * tt) + p["beta"] * jnp.cos(w * tt)
+        if damping:
+            out = out - p["kappa"] * omega
         return out
 
     def step(y, inp):
@@ -183,9 +193,9 @@ def simulate(x, N, pb: LogGrid, sine: bool):
     return jax.vmap(segment)(y0, tau.reshape(S, L, 3), ud.reshape(S, L, 3), t.reshape(S, L))
 
 
-def residuals(x, N, pb: LogGrid, sine: bool, sigma):
+def residuals(x, N, pb: LogGrid, sine: bool, sigma, damping: bool = False):
     """Angle and rate errors at the logged times over their noise levels (sigma: angle, rate)."""
-    ys = simulate(x, N, pb, sine)
+    ys = simulate(x, N, pb, sine, damping)
     out = []
     for (name, s, i, frac, meas), sg in zip(pb.meas, sigma):
         cols = slice(0, 3) if name == "angle" else slice(3, 6)
@@ -235,6 +245,7 @@ class Fit:
     notes: list = field(default_factory=list)
     whiteness: dict = field(default_factory=dict)  # Ljung-Box Q / WHITE_LAGS per "signal axis"
     intervals: str = "classical"  # "classical": (J^T J)^-1; "sandwich": cluster-robust over the segments
+    damping: bool = False  # the rate-damping nuisance fitted (``_with_damping``)
 
     @property
     def white(self) -> bool:
@@ -244,6 +255,7 @@ class Fit:
     def undetermined(self) -> list[str]:
         """Parameters the log does not determine (a sinusoid not detected is not one of them)."""
         quiet = {f"tau_sin_{p}_{a}" for a in self.not_detected() for p in ("amp", "freq", "phase")}
+        quiet |= {f"rate_damping_{a}" for a in AXES}  # a nuisance: found or not, never a gap in the airframe
         return [k for k, e in self.estimates.items() if not e.determined and k not in quiet]
 
     def not_detected(self) -> list[str]:
@@ -299,8 +311,9 @@ class _Jitted:
     segment at once, and spread to the segments' own columns afterwards. G + 6 tangents, not
     G + 6 S."""
 
-    def __init__(self, pb: LogGrid, sine: bool):
-        G, S = n_global(sine), pb.S
+    def __init__(self, pb: LogGrid, sine: bool, damping: bool = False):
+        G, S = n_global(sine, damping), pb.S
+        self.sine, self.damping = sine, damping
         P = G + 6 * S
         T = np.zeros((G + 6, P))
         T[np.arange(G), np.arange(G)] = 1.0
@@ -311,7 +324,7 @@ class _Jitted:
         rows = np.arange(seg.size)
         self.cols = [G + (3 * S if i >= 3 else 0) + 3 * seg + i % 3 for i in range(6)]
         self.rows, self.G, self.P = rows, G, P
-        f = lambda x, N, sg: residuals(x, N, pb, sine, sg)  # noqa: E731
+        f = lambda x, N, sg: residuals(x, N, pb, sine, sg, damping)  # noqa: E731
         self.r = jax.jit(f)
         self._jt = jax.jit(
             lambda x, N, sg: jax.vmap(lambda v: jax.jvp(lambda y: f(y, N, sg), (x,), (v,))[1])(jnp.asarray(T))
@@ -396,6 +409,7 @@ def identify(
     td_step: float = 5e-3,
     td_max: float = 0.2,
     sinusoid: bool = True,
+    damping: bool = True,
     J_known=None,
     Ta0: float = 0.05,
     iterations: int = 40,
@@ -403,12 +417,13 @@ def identify(
     progress=None,
 ) -> Fit:
     """Fit the log (see the module docstring); ``progress(i, n)`` is called along the td scan.
+    ``damping``: where the residuals are not white, also fit a rate damping (``_with_damping``).
 
     XLA's CPU multi-output fusion (``runtime.configure(cpu_flags=True)``) makes these scans,
     which stack every step's state, several times slower; tuning/identify.py leaves it off."""
     with jax.enable_x64(True):
         return _identify(
-            log, dt, segment, td_step, td_max, sinusoid, J_known, Ta0, iterations, scan_iterations, progress
+            log, dt, segment, td_step, td_max, (sinusoid, damping), J_known, Ta0, iterations, scan_iterations, progress
         )
 
 
@@ -426,7 +441,8 @@ def pick_dt(log: FlightLog, td_step: float) -> float:
     return 5e-4
 
 
-def _identify(log, dt, segment, td_step, td_max, sinusoid, J_known, Ta0, iterations, scan_iterations, progress):
+def _identify(log, dt, segment, td_step, td_max, extras, J_known, Ta0, iterations, scan_iterations, progress):
+    sinusoid, damping = extras
     dt = pick_dt(log, td_step) if dt is None else float(dt)
     _check_grid(log, dt, segment, td_step, J_known)
     pb = LogGrid(log, dt, segment, J_known)
@@ -439,19 +455,17 @@ def _identify(log, dt, segment, td_step, td_max, sinusoid, J_known, Ta0, iterati
     sigma = _noise(fn, x, N, pb, sigma)
     x, cost, Jm, more = _lm(fn, x, N, sigma, iterations)
     its += more
-    sine = False
     if sinusoid:
-        fn, x, cost, Jm, sine, more = _with_sinusoid(fn, pb, x, N, sigma, cost, Jm, iterations, notes)
+        fn, x, cost, Jm, _, more = _with_sinusoid(fn, pb, x, N, sigma, cost, Jm, iterations, notes)
         its += more
-    fit = (x, N, cost, Jm, its)
-    x, N, cost, Jm, its, chi2 = _td_profile(fn, grid, fit, sigma, iterations, scan_iterations)
-    r = np.asarray(fn.r(x, N, jnp.asarray(sigma)))
-    white = _whiteness(r, pb)
+    fit = _td_profile(fn, grid, (x, N, cost, Jm, its), sigma, iterations, scan_iterations)
+    fn, fit, r, white = _mismatch(fn, pb, grid, fit, sigma, damping, iterations, scan_iterations, notes)
+    x, N, cost, Jm, its, chi2 = fit
     not_white = any(q > WHITE_LIMIT for q in white.values())
     robust = _sandwich(Jm, r, fn, pb) if not_white else None
     if robust is not None:  # td's profile threshold grows with the residuals' dispersion
         _profile_out(fn, x, grid, chi2, sigma, robust[1] * CHI2_95, scan_iterations)
-    est, cond = _estimates(x, Jm, sine, pb, J_known, grid * dt, chi2, N * dt, td_step, hold, notes, robust, not_white)
+    est, cond = _estimates(x, Jm, fn, pb, J_known, grid * dt, chi2, N * dt, td_step, hold, notes, robust, not_white)
     rms = {
         name: tuple(float(v) for v in np.sqrt(((e * sg) ** 2).mean(0))) for (name, e), sg in zip(_signals(r, pb), sigma)
     }
@@ -468,12 +482,30 @@ def _identify(log, dt, segment, td_step, td_max, sinusoid, J_known, Ta0, iterati
         None if J_known is None else tuple(float(v) for v in J_known),
         x,
         N,
-        sine,
+        fn.sine,
         its,
         notes,
         white,
         "classical" if robust is None else "sandwich",
+        fn.damping,
     )
+
+
+def _mismatch(fn, pb: LogGrid, grid, fit, sigma, damping: bool, iterations: int, scan_iterations: int, notes):
+    """The fit's residuals and their whiteness (``_whiteness``); where they are not white and
+    ``damping``, the fit with a rate damping where it lowers the cost beyond chance
+    (``_with_damping``), td's profile again with it. Returns (fn, fit, residuals, whiteness)."""
+    x, N, cost, Jm, its, chi2 = fit
+    r = np.asarray(fn.r(x, N, jnp.asarray(sigma)))
+    white = _whiteness(r, pb)
+    if not damping or all(q <= WHITE_LIMIT for q in white.values()):
+        return fn, fit, r, white
+    fd, xd, cd, Jd, more = _with_damping(fn, pb, x, N, sigma, cost, Jm, iterations, notes)
+    if fd is None:
+        return fn, (x, N, cost, Jm, its + more, chi2), r, white
+    fit = _td_profile(fd, grid, (xd, N, cd, Jd, its + more), sigma, iterations, scan_iterations)
+    r = np.asarray(fd.r(fit[0], fit[1], jnp.asarray(sigma)))
+    return fd, fit, r, _whiteness(r, pb)
 
 
 def _check_grid(log, dt: float, segment: float, td_step: float, J_known) -> None:
@@ -520,6 +552,30 @@ def _with_sinusoid(fn, pb: LogGrid, x, N: int, sigma, cost, Jm, iterations: int,
         return fs, xs, cs, Js, True, its
     notes.append("a sinusoid at the matched filter's best frequency did not lower the cost")
     return fn, x, cost, Jm, False, its
+
+
+def _with_damping(fn, pb: LogGrid, x, N: int, sigma, cost, Jm, iterations: int, notes: list):
+    """The fit with a rate damping per axis (-kappa omega in eq. (2): the aerodynamic damping a
+    rotor's inflow gives, which the model lacks and which biases J and Ta where it is left out),
+    where it lowers the cost by more than chance would (chi-squared with 3 degrees of freedom at
+    p = 1e-3, 16.3, times the segment sandwich's dispersion: the residuals are not white here,
+    and correlated residuals lower any cost by more than white ones would): (fn, x, cost, Jm,
+    iterations), fn None where it does not."""
+    fd = _Jitted(pb, fn.sine, True)
+    G = fn.G
+    xd, cd, Jd, its = _lm(fd, np.concatenate([x[:G], np.zeros(3), x[G:]]), N, sigma, iterations)
+    r = np.asarray(fn.r(x, N, jnp.asarray(sigma)))
+    robust = _sandwich(Jm, r, fn, pb)
+    disp = 1.0 if robust is None else robust[1]
+    if cost - cd > DAMPING_CHI2 * disp:
+        notes.append(
+            f"a rate damping (-c omega, which the simulator does not model) lowered the cost by {cost - cd:.4g} "
+            f"({(cost - cd) / disp:.3g} after the residuals' dispersion {disp:.3g}): it is fitted, and J and Ta are "
+            "given with it"
+        )
+        return fd, xd, cd, Jd, its
+    notes.append("a rate damping did not lower the cost beyond chance: not fitted")
+    return None, x, cost, None, its
 
 
 def _td_profile(fn, grid, fit, sigma, iterations: int, scan_iterations: int):
@@ -695,7 +751,7 @@ def _command_hold(log: FlightLog, td_step: float, notes: list) -> float:
     return period
 
 
-def _estimates(x, Jm, sine, pb: LogGrid, J_known, td_grid, chi2, td, td_step, hold, notes, robust, not_white):
+def _estimates(x, Jm, fn, pb: LogGrid, J_known, td_grid, chi2, td, td_step, hold, notes, robust, not_white):
     """Estimates with standard errors (the physical parameters' block of (J^T J)^-1, the
     segments' states marginalised) and the determined flags; td's interval widened by half the
     command log's period ``hold`` where it limits td (``_command_hold``).
@@ -706,11 +762,12 @@ def _estimates(x, Jm, sine, pb: LogGrid, J_known, td_grid, chi2, td, td_step, ho
     step each way (mismatch can move the profile's minimum by a step and leave its 95% set that
     step alone), and no sinusoid is reported (a
     sinusoid cannot be told from what the model lacks: damping, saturation, flexible modes
-    leave torques at the manoeuvre's own frequencies)."""
-    G = n_global(sine)
+    leave torques at the manoeuvre's own frequencies). With the rate damping (``fn.damping``):
+    its c = kappa J per axis [N m s/rad], "determined" where beyond 3 standard errors of 0."""
+    sine, damping, G = fn.sine, fn.damping, fn.G
     cov_g, var, cond = _covariance(Jm, G, robust)
-    p = _split(x, sine, pb.S)
-    std = _split(np.concatenate([np.sqrt(var), np.zeros(len(x) - G)]), sine, pb.S)
+    p = _split(x, sine, pb.S, damping)
+    std = _split(np.concatenate([np.sqrt(var), np.zeros(len(x) - G)]), sine, pb.S, damping)
     est = {}
     b, sb = np.exp(p["log_b"]), std["log_b"]
     Jk = None if J_known is None else np.asarray(J_known, float)
@@ -727,6 +784,13 @@ def _estimates(x, Jm, sine, pb: LogGrid, J_known, td_grid, chi2, td, td_step, ho
     if sine:
         for i in range(3):
             est.update(_sine_estimates(i, p, std, cov_g, J_of[i], not_white))
+    for i, ax in enumerate(AXES if damping else ()):
+        c, sc = float(p["kappa"][i] * J_of[i]), float(std["kappa"][i] * J_of[i])
+        seen = abs(c) > 3 * sc
+        why = "" if seen else "not detected (within 3 standard errors of 0)"
+        est[f"rate_damping_{ax}"] = Estimate(
+            f"rate_damping_{ax}", c, sc, False, c - Z95 * sc, c + Z95 * sc, seen, "N m s/rad", why
+        )
     est["td"] = _td_estimate(td_grid, chi2, td, td_step, hold, robust, not_white)
     if cond > 1e8:
         notes.append(f"the physical parameters' normalised information matrix has condition number {cond:.3g}")
@@ -836,7 +900,7 @@ def simulated(fit: Fit, log: FlightLog):
     """The fit's simulation at the grid (t [s], (S (L + 1)) times, Theta, omega), for the plot."""
     pb = LogGrid(log, fit.dt, fit.segment, fit.J_known)
     with jax.enable_x64(True):
-        ys = np.asarray(simulate(jnp.asarray(fit.x), fit.N, pb, fit.sine))
+        ys = np.asarray(simulate(jnp.asarray(fit.x), fit.N, pb, fit.sine, fit.damping))
     t = pb.t0 + pb.dt * (np.arange(pb.S)[:, None] * pb.L + np.arange(pb.L + 1)[None])
     return t, ys
 
@@ -914,12 +978,18 @@ def _sensors(fit: Fit, log: FlightLog) -> dict:
 
 def _head(fit: Fit, log: FlightLog, left: list, scale) -> str:
     """The identified file's first comment: the log, what it does not determine, the residuals'
-    verdict, the torque scales of normalised commands."""
+    verdict, the rate damping fitted, the torque scales of normalised commands."""
     head = [f"identified by tuning/identify.py from {os.path.basename(log.source)} ({log.span[1] - log.span[0]:.1f} s)"]
     if left:
         head.append("the log does not determine " + ", ".join(left) + ": the paper's nominal values stand in")
     if not fit.white:
         head.append(fit.residual_line())
+    if fit.damping:
+        c = ", ".join(f"{a} {fit.estimates[f'rate_damping_{a}'].value:.3g}" for a in AXES)
+        head.append(
+            f"a rate damping -c omega was fitted (c [N m s/rad]: {c}); the simulator has none (the tuning's "
+            "runs fly without it), J and Ta are the fit's with it"
+        )
     if fit.normalised:
         head.append(
             "torque scale [N m per unit command]: "
@@ -936,8 +1006,9 @@ def _uncertainty(e: dict, J, J_ok: bool, Ta_ok: bool, td_ok: bool, tau_ok: list,
     unc = {}
     if J_ok:
         Je = [e[f"J_{a}"] for a in AXES]
-        w = min(max(float(np.expm1(Z95 * max(x.std for x in Je))), MIN_SPREAD["J"]), 0.9)
-        unc["J"] = {"relative": [_sig(1 - w), _sig(1 + w)]}  # the Inertia sampler's symmetric form
+        w = round(min(max(float(np.expm1(Z95 * max(x.std for x in Je))), MIN_SPREAD["J"]), 0.9), 4)
+        # the Inertia sampler's symmetric form, [1 - w, 1 + w] exactly: w rounded, not the ends
+        unc["J"] = {"relative": [round(1 - w, 6), round(1 + w, 6)]}
     if Ta_ok:
         f = max(float(np.exp(Z95 * e["Ta"].std)), 1 + MIN_SPREAD["Ta"])
         unc["Ta"] = {"relative": [_sig(1 / f), _sig(f)]}
@@ -1006,6 +1077,7 @@ def to_json(fit: Fit) -> dict:
         normalised=fit.normalised,
         J_known=fit.J_known,
         sinusoid=fit.sine,
+        rate_damping=fit.damping,
         iterations=fit.iterations,
         notes=fit.notes,
         whiteness=dict(lags=WHITE_LAGS, limit=WHITE_LIMIT, white=fit.white, ljung_box_over_lags=fit.whiteness),
