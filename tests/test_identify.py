@@ -100,6 +100,19 @@ def test_airframe_file_from_the_fit_loads_with_its_ranges(fit_250hz):
     assert "does not determine" not in text and "fitted" in text and "[disturbance]" in text
 
 
+def test_fit_jacobian_matches_central_differences_with_sinusoid_and_damping():
+    """The Levenberg-Marquardt Jacobian (forward mode, the segments' state columns spread from
+    six tangents) against central differences of the residuals, for the model with every extra
+    (the sinusoid and the rate damping) at a point away from the fit. In a process of its own
+    without the suite's XLA options, as tuning/identify.py runs (with them this scan's compile
+    takes a minute, not a second)."""
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    script = os.path.join(os.path.dirname(__file__), "identify_jacobian.py")
+    res = subprocess.run([sys.executable, script], capture_output=True, text=True, timeout=300, env=env)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
+    assert "columns checked: 22" in res.stdout
+
+
 @pytest.mark.parametrize("std", [0.01, 0.0629, 0.0631, 0.1234, 2.0])
 def test_identified_ranges_load_whatever_their_width(std, tmp_path):
     """The [uncertainty] the fit writes loads for any interval width: the inertia range is the
