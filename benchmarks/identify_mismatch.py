@@ -1,5 +1,5 @@
-"""identify.py on logs of airframes that have what its model lacks, with and without the rate
-damping it fits where the residuals are not white.
+"""identify.py on logs of airframes that have what its model lacks, with and without the
+nuisance terms (a rate damping, a torque limit) it tries where the residuals are not white.
 
 The logs are ``tests/reference_solver.SampledFlight``'s (the plant and actuator integrated by
 DOP853, flown by a cascaded PID on noisy sensors: neither the loop nor the integrator is the
@@ -10,10 +10,11 @@ fit's), of the test suite's airframe (J 0.05 / 0.062 / 0.09, Ta 70 ms, td 30 ms)
 - ``mismatch 12 s`` and ``mismatch 30 s``: both, and a 3 deg/s 70 Hz vibration on the gyro
   (the test suite's mismatch log, and a longer one at 250 Hz).
 
-For each, the fit with the damping (the default) and with ``damping=False`` (``--no-damping``):
-each estimate's error and whether its 95 % interval holds the truth, the damping found, the
-residuals' largest Ljung-Box statistic. Writes benchmarks/results/identify_mismatch.json and
-prints the table docs/airframes.md shows. Needs the test extras (scipy). About 10 min on 2 cores.
+For each, the fit with the nuisances (the default) and with ``nuisances=False``
+(``--no-nuisances``): each estimate's error and whether its 95 % interval holds the truth, the
+damping and the torque limits found, the residuals' largest Ljung-Box statistic. Writes
+benchmarks/results/identify_mismatch.json and prints the table docs/airframes.md shows. Needs
+the test extras (scipy). About 10 min on 2 cores.
 
     python benchmarks/identify_mismatch.py
 """
@@ -48,7 +49,7 @@ PARAMS = {
 }
 
 
-def fit_case(name: str, folder: str, damping: bool) -> dict:
+def fit_case(name: str, folder: str, nuisances: bool) -> dict:
     from reference_solver import SampledFlight, write_log_csv
 
     from dsude_jax import flightlog
@@ -58,7 +59,7 @@ def fit_case(name: str, folder: str, damping: bool) -> dict:
     path = os.path.join(folder, name.replace(" ", "_") + ".csv")
     if not os.path.exists(path):
         write_log_csv(path, SampledFlight(**TRUTH, **kw, seed=5).fly(T))
-    fit = idf.identify(flightlog.read(path), segment=segment, td_max=0.06, damping=damping)
+    fit = idf.identify(flightlog.read(path), segment=segment, td_max=0.06, nuisances=nuisances)
     e = fit.estimates
     row = {
         k: dict(
@@ -71,22 +72,34 @@ def fit_case(name: str, folder: str, damping: bool) -> dict:
         for k, truth in PARAMS.items()
     }
     row["rate_damping"] = [e[f"rate_damping_{a}"].value for a in idf.AXES] if fit.damping else None
+    row["torque_limit"] = (
+        [e[f"torque_limit_{a}"].value if e[f"torque_limit_{a}"].determined else None for a in idf.AXES]
+        if fit.limit
+        else None
+    )
     row["ljung_box_max"] = max(fit.whiteness.values())
     row["white"], row["intervals"] = fit.white, fit.intervals
     return row
 
 
 def table(results: dict) -> str:
-    head = "| log | damping fitted | " + " | ".join(PARAMS) + " | residuals |"
-    lines = [head, "|" + "---|" * (len(PARAMS) + 3)]
+    head = "| log | damping c [N m s/rad] | torque limit [N m] | " + " | ".join(PARAMS) + " | residuals |"
+    lines = [head, "|" + "---|" * (len(PARAMS) + 4)]
     for name, rows in results.items():
         for key in ("with", "without"):
             r = rows[key]
-            c = "no" if r["rate_damping"] is None else "c = " + " / ".join(f"{v:.4f}" for v in r["rate_damping"])
+            c = "-" if r["rate_damping"] is None else " / ".join(f"{v:.4f}" for v in r["rate_damping"])
+            lim = (
+                "-"
+                if r["torque_limit"] is None
+                else " / ".join("-" if v is None else f"{v:.3f}" for v in r["torque_limit"])
+            )
             cells = [f"{100 * r[k]['error']:+.1f} %" + ("" if r[k]["holds"] else " (outside)") for k in PARAMS]
             res = "white" if r["white"] else f"not white (Q/20 {r['ljung_box_max']:.3g}), {r['intervals']}"
             lines.append(
-                f"| {name}{'' if key == 'with' else ', --no-damping'} | {c} | " + " | ".join(cells) + f" | {res} |"
+                f"| {name}{'' if key == 'with' else ', --no-nuisances'} | {c} | {lim} | "
+                + " | ".join(cells)
+                + f" | {res} |"
             )
     return "\n".join(lines)
 

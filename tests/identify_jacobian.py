@@ -1,6 +1,7 @@
 """The identify fit's Jacobian against central differences (tests/test_identify.py runs this in
 a process of its own): a 2 s log at 100 Hz of the suite's airframe, the model with the
-sinusoid and the rate damping, at a point away from the fit."""
+sinusoid, the rate damping and a torque limit that clips the torque on every axis, at a point
+away from the fit."""
 
 import os
 import sys
@@ -24,13 +25,15 @@ def main(folder: str) -> None:
     write_log_csv(path, SampledFlight(**TRUTH, period=1e-2, seed=0).fly(2.0))
     pb = idf.LogGrid(flightlog.read(path), 1e-2, 0.5)
     with jax.enable_x64(True):
-        fn = idf._Jitted(pb, True, True)
+        fn = idf._Jitted(pb, True, True, True)
         x0 = idf._x0(pb, True, np.array([18.0, 15.0, 11.0]), 0.06, np.array([0.7, 0.9, 1.1]))
-        G = idf.n_global(True, True)
-        x = np.concatenate([x0[: G - 3], [0.3, 0.2, 0.1], x0[G - 3 :]])
+        G = idf.n_global(True, True, True)
+        limit = np.log(0.6 * np.abs(pb.u).max(0))
+        x = np.concatenate([x0[: G - 6], [0.3, 0.2, 0.1], limit, x0[G - 6 :]])
         x = x + np.random.default_rng(0).normal(0.0, 0.01, x.size)
         sg = np.array([np.radians(0.1), np.radians(0.5)])
         J = fn.j(x, 3, sg)
+        assert (np.abs(J[:, G - 3 : G]).max(0) > 0).all(), "the limit clips no torque on some axis"
         h = 1e-6
         cols = list(range(G)) + [G + 1, G + 3 * pb.S + 2, fn.P - 1]
         for i in cols:

@@ -103,14 +103,14 @@ def test_airframe_file_from_the_fit_loads_with_its_ranges(fit_250hz):
 def test_fit_jacobian_matches_central_differences_with_sinusoid_and_damping():
     """The Levenberg-Marquardt Jacobian (forward mode, the segments' state columns spread from
     six tangents) against central differences of the residuals, for the model with every extra
-    (the sinusoid and the rate damping) at a point away from the fit. In a process of its own
+    (the sinusoid, the rate damping, a torque limit) at a point away from the fit. In a process of its own
     without the suite's XLA options, as tuning/identify.py runs (with them this scan's compile
     takes a minute, not a second)."""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     script = os.path.join(os.path.dirname(__file__), "identify_jacobian.py")
     res = subprocess.run([sys.executable, script], capture_output=True, text=True, timeout=300, env=env)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
-    assert "columns checked: 22" in res.stdout
+    assert "columns checked: 25" in res.stdout
 
 
 @pytest.mark.parametrize("std", [0.01, 0.0629, 0.0631, 0.1234, 2.0])
@@ -320,9 +320,9 @@ def test_a_log_the_model_does_not_fit_says_so(tmp_path):
     sensors' noise (Ljung-Box), take its intervals from the segment sandwich, and report no
     sinusoid (mismatch leaves torques at the manoeuvre's frequencies that a sinusoid would fit:
     without the test it reported one on every axis). It fits the rate damping (the truth within
-    3 standard errors on every axis), and with it J_phi, J_theta, Ta and td hold the truth (left
-    out, J came out 3 % high and Ta 15 % low, outside their intervals); the saturation's bias
-    that the whole log shares (J_psi +10 %) is in no interval, which is why the file says so."""
+    3 standard errors on every axis) and the yaw torque limit (no limit found on roll and pitch,
+    which have none), and with them every interval of J, Ta and td holds the truth (left out, J
+    came out 2-13 % high and Ta 15 % low, each outside its interval: benchmarks/identify_mismatch.py)."""
     fl = SampledFlight(**TRUTH, period=5e-3, seed=5, damping=(0.01,) * 3, torque_limit=(np.inf, np.inf, 0.17),
                        vibration=(math.radians(3.0), 70.0)).fly(12.0)  # fmt: skip
     assert 0.05 < np.mean(np.abs(fl["u"][:, 2]) > 0.17) < 0.1
@@ -335,11 +335,16 @@ def test_a_log_the_model_does_not_fit_says_so(tmp_path):
     assert "residuals are NOT the sensors' noise" in stdout and "segment sandwich (cluster-robust over 24" in stdout
     e = fit["estimates"]
     assert not any(e[f"tau_sin_amp_{a}"]["determined"] for a in idf.AXES if f"tau_sin_amp_{a}" in e)
-    assert fit["rate_damping"] and "a rate damping (-c omega" in stdout
+    assert fit["rate_damping"] and fit["torque_limit"] and "a rate damping (-c omega" in stdout
     for a in idf.AXES:
         c = e[f"rate_damping_{a}"]
         assert c["determined"] and abs(c["value"] - 0.01) < 3 * c["std"], c
-    for k, truth in (("J_phi", TRUTH["J"][0]), ("J_theta", TRUTH["J"][1]), ("Ta", TRUTH["Ta"]), ("td", TRUTH["td"])):
+    L = e["torque_limit_psi"]
+    assert L["determined"] and L["lo"] <= 0.17 <= L["hi"] and L["value"] == pytest.approx(0.17, rel=0.02), L
+    assert not e["torque_limit_phi"]["determined"] and not e["torque_limit_theta"]["determined"]
+    truths = {**{f"J_{a}": J for a, J in zip(idf.AXES, TRUTH["J"])}, "Ta": TRUTH["Ta"], "td": TRUTH["td"]}
+    for k, truth in truths.items():
         assert e[k]["lo"] <= truth * (1 + 1e-9) and truth * (1 - 1e-9) <= e[k]["hi"], (k, e[k])
+    assert "a torque limit was fitted" in out.read_text() and "psi 0.17" in out.read_text()
     tables = tomllib.loads(out.read_text())
     assert "disturbance" not in tables and "residuals are NOT the sensors' noise" in out.read_text()

@@ -23,7 +23,10 @@ longest airborne part (the land detector or flight events, else the thrust);
 a log that never flew, whose commands never move, or that drops out with no
 part long enough left is refused. A log's dropouts are cut around, and a
 command log too slow for the dead-time grid widens td's interval; the notes
-printed at the end say so.
+printed at the end say so. Where the residuals are not the sensors' noise, the
+intervals come from the segments' spread, and a rate damping and a torque limit
+per axis are fitted where they explain what the model lacks (--no-nuisances:
+not).
 
 Writes --out (the airframe file: tune.py --airframe, montecarlo.py --airframe),
 and beside it STEM_fit.json (every estimate with its standard error, 95%
@@ -61,7 +64,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--topic", help="ULog command topic (default vehicle_torque_setpoint, else actuator_controls_0)")
     ap.add_argument("--no-sinusoid", action="store_true", help="do not look for a sinusoidal torque")
     ap.add_argument(
-        "--no-damping", action="store_true", help="do not fit a rate damping where the residuals are not white"
+        "--no-nuisances",
+        action="store_true",
+        help="where the residuals are not white, do not try a rate damping and a torque limit",
     )
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     return ap
@@ -161,7 +166,7 @@ def main(argv=None) -> int:
             td_step=args.td_step,
             td_max=args.td_max,
             sinusoid=not args.no_sinusoid,
-            damping=not args.no_damping,
+            nuisances=not args.no_nuisances,
             J_known=args.J,
             progress=progress,
         )

@@ -35,10 +35,12 @@ short fit at every grid value, the full fit at the best. Uncertainty:
   chi2_min + 3.84 (95%).
 
 Where the residuals are not white (Ljung-Box), the model lacks something the airframe has; the
-intervals then come from the segment sandwich, and a rate damping per axis, -kappa omega in
-(2) (kappa = c / J), is fitted where it lowers the cost beyond chance (``_with_damping``): left
-out, the aerodynamic damping of a real frame biases J high and Ta low in every segment alike,
-which no interval built from the segments' spread holds.
+intervals then come from the segment sandwich, and two terms for what real frames have are
+tried (``NUISANCES``, ``_with_nuisance``), each kept where it lowers the cost beyond chance: a
+rate damping per axis, -kappa omega in (2) (kappa = c / J), and a torque limit per axis, the
+actuator's torque clipped to +-L in (2). Left out, a real frame's aerodynamic damping biases J
+high and Ta low, and a rotor at its limit J high, in every segment alike: no interval built
+from the segments' spread holds such a bias.
 
 A parameter is ``determined`` when its 95% interval is narrower than
 ``RELATIVE_LIMIT`` (relative) or ``TORQUE_LIMIT`` (the torques, in angular
@@ -74,7 +76,7 @@ CHI2_95 = 3.84  # one degree of freedom
 # beyond 2.6 x 20: p < 1e-4 for one series) what the fit leaves is not the sensors' noise.
 WHITE_LAGS = 20
 WHITE_LIMIT = 2.6
-DAMPING_CHI2 = 16.27  # chi^2 with 3 degrees of freedom at p = 1e-3: a rate damping's cost reduction
+NUISANCE_CHI2 = 16.27  # chi^2 with 3 degrees of freedom at p = 1e-3: a nuisance term's cost reduction
 
 
 class LogGrid:
@@ -124,15 +126,17 @@ def _interp(t, x, at):
 GLOBAL_BASE = ("log_b", "log_Ta", "d")  # (3,), (), (3,)
 GLOBAL_SINE = ("alpha", "beta", "log_f")  # (3,) each
 GLOBAL_DAMPING = ("kappa",)  # (3,): rate damping over J [1/s]
+GLOBAL_LIMIT = ("log_L",)  # (3,): the torque the rotors deliver at most, in the commands' unit
 
 
-def _sizes(sine: bool, damping: bool = False):
+def _sizes(sine: bool, damping: bool = False, limit: bool = False):
     names = GLOBAL_BASE + (GLOBAL_SINE if sine else ()) + (GLOBAL_DAMPING if damping else ())
+    names += GLOBAL_LIMIT if limit else ()
     return names, {n: (1 if n == "log_Ta" else 3) for n in names}
 
 
-def _split(x, sine: bool, S: int, damping: bool = False):
-    names, size = _sizes(sine, damping)
+def _split(x, sine: bool, S: int, damping: bool = False, limit: bool = False):
+    names, size = _sizes(sine, damping, limit)
     out, i = {}, 0
     for n in names:
         out[n] = x[i : i + size[n]] if size[n] > 1 else x[i]
@@ -142,14 +146,15 @@ def _split(x, sine: bool, S: int, damping: bool = False):
     return out
 
 
-def n_global(sine: bool, damping: bool = False) -> int:
-    return sum(_sizes(sine, damping)[1].values())
+def n_global(sine: bool, damping: bool = False, limit: bool = False) -> int:
+    return sum(_sizes(sine, damping, limit)[1].values())
 
 
-def simulate(x, N, pb: LogGrid, sine: bool, damping: bool = False):
+def simulate(x, N, pb: LogGrid, sine: bool, damping: bool = False, limit: bool = False):
     """States (Theta, omega) at the grid points of every segment, (S, L + 1, 6), for parameters x
-    and a dead time of N grid steps; ``damping``: with the rate-damping nuisance -kappa omega."""
-    p = _split(x, sine, pb.S, damping)
+    and a dead time of N grid steps; ``damping``: with the rate-damping nuisance -kappa omega;
+    ``limit``: the actuator's torque clipped to +-L (a rotor at its limit, the command beyond it)."""
+    p = _split(x, sine, pb.S, damping, limit)
     dt, L, S = pb.dt, pb.L, pb.S
     b, Ta, d = jnp.exp(p["log_b"]), jnp.exp(p["log_Ta"]), p["d"]
     u = jnp.asarray(pb.u)
@@ -165,6 +170,8 @@ def simulate(x, N, pb: LogGrid, sine: bool, damping: bool = False):
     t = dt * k
 
     def accel(omega, tau_t, tt):  # eq. (2) over J, the torque scale b (1 / J, or fitted with J given)
+        if limit:
+            tau_t = jnp.clip(tau_t, -jnp.exp(p["log_L"]), jnp.exp(p["log_L"]))
         out = b * tau_t + d + gyroscopic(J, omega) / J
         if sine:
             w = 2 * jnp.pi * jnp.exp(p["log_f"])
@@ -193,9 +200,9 @@ def simulate(x, N, pb: LogGrid, sine: bool, damping: bool = False):
     return jax.vmap(segment)(y0, tau.reshape(S, L, 3), ud.reshape(S, L, 3), t.reshape(S, L))
 
 
-def residuals(x, N, pb: LogGrid, sine: bool, sigma, damping: bool = False):
+def residuals(x, N, pb: LogGrid, sine: bool, sigma, damping: bool = False, limit: bool = False):
     """Angle and rate errors at the logged times over their noise levels (sigma: angle, rate)."""
-    ys = simulate(x, N, pb, sine, damping)
+    ys = simulate(x, N, pb, sine, damping, limit)
     out = []
     for (name, s, i, frac, meas), sg in zip(pb.meas, sigma):
         cols = slice(0, 3) if name == "angle" else slice(3, 6)
@@ -245,7 +252,8 @@ class Fit:
     notes: list = field(default_factory=list)
     whiteness: dict = field(default_factory=dict)  # Ljung-Box Q / WHITE_LAGS per "signal axis"
     intervals: str = "classical"  # "classical": (J^T J)^-1; "sandwich": cluster-robust over the segments
-    damping: bool = False  # the rate-damping nuisance fitted (``_with_damping``)
+    damping: bool = False  # the rate damping fitted (``_with_nuisance``)
+    limit: bool = False  # the torque limit fitted
 
     @property
     def white(self) -> bool:
@@ -255,7 +263,8 @@ class Fit:
     def undetermined(self) -> list[str]:
         """Parameters the log does not determine (a sinusoid not detected is not one of them)."""
         quiet = {f"tau_sin_{p}_{a}" for a in self.not_detected() for p in ("amp", "freq", "phase")}
-        quiet |= {f"rate_damping_{a}" for a in AXES}  # a nuisance: found or not, never a gap in the airframe
+        # nuisances: found or not, never a gap in the airframe
+        quiet |= {f"{n}_{a}" for a in AXES for n in ("rate_damping", "torque_limit")}
         return [k for k, e in self.estimates.items() if not e.determined and k not in quiet]
 
     def not_detected(self) -> list[str]:
@@ -311,9 +320,9 @@ class _Jitted:
     segment at once, and spread to the segments' own columns afterwards. G + 6 tangents, not
     G + 6 S."""
 
-    def __init__(self, pb: LogGrid, sine: bool, damping: bool = False):
-        G, S = n_global(sine, damping), pb.S
-        self.sine, self.damping = sine, damping
+    def __init__(self, pb: LogGrid, sine: bool, damping: bool = False, limit: bool = False):
+        G, S = n_global(sine, damping, limit), pb.S
+        self.sine, self.damping, self.limit = sine, damping, limit
         P = G + 6 * S
         T = np.zeros((G + 6, P))
         T[np.arange(G), np.arange(G)] = 1.0
@@ -324,7 +333,7 @@ class _Jitted:
         rows = np.arange(seg.size)
         self.cols = [G + (3 * S if i >= 3 else 0) + 3 * seg + i % 3 for i in range(6)]
         self.rows, self.G, self.P = rows, G, P
-        f = lambda x, N, sg: residuals(x, N, pb, sine, sg, damping)  # noqa: E731
+        f = lambda x, N, sg: residuals(x, N, pb, sine, sg, damping, limit)  # noqa: E731
         self.r = jax.jit(f)
         self._jt = jax.jit(
             lambda x, N, sg: jax.vmap(lambda v: jax.jvp(lambda y: f(y, N, sg), (x,), (v,))[1])(jnp.asarray(T))
@@ -409,7 +418,7 @@ def identify(
     td_step: float = 5e-3,
     td_max: float = 0.2,
     sinusoid: bool = True,
-    damping: bool = True,
+    nuisances: bool = True,
     J_known=None,
     Ta0: float = 0.05,
     iterations: int = 40,
@@ -417,13 +426,24 @@ def identify(
     progress=None,
 ) -> Fit:
     """Fit the log (see the module docstring); ``progress(i, n)`` is called along the td scan.
-    ``damping``: where the residuals are not white, also fit a rate damping (``_with_damping``).
+    ``nuisances``: where the residuals are not white, also try a rate damping and a torque limit
+    (``NUISANCES``).
 
     XLA's CPU multi-output fusion (``runtime.configure(cpu_flags=True)``) makes these scans,
     which stack every step's state, several times slower; tuning/identify.py leaves it off."""
     with jax.enable_x64(True):
         return _identify(
-            log, dt, segment, td_step, td_max, (sinusoid, damping), J_known, Ta0, iterations, scan_iterations, progress
+            log,
+            dt,
+            segment,
+            td_step,
+            td_max,
+            (sinusoid, nuisances),
+            J_known,
+            Ta0,
+            iterations,
+            scan_iterations,
+            progress,
         )
 
 
@@ -442,7 +462,7 @@ def pick_dt(log: FlightLog, td_step: float) -> float:
 
 
 def _identify(log, dt, segment, td_step, td_max, extras, J_known, Ta0, iterations, scan_iterations, progress):
-    sinusoid, damping = extras
+    sinusoid, nuisances = extras
     dt = pick_dt(log, td_step) if dt is None else float(dt)
     _check_grid(log, dt, segment, td_step, J_known)
     pb = LogGrid(log, dt, segment, J_known)
@@ -459,7 +479,7 @@ def _identify(log, dt, segment, td_step, td_max, extras, J_known, Ta0, iteration
         fn, x, cost, Jm, _, more = _with_sinusoid(fn, pb, x, N, sigma, cost, Jm, iterations, notes)
         its += more
     fit = _td_profile(fn, grid, (x, N, cost, Jm, its), sigma, iterations, scan_iterations)
-    fn, fit, r, white = _mismatch(fn, pb, grid, fit, sigma, damping, iterations, scan_iterations, notes)
+    fn, fit, r, white = _mismatch(fn, pb, grid, fit, sigma, nuisances, iterations, scan_iterations, notes)
     x, N, cost, Jm, its, chi2 = fit
     not_white = any(q > WHITE_LIMIT for q in white.values())
     robust = _sandwich(Jm, r, fn, pb) if not_white else None
@@ -488,24 +508,31 @@ def _identify(log, dt, segment, td_step, td_max, extras, J_known, Ta0, iteration
         white,
         "classical" if robust is None else "sandwich",
         fn.damping,
+        fn.limit,
     )
 
 
-def _mismatch(fn, pb: LogGrid, grid, fit, sigma, damping: bool, iterations: int, scan_iterations: int, notes):
+def _mismatch(fn, pb: LogGrid, grid, fit, sigma, nuisances: bool, iterations: int, scan_iterations: int, notes):
     """The fit's residuals and their whiteness (``_whiteness``); where they are not white and
-    ``damping``, the fit with a rate damping where it lowers the cost beyond chance
-    (``_with_damping``), td's profile again with it. Returns (fn, fit, residuals, whiteness)."""
+    ``nuisances``, the fit with a rate damping, then with a torque limit, each kept where it
+    lowers the cost beyond chance (``_with_nuisance``), td's profile again with what was kept.
+    Returns (fn, fit, residuals, whiteness)."""
     x, N, cost, Jm, its, chi2 = fit
     r = np.asarray(fn.r(x, N, jnp.asarray(sigma)))
     white = _whiteness(r, pb)
-    if not damping or all(q <= WHITE_LIMIT for q in white.values()):
+    if not nuisances or all(q <= WHITE_LIMIT for q in white.values()):
         return fn, fit, r, white
-    fd, xd, cd, Jd, more = _with_damping(fn, pb, x, N, sigma, cost, Jm, iterations, notes)
-    if fd is None:
-        return fn, (x, N, cost, Jm, its + more, chi2), r, white
-    fit = _td_profile(fd, grid, (xd, N, cd, Jd, its + more), sigma, iterations, scan_iterations)
-    r = np.asarray(fd.r(fit[0], fit[1], jnp.asarray(sigma)))
-    return fd, fit, r, _whiteness(r, pb)
+    kept = False
+    for what in NUISANCES:
+        fd, xd, cd, Jd, more = _with_nuisance(what, fn, pb, x, N, sigma, cost, Jm, iterations, notes)
+        its += more
+        if fd is not None:
+            fn, x, cost, Jm, kept = fd, xd, cd, Jd, True
+    if not kept:
+        return fn, (x, N, cost, Jm, its, chi2), r, white
+    fit = _td_profile(fn, grid, (x, N, cost, Jm, its), sigma, iterations, scan_iterations)
+    r = np.asarray(fn.r(fit[0], fit[1], jnp.asarray(sigma)))
+    return fn, fit, r, _whiteness(r, pb)
 
 
 def _check_grid(log, dt: float, segment: float, td_step: float, J_known) -> None:
@@ -554,27 +581,40 @@ def _with_sinusoid(fn, pb: LogGrid, x, N: int, sigma, cost, Jm, iterations: int,
     return fn, x, cost, Jm, False, its
 
 
-def _with_damping(fn, pb: LogGrid, x, N: int, sigma, cost, Jm, iterations: int, notes: list):
-    """The fit with a rate damping per axis (-kappa omega in eq. (2): the aerodynamic damping a
-    rotor's inflow gives, which the model lacks and which biases J and Ta where it is left out),
-    where it lowers the cost by more than chance would (chi-squared with 3 degrees of freedom at
-    p = 1e-3, 16.3, times the segment sandwich's dispersion: the residuals are not white here,
-    and correlated residuals lower any cost by more than white ones would): (fn, x, cost, Jm,
-    iterations), fn None where it does not."""
-    fd = _Jitted(pb, fn.sine, True)
+# What the model lacks that a real airframe often has, in the order the fit tries them: a rate
+# damping per axis (-kappa omega in eq. (2): the aerodynamic damping of the rotors' inflow,
+# which left out biases J high and Ta low), and a torque limit per axis (the rotors at their
+# limit while the log records the command beyond it, which left out biases J high).
+NUISANCES = ("damping", "limit")
+_NUISANCE_TEXT = {
+    "damping": "a rate damping (-c omega, which the simulator does not model)",
+    "limit": "a torque limit (the actuator's torque clipped, the logged command beyond it)",
+}
+
+
+def _with_nuisance(what: str, fn, pb: LogGrid, x, N: int, sigma, cost, Jm, iterations: int, notes: list):
+    """The fit with ``what`` (of ``NUISANCES``) added, where it lowers the cost by more than
+    chance would (chi-squared with 3 degrees of freedom at p = 1e-3, 16.3, times the segment
+    sandwich's dispersion: the residuals are not white here, and correlated residuals lower
+    any cost by more than white ones would): (fn, x, cost, Jm, iterations), fn None where it
+    does not. The torque limit starts at the commands' 95th percentile per axis: from there
+    its gradient reaches both ways (a limit above every torque has none)."""
+    flags = {**dict(damping=fn.damping, limit=fn.limit), what: True}
+    fd = _Jitted(pb, fn.sine, flags["damping"], flags["limit"])
     G = fn.G
-    xd, cd, Jd, its = _lm(fd, np.concatenate([x[:G], np.zeros(3), x[G:]]), N, sigma, iterations)
+    start = np.zeros(3) if what == "damping" else np.log(np.maximum(np.quantile(np.abs(pb.u), 0.95, axis=0), 1e-9))
+    xd, cd, Jd, its = _lm(fd, np.concatenate([x[:G], start, x[G:]]), N, sigma, iterations)
     r = np.asarray(fn.r(x, N, jnp.asarray(sigma)))
     robust = _sandwich(Jm, r, fn, pb)
     disp = 1.0 if robust is None else robust[1]
-    if cost - cd > DAMPING_CHI2 * disp:
+    text = _NUISANCE_TEXT[what]
+    if cost - cd > NUISANCE_CHI2 * disp:
         notes.append(
-            f"a rate damping (-c omega, which the simulator does not model) lowered the cost by {cost - cd:.4g} "
-            f"({(cost - cd) / disp:.3g} after the residuals' dispersion {disp:.3g}): it is fitted, and J and Ta are "
-            "given with it"
+            f"{text} lowered the cost by {cost - cd:.4g} ({(cost - cd) / disp:.3g} after the residuals' dispersion "
+            f"{disp:.3g}): it is fitted, and J and Ta are given with it"
         )
         return fd, xd, cd, Jd, its
-    notes.append("a rate damping did not lower the cost beyond chance: not fitted")
+    notes.append(f"{text} did not lower the cost beyond chance: not fitted")
     return None, x, cost, None, its
 
 
@@ -762,12 +802,12 @@ def _estimates(x, Jm, fn, pb: LogGrid, J_known, td_grid, chi2, td, td_step, hold
     step each way (mismatch can move the profile's minimum by a step and leave its 95% set that
     step alone), and no sinusoid is reported (a
     sinusoid cannot be told from what the model lacks: damping, saturation, flexible modes
-    leave torques at the manoeuvre's own frequencies). With the rate damping (``fn.damping``):
-    its c = kappa J per axis [N m s/rad], "determined" where beyond 3 standard errors of 0."""
+    leave torques at the manoeuvre's own frequencies). The nuisances where fitted
+    (``_nuisance_estimates``)."""
     sine, damping, G = fn.sine, fn.damping, fn.G
     cov_g, var, cond = _covariance(Jm, G, robust)
-    p = _split(x, sine, pb.S, damping)
-    std = _split(np.concatenate([np.sqrt(var), np.zeros(len(x) - G)]), sine, pb.S, damping)
+    p = _split(x, sine, pb.S, damping, fn.limit)
+    std = _split(np.concatenate([np.sqrt(var), np.zeros(len(x) - G)]), sine, pb.S, damping, fn.limit)
     est = {}
     b, sb = np.exp(p["log_b"]), std["log_b"]
     Jk = None if J_known is None else np.asarray(J_known, float)
@@ -784,17 +824,44 @@ def _estimates(x, Jm, fn, pb: LogGrid, J_known, td_grid, chi2, td, td_step, hold
     if sine:
         for i in range(3):
             est.update(_sine_estimates(i, p, std, cov_g, J_of[i], not_white))
-    for i, ax in enumerate(AXES if damping else ()):
-        c, sc = float(p["kappa"][i] * J_of[i]), float(std["kappa"][i] * J_of[i])
-        seen = abs(c) > 3 * sc
-        why = "" if seen else "not detected (within 3 standard errors of 0)"
-        est[f"rate_damping_{ax}"] = Estimate(
-            f"rate_damping_{ax}", c, sc, False, c - Z95 * sc, c + Z95 * sc, seen, "N m s/rad", why
-        )
+    peak = _torque_peak(pb, float(np.exp(p["log_Ta"])), int(round(td / pb.dt))) if fn.limit else None
+    est.update(_nuisance_estimates(fn, p, std, b * J_of, J_of, peak))
     est["td"] = _td_estimate(td_grid, chi2, td, td_step, hold, robust, not_white)
     if cond > 1e8:
         notes.append(f"the physical parameters' normalised information matrix has condition number {cond:.3g}")
     return est, cond
+
+
+def _torque_peak(pb: LogGrid, Ta: float, N: int) -> np.ndarray:
+    """The largest actuator torque per axis, in the commands' unit: eq. (5)'s response to the
+    held commands delayed N grid steps, as ``simulate`` drives the plant with it."""
+    ud = pb.u[np.maximum(np.arange(len(pb.u)) - N, 0)]
+    a, tau, peak = math.exp(-pb.dt / Ta), ud[0].copy(), np.abs(ud[0])
+    for uk in ud:
+        tau = a * tau + (1 - a) * uk
+        peak = np.maximum(peak, np.abs(tau))
+    return peak
+
+
+def _nuisance_estimates(fn, p: dict, std: dict, scale, J_of, tau_max) -> dict:
+    """The rate damping c = kappa J per axis [N m s/rad], "determined" where beyond 3 standard
+    errors of 0, and the torque limit per axis [N m] (``scale``: N m per unit command),
+    "determined" where its 95% interval lies below the largest actuator torque ``tau_max`` (in the
+    commands' unit): some torque reaches it."""
+    est = {}
+    for i, ax in enumerate(AXES if fn.damping else ()):
+        c, sc = float(p["kappa"][i] * J_of[i]), float(std["kappa"][i] * J_of[i])
+        why = "" if abs(c) > 3 * sc else "not detected (within 3 standard errors of 0)"
+        est[f"rate_damping_{ax}"] = Estimate(
+            f"rate_damping_{ax}", c, sc, False, c - Z95 * sc, c + Z95 * sc, not why, "N m s/rad", why
+        )
+    for i, ax in enumerate(AXES if fn.limit else ()):
+        L = float(np.exp(p["log_L"][i]))
+        e = _positive(f"torque_limit_{ax}", L * float(scale[i]), float(std["log_L"][i]), "N m")
+        if not e.hi < tau_max[i] * float(scale[i]):
+            e.determined, e.why = False, "not detected (no torque reaches it)"
+        est[e.name] = e
+    return est
 
 
 def _covariance(Jm, G: int, robust):
@@ -900,7 +967,7 @@ def simulated(fit: Fit, log: FlightLog):
     """The fit's simulation at the grid (t [s], (S (L + 1)) times, Theta, omega), for the plot."""
     pb = LogGrid(log, fit.dt, fit.segment, fit.J_known)
     with jax.enable_x64(True):
-        ys = np.asarray(simulate(jnp.asarray(fit.x), fit.N, pb, fit.sine, fit.damping))
+        ys = np.asarray(simulate(jnp.asarray(fit.x), fit.N, pb, fit.sine, fit.damping, fit.limit))
     t = pb.t0 + pb.dt * (np.arange(pb.S)[:, None] * pb.L + np.arange(pb.L + 1)[None])
     return t, ys
 
@@ -978,7 +1045,7 @@ def _sensors(fit: Fit, log: FlightLog) -> dict:
 
 def _head(fit: Fit, log: FlightLog, left: list, scale) -> str:
     """The identified file's first comment: the log, what it does not determine, the residuals'
-    verdict, the rate damping fitted, the torque scales of normalised commands."""
+    verdict, the nuisances fitted, the torque scales of normalised commands."""
     head = [f"identified by tuning/identify.py from {os.path.basename(log.source)} ({log.span[1] - log.span[0]:.1f} s)"]
     if left:
         head.append("the log does not determine " + ", ".join(left) + ": the paper's nominal values stand in")
@@ -989,6 +1056,13 @@ def _head(fit: Fit, log: FlightLog, left: list, scale) -> str:
         head.append(
             f"a rate damping -c omega was fitted (c [N m s/rad]: {c}); the simulator has none (the tuning's "
             "runs fly without it), J and Ta are the fit's with it"
+        )
+    if fit.limit:
+        seen = [(a, fit.estimates[f"torque_limit_{a}"]) for a in AXES]
+        found = ", ".join(f"{a} {e.value:.3g}" for a, e in seen if e.determined) or "none reached"
+        head.append(
+            f"a torque limit was fitted (the log's commands beyond what the rotors gave; [N m]: {found}); "
+            "[limits] u_limit is yours to set from it"
         )
     if fit.normalised:
         head.append(
@@ -1078,6 +1152,7 @@ def to_json(fit: Fit) -> dict:
         J_known=fit.J_known,
         sinusoid=fit.sine,
         rate_damping=fit.damping,
+        torque_limit=fit.limit,
         iterations=fit.iterations,
         notes=fit.notes,
         whiteness=dict(lags=WHITE_LAGS, limit=WHITE_LIMIT, white=fit.white, ljung_box_over_lags=fit.whiteness),
