@@ -290,7 +290,12 @@ class TuneResult:
             )
         if self.robust and not self.robust["rounds"][-1]["converged"]:
             last = self.robust["rounds"][-1]
-            why = "before a second search confirmed its last" if not last["added"] else "with airframes above its aim"
+            n = self.robust.get("clean_searches", 1)
+            why = (
+                f"before {n} searches in a row found nothing above its aim"
+                if not last["added"]
+                else "with airframes above its aim"
+            )
             lines.append(f"  the robust loop ended at its cap of {self.robust['cap']} rounds {why}")
         ev = self.slowing
         if ev is None:
