@@ -599,15 +599,20 @@ def _with_nuisance(what: str, fn, pb: LogGrid, x, N: int, sigma, cost, Jm, itera
     any cost by more than white ones would): (fn, x, cost, Jm, iterations), fn None where it
     does not. The torque limit starts at the commands' 95th percentile per axis: from there
     its gradient reaches both ways (a limit above every torque has none)."""
+    text = _NUISANCE_TEXT[what]
+    robust = _sandwich(Jm, np.asarray(fn.r(x, N, jnp.asarray(sigma))), fn, pb)
+    if robust is None:  # correlated residuals lower a cost by more than chi^2 says, and by how much is unknown
+        notes.append(
+            f"{text} not tried: {pb.S} segments are too few to tell it from chance "
+            "(a longer log or a shorter --segment)"
+        )
+        return None, x, cost, None, 0
+    disp = robust[1]
     flags = {**dict(damping=fn.damping, limit=fn.limit), what: True}
     fd = _Jitted(pb, fn.sine, flags["damping"], flags["limit"])
     G = fn.G
     start = np.zeros(3) if what == "damping" else np.log(np.maximum(np.quantile(np.abs(pb.u), 0.95, axis=0), 1e-9))
     xd, cd, Jd, its = _lm(fd, np.concatenate([x[:G], start, x[G:]]), N, sigma, iterations)
-    r = np.asarray(fn.r(x, N, jnp.asarray(sigma)))
-    robust = _sandwich(Jm, r, fn, pb)
-    disp = 1.0 if robust is None else robust[1]
-    text = _NUISANCE_TEXT[what]
     if cost - cd > NUISANCE_CHI2 * disp:
         notes.append(
             f"{text} lowered the cost by {cost - cd:.4g} ({(cost - cd) / disp:.3g} after the residuals' dispersion "
@@ -844,14 +849,16 @@ def _torque_peak(pb: LogGrid, Ta: float, N: int) -> np.ndarray:
 
 
 def _nuisance_estimates(fn, p: dict, std: dict, scale, J_of, tau_max) -> dict:
-    """The rate damping c = kappa J per axis [N m s/rad], "determined" where beyond 3 standard
-    errors of 0, and the torque limit per axis [N m] (``scale``: N m per unit command),
+    """The rate damping c = kappa J per axis [N m s/rad], "determined" where above 3 standard
+    errors (a negative one is no damping a frame has: other mismatch), and the torque limit per
+    axis [N m] (``scale``: N m per unit command),
     "determined" where its 95% interval lies below the largest actuator torque ``tau_max`` (in the
     commands' unit): some torque reaches it."""
     est = {}
     for i, ax in enumerate(AXES if fn.damping else ()):
         c, sc = float(p["kappa"][i] * J_of[i]), float(std["kappa"][i] * J_of[i])
-        why = "" if abs(c) > 3 * sc else "not detected (within 3 standard errors of 0)"
+        why = "" if c > 3 * sc else "not detected (within 3 standard errors of 0)"
+        why = "negative: no damping a frame has, other mismatch" if c < -3 * sc else why
         est[f"rate_damping_{ax}"] = Estimate(
             f"rate_damping_{ax}", c, sc, False, c - Z95 * sc, c + Z95 * sc, not why, "N m s/rad", why
         )
