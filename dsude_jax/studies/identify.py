@@ -851,9 +851,8 @@ def _torque_peak(pb: LogGrid, Ta: float, N: int) -> np.ndarray:
 def _nuisance_estimates(fn, p: dict, std: dict, scale, J_of, tau_max) -> dict:
     """The rate damping c = kappa J per axis [N m s/rad], "determined" where above 3 standard
     errors (a negative one is no damping a frame has: other mismatch), and the torque limit per
-    axis [N m] (``scale``: N m per unit command),
-    "determined" where its 95% interval lies below the largest actuator torque ``tau_max`` (in the
-    commands' unit): some torque reaches it."""
+    axis [N m] (``scale``: N m per unit command), "determined" where its 95% interval lies below
+    the largest actuator torque ``tau_max`` (in the commands' unit): some torque reaches it."""
     est = {}
     for i, ax in enumerate(AXES if fn.damping else ()):
         c, sc = float(p["kappa"][i] * J_of[i]), float(std["kappa"][i] * J_of[i])
