@@ -608,8 +608,7 @@ def _with_nuisance(what: str, fn, pb: LogGrid, x, N: int, sigma, cost, Jm, itera
         )
         return None, x, cost, None, 0
     disp = robust[1]
-    flags = {**dict(damping=fn.damping, limit=fn.limit), what: True}
-    fd = _Jitted(pb, fn.sine, flags["damping"], flags["limit"])
+    fd = _Jitted(pb, fn.sine, **{**dict(damping=fn.damping, limit=fn.limit), what: True})
     G = fn.G
     start = np.zeros(3) if what == "damping" else np.log(np.maximum(np.quantile(np.abs(pb.u), 0.95, axis=0), 1e-9))
     xd, cd, Jd, its = _lm(fd, np.concatenate([x[:G], start, x[G:]]), N, sigma, iterations)

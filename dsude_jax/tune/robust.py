@@ -173,16 +173,6 @@ def loop_record(t: Tuning, rounds: list) -> dict | None:
     return dict(rounds=rounds, margin=margin, aim=t.aim, cap=t.adversarial_rounds, clean_searches=t.clean_searches)
 
 
-def _clean_before(rounds: list) -> int:
-    """How many rounds in a row at the end of ``rounds`` found nothing above the aim."""
-    n = 0
-    for row in reversed(rounds):
-        if row["added"]:
-            break
-        n += 1
-    return n
-
-
 def robust_rounds(
     cfg: TuneConfig, jb: Job, refs: Refs, g, *, out: str | None = None, resume: bool = False,
     progress: Progress | None = None, stop=lambda: False,
@@ -221,7 +211,8 @@ def robust_rounds(
             break
         worst = found.worst(t.adversarial_members)
         over = [a for a in worst if a["score"] > t.aim]
-        clean = 1 + _clean_before(rounds) if not over else 0
+        # clean rounds in a row, this one included (an older robust.json has no counts; its clean row ended the loop)
+        clean = 1 + (rounds[-1].get("clean", 0) if rounds else 0) if not over else 0
         row = dict(
             round=r, search=found.summary(), worst=_brief(worst[0]), clean=clean,
             converged=clean >= t.clean_searches, added=[],
