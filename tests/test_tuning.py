@@ -329,7 +329,10 @@ def test_resume_continues_the_same_trajectory(tmp_path):
         np.testing.assert_array_equal(np.asarray(s.best_loss), np.asarray(straight.best_loss), err_msg=method)
         for a, b in zip(jax.tree_util.tree_leaves(straight.best_z), jax.tree_util.tree_leaves(s.best_z)):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=method)
-    np.testing.assert_array_equal(straight.search.sampler.mean, s.search.sampler.mean)
+    for a, b in zip(straight.search.sampler, s.search.sampler):  # CMA-ES's history, so its strategy
+        np.testing.assert_array_equal(a, b)
+    fresh = tu.make_method("hybrid", tn, **kw).sampler  # rebuilt from the arrays alone
+    np.testing.assert_array_equal(fresh.mean(straight.search), fresh.mean(s.search))
     for a, b in zip(jax.tree_util.tree_leaves(straight.grad.z), jax.tree_util.tree_leaves(s.grad.z)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     _tampered_checkpoints_are_refused(tmp_path, s, tn, kw, starts)
@@ -361,12 +364,12 @@ def _tampered_checkpoints_are_refused(tmp_path, s, tn, kw, starts):
 
     evil.write_bytes(pickle.dumps(Opens()))
     first = next(k for k in arrays if k.startswith("state.grad."))
-    asked = arrays["state.search.asked_z"].copy()
+    asked = arrays["state.search.sampler.asked"].copy()
     asked[0, 0, 0] += 1e-3
     cases = {
         str(evil): "not a tune.py checkpoint .it holds pickled objects, which are never loaded.",
         write("shape.npz", **{first: np.zeros((7, 3), arrays[first].dtype)}): "has shape",
-        write("cma.npz", **{"state.search.asked_z": asked}): "does not replay",
+        write("cma.npz", **{"state.search.sampler.asked": asked}): "does not replay",
         write("version.npz", meta=np.frombuffer(json.dumps({**meta, "version": 99}).encode(), np.uint8)): "version 99",
         write("extra.npz", **{"state.other": np.zeros(1)}): "fields this configuration does not",
     }

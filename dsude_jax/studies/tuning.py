@@ -21,14 +21,15 @@
   longest dead time, at least 1.5x td), resolved at dt) and its gradient
   method: optax steps on many starts at once, a rejected candidate undone and
   its step halved.
-- ``CMASearch``, ``RandomSearch``: gradient-free methods on the same problem;
+- ``CMASearch``, ``RandomSearch``: gradient-free methods on the same problem
+  (``search.CMAES``, ``search.GaussianSteps``: the ask/tell methods the
+  worst-case search shares);
   ``HybridSearch`` (the tune job's default): CMA-ES, then gradient steps from
   its best points. ``benchmarks/tuners.py`` compares them at equal wall time.
 """
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 from typing import Any, NamedTuple
 
@@ -43,6 +44,7 @@ from ..sim.metrics import OK, Metrics
 from ..sim.rollout import Options, batch_layout, evaluate
 from ..sim.scenario import Scenario, loop_rate, stiff_limit
 from ..validation import DSUDEInputError, channels
+from . import search
 from . import stability as st
 from .montecarlo import max_delay_steps
 from .uncertainty import Population, apply, sample_batch
@@ -717,6 +719,15 @@ class Tuner:
         best = np.where(ok, np.asarray(at_z[0]), np.inf)
         return TuneState(z, self.tx.init(z), np.ones(len(at_z[0])), 0, z, best, at_z)
 
+    def restored(self, s: TuneState, like=None) -> TuneState:
+        """A state read from a file (``checkpoint``) as the Tuner holds one: jax arrays for what it
+        differentiates, numpy for its bookkeeping (``at_z`` recomputed at the next step)."""
+        as_jax = lambda t: jax.tree_util.tree_map(jnp.asarray, t)  # noqa: E731
+        return TuneState(
+            as_jax(s.z), as_jax(s.opt_state), np.asarray(s.lr_scale), int(s.step), as_jax(s.best_z),
+            np.asarray(s.best_loss),
+        )  # fmt: skip
+
     def step(self, s: TuneState):
         """One optax step on every start; inadmissible candidates are undone. Returns (state, info).
 
@@ -781,32 +792,24 @@ def stable_designs(tuner: Tuner, g: DSUDEGains, scales=DESIGN_SCALES) -> list[tu
 # ---------------------------------------------------------------- gradient-free searches
 
 
-class _Randn:
-    """cma's ``randn`` option drawing from our own seeded Generator (cma's default is
-    numpy's global one), so that a search's history replays to the same strategy
-    (``checkpoint``)."""
-
-    def __init__(self, seed: int):
-        self.rng = np.random.default_rng(seed)
-
-    def __call__(self, *shape):
-        return self.rng.standard_normal(shape)
-
-
 class SearchState(NamedTuple):
-    """A gradient-free search's state. ``sampler`` is the cma strategy or the random search's
-    (centre, Generator); ``top`` the best few admissible points (z rows, losses) so far."""
+    """A gradient-free search's state: the method's own (``search.CMAESState``,
+    ``search.GaussianState``) and the best few admissible points so far (``top_loss``
+    ascending, inf where none yet; ``top_z`` their flat z rows)."""
 
     sampler: Any
     step: int
     best_z: Any  # gains class of (1, ...) unconstrained parameters
     best_loss: np.ndarray  # (1,)
-    top: tuple = ()  # ((loss, flat z), ...) best first
-    free: np.ndarray | None = None  # (n,) the flat z entries searched; the others (PID's u_max = inf) fixed
-    fixed: np.ndarray | None = None  # (n,) their values
-    # CMA-ES: every step's (candidates, losses); told again to a fresh strategy they rebuild
-    # it exactly, which is how a checkpoint stores the strategy without pickling it.
-    asked: tuple = ()
+    top_loss: np.ndarray  # (keep,)
+    top_z: np.ndarray  # (keep, n)
+    free: np.ndarray  # (n,) the flat z entries searched; the others (PID's u_max = inf) fixed
+    fixed: np.ndarray  # (n,) their values
+
+    @property
+    def top(self) -> np.ndarray:
+        """The admissible points kept (k, n), best first."""
+        return self.top_z[np.isfinite(self.top_loss)]
 
 
 def _flat(z) -> np.ndarray:
@@ -821,8 +824,9 @@ def _unflat(cls, X: np.ndarray):
 
 @dataclasses.dataclass
 class Search:
-    """Shared part of the gradient-free methods: candidates scored by ``Tuner`` on the same loss
-    and admissibility checks (an inadmissible candidate scores ``Tuner.fail_score``)."""
+    """Shared part of the gradient-free methods: a ``search`` method's candidates scored by
+    ``Tuner`` on the same loss and admissibility checks (an inadmissible candidate scores
+    ``Tuner.fail_score``, and the method is told inf for it)."""
 
     tuner: Tuner
     popsize: int = 16
@@ -836,26 +840,50 @@ class Search:
         per, m, _, ok = tn.score(_unflat(tn.constraint.gains_cls, np.where(s.free, X, s.fixed)))
         return np.where(ok, per, tn.fail_score), ok, m
 
-    def _first(self, starts: list, sampler) -> SearchState:
+    def init(self, starts: list) -> SearchState:
         """The state at the best admissible start (the first start if none is)."""
         X = _flat(self.tuner.stack(starts))
         free = np.isfinite(X[0])
-        s = SearchState(sampler, 0, None, np.array([np.inf]), (), free, np.where(free, 0.0, X[0]))
+        fixed = np.where(free, 0.0, X[0])
+        empty = (np.full(self.keep, np.inf), np.zeros((self.keep, X.shape[1])))
+        s = SearchState(None, 0, None, np.array([np.inf]), *empty, free, fixed)
         L, ok, _ = self.score(np.where(free, X, 0.0), s)
         i = int(np.argmin(np.where(ok, L, np.inf))) if ok.any() else 0
-        top, best_z, best_loss = self._record(s, X[i : i + 1], L[i : i + 1], ok[i : i + 1])
-        if best_z is None:
-            best_z = _unflat(self.tuner.constraint.gains_cls, X[i : i + 1])
-        return s._replace(best_z=best_z, best_loss=best_loss, top=top), np.where(free, X[i], 0.0)
+        s = self._record(s, X[i : i + 1], L[i : i + 1], ok[i : i + 1])
+        if s.best_z is None:
+            s = s._replace(best_z=_unflat(self.tuner.constraint.gains_cls, X[i : i + 1]))
+        x0 = np.where(free, X[i], 0.0)
+        return s._replace(sampler=self._start(self._method(free, fixed), x0, float(L[i]) if ok[i] else np.inf))
 
-    def _record(self, s: SearchState, X, L, ok) -> tuple:
-        top = list(s.top) + [(float(L[i]), np.asarray(X[i])) for i in np.flatnonzero(ok)]
-        top.sort(key=lambda t: t[0])
-        top = tuple(top[: self.keep])
-        if top and top[0][0] < float(s.best_loss[0]):
-            best_z = _unflat(self.tuner.constraint.gains_cls, np.where(s.free, top[0][1], s.fixed)[None])
-            return top, best_z, np.array([top[0][0]])
-        return top, s.best_z, s.best_loss
+    def step(self, s: SearchState):
+        method = self._method(s.free, s.fixed)
+        X, sampler = method.ask(s.sampler)
+        L, ok, m = self.score(X, s)
+        sampler = method.tell(sampler, X, self._told(L, ok))
+        s = self._record(s._replace(sampler=sampler, step=s.step + 1), X, L, ok)
+        return s, dict(loss=L, accepted=ok, metrics=m)
+
+    def restored(self, s: SearchState, like: SearchState) -> SearchState:
+        """A state read from a file (``checkpoint``), checked against ``like``, this
+        configuration's: the same gains searched, and the method's own check."""
+        if not (np.array_equal(s.free, like.free) and np.array_equal(s.fixed, like.fixed)):
+            raise ValueError("it searches other gains than this configuration")
+        return s._replace(step=int(s.step))
+
+    def _record(self, s: SearchState, X, L, ok) -> SearchState:
+        """``s`` with the admissible candidates among X kept in ``top`` and the best of all in best_z."""
+        n_top = int(np.isfinite(s.top_loss).sum())
+        loss = np.concatenate([s.top_loss[:n_top], np.asarray(L, np.float64)[ok]])
+        Z = np.concatenate([s.top_z[:n_top], np.asarray(X, np.float64)[ok]])
+        order = np.argsort(loss, kind="stable")[: self.keep]
+        top_loss = np.full(self.keep, np.inf)
+        top_z = np.zeros_like(s.top_z)
+        top_loss[: len(order)], top_z[: len(order)] = loss[order], Z[order]
+        s = s._replace(top_loss=top_loss, top_z=top_z)
+        if len(order) and top_loss[0] < float(s.best_loss[0]):
+            best_z = _unflat(self.tuner.constraint.gains_cls, np.where(s.free, top_z[0], s.fixed)[None])
+            return s._replace(best_z=best_z, best_loss=np.array([top_loss[0]]))
+        return s
 
     def best(self, s: SearchState):
         return self.tuner.best(s)
@@ -863,44 +891,45 @@ class Search:
 
 @dataclasses.dataclass
 class CMASearch(Search):
-    """CMA-ES (the ``cma`` package) in z, from the first start, ``popsize`` candidates a step."""
+    """CMA-ES (``search.CMAES``) in z, from the best admissible start, ``popsize`` candidates a step."""
 
-    def init(self, starts: list) -> SearchState:
-        import cma
+    def _method(self, free, fixed) -> search.CMAES:
+        fixed = {int(i): float(fixed[i]) for i in np.flatnonzero(~free)}
+        m = getattr(self, "_cma", None)  # the same object from step to step: it keeps the strategy
+        if m is None or m.fixed != fixed:
+            self._cma = m = search.CMAES(self.popsize, self.sigma, self.seed, fixed=fixed)
+        return m
 
-        s, x0 = self._first(starts, None)
-        opts = {"popsize": self.popsize, "randn": _Randn(self.seed), "verbose": -9, "seed": np.nan}
-        opts["fixed_variables"] = {int(i): float(s.fixed[i]) for i in np.flatnonzero(~s.free)} or None
-        return s._replace(sampler=cma.CMAEvolutionStrategy(x0, self.sigma, opts))
+    def _start(self, method, x0, value):
+        return method.init(x0)
 
-    def step(self, s: SearchState):
-        es = copy.deepcopy(s.sampler)
-        X = np.asarray(es.ask())
-        L, ok, m = self.score(X, s)
-        es.tell(list(X), L.tolist())
-        top, best_z, best_loss = self._record(s, X, L, ok)
-        info = dict(loss=L, accepted=ok, metrics=m)
-        s = s._replace(sampler=es, step=s.step + 1, best_z=best_z, best_loss=best_loss, top=top)
-        return s._replace(asked=s.asked + ((X, np.asarray(L, np.float64)),)), info
+    def _told(self, L, ok):
+        return L
+
+    def restored(self, s: SearchState, like: SearchState) -> SearchState:
+        s = super().restored(s, like)
+        if len(s.sampler.asked) != s.step:
+            raise ValueError(f"a CMA-ES history of {len(s.sampler.asked)} generations in {s.step} steps")
+        self._method(s.free, s.fixed).strategy(s.sampler)  # replays it, or refuses
+        return s
+
+    def mean(self, s: SearchState) -> np.ndarray:
+        return self._method(s.free, s.fixed).mean(s.sampler)
 
 
 @dataclasses.dataclass
 class RandomSearch(Search):
-    """(1 + popsize) random search in z: Gaussian steps of size sigma around the best admissible point."""
+    """(1 + popsize) random search in z (``search.GaussianSteps``): Gaussian steps of size sigma
+    around the best admissible point."""
 
-    def init(self, starts: list) -> SearchState:
-        s, x0 = self._first(starts, None)
-        return s._replace(sampler=(x0, np.random.default_rng(self.seed)))
+    def _method(self, free, fixed) -> search.GaussianSteps:
+        return search.GaussianSteps(self.popsize, self.sigma, self.seed, free=free)
 
-    def step(self, s: SearchState):
-        centre, rng = s.sampler
-        rng = copy.deepcopy(rng)
-        X = centre[None] + self.sigma * rng.standard_normal((self.popsize, centre.size)) * s.free
-        L, ok, m = self.score(X, s)
-        top, best_z, best_loss = self._record(s, X, L, ok)
-        centre = top[0][1] if top else centre
-        s = s._replace(sampler=(centre, rng), step=s.step + 1, best_z=best_z, best_loss=best_loss, top=top)
-        return s, dict(loss=L, accepted=ok, metrics=m)
+    def _start(self, method, x0, value):
+        return method.init(x0, value)
+
+    def _told(self, L, ok):
+        return np.where(ok, L, np.inf)
 
 
 class HybridState(NamedTuple):
@@ -947,11 +976,15 @@ class HybridSearch:
         grad = s.grad
         if grad is None:
             tn = self.tuner
-            X = np.stack([x for _, x in s.search.top] or [_flat(s.search.best_z)[0]])
+            X = s.search.top if len(s.search.top) else _flat(s.search.best_z)
             z = _unflat(tn.constraint.gains_cls, np.where(s.search.free, X, s.search.fixed))
             grad = tn.init_z(z)
         grad, info = self.tuner.step(grad)
         return HybridState(s.search, grad, s.step + 1), info
+
+    def restored(self, s: HybridState, like: HybridState) -> HybridState:
+        search = self.sampler.restored(s.search, like.search)
+        return s._replace(search=search, grad=None if s.grad is None else self.tuner.restored(s.grad))
 
     def best(self, s: HybridState):
         return self.tuner.best(s)

@@ -56,6 +56,7 @@ from ..sim.rollout import evaluate
 from ..sim.scenario import Scenario
 from ..validation import DSUDEInputError
 from . import montecarlo as mc
+from . import search
 from .uncertainty import Coordinate, Population, Sampler, apply, sample_batch
 
 # log-sum-exp temperature over the three channels' ratios (a ratio of 1 fails): 0.02
@@ -355,25 +356,23 @@ def _rounds(found: Found, lim: _Limits):
 
 
 def _ascend(problem: Problem, found: Found, start, refill, learning_rate: float, lim: _Limits) -> None:
-    """Projected gradient ascent from the points ``start`` (u, td index, noise key); a start
-    whose airframe fails is recorded and replaced by ``refill(n)``'s next n points."""
+    """Projected gradient ascent (``search.ProjectedAdam`` on the negated score) from the points
+    ``start`` (u, td index, noise key); a start whose airframe fails is recorded and replaced by
+    ``refill(n)``'s next n points, its moments reset."""
     u, idx, noise = (np.array(a) for a in start)
     n_grid = 1 if problem.support.td_grid is None else len(problem.support.td_grid)
-    b1, b2, eps = 0.9, 0.999, 1e-8  # Adam (Kingma and Ba), kept per start so that a restart resets it
-    m, v, t = np.zeros_like(u), np.zeros_like(u), np.zeros(len(u))
+    adam = search.ProjectedAdam(learning_rate)
+    s = adam.init(u)
     for _ in _rounds(found, lim):
-        s, g = problem.value_and_grad(u, idx, noise, found)
-        live = s <= 1.0
-        t = t + 1
-        m = b1 * m + (1 - b1) * g
-        v = b2 * v + (1 - b2) * g * g
-        step = learning_rate * (m / (1 - b1 ** t[:, None])) / (np.sqrt(v / (1 - b2 ** t[:, None])) + eps)
-        u = np.where(live[:, None], np.clip(u + step, 0.0, 1.0), u)
+        u, s = adam.ask(s)
+        score, g = problem.value_and_grad(u, idx, noise, found)
+        live = score <= 1.0
+        s = adam.tell(s, u, -score, -g, move=live)
         if n_grid > 1:
-            best, best_idx = problem.forward(u, idx, noise, found), idx
+            best, best_idx = problem.forward(s.x, idx, noise, found), idx
             for move in (-1, 1):
                 cand = np.clip(idx + move, 0, n_grid - 1)
-                s_c = problem.forward(u, cand, noise, found)
+                s_c = problem.forward(s.x, cand, noise, found)
                 better = s_c > best
                 best, best_idx = np.where(better, s_c, best), np.where(better, cand, best_idx)
             idx = best_idx
@@ -381,8 +380,9 @@ def _ascend(problem: Problem, found: Found, start, refill, learning_rate: float,
         dead = np.flatnonzero(~live)
         if dead.size:  # failed: recorded in found; these starts begin again from refill's points
             u_new, idx_new, noise_new = refill(dead.size)
-            u[dead], idx[dead], noise[dead] = u_new, idx_new, noise_new
-            m[dead], v[dead], t[dead] = 0.0, 0.0, 0.0
+            s = adam.restart(s, dead, u_new)
+            idx, noise = idx.copy(), noise.copy()
+            idx[dead], noise[dead] = idx_new, noise_new
 
 
 def _population_refill(problem: Problem, seed: int, drawn: int):
@@ -455,20 +455,14 @@ def _split(problem: Problem, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _cma(problem: Problem, found: Found, x0, sigma0: float, noise, seed: int, lim: _Limits) -> None:
-    """CMA-ES (the ``cma`` library) in [0, 1]^dimension from x0, a generation per round of
+    """CMA-ES (``search.CMAES``) in [0, 1]^dimension from x0, a generation per round of
     len(noise) candidates, candidate i with noise key ``noise[i]``; maximises the score."""
-    import cma
-
-    from .tuning import _Randn
-
-    batch = len(noise)
-    opts = {"bounds": [0.0, 1.0], "popsize": batch, "randn": _Randn(seed + 1), "seed": np.nan, "verbose": -9}
-    es = cma.CMAEvolutionStrategy(np.asarray(x0, np.float64), sigma0, opts)
+    es = search.CMAES(len(noise), sigma0, seed + 1, bounds=(0.0, 1.0))
+    s = es.init(x0)
     for _ in _rounds(found, lim):
-        x = np.clip(np.asarray(es.ask()), 0.0, 1.0)
+        x, s = es.ask(s)
         u, idx = _split(problem, x)
-        s = problem.forward(u, idx, noise, found)
-        es.tell(list(x), list(-s))
+        s = es.tell(s, x, -problem.forward(u, idx, noise, found))
 
 
 def cma_search(
