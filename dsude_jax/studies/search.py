@@ -29,7 +29,6 @@ built from both) drive these; a new method is a class here with ``init``/``ask``
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 from typing import Any, NamedTuple
 
@@ -93,8 +92,8 @@ class CMAES:
         return X if self.bounds is None else np.clip(X, *self.bounds)
 
     def strategy(self, s: CMAESState):
-        """The strategy after ``s``'s generations (not to be changed: a copy is asked). Raises
-        ValueError where a generation's candidates are not what this method asks there."""
+        """The strategy after ``s``'s generations (not to be changed). Raises ValueError where a
+        generation's candidates are not what this method asks there."""
         seen = self._memo.get("told")
         if seen is not None and _same(seen[0], s):
             return seen[1]
@@ -108,7 +107,10 @@ class CMAES:
         return es
 
     def ask(self, s: CMAESState) -> tuple[np.ndarray, CMAESState]:
-        es = copy.deepcopy(self.strategy(s))
+        # The strategy kept for s is asked itself, not a copy (a copy a generation costs as
+        # much as cma's own update): it leaves the memo, and asking s again replays s.
+        es = self.strategy(s)
+        del self._memo["told"]
         X = self._ask(es)
         self._memo["asked"] = (s, X, es)
         return X, s
@@ -119,7 +121,8 @@ class CMAES:
         if pending is not None and _same(pending[0], s) and np.array_equal(pending[1], X):
             es = pending[2]
         else:
-            es = copy.deepcopy(self.strategy(s))
+            es = self.strategy(s)
+            del self._memo["told"]
             if not np.array_equal(self._ask(es), X):
                 raise ValueError("CMA-ES: tell the candidates that ask gave for this state")
         es.tell(list(X), f.tolist())
