@@ -48,8 +48,9 @@ def save(name: str, data: dict, origin: dict | None = None) -> str:
     to benchmarks/results/<name>.json; returns the path."""
     os.makedirs(DIR, exist_ok=True)
     path = os.path.join(DIR, f"{name}.json")
+    origin = origin or provenance()  # before the file is opened: an emptied result file is a change
     with open(path, "w") as f:
-        json.dump({**(origin or provenance()), **data}, f, indent=1)
+        json.dump({**origin, **data}, f, indent=1)
         f.write("\n")
     print(f"wrote {os.path.relpath(path)}")
     return path
