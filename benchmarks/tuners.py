@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 
@@ -40,11 +39,14 @@ def main(argv=None) -> int:
     ap.add_argument("--presets", default="nominal,robust")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "tuners.json"))
     args = ap.parse_args(argv)
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from provenance import provenance
+
+    origin = provenance()  # the commit that runs, not whatever is checked out when it ends
 
     import dsude_jax as dj
 
     dj.runtime.configure(**dj.runtime.CLI)
-    import jax
     import numpy as np
 
     from dsude_jax import tune
@@ -121,10 +123,7 @@ def main(argv=None) -> int:
     with open(args.out, "w") as f:
         json.dump(
             dict(
-                command="python benchmarks/tuners.py " + " ".join(argv or sys.argv[1:]),
-                date=time.strftime("%Y-%m-%d"),
-                machine=f"{platform.machine()}, {os.cpu_count()} cores",
-                jax=jax.__version__,
+                **origin,
                 results=results,
                 median=[dict(preset=p, method=m, best_loss=v) for (p, m), v in med.items()],
                 ratios=ratio,
