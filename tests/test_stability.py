@@ -223,3 +223,21 @@ def test_trajectory_exponent_batched_equals_one_by_one():
         one, s1 = st.trajectory_exponent(sc, g)
         np.testing.assert_allclose(lam[i], float(one), rtol=1e-9)
         assert status[i] == int(s1) == dj.OK
+
+
+def test_split_stacks_give_the_same_bits():
+    """per_matrix splits a stack of matrices across threads: eigenvalues, eigenvectors and
+    inverses equal numpy's over the whole stack bit for bit, real and complex spectra mixed
+    (numpy gives a whole stack one dtype), for stacks above and below SPLIT_AT."""
+    rng = np.random.default_rng(4)
+    sym = rng.standard_normal((6, 2, 9, 9))
+    G = np.concatenate([sym + np.swapaxes(sym, -1, -2), rng.standard_normal((6, 2, 9, 9))])  # real, then complex
+    for stack in (G, G[:6], G[:2]):
+        for workers in (2, 3):
+            for f in (np.linalg.eigvals, np.linalg.inv):
+                want, got = f(stack), st.per_matrix(f, stack, workers)
+                assert got.dtype == want.dtype and np.array_equal(got, want), f.__name__
+            lam, V = st.per_matrix(np.linalg.eig, stack, workers)
+            want = np.linalg.eig(stack)
+            assert np.array_equal(lam, want.eigenvalues) and np.array_equal(V, want.eigenvectors)
+    assert np.isrealobj(st.per_matrix(np.linalg.eigvals, G[:6], 3))  # the symmetric ones alone: real

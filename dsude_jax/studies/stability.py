@@ -224,8 +224,39 @@ def rightmost_root(A0, A1, td: float, M: int = 12) -> np.ndarray:
 def loop_roots(A0, A1, td: float, M: int = 12) -> np.ndarray:
     """Characteristic roots of the linear loop (collocation for td > 0), (..., n (M+1)) complex."""
     if td == 0:
-        return np.linalg.eigvals(A0 + A1)
-    return np.linalg.eigvals(delay_generator(A0, A1, td, M))
+        return per_matrix(np.linalg.eigvals, A0 + A1)
+    return per_matrix(np.linalg.eigvals, delay_generator(A0, A1, td, M))
+
+
+# A stack of at least this many matrices is split across threads (``per_matrix``).
+SPLIT_AT = 8
+_POOLS: dict = {}
+
+
+def per_matrix(f, G: np.ndarray, workers: int | None = None):
+    """numpy.linalg's ``f`` (eigvals, eig, inv) over the stack G (..., m, m), the stack split
+    across ``workers`` threads (None: one per CPU of this process). LAPACK goes one matrix at
+    a time and numpy releases the GIL around it, so the parts run at once and every matrix's
+    result is the one f gives it alone: the same bits as f(G). The tuner's linear checks are
+    such stacks (candidates x channels of collocation matrices), computed on the host while
+    the simulation runs."""
+    import concurrent.futures
+    import os
+
+    G = np.asarray(G)
+    batch = G.shape[:-2]
+    n = int(np.prod(batch))
+    if workers is None:
+        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    if workers < 2 or n < max(SPLIT_AT, workers):
+        return f(G)
+    if workers not in _POOLS:
+        _POOLS[workers] = concurrent.futures.ThreadPoolExecutor(workers)
+    flat = G.reshape((n,) + G.shape[-2:])
+    parts = list(_POOLS[workers].map(f, np.array_split(flat, workers)))
+    if isinstance(parts[0], tuple):  # eig: (eigenvalues, eigenvectors)
+        return tuple(np.concatenate(p).reshape(batch + p[0].shape[1:]) for p in zip(*parts))
+    return np.concatenate(parts).reshape(batch + parts[0].shape[1:])
 
 
 # The dominant modes are the roots with |s| <= OMEGA_DOMINANT [rad/s]. Above it lie the
@@ -270,8 +301,8 @@ def damping_hinge(
     """
     n = A0.shape[-1]
     G = delay_generator(A0, A1, td, M)
-    lam, V = np.linalg.eig(G)
-    W = np.linalg.inv(V)  # rows: left eigenvectors with w^H v = 1
+    lam, V = per_matrix(np.linalg.eig, G)
+    W = per_matrix(np.linalg.inv, V)  # rows: left eigenvectors with w^H v = 1
     x, y = lam.real, lam.imag
     r = np.maximum(np.abs(lam), 1e-300)
     zeta = -x / r
