@@ -52,20 +52,23 @@ from dsude_jax import uncertainty as U
 from dsude_jax import tune
 from dsude_jax.tune import problem
 from dsude_jax.sim import scenario as scenario_mod
+from dsude_jax.studies import stability
 warnings.simplefilter("ignore", dj.DtWarning)
 ON = dj.Options()
 
 @contextlib.contextmanager
 def variant(name):
     # A per-call trick switched off: an option, or a rule of the static configuration.
-    saved = scenario_mod.FAST_TRIG_FROM
+    saved = scenario_mod.FAST_TRIG_FROM, stability.SPLIT_AT
     if name == "fast_trig":
         scenario_mod.FAST_TRIG_FROM = 10**9
+    if name == "linalg_split":
+        stability.SPLIT_AT = 10**9
     try:
         reverse = "checkpoint" if name == "adjoint" else "auto"
         yield dj.Options(reverse=reverse, cpu_chunk=0 if name == "cpu_chunk" else 128)
     finally:
-        scenario_mod.FAST_TRIG_FROM = saved
+        scenario_mod.FAST_TRIG_FROM, stability.SPLIT_AT = saved
 
 def timed(f):
     t0 = time.perf_counter(); f(); return time.perf_counter() - t0
@@ -99,8 +102,8 @@ def tune_call(preset, name):
 
 PATHS = {
     "montecarlo": (mc_call, ("cpu_chunk", "fast_trig")),
-    "tune_paper": (lambda n: tune_call("paper", n), ("adjoint", "fast_trig")),
-    "tune_nominal": (lambda n: tune_call("nominal", n), ("adjoint",)),
+    "tune_paper": (lambda n: tune_call("paper", n), ("adjoint", "fast_trig", "linalg_split")),
+    "tune_nominal": (lambda n: tune_call("nominal", n), ("adjoint", "linalg_split")),
 }
 out = {"devices": jax.device_count()}
 for path, (make, tricks) in PATHS.items():
@@ -126,6 +129,7 @@ TRICKS = {
     "adjoint": ("our reverse-mode scan instead of jax.checkpoint", "Options.reverse, adjoint.scan", "call"),
     "cpu_chunk": ("sequential chunks of 128 samples per CPU device", "Options.cpu_chunk", "call"),
     "fast_trig": ("our sin and cos from batch 32 on", "trig.sincos, scenario.FAST_TRIG_FROM", "call"),
+    "linalg_split": ("the linear checks' LAPACK stacks split across threads", "stability.per_matrix", "call"),
 }
 PATHS = ("montecarlo", "tune_paper", "tune_nominal")
 
