@@ -27,6 +27,24 @@ def commit() -> str:
     return head.stdout.strip() + ("+changes" if dirty.stdout.strip() else "")
 
 
+def cpu() -> str:
+    """The processor, as far as the OS names it: the model, its family (AMD's EPYC generations
+    share one model name) and whether it has AVX-512, which XLA's CPU code and the BLAS use
+    where it exists, so that the same code's timings and its float rounding differ between
+    two machines of one label."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            info = f.read()
+    except OSError:
+        return platform.processor() or "unknown CPU"
+    field = {}
+    for line in info.split("\n\n")[0].splitlines():
+        key, _, value = line.partition(":")
+        field[key.strip()] = value.strip()
+    isa = "AVX-512" if "avx512f" in field.get("flags", "").split() else "no AVX-512"
+    return f"{field.get('model name', 'unknown CPU')}, family {field.get('cpu family', '?')}, {isa}"
+
+
 def provenance() -> dict:
     """The command that ran, at which commit, when, where and on what."""
     import jax
@@ -37,7 +55,7 @@ def provenance() -> dict:
         command="python " + " ".join([os.path.relpath(sys.argv[0])] + sys.argv[1:]),
         commit=commit(),
         date=datetime.date.today().isoformat(),
-        machine=f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.system()}",
+        machine=f"{platform.machine()}, {os.cpu_count()} CPUs ({cpu()}), {platform.system()}",
         versions=f"python {platform.python_version()}, jax {jax.__version__}, jaxlib {jaxlib.__version__}, "
         f"numpy {numpy.__version__}",
     )
