@@ -89,6 +89,8 @@ def throughput_brief(d: dict) -> str:
 
 def tricks(d: dict) -> str:
     paths = {"montecarlo": "Monte Carlo", "tune_paper": "tune (paper)", "tune_nominal": "tune (nominal)"}
+    if "tune_cma" in d["all_on"]:
+        paths["tune_cma"] = "tune (paper, CMA-ES)"
     head = ["trick", "where", "switched off"] + [f"{v}: off / on" for v in paths.values()] + ["kept"]
     out = []
     for r in d["rows"]:
@@ -103,7 +105,9 @@ def tricks(d: dict) -> str:
     note = (
         f"All tricks on: Monte Carlo {d['mc_n'] / on['montecarlo']:.0f} runs/s ({d['mc_n']} airframes per call, "
         f"{d['devices']} devices), tune step {on['tune_paper']:.2f} s (paper preset) and "
-        f"{on['tune_nominal']:.2f} s (nominal preset). A ratio is the time with the trick off over the time "
+        f"{on['tune_nominal']:.2f} s (nominal preset)"
+        + (f", CMA-ES step {on['tune_cma']:.2f} s (paper preset)" if "tune_cma" in on else "")
+        + ". A ratio is the time with the trick off over the time "
         f"with every trick on: medians over {d['rounds']} rounds (per process) or {d['repeats']} alternating "
         'calls (per call); "-": the trick does not act on that path.'
     )

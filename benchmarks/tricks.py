@@ -9,7 +9,10 @@ Paths, each timed after a compiling call:
   paper`` (4 gain sets on the nominal airframe and 31 members: loss, gradient,
   linear checks) [s per step];
 - **tune (nominal)**: the same on ``--preset nominal`` (4 gain sets, one airframe,
-  dt 1 ms) [s per step].
+  dt 1 ms) [s per step];
+- **tune (paper, CMA-ES)**: one step of the CMA-ES phase that opens the job's default (hybrid)
+  method: a generation of candidates on the nominal airframe and the members, their linear
+  checks [s per step].
 
 Tricks set per process (XLA reads its flags once, JAX fixes its devices once)
 run in a process of their own beside one with every trick on, as the
@@ -53,6 +56,7 @@ from dsude_jax import tune
 from dsude_jax.tune import problem
 from dsude_jax.sim import scenario as scenario_mod
 from dsude_jax.studies import stability
+from dsude_jax.studies import tuning as tuning_mod
 warnings.simplefilter("ignore", dj.DtWarning)
 ON = dj.Options()
 
@@ -84,16 +88,21 @@ def mc_call(name):
             jax.block_until_ready(dj.evaluate(batch, g, options=opts).rms)
     return run
 
-def tune_call(preset, name):
+def tune_call(preset, name, cma=False):
     with variant(name) as opts:
         jb = tune.resolve(tune.TuneConfig.preset(preset))
         cfg = jb.cfg
         tuner, _ = problem.build_tuner(cfg, jb.sc, jb.pop)
         tuner.options = opts
         tuner.__post_init__()
-        state = [tuner.init(problem.starts_for(cfg, tuner, [dj.DSUDEGains.table1(), dj.DSUDEGains.table3()]))]
+        starts = problem.starts_for(cfg, tuner, [dj.DSUDEGains.table1(), dj.DSUDEGains.table3()])
+        if cma:
+            method = tuning_mod.CMASearch(tuner, popsize=cfg.tuning.popsize, sigma=cfg.tuning.sigma)
+        else:
+            method = tuner
+        state = [method.init(starts)]
         def step():
-            state[0] = tuner.step(state[0])[0]
+            state[0] = method.step(state[0])[0]
         step()  # compile under the variant: the static configuration is fixed when traced
     def run():
         with variant(name):
@@ -104,6 +113,7 @@ PATHS = {
     "montecarlo": (mc_call, ("cpu_chunk", "fast_trig")),
     "tune_paper": (lambda n: tune_call("paper", n), ("adjoint", "fast_trig", "linalg_split")),
     "tune_nominal": (lambda n: tune_call("nominal", n), ("adjoint", "linalg_split")),
+    "tune_cma": (lambda n: tune_call("paper", n, cma=True), ("fast_trig", "linalg_split")),
 }
 out = {"devices": jax.device_count()}
 for path, (make, tricks) in PATHS.items():
@@ -131,7 +141,7 @@ TRICKS = {
     "fast_trig": ("our sin and cos from batch 32 on", "trig.sincos, scenario.FAST_TRIG_FROM", "call"),
     "linalg_split": ("the linear checks' LAPACK stacks split across threads", "stability.per_matrix", "call"),
 }
-PATHS = ("montecarlo", "tune_paper", "tune_nominal")
+PATHS = ("montecarlo", "tune_paper", "tune_nominal", "tune_cma")
 
 
 def run_child(setting: str, args) -> dict:
