@@ -12,14 +12,25 @@ import sys
 DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 
 
+# What a benchmark writes (its results, the pages and figures rendered from them): a change there
+# is not a change of what is measured, so a second benchmark run after a first is still clean.
+OUTPUTS = ("benchmarks/results", "docs")
+
+
 def commit() -> str:
-    """The checkout's commit (short hash), "+changes" where tracked files differ from it."""
+    """The checkout's commit (short hash), "+changes" where tracked files other than
+    ``OUTPUTS`` differ from it."""
     import subprocess
 
     root = os.path.dirname(DIR)
     try:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True)
+        outside = [f":(top,exclude){p}" for p in OUTPUTS]
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", ":(top)", *outside],
+            cwd=root,
+            capture_output=True,
+        )
     except OSError:
         return "unknown (no git)"
     if head.returncode:
