@@ -99,7 +99,7 @@ def tricks(d: dict) -> str:
         out.append(
             [r["what"], f"`{r['where']}`", "per process" if r["switched"] == "process" else "per call"]
             + [f"{g[p]:.2f}" if p in g else "-" for p in paths]
-            + ["yes" if best >= 1.10 else "**no** (< 1.10 on every path)"]
+            + ["yes" if best >= 1.10 else "**not on this machine** (< 1.10 on every path)"]
         )
     on = d["all_on"]
     note = (
