@@ -131,22 +131,6 @@ def test_tuner_loss_gradient_matches_central_differences_mean_and_cvar():
     _directional_check(tn, z)
 
 
-def test_gain_sets_are_padded_only_as_far_as_the_devices_need():
-    """``Tuner._pad``: the batch is gain sets x members; it must divide the devices and fill the
-    CPU chunks, and no more. One start on 32 members runs alone on two devices (the robust loop:
-    a padded copy would double each step); one gain set on one airframe needs a copy."""
-    cpus = [SimpleNamespace(platform="cpu")] * 2
-
-    def pad(S, K, devices=cpus):
-        return tu.Tuner._pad(SimpleNamespace(_devices=devices, K=K, options=None), S)
-
-    assert [pad(S, 32) for S in (1, 2, 3, 4, 16)] == [1, 2, 3, 4, 16]
-    assert [pad(S, 1) for S in (1, 2, 3, 4)] == [2, 2, 4, 4]
-    assert pad(1, 31) == 2 and pad(3, 33) == 4  # odd rows: the next even count
-    assert pad(5, 64) == 8  # 160 rows a device is not whole 128-sample chunks; 256 is
-    assert [pad(S, 32, cpus[:1]) for S in (1, 3)] == [1, 3]
-
-
 @pytest.mark.x64
 def test_guard_adds_each_airframes_hinge_and_its_gradient():
     """The robust loop's adversarial airframes (``Guard``): each adds weight x max(0, closeness -

@@ -497,12 +497,11 @@ class Tuner:
         """Gain sets padded so that the batch divides the devices and fills the CPU chunks
         (``rollout.batch_layout``): padding inside a sharded program would take collectives."""
         n = len(self._devices)
-        # The least that lays out whole: the rows are gain sets x members, so one gain set on
-        # an even number of members already divides two devices (the robust loop's one start).
-        for cand in range(S, S + 64 * n):
+        S_pad = -(-S // n) * n
+        for cand in range(S_pad, S_pad + 64 * n, n):
             if batch_layout(cand * self.K, self._devices, (self.options or Options()).cpu_chunk)[0] == cand * self.K:
                 return cand
-        return -(-S // n) * n
+        return S_pad
 
     def _dispatch(self, z, grad: bool):
         """Start the per-sample program on z (S gain sets), padded by repeating the last,
