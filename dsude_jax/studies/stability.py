@@ -19,7 +19,9 @@ neither necessary nor sufficient here.
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
+import os
 import time
 from typing import NamedTuple
 
@@ -240,9 +242,6 @@ def per_matrix(f, G: np.ndarray, workers: int | None = None):
     result is the one f gives it alone: the same bits as f(G). The tuner's linear checks are
     such stacks (candidates x channels of collocation matrices), computed on the host while
     the simulation runs."""
-    import concurrent.futures
-    import os
-
     G = np.asarray(G)
     batch = G.shape[:-2]
     n = int(np.prod(batch))
