@@ -418,10 +418,10 @@ class Tuner:
                 (grads,) = pull(jnp.ones_like(per))
                 return per, m, grads
 
-            self._programs[S_pad] = (jax.jit(at), jax.jit(per_sample), self._guard_program(S_pad))
+            self._programs[S_pad] = (jax.jit(at), jax.jit(per_sample), self._guard_program())
         return self._programs[S_pad]
 
-    def _guard_program(self, S_pad: int):
+    def _guard_program(self):
         """The jitted hinge of every (gain set, guard airframe) pair (``Guard``) and its vjp; None
         without a guard. The airframes (the scenario's per-airframe rows) and ``active`` are
         arguments, not constants, so that ``hold`` swaps in the next round's set without a compile."""
@@ -449,15 +449,15 @@ class Tuner:
 
         return jax.jit(at), jax.jit(hinge)
 
-    def _guard_args(self, S_pad: int) -> tuple:
-        """The guard program's data for S_pad gain sets: each per-airframe row of the guard's
+    def _guard_args(self, S: int) -> tuple:
+        """The guard program's data for S gain sets: each per-airframe row of the guard's
         scenario and ``active``, tiled once per gain set and padded on the host to ``_guard_batch``
         (as ``_pad`` does the members' batch: padding inside a sharded program takes collectives)."""
         gd = self.guard
-        extra = self._guard_batch(S_pad) - S_pad * self.A
+        extra = self._guard_batch(S) - S * self.A
         leaves = jax.tree_util.tree_leaves(gd.scenario)
-        per = [pad_rows(np.tile(np.asarray(leaves[i]), (S_pad, 1)), extra) for i in _airframe_rows(leaves)]
-        active = np.tile(np.ones(self.A, bool) if gd.active is None else np.asarray(gd.active, bool), S_pad)
+        per = [pad_rows(np.tile(np.asarray(leaves[i]), (S, 1)), extra) for i in _airframe_rows(leaves)]
+        active = np.tile(np.ones(self.A, bool) if gd.active is None else np.asarray(gd.active, bool), S)
         return per, np.concatenate([active, np.zeros(extra, bool)])
 
     def hold(self, guard: Guard) -> None:
@@ -484,14 +484,14 @@ class Tuner:
         gd = self.guard
         return self.weights.fail + (0.0 if gd is None else gd.weight * gd.cap * gd.size)
 
-    def _guard_batch(self, S_pad: int) -> int:
-        """The guard program's batch for S_pad gain sets: S_pad x A, padded to the devices' layout."""
-        return batch_layout(S_pad * self.A, self._devices, (self.options or Options()).cpu_chunk)[0]
+    def _guard_batch(self, S: int) -> int:
+        """The guard program's batch for S gain sets: S x A, padded to the devices' layout."""
+        return batch_layout(S * self.A, self._devices, (self.options or Options()).cpu_chunk)[0]
 
-    def _guard_rows(self, zp, S_pad: int):
-        """Each of the S_pad gain sets of zp once per guard airframe, padded to ``_guard_batch``."""
-        extra = self._guard_batch(S_pad) - S_pad * self.A
-        return type(zp)(*(pad_rows(np.repeat(np.asarray(v), self.A, axis=0), extra) for v in zp))
+    def _guard_rows(self, z, S: int):
+        """Each of the S gain sets of z once per guard airframe, padded to ``_guard_batch``."""
+        extra = self._guard_batch(S) - S * self.A
+        return type(z)(*(pad_rows(np.repeat(np.asarray(v), self.A, axis=0), extra) for v in z))
 
     def _pad(self, S: int) -> int:
         """Gain sets padded so that the batch divides the devices and fills the CPU chunks
@@ -520,8 +520,9 @@ class Tuner:
         out = at(zrep) if grad else fwd(zrep)
         held = None
         if guard is not None:
-            zg = self._guard_rows(zp, S_pad)
-            held = (guard[0] if grad else guard[1])(zg, *self._guard_args(S_pad)), S_pad
+            # the S gain sets, not S_pad: the padding copies of the members' batch would double the guard's
+            zg = self._guard_rows(z, S)
+            held = (guard[0] if grad else guard[1])(zg, *self._guard_args(S))
         return out, mats, S, held
 
     def _damping(self, mats, grad: bool):
@@ -592,10 +593,8 @@ class Tuner:
     def _add_guard(self, held, S: int, loss, worst, grads):
         """The guard's hinges summed into each gain set's loss and gradient; a gain set on which
         a guard airframe failed gets that status (so ``simulated_ok`` refuses it)."""
-        A = self.A
-        out, S_pad = held
-        n = S_pad * A
-        by = lambda x: np.asarray(x)[:n].reshape((S_pad, A) + np.shape(x)[1:])[:S]  # noqa: E731
+        A, out = self.A, held
+        by = lambda x: np.asarray(x)[: S * A].reshape((S, A) + np.shape(x)[1:])  # noqa: E731
         h, (_, status) = out[0], out[1]
         loss = loss + by(h).astype(np.float64).sum(axis=1)
         active = np.ones(A, bool) if self.guard.active is None else np.asarray(self.guard.active, bool)
@@ -610,11 +609,9 @@ class Tuner:
     def guard_closeness(self, z) -> np.ndarray:
         """(S, A) each guard airframe's closeness to failing for the S gain sets in z (``Guard``)."""
         S = np.shape(z[0])[0]
-        S_pad = self._pad(S)
-        zp = type(z)(*(pad_rows(np.asarray(v), S_pad - S) for v in z))
-        at = self._program(S_pad)[2][0]
-        _, (c, _), _ = at(self._guard_rows(zp, S_pad), *self._guard_args(S_pad))  # the steps' program: no compile
-        return np.asarray(c, np.float64)[: S_pad * self.A].reshape(S_pad, self.A)[:S]
+        at = self._program(self._pad(S))[2][0]
+        _, (c, _), _ = at(self._guard_rows(z, S), *self._guard_args(S))  # the steps' program: no compile
+        return np.asarray(c, np.float64)[: S * self.A].reshape(S, self.A)
 
     def score(self, z, grad: bool = False):
         """(loss (S,), worst metrics, gradient in z or None, admissible (S,)) of S gain sets in
