@@ -227,6 +227,27 @@ def test_robust_loss_is_weighted_nominal_plus_mean_or_cvar_over_members():
         np.testing.assert_allclose(cvar_loss[i], 2.0 * each[0] + np.sort(each[1:])[-2:].mean() + damp[i], rtol=1e-6)
 
 
+def test_gradient_runs_in_one_starts_shape_shared_by_tuners_alike():
+    """The gradient of several gain sets runs in calls of one start's shape, the values those of
+    one call each, and a second Tuner alike (the robust loop's, with its one start) lowers the
+    same program, which the compilation cache then holds for it."""
+    members = _members(1, dtype="float32")
+    tn, again = tu.Tuner(members), tu.Tuner(members)
+    g = [dj.DSUDEGains.table1(), dj.DSUDEGains.table1()._replace(k1=3.0), dj.DSUDEGains.table1()._replace(k2=3.0)]
+    z = tn.stack(g)
+    calls = tn._dispatch(z, grad=True)[0]
+    n = tn._pad(1)
+    assert len(calls) == -(-3 // n) and {c[0].shape for c in calls} == {(n * tn.K,)}
+    loss, _, grad = tn.loss_and_grad(z)
+    for i in range(3):
+        one = again.loss_and_grad(type(z)(*(np.asarray(v)[i : i + 1] for v in z)))
+        np.testing.assert_allclose(loss[i], one[0][0], rtol=1e-6)
+        for a, b in zip(grad, one[2]):
+            np.testing.assert_allclose(a[i], b[0], rtol=1e-5, atol=1e-8)
+    zrep = type(z)(*(np.repeat(np.asarray(v)[:n], tn.K, axis=0) for v in z))
+    assert tn._program(n)[0].lower(zrep).as_text() == again._program(n)[0].lower(zrep).as_text()
+
+
 @pytest.mark.x64
 def test_failed_sample_gives_finite_loss_and_gradient():
     """A member that tips over costs ``fail`` with a zero, finite gradient: the gain set's loss
@@ -235,7 +256,7 @@ def test_failed_sample_gives_finite_loss_and_gradient():
     w = ALL_TERMS._replace(damping=0.0, slow=0.0)
     tn = tu.Tuner(sc.replace(td=np.array([[0.04], [0.3]])), weights=w)
     z = tn.stack([dj.DSUDEGains.table1()])
-    per_sample, m, grads = (jax.tree_util.tree_map(np.asarray, x) for x in tn._dispatch(z, grad=True)[0])
+    per_sample, m, grads = (jax.tree_util.tree_map(np.asarray, x) for x in tn._dispatch(z, grad=True)[0][0])  # one gain set: one call
     assert list(m.status) == [dj.OK, dj.LEFT_DOMAIN] and per_sample[1] == w.fail
     assert all(np.all(np.isfinite(a)) and np.all(a[1] == 0) and np.any(a[0] != 0) for a in grads)
     per, worst, grad = tn.loss_and_grad(z)

@@ -516,8 +516,20 @@ class Tuner:
         if self._mats is not None:
             zj = type(z)(*(jnp.asarray(v) for v in zp))
             mats = (zj, [np.asarray(a, np.float64) for a in self._mats(zj)])
-        at, fwd, guard = self._program(S_pad)
-        out = at(zrep) if grad else fwd(zrep)
+        _, fwd, guard = self._program(S_pad)
+        if grad:
+            # In calls of one start's shape (``_pad(1)`` gain sets, the last padded): the robust
+            # loop's Tuner, another object with one start, then finds the program this one
+            # compiled in the compilation cache (whose key is the program) instead of compiling
+            # its own.
+            n = self._pad(1)
+            calls = -(-S // n)
+            zc = type(z)(*(pad_rows(np.asarray(v), calls * n - S) for v in z))
+            zc = type(z)(*(np.repeat(v, self.K, axis=0) for v in zc)) if self.K > 1 else zc
+            at, rows = self._program(n)[0], n * self.K
+            out = [at(type(z)(*(v[i * rows : (i + 1) * rows] for v in zc))) for i in range(calls)]
+        else:
+            out = [fwd(zrep)]
         held = None
         if guard is not None:
             # the S gain sets, not S_pad: the padding copies of the members' batch would double the guard's
@@ -567,7 +579,8 @@ class Tuner:
         over the members but ``peak``: the nominal member's (member 0, no random inputs), whose
         run ``simulated_ok`` judges for oscillation as ``stability.simulate_verdict`` judges a
         scenario's."""
-        out, mats, S, held = pending
+        outs, mats, S, held = pending
+        out = jax.tree_util.tree_map(lambda *x: np.concatenate([np.asarray(a) for a in x]), *outs)
         K = self.K
         damp = self._damping(mats, len(out) == 3) if mats is not None else None
         per, m = np.asarray(out[0], np.float64), out[1]
