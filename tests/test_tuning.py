@@ -256,7 +256,8 @@ def test_failed_sample_gives_finite_loss_and_gradient():
     w = ALL_TERMS._replace(damping=0.0, slow=0.0)
     tn = tu.Tuner(sc.replace(td=np.array([[0.04], [0.3]])), weights=w)
     z = tn.stack([dj.DSUDEGains.table1()])
-    per_sample, m, grads = (jax.tree_util.tree_map(np.asarray, x) for x in tn._dispatch(z, grad=True)[0][0])  # one gain set: one call
+    (call,) = tn._dispatch(z, grad=True)[0]  # one gain set: one call
+    per_sample, m, grads = (jax.tree_util.tree_map(np.asarray, x) for x in call)
     assert list(m.status) == [dj.OK, dj.LEFT_DOMAIN] and per_sample[1] == w.fail
     assert all(np.all(np.isfinite(a)) and np.all(a[1] == 0) and np.any(a[0] != 0) for a in grads)
     per, worst, grad = tn.loss_and_grad(z)
