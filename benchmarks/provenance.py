@@ -17,12 +17,12 @@ DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 OUTPUTS = ("benchmarks/results", "docs")
 
 
-def commit() -> str:
+def commit(root: str | None = None) -> str:
     """The checkout's commit (short hash), "+changes" where tracked files other than
-    ``OUTPUTS`` differ from it."""
+    ``OUTPUTS`` differ from it; ``root``: another checkout's (default this one's)."""
     import subprocess
 
-    root = os.path.dirname(DIR)
+    root = root or os.path.dirname(DIR)
     try:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True)
         outside = [f":(top,exclude){p}" for p in OUTPUTS]

@@ -242,6 +242,24 @@ def main_job_profile(d: dict) -> str:
     return f"{_origin(d)} {note}\n\n{_table(['phase', 'wall [s]', 'of it compiling [s]', 'share'], out)}"
 
 
+def main_job_ab(d: dict) -> str:
+    """docs/performance.md: the main job of a baseline checkout and of this one, by phase (medians)."""
+    med, runs = d["medians"], d["runs"]
+    commits = {side: sorted({r["commit"] for r in runs if r["side"] == side}) for side in med}
+    cell = lambda v: f"{v[0]:.1f}" + ("" if v[1] is None else f" ({v[1]:.1f})")  # noqa: E731
+    out = [[p, cell(med["baseline"][p]), cell(med["this"][p]), f"{med['this'][p][0] / med['baseline'][p][0]:.2f}"]
+           for p in med["this"]]  # fmt: skip
+    walls = {s: ", ".join(f"{r['wall_s']:.0f}" for r in runs if r["side"] == s) for s in med}
+    note = (
+        f"`{d['job']}` of the baseline ({', '.join(commits['baseline'])}) and of this checkout "
+        f"({', '.join(commits['this'])}), alternately, {d['repeats']} runs each, every run with an empty "
+        f"compilation cache; medians, wall time with its compiling in brackets [s]; whole commands "
+        f"{walls['baseline']} s and {walls['this']} s. Every run's report equals this checkout's first "
+        f"one apart from times: {'yes' if d['same_report'] else 'no'}."
+    )
+    return f"{_origin(d)} {note}\n\n{_table(['phase', 'baseline', 'this', 'this / baseline'], out)}"
+
+
 def main_job_brief(d: dict) -> str:
     """The README's table: the main job's report on Table 1, Table 3 and the tuned gains."""
     rep = d["report"]
@@ -336,6 +354,7 @@ RENDER = {
     "main_job": main_job,
     "main_job_brief": main_job_brief,
     "main_job_profile": main_job_profile,
+    "main_job_ab": main_job_ab,
     "unconfigured": unconfigured,
     "robust_trade": robust_trade,
 }

@@ -109,6 +109,23 @@ def test_baselines_count_their_simulations(short_problem):
     assert c.forward == 8 and len(c.worst(1)) == 1
 
 
+def test_problems_alike_share_their_programs():
+    """A Problem built from the same scenario, support, controller, measure and limit as an
+    earlier one (other gains: the robust loop's rounds) reuses its jitted programs; one that
+    differs in any of those, by a value too small to print, gets its own."""
+    sc, pop = dj.paper_scenario(**SHORT), U.default_population()
+    p = W.Problem(sc, dj.DSUDEGains.table1(), pop, "rdsude", limit_deg=8.0)
+    q = W.Problem(sc, dj.DSUDEGains.table1()._replace(k1=2.0), pop, "rdsude", limit_deg=8.0)
+    assert q._forward is p._forward and q._grad is p._grad
+    tau = sc.tau_d._replace(const=np.asarray(sc.tau_d.const) * (1 + 1e-12))
+    for other in (
+        W.Problem(sc, dj.DSUDEGains.table1(), pop, "rdsude", limit_deg=8.0 + 1e-12),
+        W.Problem(sc, dj.DSUDEGains.table1(), pop, "rdsude", measure="rms", limit_deg=8.0),
+        W.Problem(sc.replace(tau_d=tau), dj.DSUDEGains.table1(), pop, "rdsude", limit_deg=8.0),
+    ):
+        assert other._forward is not p._forward
+
+
 def test_every_record_replays_from_its_params_and_noise_key():
     """Each method, with failures (and so the gradient search's restarts) forced by a low limit:
     every airframe a search records, simulated again from its reported params and noise key

@@ -40,6 +40,7 @@ gradient apart, by stage where it has stages), and the first failure's count.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 import time
@@ -273,22 +274,7 @@ class Problem:
         self.controller = controller
         self.measure, self.limit = measure, math.radians(limit_deg)
         self.limit_deg = float(limit_deg)
-        grid = self.support.td_grid
-        self._grid = None if grid is None else jnp.asarray(grid)
-
-        # the gains are an argument, not a constant: gain sets at one dt share the programs
-        # (the compilation cache's key is the program, not the Python function)
-        def run(u, idx, noise, g):
-            td = None if self._grid is None else self._grid[idx]
-            m = evaluate(apply(self.scenario, self.support.fields(u, td), noise), g, controller)
-            return closeness(m, measure, self.limit), m
-
-        def loss(u, idx, noise, g):
-            s, m = run(u, idx, noise, g)
-            return jnp.sum(jnp.where(s <= 1.0, s, 0.0)), (s, m)  # failed starts: no gradient
-
-        self._forward = jax.jit(run)
-        self._grad = jax.jit(jax.value_and_grad(loss, has_aux=True))
+        self._forward, self._grad = _programs(self.scenario, self.support, controller, measure, self.limit)
 
     def draws(self, seed: int, index: np.ndarray):
         """Population draws as (u, td index, noise key data)."""
@@ -321,6 +307,55 @@ class Problem:
         s, g = np.asarray(s, np.float64), np.asarray(g, np.float64)
         found.add(u, idx, noise, s, self._peak(m), s > 1.0, "gradient")
         return s, np.where(np.isfinite(g), g, 0.0)
+
+
+# The jitted objectives of the last few problems, by what they are built from: a Problem like an
+# earlier one (the robust loop's rounds, the report's search of the same gains' dt) reuses its
+# programs instead of tracing, lowering and loading them again.
+_PROGRAMS: collections.OrderedDict = collections.OrderedDict()
+PROGRAMS_KEPT = 8
+
+
+def _exact(x):
+    """A hashable stand-in for x that is equal only where x is: arrays by their bytes, not their
+    printed digits."""
+    if x is None or isinstance(x, (str, bool, int, float)):
+        return x
+    if dataclasses.is_dataclass(x):
+        return (type(x).__name__, *(_exact(getattr(x, f.name)) for f in dataclasses.fields(x)))
+    if isinstance(x, dict):
+        return tuple((k, _exact(v)) for k, v in sorted(x.items()))
+    if isinstance(x, (tuple, list)):
+        return (type(x).__name__, *(_exact(v) for v in x))
+    a = np.asarray(x)
+    if a.dtype == object:
+        raise TypeError(f"no exact key for {type(x).__name__}")
+    return a.dtype.str, a.shape, a.tobytes()
+
+
+def _programs(sc: Scenario, sup: Support, controller: str, measure: str, limit: float):
+    """(forward, value and gradient in u) of a problem: jitted, shared by problems alike."""
+    leaves, treedef = jax.tree_util.tree_flatten(sc)
+    key = (str(treedef), _exact(leaves), _exact(sup), controller, measure, float(limit))
+    if key in _PROGRAMS:
+        _PROGRAMS.move_to_end(key)
+        return _PROGRAMS[key]
+    grid = None if sup.td_grid is None else jnp.asarray(sup.td_grid)
+
+    # the gains are an argument, not a constant: gain sets at one dt share the programs
+    def run(u, idx, noise, g):
+        td = None if grid is None else grid[idx]
+        m = evaluate(apply(sc, sup.fields(u, td), noise), g, controller)
+        return closeness(m, measure, limit), m
+
+    def loss(u, idx, noise, g):
+        s, m = run(u, idx, noise, g)
+        return jnp.sum(jnp.where(s <= 1.0, s, 0.0)), (s, m)  # failed starts: no gradient
+
+    _PROGRAMS[key] = jax.jit(run), jax.jit(jax.value_and_grad(loss, has_aux=True))
+    while len(_PROGRAMS) > PROGRAMS_KEPT:
+        _PROGRAMS.popitem(last=False)
+    return _PROGRAMS[key]
 
 
 def _check_budget(name: str, budget_s, rounds, sims=None) -> None:
