@@ -504,12 +504,14 @@ class Tuner:
         return S_pad
 
     def _dispatch(self, z, grad: bool):
-        """Start the per-sample program on z (S gain sets), padded by repeating the last,
-        each repeated once per member on the host; not awaited (``_collect`` takes it)."""
+        """Start the per-sample programs on z (S gain sets), each gain set repeated once per member
+        on the host: the forward on the gain sets padded (``_pad``) by repeating the last, the
+        gradient in calls of one start's shape, the guard's on the S gain sets; not awaited
+        (``_collect`` takes them)."""
         S = np.shape(z[0])[0]
         S_pad = self._pad(S)
         zp = type(z)(*(pad_rows(np.asarray(v), S_pad - S) for v in z))
-        zrep = type(z)(*(np.repeat(v, self.K, axis=0) for v in zp)) if self.K > 1 else zp
+        per_member = lambda z: type(z)(*(np.repeat(v, self.K, axis=0) for v in z)) if self.K > 1 else z  # noqa: E731
         # The damping term's loop matrices (a small one-device program) are finished
         # before the sharded program starts; its eigenvalues are numpy, while it runs.
         mats = None
@@ -518,18 +520,16 @@ class Tuner:
             mats = (zj, [np.asarray(a, np.float64) for a in self._mats(zj)])
         _, fwd, guard = self._program(S_pad)
         if grad:
-            # In calls of one start's shape (``_pad(1)`` gain sets, the last padded): the robust
-            # loop's Tuner, another object with one start, then finds the program this one
-            # compiled in the compilation cache (whose key is the program) instead of compiling
-            # its own.
+            # ``_pad(1)`` gain sets a call, the last call padded: the robust loop's Tuner, another
+            # object with one start, then finds the program this one compiled in the compilation
+            # cache (whose key is the program) instead of compiling its own.
             n = self._pad(1)
             calls = -(-S // n)
-            zc = type(z)(*(pad_rows(np.asarray(v), calls * n - S) for v in z))
-            zc = type(z)(*(np.repeat(v, self.K, axis=0) for v in zc)) if self.K > 1 else zc
+            zc = per_member(type(z)(*(pad_rows(np.asarray(v), calls * n - S) for v in z)))
             at, rows = self._program(n)[0], n * self.K
             out = [at(type(z)(*(v[i * rows : (i + 1) * rows] for v in zc))) for i in range(calls)]
         else:
-            out = [fwd(zrep)]
+            out = [fwd(per_member(zp))]
         held = None
         if guard is not None:
             # the S gain sets, not S_pad: the padding copies of the members' batch would double the guard's

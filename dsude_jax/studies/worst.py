@@ -329,7 +329,7 @@ def _exact(x):
         return (type(x).__name__, *(_exact(v) for v in x))
     a = np.asarray(x)
     if a.dtype == object:
-        raise TypeError(f"no exact key for {type(x).__name__}")
+        return object()  # equal to nothing: a problem holding it gets programs of its own
     return a.dtype.str, a.shape, a.tobytes()
 
 
