@@ -112,12 +112,12 @@ def test_baselines_count_their_simulations(short_problem):
 def test_problems_alike_share_their_programs():
     """A Problem built from the same scenario, support, controller, measure and limit as an
     earlier one (other gains: the robust loop's rounds) reuses its jitted programs; one that
-    differs in any of those, by a value too small to print, gets its own."""
+    differs in any of those, by as little as one ulp, gets its own."""
     sc, pop = dj.paper_scenario(**SHORT), U.default_population()
     p = W.Problem(sc, dj.DSUDEGains.table1(), pop, "rdsude", limit_deg=8.0)
     q = W.Problem(sc, dj.DSUDEGains.table1()._replace(k1=2.0), pop, "rdsude", limit_deg=8.0)
     assert q._forward is p._forward and q._grad is p._grad
-    tau = sc.tau_d._replace(const=np.asarray(sc.tau_d.const) * (1 + 1e-12))
+    tau = sc.tau_d._replace(const=tuple(float(np.nextafter(x, 1.0)) for x in sc.tau_d.const))  # one ulp
     for other in (
         W.Problem(sc, dj.DSUDEGains.table1(), pop, "rdsude", limit_deg=8.0 + 1e-12),
         W.Problem(sc, dj.DSUDEGains.table1(), pop, "rdsude", measure="rms", limit_deg=8.0),
