@@ -326,6 +326,7 @@ class Tuner:
         self.K = _members(self.scenario)
         self.A = 0 if self.guard is None else self.guard.size
         self._programs = {}
+        self._guard_fns = None  # the guard's programs: one pair for every shape (``_guard_program``)
         sc = self.scenario
         first = lambda x: np.asarray(x, np.float64)[0] if np.ndim(x) == 2 else np.asarray(x, np.float64)  # noqa: E731
         # The controller's nominal model is shared by every member; member 0 is the nominal airframe.
@@ -424,9 +425,10 @@ class Tuner:
     def _guard_program(self):
         """The jitted hinge of every (gain set, guard airframe) pair (``Guard``) and its vjp; None
         without a guard. The airframes (the scenario's per-airframe rows) and ``active`` are
-        arguments, not constants, so that ``hold`` swaps in the next round's set without a compile."""
-        if self.guard is None:
-            return None
+        arguments, not constants, so that ``hold`` swaps in the next round's set without a compile.
+        Built once: the guard runs on the unpadded gain sets, whatever the members' padding."""
+        if self.guard is None or self._guard_fns is not None:
+            return self._guard_fns
         from .worst import closeness
 
         gd = self.guard
@@ -447,7 +449,8 @@ class Tuner:
             (grads,) = pull(jnp.ones_like(h))
             return h, aux, grads
 
-        return jax.jit(at), jax.jit(hinge)
+        self._guard_fns = jax.jit(at), jax.jit(hinge)
+        return self._guard_fns
 
     def _guard_args(self, S: int) -> tuple:
         """The guard program's data for S gain sets: each per-airframe row of the guard's
