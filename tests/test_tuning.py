@@ -191,6 +191,39 @@ def test_guard_adds_each_airframes_hinge_and_its_gradient():
 
 
 @pytest.mark.x64
+def test_guard_in_blocks_gives_one_runs_loss_and_skips_the_blocks_with_no_active_airframe():
+    """``Guard.block``: the airframes run a block a call, the last block padded; the loss,
+    gradient, status and closeness are those of one call over them all, and a block that holds no
+    active airframe is not run (its closeness NaN), nor does its diverging airframe count."""
+    members = _members(1)
+    sc = dj.paper_scenario(dtype="float64", dt=5e-3, noise_period=5e-3, **SMALL)
+    draws, keys = U.sample_batch(U.default_population(), sc, 4, np.arange(3))
+    draws = {k: np.array(v) for k, v in draws.items()}
+    draws["td"] = np.array([[0.06] * 3, [0.03] * 3, [0.3] * 3])  # the third, unlimited, leaves the domain
+    draws["u_limit"][2], draws["rate_limit"][2] = 1e3, 1e5
+    guarded = U.apply(sc.replace(max_delay_steps=80), draws, keys)
+    limit, margin, weight = np.radians(20.0), 0.02, 3.0
+    g = [dj.DSUDEGains.table1(), dj.DSUDEGains.table1()._replace(k1=3.0)]
+    for active in (np.array([True, True, False]), np.array([True, False, True])):
+        one, blocked = (
+            tu.Tuner(members, guard=tu.Guard(guarded, limit, margin, weight, active=active, block=b)) for b in (None, 2)
+        )
+        z = type(one.stack(g))(*(np.asarray(v, np.float64) for v in one.stack(g)))
+        assert blocked.guard.blocks == ([0] if not active[2] else [0, 1]) and one.guard.blocks == [0]
+        (l1, m1, g1), (l2, m2, g2) = one.loss_and_grad(z), blocked.loss_and_grad(z)
+        np.testing.assert_allclose(l2, l1, rtol=1e-12)
+        np.testing.assert_array_equal(m2.status, m1.status)
+        assert np.all(m1.status == dj.OK) == (not active[2])
+        for a, b in zip(g2, g1):
+            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-14)
+        c1, c2 = one.guard_closeness(z), blocked.guard_closeness(z)
+        np.testing.assert_allclose(c2[:, :2], c1[:, :2], rtol=1e-12)
+        assert np.isnan(c2[:, 2]).all() != bool(active[2])
+    with pytest.raises(dj.DSUDEInputError, match="limit, margin, weight, cap and block"):
+        blocked.hold(tu.Guard(guarded, limit, margin, weight, active=active))
+
+
+@pytest.mark.x64
 def test_robust_loss_is_weighted_nominal_plus_mean_or_cvar_over_members():
     K = 3
     members = _members(K)
@@ -512,7 +545,7 @@ def test_robust_loop_converges_after_clean_searches_in_a_row(monkeypatch):
     from dsude_jax import tune
     from dsude_jax.tune import result, robust
 
-    scores = iter([0.9, 0.2, 0.8, 0.3, 0.1, 0.9])  # the worst airframe's closeness, round by round
+    scores = iter([0.9, 0.2, 0.8, 0.3, 0.1, 0.5, 0.9])  # the worst airframe's closeness, round by round
     seeds = []
 
     class Found:
@@ -539,13 +572,48 @@ def test_robust_loop_converges_after_clean_searches_in_a_row(monkeypatch):
     monkeypatch.setattr(robust._Loop, "hold", lambda self, scenario: None)
     monkeypatch.setattr(robust._Loop, "tune", lambda self, r, over, progress, stop: {**tuned, "added": over})
     cfg = tune.TuneConfig.preset("paper", adversarial_rounds=8, check_seed=3)
-    assert cfg.tuning.clean_searches == 2 and cfg.tuning.aim == pytest.approx(0.65)
+    assert cfg.tuning.clean_searches == 3 and cfg.tuning.aim == pytest.approx(0.65)
     g, rounds, added, stopped = robust.robust_rounds(cfg, None, None, "gains")
-    assert [r["clean"] for r in rounds] == [0, 1, 0, 1, 2] and seeds == [4, 5, 6, 7, 8]
-    assert [r["converged"] for r in rounds] == [False] * 4 + [True] and len(added) == 2 and not stopped
-    lines = result._robust_lines(dict(rounds=rounds, margin=0.75, aim=0.65, cap=8, clean_searches=2), 20.0)
-    assert "until 2 searches in a row find none" in lines[1]
+    assert [r["clean"] for r in rounds] == [0, 1, 0, 1, 2, 3] and seeds == [4, 5, 6, 7, 8, 9]
+    assert [r["converged"] for r in rounds] == [False] * 5 + [True] and len(added) == 2 and not stopped
+    record = robust.loop_record(cfg.tuning, rounds)
+    lines = result._robust_lines(record, 20.0)
+    assert "until 3 searches in a row find none" in lines[1]
     assert lines[3].endswith("within the aim, searched again with the next seed") and lines[-1].endswith("done")
+    # the clean rounds after the last that tuned searched the gains that came out: the margin target counts them
+    assert result.confirming(record, 3) == [(7, 0.3, 16), (8, 0.1, 16), (9, 0.5, 16)]
+    assert result.confirming(dict(rounds=rounds[:3]), 3) == [] and result.confirming(None, 0) == []
+
+
+def test_margin_target_counts_the_robust_loops_confirming_searches():
+    """"worst airframe found within the margin" is the report's search and the robust loop's last
+    clean searches together (all of them on the tuned gains): met only if none of them found an
+    airframe past the margin, and its numbers name every search and the simulations in all."""
+    from dsude_jax.tune import result
+
+    row = dict(rms=[0.1] * 3, overshoot=[1.0] * 3)
+    search = dict(score=0.6, diverged=False, failed=False, peak_deg=[12.0, 3.0, 4.0], failures=[],
+                  simulations=dict(forward=3072, gradient=1024), stages=[dict(stage="corner screen", simulations=4096)])  # fmt: skip
+    clean = lambda r, c: dict(round=r, added=[], worst=dict(score=c), search=dict(simulations=dict(forward=4096, gradient=0)))  # noqa: E731
+    tuned = dict(round=1, added=[{}], worst=dict(score=0.9), search=dict(simulations=dict(forward=4096, gradient=0)))
+    rep = result.TuneResult(
+        airframe="a", scenario="s", notes=[], rms_window=[14, 16], switch_at=8.0, td=0.04, J_nominal=[0.1] * 3,
+        peak_after=5.0, check_seed=0, peak_limit_deg=20.0, margin=0.75, delay_factor=1.5, damping_min=0.3,
+        baseline="Table 1", nominal_reference="Table 3", nominal={"Table 1": row, "Table 3": row, "tuned": row},
+        worst={"tuned": search},
+    )  # fmt: skip
+    name = "worst airframe found within the margin (closeness <= 0.75, peak <= 15 deg)"
+    for rounds, met, numbers in (
+        (None, True, "closeness 0.600 (seed 0)"),
+        ([tuned, clean(2, 0.5), clean(3, 0.62)], True,
+         "closeness 0.600 (seed 0); the robust loop's confirming searches of these gains, seed 2: 0.500, 3: 0.620; "
+         "3 searches, 12288 simulations"),
+        ([clean(1, 0.8), tuned, clean(3, 0.5)], True, "seed 3: 0.500; 2 searches, 8192 simulations"),
+        ([tuned, clean(2, 0.76)], False, "seed 2: 0.760; 2 searches"),
+    ):  # fmt: skip
+        rep.robust = None if rounds is None else dict(rounds=rounds)
+        target = {t.name: t for t in rep.check_targets()}[name]
+        assert target.met == met and numbers in target.numbers, target
 
 
 def test_robust_round_start_tries_small_slowings_where_no_large_one_is_admissible():

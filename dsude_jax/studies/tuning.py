@@ -218,7 +218,9 @@ class Guard(NamedTuple):
     oscillates far past the limit has no gradient worth following (its peak is chaotic in the
     gains) and should rank as a clear failure, not as a thousand of them. A gain set on which
     one of them diverges is not admissible. ``active`` (A,) marks the airframes in use; the
-    others pad the batch to a fixed size, so that the rounds of a robust loop share one program."""
+    others pad the batch to a fixed size, so that the rounds of a robust loop share one program.
+    ``block`` airframes run in one call of that program (None: all at once), and a block with no
+    active airframe is not run: the first rounds' few airframes do not pay for the whole batch."""
 
     scenario: Scenario  # A airframes in one batch (``uncertainty.apply``) at the search's dt, T, peak_after
     limit: float  # the peak that fails [rad]
@@ -226,6 +228,14 @@ class Guard(NamedTuple):
     weight: float = 20.0
     active: Any = None  # (A,) bool; None: all
     cap: float = 1.0  # the hinge's largest value per airframe, over weight (closeness margin + cap and above)
+    block: int | None = None  # airframes a call (the last block padded by inactive copies); None: all
+
+    @property
+    def blocks(self) -> list[int]:
+        """The blocks (by index) that hold an active airframe: the ones a step runs."""
+        n, B = self.size, self.block or self.size
+        active = np.ones(n, bool) if self.active is None else np.asarray(self.active, bool)
+        return [b for b in range(-(-n // B)) if active[b * B : (b + 1) * B].any()]
 
     @property
     def size(self) -> int:
@@ -325,6 +335,7 @@ class Tuner:
         self._devices = list(self.devices or jax.local_devices())
         self.K = _members(self.scenario)
         self.A = 0 if self.guard is None else self.guard.size
+        self.B = 0 if self.guard is None else min(self.guard.block or self.A, self.A)  # airframes a guard call
         self._programs = {}
         self._guard_fns = None  # the guard's programs: one pair for every shape (``_guard_program``)
         sc = self.scenario
@@ -452,16 +463,21 @@ class Tuner:
         self._guard_fns = jax.jit(at), jax.jit(hinge)
         return self._guard_fns
 
-    def _guard_args(self, S: int) -> tuple:
-        """The guard program's data for S gain sets: each per-airframe row of the guard's
-        scenario and ``active``, tiled once per gain set and padded on the host to ``_guard_batch``
-        (as ``_pad`` does the members' batch: padding inside a sharded program takes collectives)."""
-        gd = self.guard
-        extra = self._guard_batch(S) - S * self.A
+    def _guard_args(self, S: int, b: int = 0) -> tuple:
+        """The guard program's data for S gain sets and the airframes of block b (``Guard.block``;
+        the last block padded by inactive copies of its first): each per-airframe row of the
+        guard's scenario and ``active``, tiled once per gain set and padded on the host to
+        ``_guard_batch`` (as ``_pad`` does the members' batch: padding inside a sharded program
+        takes collectives)."""
+        gd, A, B = self.guard, self.A, self.B
+        idx = np.arange(b * B, (b + 1) * B)
+        real = idx < A
+        idx = np.where(real, idx, b * B)
+        extra = self._guard_batch(S) - S * B
         leaves = jax.tree_util.tree_leaves(gd.scenario)
-        per = [pad_rows(np.tile(np.asarray(leaves[i]), (S, 1)), extra) for i in _airframe_rows(leaves)]
-        active = np.tile(np.ones(self.A, bool) if gd.active is None else np.asarray(gd.active, bool), S)
-        return per, np.concatenate([active, np.zeros(extra, bool)])
+        per = [pad_rows(np.tile(np.asarray(leaves[i])[idx], (S, 1)), extra) for i in _airframe_rows(leaves)]
+        active = (np.ones(A, bool) if gd.active is None else np.asarray(gd.active, bool))[idx] & real
+        return per, np.concatenate([np.tile(active, S), np.zeros(extra, bool)])
 
     def hold(self, guard: Guard) -> None:
         """Hold the gains to another set of airframes of the same batch (the robust loop's next
@@ -474,10 +490,12 @@ class Tuner:
         same = old_def == new_def and all(
             np.array_equal(a, b) for i, (a, b) in enumerate(zip(old, new)) if i not in rows
         )
-        if not same or (guard.limit, guard.margin, guard.weight, guard.cap) != (
-            self.guard.limit, self.guard.margin, self.guard.weight, self.guard.cap
+        if not same or (guard.limit, guard.margin, guard.weight, guard.cap, guard.block) != (
+            self.guard.limit, self.guard.margin, self.guard.weight, self.guard.cap, self.guard.block
         ):  # fmt: skip
-            raise DSUDEInputError("guard: another set of airframes at the same scenario, limit, margin, weight and cap")
+            raise DSUDEInputError(
+                "guard: another set of airframes at the same scenario, limit, margin, weight, cap and block"
+            )
         self.guard = guard
 
     @property
@@ -488,13 +506,13 @@ class Tuner:
         return self.weights.fail + (0.0 if gd is None else gd.weight * gd.cap * gd.size)
 
     def _guard_batch(self, S: int) -> int:
-        """The guard program's batch for S gain sets: S x A, padded to the devices' layout."""
-        return batch_layout(S * self.A, self._devices, (self.options or Options()).cpu_chunk)[0]
+        """The guard program's batch for S gain sets: S x B (a block), padded to the devices' layout."""
+        return batch_layout(S * self.B, self._devices, (self.options or Options()).cpu_chunk)[0]
 
     def _guard_rows(self, z, S: int):
-        """Each of the S gain sets of z once per guard airframe, padded to ``_guard_batch``."""
-        extra = self._guard_batch(S) - S * self.A
-        return type(z)(*(pad_rows(np.repeat(np.asarray(v), self.A, axis=0), extra) for v in z))
+        """Each of the S gain sets of z once per airframe of a guard block, padded to ``_guard_batch``."""
+        extra = self._guard_batch(S) - S * self.B
+        return type(z)(*(pad_rows(np.repeat(np.asarray(v), self.B, axis=0), extra) for v in z))
 
     def _pad(self, S: int) -> int:
         """Gain sets padded so that the batch divides the devices and fills the CPU chunks
@@ -536,8 +554,8 @@ class Tuner:
         held = None
         if guard is not None:
             # the S gain sets, not S_pad: the padding copies of the members' batch would double the guard's
-            zg = self._guard_rows(z, S)
-            held = (guard[0] if grad else guard[1])(zg, *self._guard_args(S))
+            zg, fn = self._guard_rows(z, S), guard[0] if grad else guard[1]
+            held = [(b, fn(zg, *self._guard_args(S, b))) for b in self.guard.blocks]
         return out, mats, S, held
 
     def _damping(self, mats, grad: bool):
@@ -607,27 +625,35 @@ class Tuner:
         return loss, worst, grads
 
     def _add_guard(self, held, S: int, loss, worst, grads):
-        """The guard's hinges summed into each gain set's loss and gradient; a gain set on which
-        a guard airframe failed gets that status (so ``simulated_ok`` refuses it)."""
-        A, out = self.A, held
-        by = lambda x: np.asarray(x)[: S * A].reshape((S, A) + np.shape(x)[1:])  # noqa: E731
-        h, (_, status) = out[0], out[1]
-        loss = loss + by(h).astype(np.float64).sum(axis=1)
+        """The guard's hinges (``held``: each run block's outputs) summed into each gain set's loss
+        and gradient; a gain set on which a guard airframe failed gets that status (so
+        ``simulated_ok`` refuses it)."""
+        A, B = self.A, self.B
         active = np.ones(A, bool) if self.guard.active is None else np.asarray(self.guard.active, bool)
-        status = np.where(active[None], by(status), OK).max(axis=1)
-        worst = worst._replace(status=np.maximum(np.asarray(worst.status), status))
-        if len(out) == 3:
-            # a failed airframe's hinge is constant: its gradient row is 0 (non-finite rows too)
-            g = [np.nan_to_num(by(v), nan=0.0, posinf=0.0, neginf=0.0).sum(axis=1) for v in out[2]]
-            grads = type(grads)(*(a + b for a, b in zip(grads, g)))
+        for b, out in held:
+            n = min(B, A - b * B)  # the block's airframes, its padding left out
+            by = lambda x, n=n: np.asarray(x)[: S * B].reshape((S, B) + np.shape(x)[1:])[:, :n]  # noqa: E731
+            h, (_, status) = out[0], out[1]
+            loss = loss + by(h).astype(np.float64).sum(axis=1)
+            status = np.where(active[None, b * B : b * B + n], by(status), OK).max(axis=1)
+            worst = worst._replace(status=np.maximum(np.asarray(worst.status), status))
+            if len(out) == 3:
+                # a failed airframe's hinge is constant: its gradient row is 0 (non-finite rows too)
+                g = [np.nan_to_num(by(v), nan=0.0, posinf=0.0, neginf=0.0).sum(axis=1) for v in out[2]]
+                grads = type(grads)(*(x + y for x, y in zip(grads, g)))
         return loss, worst, grads
 
     def guard_closeness(self, z) -> np.ndarray:
-        """(S, A) each guard airframe's closeness to failing for the S gain sets in z (``Guard``)."""
-        S = np.shape(z[0])[0]
-        at = self._program(self._pad(S))[2][0]
-        _, (c, _), _ = at(self._guard_rows(z, S), *self._guard_args(S))  # the steps' program: no compile
-        return np.asarray(c, np.float64)[: S * self.A].reshape(S, self.A)
+        """(S, A) each guard airframe's closeness to failing for the S gain sets in z (``Guard``);
+        NaN in the blocks that are not run (no active airframe)."""
+        S, A, B = np.shape(z[0])[0], self.A, self.B
+        at = self._program(self._pad(S))[2][0]  # the steps' program: no compile
+        zg, c = self._guard_rows(z, S), np.full((S, A), np.nan)
+        for b in self.guard.blocks:
+            n = min(B, A - b * B)
+            _, (cb, _), _ = at(zg, *self._guard_args(S, b))
+            c[:, b * B : b * B + n] = np.asarray(cb, np.float64)[: S * B].reshape(S, B)[:, :n]
+        return c
 
     def score(self, z, grad: bool = False):
         """(loss (S,), worst metrics, gradient in z or None, admissible (S,)) of S gain sets in

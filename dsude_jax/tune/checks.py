@@ -243,15 +243,19 @@ def engineer_report(
     progress: Progress | None = None,
     mc_out: str | None = None,
     adversarial: list | None = None,
+    robust: dict | None = None,
     clock: Phases | None = None,
 ) -> TuneResult:
     """The report of gain sets ``named`` (the references and the tuned ones) on the job's airframe;
     ``check``: run the Monte Carlo check and the worst-case search; ``adversarial``: the robust
-    loop's airframes, simulated again with the tuned gains; ``clock`` times its phases."""
+    loop's airframes, simulated again with the tuned gains; ``robust``: the loop's record
+    (``robust.loop_record``), whose confirming searches the margin target counts; ``clock`` times
+    its phases."""
     clock = clock or Phases()
     t = cfg.tuning
     controller, switch_at, sc = t.controller, float(t.switch_at), jb.sc
     rep = _header(cfg, jb, refs, named.get("tuned"))
+    rep.robust = robust
     with clock("report: nominal runs, linear loop, delay margins, exponent"):
         todo = {k: g for k, g in named.items() if k not in refs.nominal}
         rows = {**refs.nominal, **nominal_rows(sc, todo, controller, switch_at)}

@@ -182,8 +182,8 @@ class Tuning:
     adversarial_weight: float = _setting(finite, 20.0)
     falsify_sims: int = _setting(integer(1), 4096)
     # the loop ends after this many rounds in a row whose searches (each its own seed) find nothing
-    # above the aim: one seed's miss is not a verdict
-    clean_searches: int = _setting(integer(1), 2)
+    # above the aim: one seed's miss is not a verdict (docs/tuning.md, "When the loop stops")
+    clean_searches: int = _setting(integer(1), 3)
 
     def check(self) -> None:
         """Raise DSUDEInputError naming the first field whose value is not allowed."""

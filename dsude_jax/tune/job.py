@@ -81,9 +81,9 @@ def run(
     files.gains(g_best)
     named = {**refs.named, "tuned": g_best}
     rep = engineer_report(cfg, jb, named, refs, check=not interrupted, progress=progress,
-                          mc_out=files.path("mc_check"), adversarial=added, clock=clock)  # fmt: skip
+                          mc_out=files.path("mc_check"), adversarial=added, robust=loop_record(t, rounds),
+                          clock=clock)  # fmt: skip
     rep.interrupted = interrupted
-    rep.robust = loop_record(t, rounds)
     rep.verified = rep.verified_block()
     files.gains(g_best, verified=rep.verified)
     rep.tuning_line = _tuning_line(t, state.step, tuner.K, wall, loss_best)

@@ -106,13 +106,21 @@ class TuneResult:
             peak = "diverged" if w["diverged"] else f"worst peak {max(w['peak_deg']):.2f} deg"
             found = f"{len(w['failures'])} failing airframes kept, " if w["failed"] else ""
             rows.append((SEARCH_TARGET, not w["failed"], f"{search_line(w, self.check_seed)}: {found}{peak}"))
-            mg = self.margin
+            mg, more = self.margin, confirming(self.robust, self.check_seed)
+            sims = w["simulations"]["forward"] + w["simulations"]["gradient"] + sum(n for _, _, n in more)
+            also = (
+                f"; the robust loop's confirming searches of these gains, seed "
+                + ", ".join(f"{s}: {c:.3f}" for s, c, _ in more)
+                + f"; {1 + len(more)} searches, {sims} simulations"
+                if more
+                else ""
+            )
             rows.append(
                 (
                     f"worst airframe found within the margin (closeness <= {mg:g}, peak <= "
                     f"{mg * self.peak_limit_deg:g} deg)",
-                    w["score"] <= mg,
-                    "diverged" if w["diverged"] else f"closeness {w['score']:.3f}",
+                    max([w["score"], *(c for _, c, _ in more)]) <= mg,
+                    ("diverged" if w["diverged"] else f"closeness {w['score']:.3f} (seed {self.check_seed})") + also,
                 )
             )
         a = self.adversarial_check
@@ -331,6 +339,18 @@ def search_line(w: dict, seed: int) -> str:
     sims = w["simulations"]["forward"] + w["simulations"]["gradient"]
     stages = " + ".join(f"{s['simulations']} {s['stage']}" for s in w["stages"])
     return f"combined search, {sims} simulations ({stages}), seed {seed}"
+
+
+def confirming(robust: dict | None, check_seed: int) -> list[tuple[int, float, int]]:
+    """The robust loop's last rounds that added no airframe: searches of the gains that came out
+    of it, as (seed, closeness of the worst found, simulations); empty without the loop."""
+    out = []
+    for r in reversed((robust or {}).get("rounds", [])):
+        if r["added"]:
+            break
+        sims = r["search"]["simulations"]
+        out.append((check_seed + r["round"], r["worst"]["score"], sims["forward"] + sims["gradient"]))
+    return out[::-1]
 
 
 def _robust_lines(robust: dict, limit_deg: float) -> list[str]:

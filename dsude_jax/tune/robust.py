@@ -20,10 +20,15 @@ from .problem import Job, Progress, build_tuner, emit
 from .result import _jsonable
 
 
+# The guard's airframes a call: four rounds' worth at the default 8 a round. The first rounds
+# hold few airframes, and a block with none of them is not run (``tuning.Guard.block``).
+GUARD_BLOCK = 32
+
+
 def _guard(scenario: Scenario, airframes: list[dict], capacity: int, t: Tuning) -> tu.Guard:
     """The adversarial airframes (``Found.worst``'s dicts) as the Tuner's ``Guard``: their params
     and noise keys in one batch at the search's ``scenario``, padded to ``capacity`` rows by
-    inactive copies of the first (one program for every round)."""
+    inactive copies of the first (one program for every round), run ``GUARD_BLOCK`` a call."""
     rows = airframes + [airframes[0]] * (capacity - len(airframes))
     fields = {k: np.asarray([a["params"][k] for a in rows], np.float64) for k in rows[0]["params"]}
     noise = np.asarray([a["noise_key"] for a in rows], np.uint32)
@@ -33,6 +38,7 @@ def _guard(scenario: Scenario, airframes: list[dict], capacity: int, t: Tuning) 
         margin=t.aim,
         weight=float(t.adversarial_weight),
         active=np.arange(capacity) < len(airframes),
+        block=GUARD_BLOCK,
     )
 
 
