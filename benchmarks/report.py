@@ -317,6 +317,26 @@ def robust_trade(d: dict) -> str:
     return f"{_origin(d)} {note}\n\n{_table(head, out)}"
 
 
+def margin_seeds(d: dict) -> str:
+    """docs/tuning.md: the report's margin verdict over its search's seed, per gain file."""
+    head = ["gains", "seeds", "worst found: median closeness", "max (peak [deg])", "past the margin", "failures"]
+    out, sims = [], 0
+    for name, r in d["sets"].items():
+        seeds = [x["seed"] for x in r["rows"]]
+        top = max(r["rows"], key=lambda x: x["closeness"])
+        peak = "diverged" if any(p is None for p in top["peak_deg"]) else f"{max(top['peak_deg']):.1f}"
+        run = seeds == list(range(seeds[0], seeds[-1] + 1))
+        span = f"{seeds[0]}-{seeds[-1]}" if run else ", ".join(map(str, seeds))
+        out.append([f"`{name}`", span, f"{r['median']:.3f}", f"{r['max']:.3f} ({peak}, seed {top['seed']})",
+                    f"{r['past_margin']} of {len(seeds)}", f"{r['failed']} of {len(seeds)}"])  # fmt: skip
+        sims, margin = r["sims"], r["margin"]
+    note = (
+        f"Airframe: {d['airframe']}. Each seed is the report's combined search ({sims} simulations, the Monte "
+        f"Carlo check's scenario); the margin is closeness {margin:g}."
+    )
+    return f"{_origin(d)} {note}\n\n{_table(head, out)}"
+
+
 def unconfigured(d: dict) -> str:
     rows, batches = d["rows"], [str(b) for b in d["batches"]]
     names = {
@@ -357,6 +377,7 @@ RENDER = {
     "main_job_ab": main_job_ab,
     "unconfigured": unconfigured,
     "robust_trade": robust_trade,
+    "margin_seeds": margin_seeds,
 }
 SOURCE = {
     "throughput_brief": "throughput",

@@ -586,16 +586,18 @@ def test_robust_loop_converges_after_clean_searches_in_a_row(monkeypatch):
 
 
 def test_margin_target_counts_the_robust_loops_confirming_searches():
-    """"worst airframe found within the margin" is the report's search and the robust loop's last
+    """ "worst airframe found within the margin" is the report's search and the robust loop's last
     clean searches together (all of them on the tuned gains): met only if none of them found an
     airframe past the margin, and its numbers name every search and the simulations in all."""
     from dsude_jax.tune import result
 
     row = dict(rms=[0.1] * 3, overshoot=[1.0] * 3)
     search = dict(score=0.6, diverged=False, failed=False, peak_deg=[12.0, 3.0, 4.0], failures=[],
-                  simulations=dict(forward=3072, gradient=1024), stages=[dict(stage="corner screen", simulations=4096)])  # fmt: skip
-    clean = lambda r, c: dict(round=r, added=[], worst=dict(score=c), search=dict(simulations=dict(forward=4096, gradient=0)))  # noqa: E731
-    tuned = dict(round=1, added=[{}], worst=dict(score=0.9), search=dict(simulations=dict(forward=4096, gradient=0)))
+                  simulations=dict(forward=3072, gradient=1024),
+                  stages=[dict(stage="corner screen", simulations=4096)])  # fmt: skip
+    sims = dict(simulations=dict(forward=4096, gradient=0))
+    clean = lambda r, c: dict(round=r, added=[], worst=dict(score=c), search=sims)  # noqa: E731
+    tuned = dict(round=1, added=[{}], worst=dict(score=0.9), search=sims)
     rep = result.TuneResult(
         airframe="a", scenario="s", notes=[], rms_window=[14, 16], switch_at=8.0, td=0.04, J_nominal=[0.1] * 3,
         peak_after=5.0, check_seed=0, peak_limit_deg=20.0, margin=0.75, delay_factor=1.5, damping_min=0.3,
@@ -617,8 +619,9 @@ def test_margin_target_counts_the_robust_loops_confirming_searches():
 
 
 def test_robust_round_start_tries_small_slowings_where_no_large_one_is_admissible():
-    """``_round_start`` with a capped hinge: the least-loss admissible of the gains and their
-    SLOWINGS; where none of those slowings passes the checks, of FINE_SLOWINGS (the same batch)."""
+    """``_round_start`` with a capped hinge, or a guard airframe past the limit (closeness 1): the
+    least-loss admissible of the gains and their SLOWINGS; where none of those slowings passes
+    the checks, of FINE_SLOWINGS (the same batch). Inside the limit, the gains themselves."""
     from dsude_jax.tune import robust
 
     g = dj.DSUDEGains.table1()
@@ -646,6 +649,10 @@ def test_robust_round_start_tries_small_slowings_where_no_large_one_is_admissibl
     start, move, own = robust._round_start(t, g, np.array([2.0]))
     assert move == (1.09, None) and t.batches == [1, 16, 16] and len(robust.FINE_SLOWINGS) == 15
     np.testing.assert_allclose(start.k1, g.k1 / 1.09)
+    for closeness, batches in ((1.2, [1, 16]), (0.99, [1])):
+        t = Tuner(admissible=1.3)
+        start, move, own = robust._round_start(t, g, np.array([0.5, closeness]))
+        assert t.batches == batches and move == ((1.25, None) if closeness > 1 else (1.0, None))
 
 
 def _cli(*args, cwd=None):

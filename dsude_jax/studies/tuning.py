@@ -515,14 +515,14 @@ class Tuner:
         return type(z)(*(pad_rows(np.repeat(np.asarray(v), self.B, axis=0), extra) for v in z))
 
     def _pad(self, S: int) -> int:
-        """Gain sets padded so that the batch divides the devices and fills the CPU chunks
-        (``rollout.batch_layout``): padding inside a sharded program would take collectives."""
+        """Gain sets padded so that the batch (gain sets x members) divides the devices and fills
+        the CPU chunks (``rollout.batch_layout``): padding inside a sharded program would take
+        collectives. None where the members alone do (one start of the paper preset's 32)."""
         n = len(self._devices)
-        S_pad = -(-S // n) * n
-        for cand in range(S_pad, S_pad + 64 * n, n):
+        for cand in range(S, S + 64 * n):
             if batch_layout(cand * self.K, self._devices, (self.options or Options()).cpu_chunk)[0] == cand * self.K:
                 return cand
-        return S_pad
+        return -(-S // n) * n
 
     def _dispatch(self, z, grad: bool):
         """Start the per-sample programs on z (S gain sets), each gain set repeated once per member

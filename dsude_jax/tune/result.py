@@ -109,7 +109,7 @@ class TuneResult:
             mg, more = self.margin, confirming(self.robust, self.check_seed)
             sims = w["simulations"]["forward"] + w["simulations"]["gradient"] + sum(n for _, _, n in more)
             also = (
-                f"; the robust loop's confirming searches of these gains, seed "
+                "; the robust loop's confirming searches of these gains, seed "
                 + ", ".join(f"{s}: {c:.3f}" for s, c, _ in more)
                 + f"; {1 + len(more)} searches, {sims} simulations"
                 if more

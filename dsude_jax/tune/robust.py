@@ -19,7 +19,6 @@ from .config import TuneConfig, Tuning
 from .problem import Job, Progress, build_tuner, emit
 from .result import _jsonable
 
-
 # The guard's airframes a call: four rounds' worth at the default 8 a round. The first rounds
 # hold few airframes, and a block with none of them is not run (``tuning.Guard.block``).
 GUARD_BLOCK = 32
@@ -76,18 +75,19 @@ def _slowed(g, moves) -> list:
 
 def _round_start(tuner: tu.Tuner, g, closeness: np.ndarray):
     """Where a robust round's steps start: ``g``, unless it is not admissible with the guard or
-    a guard airframe's hinge is at its cap (``closeness``: theirs at ``g``), and then the
-    admissible one of least loss of ``g`` and its slowed versions (``SLOWINGS``, or
-    ``FINE_SLOWINGS`` where no slowing of those is admissible). Returns (gains, (scale, channel
-    or None), g's own loss: inf where g is not admissible). A loop that a corner of the box drives
-    into a slew-limited oscillation or a spin has no useful gradient there (the capped hinge has
-    none); slowing the loop down leaves such a basin, and the steps that follow take back what it
+    a guard airframe fails with it or has its hinge at its cap (``closeness``: theirs at ``g``,
+    1 at the failure limit), and then the admissible one of least loss of ``g`` and its slowed
+    versions (``SLOWINGS``, or ``FINE_SLOWINGS`` where no slowing of those is admissible).
+    Returns (gains, (scale, channel or None), g's own loss: inf where g is not admissible). A loop
+    that a corner of the box drives past the limit, into a slew-limited oscillation or a spin, has
+    no useful gradient there (its peak is chaotic in the gains; the capped hinge has none at
+    all); slowing the loop down leaves such a basin, and the steps that follow take back what it
     costs. Where the gradient has something to say, a slowing would only trade one channel's
     accuracy for the hinge, and the steps alone do better."""
     gd = tuner.guard
     loss, _, _, ok = tuner.score(tuner.stack([g]), grad=True)  # the steps' program: nothing new to compile
     own = float(np.where(ok, loss, np.inf)[0])
-    if not isinstance(g, DSUDEGains) or (np.isfinite(own) and closeness.max() < gd.margin + gd.cap):
+    if not isinstance(g, DSUDEGains) or (np.isfinite(own) and closeness.max() < min(1.0, gd.margin + gd.cap)):
         return g, (1.0, None), own
     for slowings in (SLOWINGS, FINE_SLOWINGS):
         cands, moves = [g, *_slowed(g, slowings)], [(1.0, None), *slowings]
