@@ -18,9 +18,10 @@ followed by gradient steps from its best points ("hybrid"), or "adam",
 
 Then the robust loop (tuning.adversarial_rounds, 8 at most): a worst-case
 search of the population's support (dsude_jax.studies.worst.combined_search)
-on the gains; the airframes it finds above the margin (closeness 0.75, a
-15 deg peak against the 20 deg limit) join the members, held to the margin by
-a hinge; more gradient steps; until a search finds nothing above the margin.
+on the gains; the airframes it finds above the loop's aim (closeness 0.65, a
+13 deg peak against the 20 deg limit: the report's margin 0.75 less a buffer)
+join the members, held to the aim by a hinge; more gradient steps; until
+three searches in a row (each its own seed) find none.
 
 The report puts Table 1, Table 3, the baseline (--gains: the gains flown today)
 and the tuned gains side by side: nominal RMS, overshoot and peak after the
