@@ -223,6 +223,30 @@ def test_guard_in_blocks_gives_one_runs_loss_and_skips_the_blocks_with_no_active
         blocked.hold(tu.Guard(guarded, limit, margin, weight, active=active))
 
 
+def test_linear_checks_collocation_agrees_with_twice_the_nodes():
+    """The tuner's linear checks and damping term take the delay-aware roots at ``NODES``
+    collocation nodes: over Table 1, Table 3 and 126 gain sets around them (log-normal, 0.5 in
+    each log-gain), nominal and at the worst corner, the rightmost root and the least damping
+    ratio of the dominant modes agree with twice the nodes, so the verdicts do too."""
+    from dsude_jax.studies import stability as st
+
+    tn = tu.Tuner(_members(1))
+    rng = np.random.default_rng(0)
+    base = [dj.DSUDEGains.table1().per_channel(), dj.DSUDEGains.table3().per_channel()]
+    gs = base + [
+        dj.DSUDEGains(*(np.asarray(v) * np.exp(0.5 * rng.standard_normal(3)) for v in base[i % 2])) for i in range(126)
+    ]
+    g = dj.DSUDEGains(*(np.stack([getattr(x, f) for x in gs]) for f in dj.DSUDEGains._fields))
+    _, (A0, A1), (C0, C1) = tn._linearize(g)
+    for X0, X1, td in ((A0, A1, tn._td0), (C0, C1, tn._corner[1])):
+        lo, hi = (st.loop_roots(X0, X1, td, M) for M in (tu.NODES, 2 * tu.NODES))
+        right = [r.real.max(-1).max(-1) for r in (lo, hi)]
+        zeta = [st.least_damping(r).min(-1) for r in (lo, hi)]
+        assert (right[1] < -0.25).sum() > 20 and (right[1] > 0).sum() > 20  # both sides of alpha_max
+        np.testing.assert_allclose(right[0], right[1], atol=1e-4)  # measured 2e-5: 16 against 24 nodes, 4e-5
+        np.testing.assert_allclose(zeta[0], zeta[1], atol=1e-6)  # measured 2e-8
+
+
 @pytest.mark.x64
 def test_robust_loss_is_weighted_nominal_plus_mean_or_cvar_over_members():
     K = 3

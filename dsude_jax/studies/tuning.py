@@ -255,6 +255,13 @@ def _members(sc: Scenario) -> int:
 
 OPTIMIZERS = ("adam", "adamw", "sgd", "lion", "rmsprop", "adabelief")  # optax's, by name
 
+# Collocation nodes of the delay-aware loop's roots in the tuner (its linear checks and its
+# damping term alike). The dominant roots converge spectrally (docs/stability.md): at 8 nodes
+# the rightmost root agrees with 16's to 2e-5 1/s (16 with 24: 4e-5) and the least damping
+# ratio to 2e-8 (``test_tuning``), and the eigenvalues of a CMA-ES step's 16 candidates x 3
+# channels x 2 loops, O(n^3) in the generator's n = 8 (nodes + 1), cost (9/13)^3 of 12 nodes'.
+NODES = 8
+
 
 class TuneState(NamedTuple):
     """Everything a gradient run needs to continue exactly: per-start parameters, optimizer state, step sizes."""
@@ -567,12 +574,12 @@ class Tuner:
             A1,
             self._td0,
             w.damping_floor,
-            8,
+            NODES,
             alpha_floor=w.slow_floor,
             alpha_weight=w.slow,
             zeta_weight=w.damping,
         )
-        pc, dC0, dC1 = st.damping_hinge(C0, C1, self._corner[1], w.corner_floor, 8, zeta_weight=w.damping)
+        pc, dC0, dC1 = st.damping_hinge(C0, C1, self._corner[1], w.corner_floor, NODES, zeta_weight=w.damping)
         value = pn.sum(-1) + pc.sum(-1)
         if not grad:
             return value, None
@@ -716,8 +723,8 @@ class Tuner:
     def _checks(self, lin) -> dict[str, np.ndarray]:
         """The linear checks' numpy part (eigenvalues), from ``_linearize``."""
         g, (A0, A1), (C0, C1) = lin
-        roots = st.loop_roots(A0, A1, self._td0)
-        corner = st.loop_roots(C0, C1, self._corner[1])
+        roots = st.loop_roots(A0, A1, self._td0, NODES)
+        corner = st.loop_roots(C0, C1, self._corner[1], NODES)
         sc = self.scenario
         rate = loop_rate(self.controller, g, self._Ta_nom, float(np.min(np.asarray(sc.Ta))))
         Ta, td, r = self._corner
