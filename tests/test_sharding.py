@@ -117,13 +117,16 @@ TUNER_SCRIPT = textwrap.dedent(
     for n in (2, 1):
         tn = tu.Tuner(sc, steps=3, learning_rate=0.05, devices=jax.devices()[:n])
         s = tn.init(starts)
-        if n == 2:  # the programs as Tuner runs them: forward on the starts padded to 4, gradient 2 at a time
+        if n == 2:  # the programs as Tuner runs them: forward on the starts padded to 4, gradient 2 at a time,
+            # the damping term's pullback on the 3
             S_pad, S_grad = tn._pad(3), tn._pad(1)
             padded = type(s.z)(*(np.concatenate([np.asarray(v), np.asarray(v)[-1:]]) for v in s.z))
             first = type(s.z)(*(np.asarray(v)[:S_grad] for v in s.z))
             hlo = [tn._program(S_grad)[0].lower(first).compile().as_text()]
             hlo.append(tn._program(S_pad)[1].lower(padded).compile().as_text())
-            hlo.append(tn._mats.lower(padded).compile().as_text())
+            _, (A0, A1), (C0, C1) = tn._linearize(tn.constraint.gains(s.z))  # the damping term's pullback, S rows
+            cot = tuple(np.zeros(np.shape(a), np.float32) for a in (A0, A1, C0, C1))
+            hlo.append(tn._mats_pull.lower(s.z, cot).compile().as_text())
             collectives = sum(len(re.findall(pattern, h)) for h in hlo)
             calls = tn._dispatch(s.z, grad=True)[0]
             sharded = min(len(c[2].k1.sharding.device_set) for c in calls) if len(calls) == 2 else 0

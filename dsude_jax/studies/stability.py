@@ -302,23 +302,43 @@ def damping_hinge(
     G = delay_generator(A0, A1, td, M)
     lam, V = per_matrix(np.linalg.eig, G)
     W = per_matrix(np.linalg.inv, V)  # rows: left eigenvectors with w^H v = 1
+    penalty, px, py = _hinge(lam, floor, omega, alpha_floor, alpha_weight, zeta_weight)
+    # ds_k/dG_ij = W[k, i] V[j, k]; dP/dG_ij = sum_k Re(ds_k) px_k + Im(ds_k) py_k
+    c = px - 1j * py  # Re(a) px + Im(a) py = Re(a (px - i py))
+    dG = np.real(np.einsum("...ki,...jk,...k->...ij", W[..., :, :n], V, c))
+    return penalty, dG[..., :, :n], dG[..., :, n * M :]
+
+
+def damping_penalty(
+    roots,
+    floor: float,
+    omega: float = OMEGA_DOMINANT,
+    alpha_floor: float | None = None,
+    alpha_weight: float = 0.0,
+    zeta_weight: float = 1.0,
+) -> np.ndarray:
+    """``damping_hinge``'s penalty alone, from the loop's roots (``loop_roots``), (...,): no
+    eigenvectors, where no gradient is wanted."""
+    return _hinge(np.asarray(roots), floor, omega, alpha_floor, alpha_weight, zeta_weight)[0]
+
+
+def _hinge(lam, floor, omega, alpha_floor, alpha_weight, zeta_weight):
+    """The damping hinge's penalty (...,) and its derivative in each root, as the real pair
+    (dP/dx, dP/dy) with s = x + iy, (..., roots) each."""
     x, y = lam.real, lam.imag
     r = np.maximum(np.abs(lam), 1e-300)
     zeta = -x / r
     dominant = (np.abs(lam) <= omega) & (y >= 0)
     active = dominant & (zeta < floor)
     penalty = zeta_weight * np.sum(np.where(active, floor - zeta, 0.0), axis=-1)
-    # dP/ds per root (as the real pair (dP/dx, dP/dy)); -dzeta on active roots
+    # -dzeta on active roots
     px = np.where(active, zeta_weight * y * y / r**3, 0.0)
     py = np.where(active, -zeta_weight * x * y / r**3, 0.0)
     if alpha_floor is not None and alpha_weight:
         slow = dominant & (x > alpha_floor)
         penalty = penalty + alpha_weight * np.sum(np.where(slow, x - alpha_floor, 0.0), axis=-1)
         px = px + np.where(slow, alpha_weight, 0.0)
-    # ds_k/dG_ij = W[k, i] V[j, k]; dP/dG_ij = sum_k Re(ds_k) px_k + Im(ds_k) py_k
-    c = px - 1j * py  # Re(a) px + Im(a) py = Re(a (px - i py))
-    dG = np.real(np.einsum("...ki,...jk,...k->...ij", W[..., :, :n], V, c))
-    return penalty, dG[..., :, :n], dG[..., :, n * M :]
+    return penalty, px, py
 
 
 def delay_margin_linear(A0, A1, td_max: float = 0.5, step: float = 1e-3, M: int = 12) -> np.ndarray:

@@ -369,9 +369,9 @@ class Tuner:
                 'Scenario.xi_source: tuning checks the linear loop, which models a measured xi; got "model"'
             )
 
-        self._mats = self._mats_pull = None
+        self._mats_pull = None  # the damping term's pullback (None: no damping term)
         if self._linearized and (self.weights.damping or self.weights.slow):
-            self._mats, self._mats_pull = self._jacobian_programs(ctrl)
+            self._mats_pull = self._matrices_pullback(ctrl)
 
     def _check_settings(self) -> None:
         """The settings' checks, before anything is traced; the constraint's default for the controller."""
@@ -391,9 +391,9 @@ class Tuner:
         if not 0 <= self.cvar_alpha < 1:
             raise DSUDEInputError(f"cvar_alpha: allowed range [0, 1), got {self.cvar_alpha!r}")
 
-    def _jacobian_programs(self, ctrl):
-        """The loop matrices (nominal airframe, worst corner) of the gain sets in z, (S, 3, n, n),
-        and their pullback, compiled: the damping and slow-mode terms of the loss."""
+    def _matrices_pullback(self, ctrl):
+        """The pullback, compiled, of the loop matrices (nominal airframe, worst corner) of the
+        gain sets in z, (S, 3, n, n): the damping and slow-mode terms' gradient in z."""
         Ta_nom = jnp.asarray(self._Ta_nom, jnp.float32)
         Tp0, r0 = (jnp.asarray(x, jnp.float32) for x in self._plant0)
 
@@ -412,7 +412,7 @@ class Tuner:
             out, vjp = jax.vjp(mats, z)
             return vjp(tuple(c.astype(o.dtype) for c, o in zip(cot, out)))[0]
 
-        return jax.jit(mats), jax.jit(pull)
+        return jax.jit(pull)
 
     # ------------------------------------------------------------ the loss, on the host
 
@@ -540,12 +540,6 @@ class Tuner:
         S_pad = self._pad(S)
         zp = type(z)(*(pad_rows(np.asarray(v), S_pad - S) for v in z))
         per_member = lambda z: type(z)(*(np.repeat(v, self.K, axis=0) for v in z)) if self.K > 1 else z  # noqa: E731
-        # The damping term's loop matrices (a small one-device program) are finished
-        # before the sharded program starts; its eigenvalues are numpy, while it runs.
-        mats = None
-        if self._mats is not None:
-            zj = type(z)(*(jnp.asarray(v) for v in zp))
-            mats = (zj, [np.asarray(a, np.float64) for a in self._mats(zj)])
         _, fwd, guard = self._program(S_pad)
         if grad:
             # ``_pad(1)`` gain sets a call, the last call padded: the robust loop's Tuner, another
@@ -563,28 +557,25 @@ class Tuner:
             # the S gain sets, not S_pad: the padding copies of the members' batch would double the guard's
             zg, fn = self._guard_rows(z, S), guard[0] if grad else guard[1]
             held = [(b, fn(zg, *self._guard_args(S, b))) for b in self.guard.blocks]
-        return out, mats, S, held
+        return out, z if grad else None, S, held
 
-    def _damping(self, mats, grad: bool):
-        """The damping term (S_pad,) from the loop matrices, and its gradient in z (``stability.damping_hinge``)."""
-        zj, (A0, A1, C0, C1) = mats
+    def _damping(self, lin, roots, z):
+        """The damping term (S,) from the linear checks' loops (``_linearize``) and their roots
+        (``_roots``), and, given z (the S gain sets), its gradient in z: the roots' sensitivity
+        to the loop matrices (``stability.damping_hinge``) pulled back through the JAX program
+        that builds them."""
+        _, (A0, A1), (C0, C1) = lin
         w = self.weights
-        pn, dA0, dA1 = st.damping_hinge(
-            A0,
-            A1,
-            self._td0,
-            w.damping_floor,
-            NODES,
-            alpha_floor=w.slow_floor,
-            alpha_weight=w.slow,
-            zeta_weight=w.damping,
-        )
-        pc, dC0, dC1 = st.damping_hinge(C0, C1, self._corner[1], w.corner_floor, NODES, zeta_weight=w.damping)
-        value = pn.sum(-1) + pc.sum(-1)
-        if not grad:
+        nominal = dict(floor=w.damping_floor, alpha_floor=w.slow_floor, alpha_weight=w.slow, zeta_weight=w.damping)
+        corner = dict(floor=w.corner_floor, zeta_weight=w.damping)
+        if z is None:  # the values alone: no eigenvectors
+            value = st.damping_penalty(roots[0], **nominal).sum(-1) + st.damping_penalty(roots[1], **corner).sum(-1)
             return value, None
+        pn, dA0, dA1 = st.damping_hinge(A0, A1, self._td0, M=NODES, **nominal)
+        pc, dC0, dC1 = st.damping_hinge(C0, C1, self._corner[1], M=NODES, **corner)
         cot = tuple(jnp.asarray(d) for d in (dA0, dA1, dC0, dC1))
-        return value, [np.asarray(v) for v in self._mats_pull(zj, cot)]
+        zj = type(z)(*(jnp.asarray(v) for v in z))
+        return pn.sum(-1) + pc.sum(-1), [np.asarray(v) for v in self._mats_pull(zj, cot)]
 
     def _member_weights(self, per: np.ndarray) -> np.ndarray:
         """(S, K) weights of each member's loss in its gain set's loss (see the class docstring)."""
@@ -602,15 +593,16 @@ class Tuner:
             np.put_along_axis(w[:, 1:], tail, 1.0 / n_tail, axis=1)
         return w
 
-    def _collect(self, pending):
-        """(loss (S,), metrics (S, ...), gradient (S, 3) or None) as numpy. Each metric is the worst
+    def _collect(self, pending, lin, roots):
+        """(loss (S,), metrics (S, ...), gradient (S, 3) or None) as numpy, the damping term from
+        the linear checks' loops and roots (``_linearize``, ``_roots``). Each metric is the worst
         over the members but ``peak``: the nominal member's (member 0, no random inputs), whose
         run ``simulated_ok`` judges for oscillation as ``stability.simulate_verdict`` judges a
         scenario's."""
-        outs, mats, S, held = pending
-        out = jax.tree_util.tree_map(lambda *x: np.concatenate([np.asarray(a) for a in x]), *outs)
+        outs, z, S, held = pending
         K = self.K
-        damp = self._damping(mats, len(out) == 3) if mats is not None else None
+        damp = self._damping(lin, roots, z) if self._mats_pull is not None and lin is not None else None
+        out = jax.tree_util.tree_map(lambda *x: np.concatenate([np.asarray(a) for a in x]), *outs)
         per, m = np.asarray(out[0], np.float64), out[1]
         per = per.reshape(-1, K)[:S]
         w = self._member_weights(per)
@@ -669,17 +661,18 @@ class Tuner:
         # same device it would wait for it, and the numpy part with it.
         lin = self._linearize(self.constraint.gains(z))
         pending = self._dispatch(z, grad=grad)
-        lin_ok = self._linear_verdict(lin, np.shape(z[0])[0])  # numpy, while the simulation runs
-        loss, m, g = self._collect(pending)
+        roots = self._roots(lin)  # numpy, while the simulation runs; the checks' and the damping term's
+        lin_ok = self._linear_verdict(lin, np.shape(z[0])[0], roots)
+        loss, m, g = self._collect(pending, lin, roots)
         return loss, m, g, self.simulated_ok(m) & lin_ok
 
     def loss(self, z):
         """(loss (S,), worst metrics) of S gain sets in z, on the host."""
-        return self._collect(self._dispatch(z, grad=False))[:2]
+        return self.score(z)[:2]
 
     def loss_and_grad(self, z):
         """(loss (S,), worst metrics, gradient in z) of S gain sets in z, on the host."""
-        return self._collect(self._dispatch(z, grad=True))
+        return self.score(z, grad=True)[:3]
 
     # ------------------------------------------------------------ admissibility
 
@@ -720,11 +713,18 @@ class Tuner:
         c = self.controller
         return g, st.loop_matrices(g, self._Ta_nom, Tp0, r0, c), st.loop_matrices(g, self._Ta_nom, Tp, r, c)
 
-    def _checks(self, lin) -> dict[str, np.ndarray]:
-        """The linear checks' numpy part (eigenvalues), from ``_linearize``."""
-        g, (A0, A1), (C0, C1) = lin
-        roots = st.loop_roots(A0, A1, self._td0, NODES)
-        corner = st.loop_roots(C0, C1, self._corner[1], NODES)
+    def _roots(self, lin):
+        """The delay-aware roots of ``_linearize``'s loops at ``NODES`` nodes: (nominal, worst
+        corner), each (S, 3, roots); None without a rate analysis."""
+        if lin is None:
+            return None
+        _, (A0, A1), (C0, C1) = lin
+        return st.loop_roots(A0, A1, self._td0, NODES), st.loop_roots(C0, C1, self._corner[1], NODES)
+
+    def _checks(self, lin, roots=None) -> dict[str, np.ndarray]:
+        """The linear checks' numpy part (eigenvalues: ``_roots``), from ``_linearize``."""
+        g = lin[0]
+        roots, corner = roots or self._roots(lin)
         sc = self.scenario
         rate = loop_rate(self.controller, g, self._Ta_nom, float(np.min(np.asarray(sc.Ta))))
         Ta, td, r = self._corner
@@ -739,11 +739,11 @@ class Tuner:
             f"fastest mode resolved at dt = {sc.dt:g} s": sc.dt <= stiff_limit(sc.integrator, rate),
         }
 
-    def _linear_verdict(self, lin, n: int) -> np.ndarray:
-        """The linear checks' conjunction for n candidates, from ``_linearize``."""
+    def _linear_verdict(self, lin, n: int, roots=None) -> np.ndarray:
+        """The linear checks' conjunction for n candidates, from ``_linearize`` (and ``_roots``)."""
         if lin is None:
             return np.ones(n, bool)
-        return np.logical_and.reduce(list(self._checks(lin).values()))
+        return np.logical_and.reduce(list(self._checks(lin, roots).values()))
 
     # ------------------------------------------------------------ gradient steps (optax)
 
