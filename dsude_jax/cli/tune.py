@@ -16,7 +16,7 @@ run's dt refuses is not accepted. The method (tuning.method) is CMA-ES
 followed by gradient steps from its best points ("hybrid"), or "adam",
 "cma", "random" alone. Preset nominal tunes for the nominal airframe only.
 
-Then the robust loop (tuning.adversarial_rounds, 8 at most): a worst-case
+Then the robust loop (tuning.adversarial_rounds, 10 at most): a worst-case
 search of the population's support (dsude_jax.studies.worst.combined_search)
 on the gains; the airframes it finds above the loop's aim (closeness 0.65, a
 13 deg peak against the 20 deg limit: the report's margin 0.75 less a buffer)

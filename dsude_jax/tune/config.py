@@ -172,8 +172,10 @@ class Tuning:
     worst_batch: int = _setting(integer(2), 64)
     worst_starts: int = _setting(integer(1), 16)
     # the robust loop: rounds of falsify (a combined search of falsify_sims), add the airframes
-    # above the margin as adversarial members (hinged at the margin), adversarial_steps steps
-    adversarial_rounds: int = _setting(integer(0), 8)
+    # above the aim (adversarial_margin less adversarial_buffer) as adversarial members, hinged
+    # there, adversarial_steps steps; at most adversarial_rounds rounds: room for seven that tune
+    # and the clean_searches that confirm the last
+    adversarial_rounds: int = _setting(integer(0), 10)
     adversarial_members: int = _setting(integer(1), 8)
     adversarial_sample_steps: int = _setting(integer(0), 0)
     adversarial_steps: int = _setting(integer(1), 60)
