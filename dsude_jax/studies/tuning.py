@@ -524,7 +524,8 @@ class Tuner:
     def _pad(self, S: int) -> int:
         """Gain sets padded so that the batch (gain sets x members) divides the devices and fills
         the CPU chunks (``rollout.batch_layout``): padding inside a sharded program would take
-        collectives. None where the members alone do (one start of the paper preset's 32)."""
+        collectives. No padding where the members alone fill them (one start of the paper preset's
+        32 members)."""
         n = len(self._devices)
         for cand in range(S, S + 64 * n):
             if batch_layout(cand * self.K, self._devices, (self.options or Options()).cpu_chunk)[0] == cand * self.K:
