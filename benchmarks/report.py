@@ -254,10 +254,21 @@ def main_job_ab(d: dict) -> str:
         f"`{d['job']}` of the baseline ({', '.join(commits['baseline'])}) and of this checkout "
         f"({', '.join(commits['this'])}), alternately, {d['repeats']} runs each, every run with an empty "
         f"compilation cache; medians, wall time with its compiling in brackets [s]; whole commands "
-        f"{walls['baseline']} s and {walls['this']} s. Every run's report equals this checkout's first "
-        f"one apart from times: {'yes' if d['same_report'] else 'no'}."
+        f"{walls['baseline']} s and {walls['this']} s. {same(d)}"
     )
     return f"{_origin(d)} {note}\n\n{_table(['phase', 'baseline', 'this', 'this / baseline'], out)}"
+
+
+def same(d: dict) -> str:
+    """Whether the A/B's reports equal this checkout's first one apart from times, side by side."""
+    if d["same_report"]:
+        return "Every run's report equals this checkout's first one apart from times: yes."
+    by = {s: all(r["same_report"] for r in d["runs"] if r["side"] == s) for s in ("this", "baseline")}
+    yes = lambda b: "yes" if b else "no"  # noqa: E731
+    return (
+        f"Reports equal to this checkout's first one apart from times: this checkout's runs {yes(by['this'])}, "
+        f"the baseline's {yes(by['baseline'])} (the change moves the job's numbers)."
+    )
 
 
 def main_job_brief(d: dict) -> str:
