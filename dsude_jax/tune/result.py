@@ -106,23 +106,7 @@ class TuneResult:
             peak = "diverged" if w["diverged"] else f"worst peak {max(w['peak_deg']):.2f} deg"
             found = f"{len(w['failures'])} failing airframes kept, " if w["failed"] else ""
             rows.append((SEARCH_TARGET, not w["failed"], f"{search_line(w, self.check_seed)}: {found}{peak}"))
-            mg, more = self.margin, confirming(self.robust, self.check_seed)
-            sims = w["simulations"]["forward"] + w["simulations"]["gradient"] + sum(n for _, _, n in more)
-            also = (
-                "; the robust loop's confirming searches of these gains, seed "
-                + ", ".join(f"{s}: {c:.3f}" for s, c, _ in more)
-                + f"; {1 + len(more)} searches, {sims} simulations"
-                if more
-                else ""
-            )
-            rows.append(
-                (
-                    f"worst airframe found within the margin (closeness <= {mg:g}, peak <= "
-                    f"{mg * self.peak_limit_deg:g} deg)",
-                    max([w["score"], *(c for _, c, _ in more)]) <= mg,
-                    ("diverged" if w["diverged"] else f"closeness {w['score']:.3f} (seed {self.check_seed})") + also,
-                )
-            )
+            rows.append(self._margin_target(w))
         a = self.adversarial_check
         if a:
             rows.append(
@@ -144,6 +128,24 @@ class TuneResult:
             rows.append((f"delay margin >= {k:g} x td", d >= k * td - 1e-9, nums))
             rows.append((f"least damping ratio >= {zmin:g}", lin[x]["zeta"] >= zmin, f"{lin[x]['zeta']:.3f}"))
         return [Target(*r) for r in rows]
+
+    def _margin_target(self, w: dict) -> tuple:
+        """The target "worst airframe found within the margin": the report's search (``w``, its row)
+        and the robust loop's confirming searches of the same gains (``confirming``), none past it."""
+        mg, more = self.margin, confirming(self.robust, self.check_seed)
+        sims = w["simulations"]["forward"] + w["simulations"]["gradient"] + sum(n for _, _, n in more)
+        also = (
+            "; the robust loop's confirming searches of these gains, seed "
+            + ", ".join(f"{s}: {c:.3f}" for s, c, _ in more)
+            + f"; {1 + len(more)} searches, {sims} simulations"
+            if more
+            else ""
+        )
+        return (
+            f"worst airframe found within the margin (closeness <= {mg:g}, peak <= {mg * self.peak_limit_deg:g} deg)",
+            max([w["score"], *(c for _, c, _ in more)]) <= mg,
+            ("diverged" if w["diverged"] else f"closeness {w['score']:.3f} (seed {self.check_seed})") + also,
+        )
 
     def verified_block(self, tuned: str = "tuned") -> dict:
         """What gains.json says the tuned gains were checked against: the Monte Carlo check (failures,
