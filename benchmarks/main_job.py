@@ -20,7 +20,7 @@ wall time and profile, the median of each phase and the ratio, and whether every
 report equals this checkout's first one apart from times (docs/performance.md renders it).
 It leaves main_job.json and the shipped gains alone.
 
-    python benchmarks/main_job.py            # 3-4 min on a fast 2-core CPU
+    python benchmarks/main_job.py            # 3-4 min on a 2-core AMD EPYC
     python benchmarks/main_job.py --no-save  # run and print only
     python benchmarks/main_job.py --baseline /tmp/base --repeats 2
 """
