@@ -131,6 +131,18 @@ def test_tuner_loss_gradient_matches_central_differences_mean_and_cvar():
     _directional_check(tn, z)
 
 
+def _guard_airframes():
+    """Three airframes of the population as a guard's batch: (scenario, draws, keys, batch); the
+    third, unlimited and at td 0.3 s, leaves the domain."""
+    sc = dj.paper_scenario(dtype="float64", dt=5e-3, noise_period=5e-3, **SMALL)
+    draws, keys = U.sample_batch(U.default_population(), sc, 4, np.arange(3))
+    draws = {k: np.array(v) for k, v in draws.items()}
+    draws["td"] = np.array([[0.06] * 3, [0.03] * 3, [0.3] * 3])
+    draws["u_limit"][2], draws["rate_limit"][2] = 1e3, 1e5
+    guarded = U.apply(sc.replace(max_delay_steps=80), draws, keys)
+    return sc, draws, keys, guarded
+
+
 @pytest.mark.x64
 def test_guard_adds_each_airframes_hinge_and_its_gradient():
     """The robust loop's adversarial airframes (``Guard``): each adds weight x max(0, closeness -
@@ -141,12 +153,7 @@ def test_guard_adds_each_airframes_hinge_and_its_gradient():
     from dsude_jax.studies import worst as W
 
     members = _members(1)
-    sc = dj.paper_scenario(dtype="float64", dt=5e-3, noise_period=5e-3, **SMALL)
-    draws, keys = U.sample_batch(U.default_population(), sc, 4, np.arange(3))
-    draws = {k: np.array(v) for k, v in draws.items()}
-    draws["td"] = np.array([[0.06] * 3, [0.03] * 3, [0.3] * 3])  # the third, unlimited, leaves the domain
-    draws["u_limit"][2], draws["rate_limit"][2] = 1e3, 1e5
-    guarded = U.apply(sc.replace(max_delay_steps=80), draws, keys)
+    sc, draws, keys, guarded = _guard_airframes()
     limit, margin, weight = np.radians(20.0), 0.02, 3.0
     plain = tu.Tuner(members)
     tn = tu.Tuner(members, guard=tu.Guard(guarded, limit, margin, weight, active=np.array([True, True, False])))
@@ -196,12 +203,7 @@ def test_guard_in_blocks_gives_one_runs_loss_and_skips_the_blocks_with_no_active
     gradient, status and closeness are those of one call over them all, and a block that holds no
     active airframe is not run (its closeness NaN), nor does its diverging airframe count."""
     members = _members(1)
-    sc = dj.paper_scenario(dtype="float64", dt=5e-3, noise_period=5e-3, **SMALL)
-    draws, keys = U.sample_batch(U.default_population(), sc, 4, np.arange(3))
-    draws = {k: np.array(v) for k, v in draws.items()}
-    draws["td"] = np.array([[0.06] * 3, [0.03] * 3, [0.3] * 3])  # the third, unlimited, leaves the domain
-    draws["u_limit"][2], draws["rate_limit"][2] = 1e3, 1e5
-    guarded = U.apply(sc.replace(max_delay_steps=80), draws, keys)
+    sc, draws, keys, guarded = _guard_airframes()
     limit, margin, weight = np.radians(20.0), 0.02, 3.0
     g = [dj.DSUDEGains.table1(), dj.DSUDEGains.table1()._replace(k1=3.0)]
     for active in (np.array([True, True, False]), np.array([True, False, True])):

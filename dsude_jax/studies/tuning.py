@@ -417,7 +417,7 @@ class Tuner:
     # ------------------------------------------------------------ the loss, on the host
 
     def _program(self, S_pad: int):
-        """The jitted per-sample loss (and its vjp) for S_pad gain sets on all members."""
+        """The jitted per-sample loss with its vjp, and alone, for S_pad gain sets on all members."""
         if S_pad not in self._programs:
             K = self.K
             sc = self.scenario
@@ -437,7 +437,7 @@ class Tuner:
                 (grads,) = pull(jnp.ones_like(per))
                 return per, m, grads
 
-            self._programs[S_pad] = (jax.jit(at), jax.jit(per_sample), self._guard_program())
+            self._programs[S_pad] = (jax.jit(at), jax.jit(per_sample))
         return self._programs[S_pad]
 
     def _guard_program(self):
@@ -538,10 +538,7 @@ class Tuner:
         gradient in calls of one start's shape, the guard's on the S gain sets; not awaited
         (``_collect`` takes them)."""
         S = np.shape(z[0])[0]
-        S_pad = self._pad(S)
-        zp = type(z)(*(pad_rows(np.asarray(v), S_pad - S) for v in z))
         per_member = lambda z: type(z)(*(np.repeat(v, self.K, axis=0) for v in z)) if self.K > 1 else z  # noqa: E731
-        _, fwd, guard = self._program(S_pad)
         if grad:
             # ``_pad(1)`` gain sets a call, the last call padded: the robust loop's Tuner, another
             # object with one start, then finds the program this one compiled in the compilation
@@ -552,10 +549,12 @@ class Tuner:
             at, rows = self._program(n)[0], n * self.K
             out = [at(type(z)(*(v[i * rows : (i + 1) * rows] for v in zc))) for i in range(calls)]
         else:
-            out = [fwd(per_member(zp))]
-        held = None
+            S_pad = self._pad(S)
+            zp = type(z)(*(pad_rows(np.asarray(v), S_pad - S) for v in z))
+            out = [self._program(S_pad)[1](per_member(zp))]
+        held, guard = None, self._guard_program()
         if guard is not None:
-            # the S gain sets, not S_pad: the padding copies of the members' batch would double the guard's
+            # the S gain sets, unpadded: the padding copies of the members' batch would double the guard's
             zg, fn = self._guard_rows(z, S), guard[0] if grad else guard[1]
             held = [(b, fn(zg, *self._guard_args(S, b))) for b in self.guard.blocks]
         return out, z if grad else None, S, held
@@ -602,7 +601,7 @@ class Tuner:
         scenario's."""
         outs, z, S, held = pending
         K = self.K
-        damp = self._damping(lin, roots, z) if self._mats_pull is not None and lin is not None else None
+        damp = None if self._mats_pull is None else self._damping(lin, roots, z)
         out = jax.tree_util.tree_map(lambda *x: np.concatenate([np.asarray(a) for a in x]), *outs)
         per, m = np.asarray(out[0], np.float64), out[1]
         per = per.reshape(-1, K)[:S]
@@ -647,7 +646,7 @@ class Tuner:
         """(S, A) each guard airframe's closeness to failing for the S gain sets in z (``Guard``);
         NaN in the blocks that are not run (no active airframe)."""
         S, A, B = np.shape(z[0])[0], self.A, self.B
-        at = self._program(self._pad(S))[2][0]  # the steps' program: no compile
+        at = self._guard_program()[0]  # the steps' program: no compile
         zg, c = self._guard_rows(z, S), np.full((S, A), np.nan)
         for b in self.guard.blocks:
             n = min(B, A - b * B)
