@@ -100,6 +100,39 @@ def test_gradient_search_climbs_and_beats_its_starts(short_problem):
     json.dumps(worst)  # plain data
 
 
+def test_gradient_rounds_move_td_to_the_neighbour_that_scores_higher():
+    """A gradient round runs td, td - 1 and td + 1 at the new point in one forward call and
+    moves each start to the one that scores highest: it stays on a tie, takes td - 1 where
+    both neighbours tie above td, and stays on the grid."""
+    peak = np.array([3, 0, 5, -1])  # starts 0-2: the td index each scores best at
+
+    class Problem:
+        support = type("Box", (), {"td_grid": tuple(0.01 * k for k in range(6))})()
+        calls: list = []
+
+        def score(self, idx):
+            k = np.tile(np.arange(4), len(idx) // 4)
+            s = 0.5 - 0.01 * np.abs(idx - peak[k])
+            return np.where(k == 3, 0.5 + 0.01 * np.abs(idx - 2), s)  # start 3: a valley at td 2
+
+        def value_and_grad(self, u, idx, noise, found):
+            return self.score(idx), np.zeros_like(u)
+
+        def forward(self, u, idx, noise, found):
+            self.calls.append(np.asarray(idx).reshape(3, -1)[0])  # the td each start holds
+            return self.score(np.asarray(idx))
+
+    class Found:
+        seconds, simulations = 0.0, 0
+
+    p = Problem()
+    start = (np.full((4, 2), 0.5), np.array([1, 0, 5, 2]), np.zeros((4, 2), np.uint32))
+    W._ascend(p, Found(), start, lambda n: None, 0.05, W._Limits(rounds=4))
+    # start 0 climbs 1 -> 2 -> 3 and stays; 1 and 2 stay at their best (0, and 5 at the grid's
+    # end); 3 leaves its valley downwards, 2 -> 1 -> 0, and stays at the grid's start
+    np.testing.assert_array_equal(p.calls, [[1, 0, 5, 2], [2, 0, 5, 1], [3, 0, 5, 0], [3, 0, 5, 0]])
+
+
 @pytest.mark.x64
 def test_baselines_count_their_simulations(short_problem):
     p = short_problem

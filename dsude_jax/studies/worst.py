@@ -404,10 +404,13 @@ def _ascend(problem: Problem, found: Found, start, refill, learning_rate: float,
         live = score <= 1.0
         s = adam.tell(s, u, -score, -g, move=live)
         if n_grid > 1:
-            best, best_idx = problem.forward(s.x, idx, noise, found), idx
-            for move in (-1, 1):
-                cand = np.clip(idx + move, 0, n_grid - 1)
-                s_c = problem.forward(s.x, cand, noise, found)
+            # td, td - 1 and td + 1 in one call: a call's cost hardly grows with its rows at a
+            # batch this small (16 starts), so three calls cost nearly three times one
+            cands = [idx, *(np.clip(idx + move, 0, n_grid - 1) for move in (-1, 1))]
+            s_all = problem.forward(np.tile(s.x, (3, 1)), np.concatenate(cands), np.tile(noise, (3, 1)), found)
+            s_all = s_all.reshape(3, len(idx))
+            best, best_idx = s_all[0], idx
+            for s_c, cand in zip(s_all[1:], cands[1:]):
                 better = s_c > best
                 best, best_idx = np.where(better, s_c, best), np.where(better, cand, best_idx)
             idx = best_idx
