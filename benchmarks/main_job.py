@@ -6,7 +6,8 @@ command) into a fresh folder, then:
 - writes benchmarks/results/main_job.json: the run's report.json (with its time by phase,
   compile time apart: the job's ``profile``; an empty compilation cache of its own) and
   report.txt, its wall time, the command and commit (``benchmarks/report.py`` renders the report into
-  docs/tuning.md and the headline table into the README);
+  docs/tuning.md and the headline table into the README), and the profile of a second run of the
+  same job on the compilation cache the first one filled (``second_run``: a user's next run);
 - copies the run's gains.json to docs/tuned_gains_fleet.json and its response.png and
   margins.png to docs/figures/tuned_response.png and tuned_margins.png.
 
@@ -20,7 +21,7 @@ wall time and profile, the median of each phase and the ratio, and whether every
 report equals this checkout's first one apart from times (docs/performance.md renders it).
 It leaves main_job.json and the shipped gains alone.
 
-    python benchmarks/main_job.py            # 3-4 min on a 2-core AMD EPYC
+    python benchmarks/main_job.py            # 6-7 min on a 2-core AMD EPYC (two runs)
     python benchmarks/main_job.py --no-save  # run and print only
     python benchmarks/main_job.py --baseline /tmp/base --repeats 2
 """
@@ -42,12 +43,13 @@ ROOT = os.path.dirname(HERE)
 TIMES = ("profile", "tuning_line", "wall_s", "time_s")  # report keys that hold times, besides "...seconds..."
 
 
-def run_job(root: str, out: str) -> tuple[float, dict, str]:
-    """``root``'s tune.py --preset paper into ``out`` with its own package and an empty compilation
-    cache: (wall [s], report.json, report.txt); exits where the job fails."""
+def run_job(root: str, out: str, cache: str | None = None) -> tuple[float, dict, str]:
+    """``root``'s tune.py --preset paper into ``out`` with its own package and the compilation cache
+    ``cache`` (None: an empty one of its own): (wall [s], report.json, report.txt); exits where the
+    job fails."""
     cmd = [sys.executable, os.path.join(root, "tuning", "tune.py"), "--preset", "paper", "--out", out]
     # an empty compilation cache of its own, as on a fresh machine: the profile's compile times are whole
-    env = dict(os.environ, DSUDE_JAX_CACHE=out + "-xla", PYTHONPATH=root)
+    env = dict(os.environ, DSUDE_JAX_CACHE=cache or out + "-xla", PYTHONPATH=root)
     t0 = time.perf_counter()
     rc = subprocess.run(cmd, cwd=root, env=env).returncode
     wall = time.perf_counter() - t0
@@ -119,10 +121,16 @@ def main(argv=None) -> int:
         out = os.path.join(tmp, "run")
         wall, report, text = run_job(ROOT, out)
         print(f"main job: {wall:.0f} s")
+        # the same job again on the compilation cache the first one filled: what is left is run time,
+        # tracing, and loading the compiled programs
+        wall2, report2, _ = run_job(ROOT, os.path.join(tmp, "again"), cache=out + "-xla")
+        print(f"again, the cache warm: {wall2:.0f} s")
         if args.no_save:
             return 0
+        same = _untimed(report2) == _untimed(report)
+        second = dict(wall_s=round(wall2, 1), profile=report2["profile"], same_report=same)
         save("main_job", dict(job="python tuning/tune.py --preset paper", wall_s=round(wall, 1), report=report,
-                              report_txt=text), origin)  # fmt: skip
+                              report_txt=text, second_run=second), origin)  # fmt: skip
         shutil.copyfile(os.path.join(out, "gains.json"), os.path.join(ROOT, "docs", "tuned_gains_fleet.json"))
         for name in ("response", "margins"):
             shutil.copyfile(

@@ -232,14 +232,27 @@ def main_job_profile(d: dict) -> str:
     if not rows:
         return f"{_origin(d)} The stored run predates the job's profile; `python benchmarks/main_job.py` writes one."
     total = sum(r["wall_s"] for r in rows)
+    second = d.get("second_run")
+    again = {r["phase"]: r for r in second["profile"]} if second else {}
+    cell = lambda r: "-" if r is None else f"{r['wall_s']:.1f} ({r['compile_s']:.1f})"  # noqa: E731
     out = [[r["phase"], f"{r['wall_s']:.1f}", f"{r['compile_s']:.1f}", f"{100 * r['wall_s'] / total:.0f} %"]
-           for r in rows]  # fmt: skip
-    out.append(["all phases", f"{total:.1f}", f"{sum(r['compile_s'] for r in rows):.1f}", "100 %"])
+           + ([cell(again.get(r["phase"]))] if second else []) for r in rows]  # fmt: skip
+    sums = lambda rs: dict(wall_s=sum(r["wall_s"] for r in rs), compile_s=sum(r["compile_s"] for r in rs))  # noqa: E731
+    out.append(["all phases", f"{total:.1f}", f"{sums(rows)['compile_s']:.1f}", "100 %"]
+               + ([cell(sums(second["profile"]))] if second else []))  # fmt: skip
     note = (
         f"`python tuning/tune.py --preset paper`, its compilation cache empty (the benchmark's own folder); "
         f"the whole command {d['wall_s']:.0f} s, with the process's start and imports."
     )
-    return f"{_origin(d)} {note}\n\n{_table(['phase', 'wall [s]', 'of it compiling [s]', 'share'], out)}"
+    head = ["phase", "wall [s]", "of it compiling [s]", "share"]
+    if second:
+        note += (
+            f" Then the same command again on the cache the first run filled: {second['wall_s']:.0f} s, its "
+            f"report {'equal to' if second['same_report'] else 'NOT equal to'} the first's apart from times; "
+            "what it still spends compiling is tracing, lowering and loading the cached programs."
+        )
+        head.append("second run: wall (compiling) [s]")
+    return f"{_origin(d)} {note}\n\n{_table(head, out)}"
 
 
 def main_job_ab(d: dict) -> str:

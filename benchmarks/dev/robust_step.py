@@ -4,7 +4,8 @@ Builds the robust loop's Tuner as ``tune.robust`` does (the paper preset's 32 me
 first ``--held`` airframes of ``--robust``'s adversarial set as the guard, held at the
 search's scenario) and times ``Tuner.score(grad=True)`` on the run's gains, the call each of
 the loop's gradient steps makes, and a CMA-ES step and a gradient step of the main tuning
-(4 starts) beside it: medians of ``--rounds`` blocks of 5. ``--root DIR`` imports the package
+(4 starts) beside it: medians of ``--rounds`` blocks of 5; then a round's search of the gains
+(``tuning.falsify_sims`` simulations), the median of ``--rounds`` seeds. ``--root DIR`` imports the package
 of another checkout (a baseline's worktree) instead of this one's, so that two commits'
 steps compare on one host, run by run.
 
@@ -75,7 +76,16 @@ def main(argv=None) -> int:
             for _ in range(5):
                 f()
             times[k].append((time.perf_counter() - t0) / 5)
-    print(f"# {os.path.abspath(args.root)}: {len(loop.added)} guard airframes, medians of {args.rounds} blocks of 5")
+    # the loop's other half: one round's search of the gains (seeds 1, 2, ...: the loop's own)
+    search = f"falsify search ({t.falsify_sims} simulations)"
+    times[search] = []
+    for seed in range(args.rounds + 1):
+        t0 = time.perf_counter()
+        worst_search(cfg, jb, g, t.controller, 1 + seed, int(t.falsify_sims), "tuned")
+        if seed:  # the first compiles
+            times[search].append(time.perf_counter() - t0)
+    print(f"# {os.path.abspath(args.root)}: {len(loop.added)} guard airframes, medians of {args.rounds} blocks of 5"
+          f" (the search: of {args.rounds} searches)")  # fmt: skip
     for k, v in times.items():
         print(f"{k:34s} {1e3 * statistics.median(v):7.1f} ms")
     return 0
