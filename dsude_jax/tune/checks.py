@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 
+import jax
 import numpy as np
 
 from ..model.controllers import CONTROLLERS, DSUDEGains
@@ -27,8 +28,15 @@ DELAY_GRID_STEP = 5e-3  # [s] simulated delay margin: the td grid (a multiple of
 DELAY_GRID_MAX = 0.3  # [s]
 FAILURES_KEPT = 10  # failing airframes a worst-case row keeps (the report.json's "failures")
 SETTLE_N = 1000  # airframes a reference gain set's Monte Carlo check runs before a failure settles it
-# ... and the check's chunk: both stages run one batch shape, so a gain set at the dt of one
-# checked in the first stage (the tuned gains, at Table 1's) runs the program compiled there
+
+
+def _check_chunk() -> int:
+    """The Monte Carlo check's chunk. On a CPU, ``SETTLE_N`` for both stages: one batch shape, so a
+    gain set at the dt of one the first stage checked (the tuned gains, at Table 1's) runs the
+    program compiled there; a CPU device runs its part of a chunk in pieces of ``Options.cpu_chunk``
+    samples one after another, so the chunk's size costs nothing there. An accelerator runs a
+    chunk's samples at once, and a larger chunk takes it about as long."""
+    return SETTLE_N if jax.default_backend() == "cpu" else 4096
 
 
 def trajectory_rows(sc: Scenario, named: dict, controller: str) -> dict:
@@ -114,7 +122,7 @@ def _mc_rows(cfg: TuneConfig, jb: Job, named: dict, controller: str, n: int, pro
     sc, pop = mc_scenario(jb), jb.pop
     configs = [mc.Config(name.replace(" ", "_").lower(), g, controller) for name, g in named.items()]
     res = mc.run(
-        sc, configs, pop, n, seed=int(t.check_seed), chunk=SETTLE_N, out=out,
+        sc, configs, pop, n, seed=int(t.check_seed), chunk=_check_chunk(), out=out,
         progress=lambda d, _: emit(progress, phase, d, n, "airframe"),
     )  # fmt: skip
     summary = mc.summarize(res, peak_limit_deg=float(t.check_peak_limit_deg))
