@@ -108,7 +108,9 @@ def test_gradient_rounds_move_td_to_the_neighbour_that_scores_higher():
 
     class Problem:
         support = type("Box", (), {"td_grid": tuple(0.01 * k for k in range(6))})()
-        calls: list = []
+
+        def __init__(self):
+            self.calls = []
 
         def score(self, idx):
             k = np.tile(np.arange(4), len(idx) // 4)
